@@ -1,0 +1,35 @@
+"""jaxfish: differentiable, batched simulation and fitting of adaptive internal-model
+tracking in the weakly electric fish *Eigenmannia virescens*.
+
+Importing jaxfish turns on JAX's 64-bit mode (`jax_enable_x64`): the models are
+validated in float64, and float32 stays available by passing float32 arrays or a
+`dtype=` argument where offered.
+"""
+
+import jax as _jax
+
+_jax.config.update("jax_enable_x64", True)
+
+from ._blocks import DampedOscillator as DampedOscillator, SecondOrderPathway as SecondOrderPathway
+from ._fit_open_loop import (
+    OpenLoopFit as OpenLoopFit,
+    fit_open_loop as fit_open_loop,
+    open_loop_response as open_loop_response,
+)
+from ._frequency import (
+    closed_loop_matrix as closed_loop_matrix,
+    frequency_response as frequency_response,
+    spectral_abscissa as spectral_abscissa,
+)
+from ._identifier import AdaptiveIdentifier as AdaptiveIdentifier
+from ._limbs import (
+    LIMBS_FREQ_HZ as LIMBS_FREQ_HZ,
+    LimbsBatch as LimbsBatch,
+    LimbsRecord as LimbsRecord,
+    load_limbs as load_limbs,
+    stack_limbs as stack_limbs,
+)
+from ._model import TrackingModel as TrackingModel
+from ._pade import PadeDelay as PadeDelay
+from ._simulate import Trajectory as Trajectory, simulate as simulate
+from ._stimulus import AbstractStimulus as AbstractStimulus, Sine as Sine, SumOfSines as SumOfSines

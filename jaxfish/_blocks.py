@@ -1,0 +1,86 @@
+"""The two controller-plant pathways of the tracking loop, in state-space form.
+
+Both take the sensory error `e` as input. Each gives its state-space matrices
+`(A, B, C)` (strictly proper, so no feedthrough) and its transfer function, so the
+closed loop and its frequency response are assembled from the same pieces.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Complex, Float
+
+from ._validation import as_float_array, check_finite, check_nonnegative
+
+
+def as_complex(x, like: Array) -> Array:
+    """`x` cast to the complex dtype of `like` (explicit, as strict dtype promotion requires)."""
+    return jnp.asarray(x).astype(like.dtype)
+
+
+class SecondOrderPathway(eqx.Module):
+    """The second-order pathway `(k1 s + k2) / (s^2 + k3 s)`.
+
+    State `z1 = [z11, z12]`: `z1' = [[0, 1], [0, -k3]] z1 + [0, 1] e`,
+    `u1 = [k2, k1] z1`.
+    """
+
+    k1: Float[Array, ""] = eqx.field(converter=as_float_array("k1"))
+    k2: Float[Array, ""] = eqx.field(converter=as_float_array("k2"))
+    k3: Float[Array, ""] = eqx.field(converter=as_float_array("k3"))
+
+    def __check_init__(self):
+        for name in ("k1", "k2", "k3"):
+            check_finite(name, getattr(self, name))
+
+    def derivative(self, z: Float[Array, " 2"], e: Float[Array, ""]) -> Float[Array, " 2"]:
+        return jnp.stack([z[1], -self.k3 * z[1] + e])
+
+    def output(self, z: Float[Array, " 2"]) -> Float[Array, ""]:
+        return self.k2 * z[0] + self.k1 * z[1]
+
+    def state_space(self):
+        """`(A, B, C)` with `A` 2x2, `B` (2,), `C` (2,)."""
+        zero, one = jnp.zeros_like(self.k3), jnp.ones_like(self.k3)
+        a = jnp.stack([jnp.stack([zero, one]), jnp.stack([zero, -self.k3])])
+        return a, jnp.stack([zero, one]), jnp.stack([self.k2, self.k1])
+
+    def transfer(self, s: Complex[Array, "*s"]) -> Complex[Array, "*s"]:
+        k1, k2, k3 = (as_complex(k, s) for k in (self.k1, self.k2, self.k3))
+        return (k1 * s + k2) / (s * (s + k3))
+
+
+class DampedOscillator(eqx.Module):
+    """The internal-model pathway `k4 / (s^2 + 2 zeta w s + w^2)`, tuned to a time-varying `w`.
+
+    State `z2 = [z21, z22]`: `z2' = [[0, 1], [-w^2, -2 zeta w]] z2 + [0, 1] e`,
+    `u2 = [k4, 0] z2`. The frequency `w` (rad/s) is an input, `omega_hat(t)` in the
+    adaptive loop and `w0` in the ideal loop.
+    """
+
+    k4: Float[Array, ""] = eqx.field(converter=as_float_array("k4"))
+    zeta: Float[Array, ""] = eqx.field(converter=as_float_array("zeta"))
+
+    def __check_init__(self):
+        check_finite("k4", self.k4)
+        check_nonnegative("zeta", self.zeta)
+
+    def derivative(
+        self, z: Float[Array, " 2"], e: Float[Array, ""], w: Float[Array, ""]
+    ) -> Float[Array, " 2"]:
+        return jnp.stack([z[1], -(w * w) * z[0] - 2.0 * self.zeta * w * z[1] + e])
+
+    def output(self, z: Float[Array, " 2"]) -> Float[Array, ""]:
+        return self.k4 * z[0]
+
+    def state_space(self, w: Float[Array, ""]):
+        """`(A, B, C)` at frequency `w` (rad/s)."""
+        w = jnp.asarray(w, dtype=self.zeta.dtype)
+        zero, one = jnp.zeros_like(w), jnp.ones_like(w)
+        a = jnp.stack([jnp.stack([zero, one]), jnp.stack([-(w * w), -2.0 * self.zeta * w])])
+        return a, jnp.stack([zero, one]), jnp.stack([self.k4, zero])
+
+    def transfer(self, s: Complex[Array, "*s"], w: Float[Array, "*s"]) -> Complex[Array, "*s"]:
+        k4, zeta, w = (as_complex(v, s) for v in (self.k4, self.zeta, w))
+        return k4 / (s * s + 2.0 * zeta * w * s + w * w)

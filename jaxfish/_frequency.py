@@ -1,0 +1,61 @@
+"""Linear analysis of the ideal loop: frequency response, closed-loop matrix, stability."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Complex, Float
+
+from ._batching import batch_shape, broadcast_module
+from ._model import TrackingModel
+from ._validation import check_finite, check_nonnegative, check_positive
+
+
+def _check_model(model):
+    if not isinstance(model, TrackingModel):
+        raise TypeError(f"model must be a jf.TrackingModel, got {type(model).__name__}")
+
+
+def frequency_response(model: TrackingModel, freq_hz: ArrayLike) -> Complex[Array, ...]:
+    """Closed-loop response `r1 -> y` of the ideal loop, `L / (1 + L)` at `s = j 2 pi f`.
+
+    At each frequency the oscillator is tuned to that frequency (as after the
+    identifier has converged) and the delay is the model's Pade approximation. The
+    model's fields broadcast against `freq_hz`.
+    """
+    _check_model(model)
+    check_positive("freq_hz", freq_hz)
+    w = 2.0 * jnp.pi * jnp.asarray(freq_hz)
+    loop = model.open_loop(jax.lax.complex(jnp.zeros_like(w), w), w)
+    return loop / (1.0 + loop)
+
+
+def _over_batch(fn, model: TrackingModel, omega):
+    """Apply the one-system `fn(model, omega)` over the broadcast batch of model and omega."""
+    omega = jnp.asarray(omega)
+    shape = jnp.broadcast_shapes(batch_shape(model), omega.shape)
+    if not shape:
+        return fn(model, omega)
+    flat_model = jax.tree_util.tree_map(
+        lambda x: x.reshape((-1,) + x.shape[len(shape) :]), broadcast_module(model, shape)
+    )
+    out = jax.vmap(fn)(flat_model, jnp.broadcast_to(omega, shape).reshape(-1))
+    return out.reshape(shape + out.shape[1:])
+
+
+def closed_loop_matrix(model: TrackingModel, omega: ArrayLike) -> Float[Array, "... n n"]:
+    """`A_c + D F - B C` with the oscillator at `omega` (rad/s); batched over broadcast axes."""
+    _check_model(model)
+    check_nonnegative("omega", omega)
+    return _over_batch(lambda m, w: m.closed_loop_matrix(w), model, omega)
+
+
+def spectral_abscissa(model: TrackingModel, omega: ArrayLike) -> Float[Array, ...]:
+    """Largest real part of the eigenvalues of `closed_loop_matrix(model, omega)`.
+
+    Negative means the ideal loop is Hurwitz (the assumption of the paper's Prop. 2);
+    `-spectral_abscissa` is the decay rate `lambda` of its slowest mode.
+    """
+    mats = closed_loop_matrix(model, omega)
+    check_finite("model", mats)
+    return jnp.max(jnp.linalg.eigvals(mats).real, axis=-1)

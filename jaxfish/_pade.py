@@ -1,0 +1,91 @@
+"""Pade approximation of the sensorimotor delay `exp(-tau s)`."""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Complex, Float
+
+from ._blocks import as_complex
+from ._validation import as_float_array, check_positive
+
+
+def pade_coefficients(order: int) -> tuple[list[float], list[float]]:
+    """`(num, den)` of the order-`n` Pade approximant of `exp(-x)` in powers of `x`.
+
+    Lowest power first: `den = [c_0, ..., c_n]`, `num = [c_0, -c_1, ..., (-1)^n c_n]`
+    with `c_k = (2n - k)! n! / ((2n)! k! (n - k)!)`, so `c_0 = 1`.
+    """
+    n = order
+    c = [
+        math.factorial(2 * n - k) * math.factorial(n)
+        / (math.factorial(2 * n) * math.factorial(k) * math.factorial(n - k))
+        for k in range(n + 1)
+    ]
+    return [(-1) ** k * ck for k, ck in enumerate(c)], c
+
+
+class PadeDelay(eqx.Module):
+    """Order-`n` Pade approximation `N(tau s) / D(tau s)` of `exp(-tau s)`, as a state space.
+
+    With `D` made monic, `H(s) = (-1)^n + (N - (-1)^n D)(s) / D(s)`, realised in
+    companion form on states `v` scaled by `tau^n`: `v' = A_v v + [0, ..., 1/tau^n] u`,
+    `y = C_v v + (-1)^n u`. For `order=2` this is exactly
+    `v' = [[0, 1], [-12/tau^2, -6/tau]] v + [0, 1/tau^2] u`, `y = [0, -12 tau] v + u`.
+
+    **Arguments:**
+
+    - `tau`: delay in seconds (> 0).
+    - `order`: Pade order `n >= 1` (static configuration). Default 2.
+    """
+
+    tau: Float[Array, ""] = eqx.field(converter=as_float_array("tau"))
+    order: int = eqx.field(default=2, static=True)
+
+    def __check_init__(self):
+        if not isinstance(self.order, int) or isinstance(self.order, bool) or self.order < 1:
+            raise ValueError(f"order must be an integer >= 1, got {self.order!r}")
+        check_positive("tau", self.tau)
+
+    def polynomials(self) -> tuple[list[Array], list[Array]]:
+        """`(num, den)` coefficients in `s`, lowest power first, `den` monic (as `control.pade`)."""
+        num, den = pade_coefficients(self.order)
+        n = self.order
+        # Divide by c_n tau^n so that the s^n coefficient of den is 1.
+        scale = [self.tau ** (k - n) / den[n] for k in range(n + 1)]
+        return [a * s for a, s in zip(num, scale)], [d * s for d, s in zip(den, scale)]
+
+    def _companion(self):
+        num, den = self.polynomials()
+        n = self.order
+        feed = float((-1) ** n)
+        t_n = self.tau**n
+        # Strictly proper remainder N - feed * D, coefficients of s^0 .. s^(n-1).
+        c = [(num[k] - feed * den[k]) * t_n for k in range(n)]
+        return den[:n], c, 1.0 / t_n, feed
+
+    def derivative(self, v: Float[Array, " n"], u: Float[Array, ""]) -> Float[Array, " n"]:
+        a, _, b, _ = self._companion()
+        n = self.order
+        last = -sum(a[k] * v[k] for k in range(n)) + b * u
+        return jnp.stack([v[k + 1] for k in range(n - 1)] + [last])
+
+    def output(self, v: Float[Array, " n"], u: Float[Array, ""]) -> Float[Array, ""]:
+        _, c, _, feed = self._companion()
+        return sum(c[k] * v[k] for k in range(self.order)) + feed * u
+
+    def state_space(self):
+        """`(A_v, D_v, C_v, d)`: `v' = A_v v + D_v u`, `y = C_v v + d u`."""
+        a, c, b, feed = self._companion()
+        n = self.order
+        upper = jnp.eye(n - 1, n, k=1, dtype=self.tau.dtype)
+        last = -jnp.stack(a)
+        amat = jnp.concatenate([upper, last[None, :]], axis=0)
+        bvec = jnp.zeros(n, dtype=self.tau.dtype).at[n - 1].set(b)
+        return amat, bvec, jnp.stack(c), feed
+
+    def transfer(self, s: Complex[Array, "*s"]) -> Complex[Array, "*s"]:
+        num, den = ([as_complex(c, s) for c in p] for p in self.polynomials())
+        return sum(a * s**k for k, a in enumerate(num)) / sum(d * s**k for k, d in enumerate(den))

@@ -1,0 +1,93 @@
+"""Input checks that name the offending argument.
+
+Checks run on concrete values only: inside `jax.jit`, `jax.vmap` or `jax.grad` the
+values are tracers and the checks are skipped, so validation never breaks a
+transformation. Every public constructor and entry point calls these before any
+JAX work, so bad input fails with a `ValueError`/`TypeError` instead of an XLA
+traceback or a silent NaN.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def is_concrete(x: Any) -> bool:
+    """True when `x` holds values (not a tracer), so it can be checked here."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def as_float_array(name: str) -> Callable[[Any], jax.Array]:
+    """A field converter: real floating JAX array, integers promoted to the default float.
+
+    Raises `TypeError` naming `name` for booleans, complex numbers, strings or objects.
+    """
+
+    def convert(x: Any) -> jax.Array:
+        if isinstance(x, (jax.Array, np.ndarray, np.generic)):
+            dtype = x.dtype
+        else:
+            if isinstance(x, (str, bytes)) or x is None:
+                raise TypeError(f"{name} must be a real number or array, got {x!r}")
+            try:
+                x = np.asarray(x)
+            except (TypeError, ValueError) as err:
+                raise TypeError(f"{name} must be a real number or array, got {x!r}") from err
+            dtype = x.dtype
+        if dtype == np.bool_ or not (
+            np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)
+        ):
+            raise TypeError(f"{name} must be real-valued, got dtype {dtype}")
+        if np.issubdtype(dtype, np.integer):
+            return jnp.asarray(x, dtype=jnp.result_type(float))
+        return jnp.asarray(x)
+
+    return convert
+
+
+def _values(x: Any) -> np.ndarray | None:
+    return np.asarray(x) if is_concrete(x) else None
+
+
+def check_finite(name: str, x: Any) -> None:
+    v = _values(x)
+    if v is not None and not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be finite, got {_show(v)}")
+
+
+def check_positive(name: str, x: Any) -> None:
+    check_finite(name, x)
+    v = _values(x)
+    if v is not None and not np.all(v > 0):
+        raise ValueError(f"{name} must be > 0, got {_show(v)}")
+
+
+def check_nonnegative(name: str, x: Any) -> None:
+    check_finite(name, x)
+    v = _values(x)
+    if v is not None and not np.all(v >= 0):
+        raise ValueError(f"{name} must be >= 0, got {_show(v)}")
+
+
+def check_core_shape(name: str, x: Any, core_shape: tuple[int, ...]) -> None:
+    """`x` must have shape `(*batch, *core_shape)` (batch axes lead, as in a batched module)."""
+    shape = tuple(np.shape(x))
+    n = len(core_shape)
+    core = shape[len(shape) - n :] if n else ()
+    if len(shape) < n or core != core_shape:
+        want = "(" + ", ".join(["N"] + [str(c) for c in core_shape]) + ")"
+        raise ValueError(
+            f"{name} must have shape {tuple(core_shape)} or {want} for a batch, got {shape}"
+        )
+
+
+def _show(v: np.ndarray) -> str:
+    if v.ndim == 0:
+        return repr(v.item())
+    bad = v[~np.isfinite(v)] if not np.all(np.isfinite(v)) else v
+    return f"array of shape {v.shape} (e.g. {bad.ravel()[0]!r})"
