@@ -1,0 +1,93 @@
+"""Implementations of the command-line commands (each returns a JSON-able dict)."""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._figures import bode_figure, identifier_figure
+from ._frequency import frequency_response, spectral_abscissa
+from ._identifier import AdaptiveIdentifier
+from ._model import TrackingModel
+from ._simulate import DEFAULT_THETA0, simulate
+from ._stimulus import Sine
+
+BODE_FREQS_HZ = (0.1, 0.25, 0.55, 0.95, 1.45, 2.05)
+
+
+def _summary(model, traj) -> dict:
+    ss = {k: float(v) for k, v in traj.steady_state().items()}
+    h = complex(frequency_response(model, float(traj.omega_ref) / (2 * np.pi)))
+    return {
+        "convergence_time_s": float(traj.convergence_time()),
+        "final_abs_l": float(jnp.linalg.norm(traj.l[-1])),
+        "adaptive": {"gain": ss["gain"], "phase_deg": ss["phase_deg"]},
+        "ideal": {"gain": ss["gain_ideal"], "phase_deg": ss["phase_deg_ideal"]},
+        "analytic": {"gain": abs(h), "phase_deg": float(np.degrees(np.angle(h)))},
+        "spectral_abscissa": float(spectral_abscissa(model, traj.omega_ref)),
+        "num_steps": int(traj.num_steps),
+    }
+
+
+def simulate_command(args) -> dict:
+    ident = AdaptiveIdentifier() if args.gamma is None else AdaptiveIdentifier(gamma=args.gamma)
+    model = TrackingModel()
+    theta0 = DEFAULT_THETA0 if args.theta0 is None else args.theta0
+    traj = simulate(model, ident, Sine(args.freq_hz, args.amplitude, args.phase), t1=args.t1,
+                    theta0=theta0)
+    out = {"freq_hz": args.freq_hz, "t1": args.t1, "theta0": theta0}
+    out.update(_summary(model, traj))
+    return out
+
+
+def _bode_points(model, ident, freqs_hz, t1):
+    """Steady-state gain/phase of the adaptive loop simulated at each frequency (vmapped)."""
+
+    def one(f):
+        traj = simulate(model, ident, Sine(f), t1=t1, ts=jnp.linspace(0.0, t1, 20 * int(t1) + 1))
+        ss = traj.steady_state()
+        return ss["gain"], ss["phase_deg"], traj.convergence_time()
+
+    return jax.vmap(one)(jnp.asarray(freqs_hz))
+
+
+def reproduce_command(args) -> dict:
+    out_dir = pathlib.Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model, ident = TrackingModel(), AdaptiveIdentifier()
+    print("Fig. 3A: identifier at 0.55 Hz ...", file=sys.stderr)
+    traj = simulate(model, ident, Sine(0.55), t1=10.0, ts=jnp.linspace(0.0, 10.0, 2001))
+    fig_a = identifier_figure(
+        traj, out_dir / "fig3a_identifier.png",
+        title="Adaptive identifier, 0.55 Hz refuge (jaxfish defaults)",
+    )
+    print("Fig. 3B: adaptive loop at six frequencies ...", file=sys.stderr)
+    gain, phase, tconv = _bode_points(model, ident, BODE_FREQS_HZ, t1=150.0)
+    f = np.geomspace(0.05, 3.0, 200)
+    pathway_only = TrackingModel(model.k1, model.k2, model.k3, 0.0, model.zeta, model.tau)
+    fig_b = bode_figure(
+        [("adaptive-IMP model, ideal loop", f, frequency_response(model, f),
+          dict(color="0.4", lw=2)),
+         ("second-order pathway only (k4 = 0)", f, frequency_response(pathway_only, f),
+          dict(color="tab:blue", lw=1, ls="--"))],
+        [("adaptive loop, simulated (steady state)", np.array(BODE_FREQS_HZ), np.asarray(gain),
+          np.asarray(phase), dict(marker="o", color="tab:orange"))],
+        out_dir / "fig3b_bode.png",
+        title="Closed-loop Bode plot of the adaptive-IMP model (defaults)",
+    )
+    analytic = frequency_response(model, np.array(BODE_FREQS_HZ))
+    return {
+        "figures": [str(fig_a), str(fig_b)],
+        "fig3a": {"freq_hz": 0.55, "convergence_time_s": float(traj.convergence_time()),
+                  "final_omega_hat_hz": float(traj.omega_hat[-1] / (2 * np.pi))},
+        "fig3b": {
+            str(fr): {"gain": float(g), "phase_deg": float(p), "analytic_gain": float(abs(h)),
+                      "analytic_phase_deg": float(np.degrees(np.angle(h))),
+                      "convergence_time_s": float(tc)}
+            for fr, g, p, h, tc in zip(BODE_FREQS_HZ, gain, phase, np.asarray(analytic), tconv)
+        },
+    }

@@ -1,0 +1,70 @@
+"""Matplotlib figures (saved as PNG)."""
+
+from __future__ import annotations
+
+import pathlib
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def identifier_figure(traj, path: pathlib.Path, *, title: str = "") -> pathlib.Path:
+    """The paper's Fig. 3A: r1 vs r_hat1, r2 vs r_hat2, omega_hat vs w0 (in Hz)."""
+    t = np.asarray(traj.ts)
+    fig, axes = plt.subplots(3, 1, figsize=(6.4, 6.4), sharex=True)
+    for ax, i, label in ((axes[0], 0, "position $r_1$"), (axes[1], 1, "velocity $r_2$")):
+        ax.plot(t, np.asarray(traj.r[:, i]), color="tab:red", lw=1.5, label="refuge $r$")
+        ax.plot(t, np.asarray(traj.r_hat[:, i]), "--", color="tab:green", lw=1.5,
+                label=r"identified $\hat r$")
+        ax.set_ylabel(label)
+    axes[0].legend(loc="upper right", fontsize=8)
+    f0 = float(traj.omega_ref) / (2 * np.pi)
+    axes[2].axhline(f0, color="tab:red", lw=1.5, label=f"$f_0$ = {f0:.3g} Hz")
+    axes[2].axhspan(0.98 * f0, 1.02 * f0, color="tab:red", alpha=0.15, label="2% band")
+    axes[2].plot(t, np.asarray(traj.omega_hat) / (2 * np.pi), "--", color="tab:green", lw=1.5,
+                 label=r"$\hat\omega / 2\pi$")
+    tc = float(traj.convergence_time())
+    if np.isfinite(tc):
+        axes[2].axvline(tc, color="0.4", lw=0.8, ls=":")
+        axes[2].text(tc, 0.05 * f0, f" locked at {tc:.2f} s", fontsize=8, color="0.3")
+    axes[2].set_ylabel("frequency (Hz)")
+    axes[2].set_xlabel("time (s)")
+    axes[2].legend(loc="lower right", fontsize=8)
+    if title:
+        axes[0].set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def bode_figure(curves, points, path: pathlib.Path, *, title: str = "") -> pathlib.Path:
+    """Gain and phase against frequency (Hz).
+
+    `curves`: list of `(label, freq_hz, complex response, style dict)` drawn as lines;
+    `points`: list of `(label, freq_hz, gain, phase_deg, style dict)` drawn as markers.
+    """
+    fig, (ax_g, ax_p) = plt.subplots(2, 1, figsize=(6.4, 6.0), sharex=True)
+    for label, f, h, style in curves:
+        h = np.asarray(h)
+        ax_g.plot(f, np.abs(h), label=label, **style)
+        ax_p.plot(f, np.degrees(np.unwrap(np.angle(h))), label=label, **style)
+    for label, f, gain, phase, style in points:
+        ax_g.plot(f, gain, ls="none", label=label, **style)
+        ax_p.plot(f, phase, ls="none", label=label, **style)
+    ax_g.set_xscale("log")
+    ax_g.set_ylabel("gain")
+    ax_p.set_ylabel("phase (deg)")
+    ax_p.set_xlabel("frequency (Hz)")
+    ax_g.legend(fontsize=8)
+    for ax in (ax_g, ax_p):
+        ax.grid(True, which="both", alpha=0.3)
+    if title:
+        ax_g.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
