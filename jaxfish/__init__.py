@@ -6,6 +6,8 @@ validated in float64, and float32 stays available by passing float32 arrays or a
 `dtype=` argument where offered.
 """
 
+__version__ = "0.1.0"
+
 import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
@@ -21,6 +23,7 @@ from ._frequency import (
     frequency_response as frequency_response,
     spectral_abscissa as spectral_abscissa,
 )
+from ._grid import Grid as Grid, grid as grid
 from ._identifier import AdaptiveIdentifier as AdaptiveIdentifier
 from ._limbs import (
     LIMBS_FREQ_HZ as LIMBS_FREQ_HZ,
@@ -33,3 +36,4 @@ from ._model import TrackingModel as TrackingModel
 from ._pade import PadeDelay as PadeDelay
 from ._simulate import Trajectory as Trajectory, simulate as simulate
 from ._stimulus import AbstractStimulus as AbstractStimulus, Sine as Sine, SumOfSines as SumOfSines
+from ._sweep import SweepResult as SweepResult, sweep as sweep

@@ -2,6 +2,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+# Two CPU devices, so that sharded sweeps are tested against single-device runs.
+jax.config.update("jax_num_cpu_devices", 2)
 
 import pathlib
 

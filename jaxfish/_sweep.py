@@ -1,0 +1,230 @@
+"""`sweep`: many trajectories at once, chunked, sharded over CPU devices, resumable."""
+
+from __future__ import annotations
+
+import sys
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._batching import batch_shape, broadcast_module
+from ._devices import ShardedRunner
+from ._lanes import DONE, MAX_STEPS, NONFINITE
+from ._simulate import DEFAULT_THETA0, _cast, _check_types
+from ._sweep_kernel import SweepSettings
+from ._sweep_store import SweepStore
+from ._system import initial_state
+from ._validation import check_finite, check_positive, is_concrete
+
+# Status codes reported in SweepResult.status.
+_STATUS = {0: "ok", NONFINITE: "non-finite", MAX_STEPS: "max_steps"}
+
+
+class SweepResult(eqx.Module):
+    """Per-trajectory results of `jf.sweep`, in input order (leading axis N).
+
+    `x_final`, `x_ideal_final` (N, 6) and `theta_hat_final`, `r_hat_final` are the states
+    at `t1`; `l_final = |x - x_ideal|` at `t1`. `gain`, `phase_deg` (and `*_ideal`) are
+    the steady-state response of `y` (`y_ideal`) to `r1`, fitted by least squares over
+    the last whole stimulus periods (single-sine stimuli; NaN otherwise); `rms_error`
+    (`rms_error_ideal`) is the RMS of `e` (`e_ideal`) over the same window.
+    `convergence_time` is the end of the first solver step from which `omega_hat`
+    stays within `band` of the stimulus frequency (inf if it is outside at `t1`).
+    `finite` is False for every trajectory whose solve failed (`status` says why:
+    0 ok, 2 non-finite, 3 max_steps); its metrics are NaN, never silently averaged.
+    """
+
+    x_final: Float[Array, "N n"]
+    x_ideal_final: Float[Array, "N n"]
+    theta_hat_final: Float[Array, " N"]
+    r_hat_final: Float[Array, "N 2"]
+    l_final: Float[Array, " N"]
+    gain: Float[Array, " N"]
+    phase_deg: Float[Array, " N"]
+    gain_ideal: Float[Array, " N"]
+    phase_deg_ideal: Float[Array, " N"]
+    rms_error: Float[Array, " N"]
+    rms_error_ideal: Float[Array, " N"]
+    convergence_time: Float[Array, " N"]
+    finite: Bool[Array, " N"]
+    status: Int[Array, " N"]
+    num_steps: Int[Array, " N"]
+    num_rejected: Int[Array, " N"]
+
+    def summary(self) -> dict:
+        """Counts of failures and means over the finite trajectories only."""
+        finite = np.asarray(self.finite)
+        status = np.asarray(self.status)
+        out = {"n": int(finite.size), "n_finite": int(finite.sum()),
+               "failures": {name: int(np.sum(status == code))
+                            for code, name in _STATUS.items() if code != 0}}
+        for key in ("l_final", "gain", "phase_deg", "rms_error", "convergence_time"):
+            v = np.asarray(getattr(self, key))[finite]
+            v = v[np.isfinite(v)]
+            out[f"mean_{key}"] = float(v.mean()) if v.size else float("nan")
+        out["mean_num_steps"] = float(np.asarray(self.num_steps).mean())
+        return out
+
+
+def _batch_size(model, identifier, stimulus, theta0) -> int:
+    shapes = [batch_shape(m) for m in (model, identifier, stimulus)] + [np.shape(theta0)]
+    names = ("model", "identifier", "stimulus", "theta0")
+    for name, shape in zip(names, shapes):
+        if len(shape) > 1:
+            raise ValueError(f"{name} must have at most one batch axis, got batch shape {shape}"
+                             " (flatten grids, e.g. with jf.grid)")
+    sizes = {s[0] for s in shapes if s}
+    if len(sizes) > 1:
+        raise ValueError(f"batch sizes differ: {dict(zip(names, shapes))}")
+    return sizes.pop() if sizes else 1
+
+
+def _difficulty(stimulus) -> np.ndarray:
+    """Sort key: the adaptive step count grows about linearly with stimulus frequency."""
+    w, _, _ = jax.vmap(lambda s: s.components())(stimulus)
+    return np.asarray(jnp.max(w, axis=-1))
+
+
+def _check_window(stimulus, t1, fraction):
+    if not (0.0 < fraction <= 1.0):
+        raise ValueError(f"window_fraction must be in (0, 1], got {fraction}")
+    w = np.asarray(stimulus.ideal_omega)
+    if is_concrete(stimulus.ideal_omega) and np.any(2 * np.pi / w > t1):
+        raise ValueError("t1 must exceed one period of every stimulus, got t1 = "
+                         f"{t1} s and a lowest frequency of {w.min() / (2 * np.pi):.4g} Hz")
+
+
+def sweep(
+    model,
+    identifier,
+    stimulus,
+    *,
+    t1: float,
+    theta0=DEFAULT_THETA0,
+    r_hat0=(0.0, 0.0),
+    out=None,
+    chunk_size: int | None = None,
+    progress: bool = True,
+    method: str = "tsit5",
+    rtol: float = 1e-7,
+    atol: float = 1e-7,
+    dt: float | None = None,
+    max_steps: int = 200_000,
+    band: float = 0.02,
+    window_fraction: float = 0.5,
+    sort: bool = True,
+    devices=None,
+    dtype=jnp.float64,
+) -> SweepResult:
+    """Run a batch of trajectories and reduce each to per-trajectory metrics.
+
+    **Arguments:**
+
+    - `model`, `identifier`, `stimulus`: modules whose fields carry a leading batch axis
+      N (unbatched ones are broadcast); `theta0` may be a scalar or shape (N,).
+    - `t1`: duration (s) of every trajectory.
+    - `out`: directory; each finished chunk is written there atomically as a Parquet file
+      (load all with `pandas.read_parquet(out)`), and a rerun with the same arguments
+      resumes, recomputing nothing finished.
+    - `chunk_size`: trajectories per compiled call (bounds memory); default 2048 per device.
+    - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"` or
+      `"dopri5"` (default, rtol = atol = 1e-7 gives about 1e-6 on the final loop state
+      over 30 s), or fixed-step `"rk4"` with step `dt`.
+    - `band`: relative band of the `omega_hat` convergence time; `window_fraction`: the
+      steady-state window is the whole stimulus periods within this last fraction of
+      `[0, t1]`.
+    - `sort`: group trajectories of similar step counts (by stimulus frequency) into the
+      same chunk, so no chunk waits for one hard trajectory; results keep input order.
+    - `devices`: devices to shard each chunk over (default all local CPU devices).
+    - `dtype`: float64 (default) or float32.
+    """
+    _check_types(model, identifier, stimulus)
+    check_positive("t1", t1)
+    check_finite("theta0", theta0)
+    n = _batch_size(model, identifier, stimulus, theta0)
+    model, identifier, stimulus = (broadcast_module(m, (n,)) for m in (model, identifier,
+                                                                       stimulus))
+    _check_window(stimulus, float(t1), window_fraction)
+    if method == "rk4" and dt is None:
+        raise ValueError("dt is required with method='rk4'")
+    model, identifier, stimulus = _cast((model, identifier, stimulus), dtype)
+    theta0 = jnp.broadcast_to(jnp.asarray(theta0, dtype), (n,))
+    r_hat0 = jnp.broadcast_to(jnp.asarray(r_hat0, dtype), (n, 2))
+    settings = SweepSettings(
+        *(jnp.asarray(v, dtype) for v in (t1, rtol, atol, 0.0 if dt is None else dt, band,
+                                           window_fraction)),
+        method=method, max_steps=int(max_steps),
+    )
+    y0 = _initial_states(model, identifier, stimulus, theta0, r_hat0)
+    order = np.argsort(_difficulty(stimulus), kind="stable") if sort else np.arange(n)
+    runner = ShardedRunner(settings, devices)
+    chunk = chunk_size or 2048 * runner.num_devices
+    store = None if out is None else SweepStore(out, _fingerprint_inputs(
+        (model, identifier, stimulus, y0, settings, chunk, sort)))
+    results = [None] * ((n + chunk - 1) // chunk)
+    bar = _progress(len(results), progress)
+    for i in range(len(results)):
+        idx = order[i * chunk:(i + 1) * chunk]
+        results[i] = store.load(i) if store is not None and store.has(i) else None
+        if results[i] is None:
+            lanes = _take((model, identifier, stimulus, y0), idx)
+            results[i] = runner.run(lanes, size=chunk if len(results) > 1 else None)
+            if store is not None:
+                store.save(i, idx, results[i])
+        bar.update(1)
+    bar.close()
+    return _assemble(results, order, n)
+
+
+def _initial_states(model, identifier, stimulus, theta0, r_hat0):
+    nx = model.num_states
+
+    def one(m, i, s, th, rh):
+        zeros = jnp.zeros(nx, th.dtype)
+        return initial_state(m, i, s, th, rh, zeros, zeros)
+
+    return jax.vmap(one)(model, identifier, stimulus, theta0, r_hat0)
+
+
+def _take(tree, idx):
+    return jax.tree_util.tree_map(lambda x: x[idx] if eqx.is_array(x) else x, tree)
+
+
+def _fingerprint_inputs(tree) -> list:
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return [str(treedef)] + [np.asarray(x) if eqx.is_array(x) else repr(x) for x in leaves]
+
+
+def _assemble(results, order, n) -> SweepResult:
+    merged = {k: np.concatenate([np.asarray(r[k]) for r in results]) for k in results[0]}
+    inverse = np.empty(n, dtype=np.int64)
+    inverse[order] = np.arange(n)
+    merged = {k: v[inverse] for k, v in merged.items()}
+    status = np.where(merged["status"] == DONE, 0, merged["status"])
+    finite = status == 0
+    for key in merged:
+        v = merged[key]
+        if np.issubdtype(v.dtype, np.floating):
+            merged[key] = np.where(finite.reshape((-1,) + (1,) * (v.ndim - 1)), v, np.nan)
+    merged["status"] = status
+    merged["finite"] = finite
+    return SweepResult(**{k: jnp.asarray(v) for k, v in merged.items()})
+
+
+class _NoBar:
+    def update(self, n):
+        pass
+
+    def close(self):
+        pass
+
+
+def _progress(total, enabled):
+    if not enabled or total <= 1:
+        return _NoBar()
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc="jaxfish sweep", unit="chunk", file=sys.stderr)

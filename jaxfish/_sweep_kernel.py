@@ -1,0 +1,141 @@
+"""The per-chunk computation of a sweep: integrate every lane and reduce it to metrics.
+
+Each lane runs in two phases with its own adaptive steps (`_lanes.integrate`):
+`[0, t_w]` and the steady-state window `[t_w, t1]`, which holds a whole number of
+stimulus periods. In the window the state is augmented with quadratures of
+`y r1`, `y r2/w0`, `r1^2`, ... so that gain, phase and RMS error are exact integrals
+of the continuous solution (no sampling). The convergence time of `omega_hat` is
+tracked after every accepted step.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._lanes import DONE, as_lanes, integrate, lane_vector_field
+from ._steady_state import steady_window
+from ._stimulus import Sine
+from ._system import layout_of, observe, vector_field
+
+NUM_QUADRATURES = 9  # see `_quadrature_rates`
+
+
+class SweepSettings(eqx.Module):
+    """Solver and metric settings shared by all lanes.
+
+    `method` and `max_steps` are static (they change the program); the numbers are
+    arrays, so changing `t1` or a tolerance reuses the compiled sweep.
+    """
+
+    t1: Float[Array, ""]
+    rtol: Float[Array, ""]
+    atol: Float[Array, ""]
+    dt: Float[Array, ""]
+    band: Float[Array, ""]
+    window_fraction: Float[Array, ""]
+    method: str = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+
+
+def _quadrature_rates(y, args):
+    """Integrands of the window quadratures for one system (single-sine stimulus)."""
+    model, identifier, stimulus, _ = args
+    sig = observe(model, identifier, stimulus, y)
+    w0 = stimulus.ideal_omega
+    r1, c1 = sig["r"][0], sig["r"][1] / w0  # A sin, A cos of the stimulus phase
+    return jnp.stack([
+        sig["y"] * r1, sig["y"] * c1, r1 * r1, c1 * c1, r1 * c1,
+        sig["y_ideal"] * r1, sig["y_ideal"] * c1, sig["e"] ** 2, sig["e_ideal"] ** 2,
+    ])
+
+
+def _augmented_field(y_aug, args):
+    n = y_aug.shape[0] - NUM_QUADRATURES
+    y = y_aug[:n]
+    return jnp.concatenate([vector_field(0.0, y, args), _quadrature_rates(y, args)])
+
+
+def _outside_band(y, args, band):
+    model, identifier, stimulus, _ = args
+    theta_hat = layout_of(model, stimulus).split(y)[2]
+    w0 = stimulus.ideal_omega
+    return jnp.abs(identifier.omega(theta_hat) - w0) > band * w0
+
+
+def _convergence_observer(args, band, n):
+    outside = jax.vmap(lambda y, a: _outside_band(y[:n], a, band))
+
+    def observe_step(t, y_lanes, t_conv):
+        out = outside(jnp.stack(y_lanes, axis=1), args)
+        # inf while outside the band; the first step end of the final inside-run.
+        return jnp.where(out, jnp.inf, jnp.where(jnp.isinf(t_conv), t, t_conv))
+
+    return observe_step, outside
+
+
+def _window_metrics(q: Float[Array, "9 N"], window):
+    """Gain/phase of y and y_ideal against r1 by least squares on the window, and RMS."""
+    yr, yc, rr, cc, rc, ir, ic, ee, eei = q
+    det = rr * cc - rc * rc
+
+    def gain_phase(a_num, b_num):
+        a = (a_num * cc - b_num * rc) / det
+        b = (b_num * rr - a_num * rc) / det
+        return jnp.hypot(a, b), jnp.degrees(jnp.arctan2(b, a))
+
+    gain, phase = gain_phase(yr, yc)
+    gain_i, phase_i = gain_phase(ir, ic)
+    return dict(gain=gain, phase_deg=phase, gain_ideal=gain_i, phase_deg_ideal=phase_i,
+                rms_error=jnp.sqrt(ee / window), rms_error_ideal=jnp.sqrt(eei / window))
+
+
+def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[str, Array]:
+    """Metrics for one chunk of lanes; modules and `y0` carry a leading lane axis."""
+    n_lanes, n = y0.shape
+    args = (model, identifier, stimulus, identifier.P)
+    t1 = jnp.full((n_lanes,), settings.t1, y0.dtype)
+    settings = jax.tree_util.tree_map(lambda x: x.astype(y0.dtype), settings)
+    single = isinstance(stimulus, Sine)
+    if single:
+        t_w = steady_window(t1, stimulus.ideal_omega, settings.window_fraction)
+    else:
+        t_w = t1 * (1.0 - settings.window_fraction)
+    kw = dict(method=settings.method, rtol=settings.rtol, atol=settings.atol, dt=settings.dt,
+              max_steps=settings.max_steps)
+    observe_step, outside = _convergence_observer(args, settings.band, n)
+    conv0 = jnp.where(outside(y0, args), jnp.inf, 0.0).astype(y0.dtype)
+    f1 = lane_vector_field(lambda y, a: vector_field(0.0, y, a))
+    first = integrate(f1, as_lanes(y0), args, jnp.zeros_like(t1), t_w, observe=observe_step,
+                      observed0=conv0, **kw)
+    zeros = tuple(jnp.zeros((n_lanes,), y0.dtype) for _ in range(NUM_QUADRATURES))
+    f2 = lane_vector_field(_augmented_field)
+    second = integrate(f2, first.y + zeros, args, t_w, t1, observe=observe_step,
+                       observed0=first.observed, **kw)
+    y_final = jnp.stack(second.y[:n], axis=1)
+    q = jnp.stack(second.y[n:])
+    status = jnp.where(first.status != DONE, first.status, second.status)
+    out = _final_metrics(model, identifier, stimulus, y_final, q, t1 - t_w, single)
+    out.update(convergence_time=second.observed, status=status,
+               num_steps=first.num_steps + second.num_steps,
+               num_rejected=first.num_rejected + second.num_rejected)
+    return out
+
+
+def _final_metrics(model, identifier, stimulus, y_final, q, window, single):
+    def split(y, m, s):
+        return layout_of(m, s).split(y)
+
+    parts = jax.vmap(split)(y_final, model, stimulus)
+    _, r_hat, theta_hat, x, x_ideal = parts
+    out = dict(x_final=x, x_ideal_final=x_ideal, theta_hat_final=theta_hat, r_hat_final=r_hat,
+               l_final=jnp.linalg.norm(x - x_ideal, axis=1))
+    metrics = _window_metrics(q, window)
+    if not single:
+        # Gain and phase against r1 are defined for a single sine only.
+        for key in ("gain", "phase_deg", "gain_ideal", "phase_deg_ideal"):
+            metrics[key] = jnp.full_like(metrics[key], jnp.nan)
+    out.update(metrics)
+    return out
