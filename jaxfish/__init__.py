@@ -2,15 +2,36 @@
 tracking in the weakly electric fish *Eigenmannia virescens*.
 
 Importing jaxfish turns on JAX's 64-bit mode (`jax_enable_x64`): the models are
-validated in float64, and float32 stays available by passing float32 arrays or a
-`dtype=` argument where offered.
+validated in float64, and float32 stays available through `dtype=` arguments. If JAX has
+not started yet, it also exposes one CPU device per core (`jax_num_cpu_devices`), which
+`jf.sweep` shards over; set `JAXFISH_NUM_CPU_DEVICES=1` (or configure JAX first) to opt
+out.
 """
 
 __version__ = "0.1.0"
 
+import os as _os
+
 import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
+
+
+def _use_all_cores() -> None:
+    """Expose one CPU device per core (sweeps shard over them), unless configured."""
+    if _jax.config.jax_num_cpu_devices != -1 or "device_count" in _os.environ.get(
+        "XLA_FLAGS", ""
+    ):
+        return
+    count = int(_os.environ.get("JAXFISH_NUM_CPU_DEVICES", len(_os.sched_getaffinity(0))))
+    if count > 1:
+        try:
+            _jax.config.update("jax_num_cpu_devices", count)
+        except RuntimeError:
+            pass  # JAX already started: keep the user's setup
+
+
+_use_all_cores()
 
 from ._blocks import DampedOscillator as DampedOscillator, SecondOrderPathway as SecondOrderPathway
 from ._fit_open_loop import (

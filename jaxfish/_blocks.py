@@ -1,8 +1,9 @@
 """The two controller-plant pathways of the tracking loop, in state-space form.
 
-Both take the sensory error `e` as input. Each gives its state-space matrices
-`(A, B, C)` (strictly proper, so no feedthrough) and its transfer function, so the
-closed loop and its frequency response are assembled from the same pieces.
+Both take the sensory error `e` as input. Each gives its dynamics on a state tuple
+(elementwise, so one system and a batch of lanes run the same code), its state-space
+matrices `(A, B, C)` (strictly proper, so no feedthrough) and its transfer function, so
+the simulation, the closed-loop matrix and the frequency response share the pieces.
 """
 
 from __future__ import annotations
@@ -34,10 +35,11 @@ class SecondOrderPathway(eqx.Module):
         for name in ("k1", "k2", "k3"):
             check_finite(name, getattr(self, name))
 
-    def derivative(self, z: Float[Array, " 2"], e: Float[Array, ""]) -> Float[Array, " 2"]:
-        return jnp.stack([z[1], -self.k3 * z[1] + e])
+    def derivative(self, z, e):
+        """`z1'` for the state tuple `z = (z11, z12)` (elementwise)."""
+        return z[1], -self.k3 * z[1] + e
 
-    def output(self, z: Float[Array, " 2"]) -> Float[Array, ""]:
+    def output(self, z):
         return self.k2 * z[0] + self.k1 * z[1]
 
     def state_space(self):
@@ -66,12 +68,11 @@ class DampedOscillator(eqx.Module):
         check_finite("k4", self.k4)
         check_nonnegative("zeta", self.zeta)
 
-    def derivative(
-        self, z: Float[Array, " 2"], e: Float[Array, ""], w: Float[Array, ""]
-    ) -> Float[Array, " 2"]:
-        return jnp.stack([z[1], -(w * w) * z[0] - 2.0 * self.zeta * w * z[1] + e])
+    def derivative(self, z, e, w):
+        """`z2'` for the state tuple `z = (z21, z22)` at frequency `w` (elementwise)."""
+        return z[1], -(w * w) * z[0] - 2.0 * self.zeta * w * z[1] + e
 
-    def output(self, z: Float[Array, " 2"]) -> Float[Array, ""]:
+    def output(self, z):
         return self.k4 * z[0]
 
     def state_space(self, w: Float[Array, ""]):

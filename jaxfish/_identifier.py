@@ -104,22 +104,17 @@ class AdaptiveIdentifier(eqx.Module):
         floor = 0.0 if self.omega_min is None else self.omega_min**2
         return safe_sqrt(jnp.maximum(-theta_hat, floor))
 
-    def derivative(
-        self,
-        r_hat: Float[Array, " 2"],
-        theta_hat: Float[Array, ""],
-        r: Float[Array, " 2"],
-        P: Float[Array, "2 2"],
-    ) -> tuple[Float[Array, " 2"], Float[Array, ""]]:
-        """`(dr_hat/dt, dtheta_hat/dt)`; `P` is passed in so it is computed once per solve."""
+    def derivative(self, r_hat, theta_hat, r, P):
+        """`(dr_hat/dt, dtheta_hat/dt)`, elementwise in tuples `r_hat = (r_hat1, r_hat2)`
+        and `r = (r1, r2)`; `P` is passed in so it is computed once per solve."""
         d1 = r_hat[0] - r[0]
         d2 = r_hat[1] - r[1]
         a = self.Am
         # (Am - M^T) only differs from Am in its (0, 1) entry.
-        dr1 = r_hat[1] + a[0, 0] * d1 + (a[0, 1] - 1.0) * d2
-        dr2 = theta_hat * r[0] + a[1, 0] * d1 + a[1, 1] * d2
-        dtheta = -self.gamma * r[0] * (P[0, 1] * d1 + P[1, 1] * d2)
+        dr1 = r_hat[1] + a[..., 0, 0] * d1 + (a[..., 0, 1] - 1.0) * d2
+        dr2 = theta_hat * r[0] + a[..., 1, 0] * d1 + a[..., 1, 1] * d2
+        dtheta = -self.gamma * r[0] * (P[..., 0, 1] * d1 + P[..., 1, 1] * d2)
         if self.omega_min is not None:
             at_floor = (theta_hat >= -(self.omega_min**2)) & (dtheta > 0)
             dtheta = jnp.where(at_floor, 0.0, dtheta)
-        return jnp.stack([dr1, dr2]), dtheta
+        return (dr1, dr2), dtheta

@@ -7,9 +7,11 @@ a tuple of `(N,)` arrays (one per state component, "struct of arrays"), the stag
 unrolled, and everything in a step is elementwise over lanes, so XLA fuses a whole step
 into a few vectorised loops instead of the per-stage loop of a generic solver.
 
-`diffrax.diffeqsolve` under `jax.vmap` runs the same per-lane algorithm; this module
-exists because it is several times faster for the large sweeps jaxfish is used for
-(see `benchmarks/sweep_throughput.py`).
+The vector field is applied to the lane tuple directly: jaxfish's model code is
+elementwise, so the same function that describes one system runs the whole batch
+without `vmap` and its reshapes. `diffrax.diffeqsolve` under `jax.vmap` runs the same
+per-lane algorithm; this module exists because it is several times faster for the
+large sweeps jaxfish is used for (see `benchmarks/sweep_throughput.py`).
 """
 
 from __future__ import annotations
@@ -206,18 +208,3 @@ def integrate(
 
 def as_lanes(y: Float[Array, "N n"]) -> Lanes:
     return tuple(y[:, i] for i in range(y.shape[1]))
-
-
-def stack_lanes(y: Lanes) -> Float[Array, "N n"]:
-    return jnp.stack(y, axis=1)
-
-
-def lane_vector_field(single: Callable[[Array, Any], Array]) -> Callable[[Lanes, Any], Lanes]:
-    """Lift a one-system vector field `single(y (n,), args) -> (n,)` to lanes."""
-
-    def f(y: Lanes, args) -> Lanes:
-        out = jax.vmap(single)(jnp.stack(y, axis=1), args)
-        return tuple(out[:, i] for i in range(out.shape[1]))
-
-    return f
-

@@ -67,23 +67,20 @@ class TrackingModel(eqx.Module):
     def num_states(self) -> int:
         return 4 + self.pade_order
 
-    def output(self, x: Float[Array, " n"]) -> Float[Array, ""]:
-        """Fish position `y = C x`."""
+    def output(self, x) -> Array:
+        """Fish position `y = C x` for the state tuple `x` (elementwise)."""
         u = self.pathway.output(x[0:2]) + self.oscillator.output(x[2:4])
         return self.delay.output(x[4:], u)
 
-    def derivative(
-        self, x: Float[Array, " n"], ref: Float[Array, ""], w: Float[Array, ""]
-    ) -> Float[Array, " n"]:
-        """`dx/dt` for reference `ref` (the refuge position seen) and oscillator frequency `w`."""
+    def derivative(self, x, ref, w) -> tuple[Array, ...]:
+        """`dx/dt` for the state tuple `x`, the reference `ref` (the refuge position seen)
+        and the oscillator frequency `w` (elementwise, so it also runs on lane batches)."""
         u = self.pathway.output(x[0:2]) + self.oscillator.output(x[2:4])
         e = ref - self.delay.output(x[4:], u)
-        return jnp.concatenate(
-            [
-                self.pathway.derivative(x[0:2], e),
-                self.oscillator.derivative(x[2:4], e, w),
-                self.delay.derivative(x[4:], u),
-            ]
+        return (
+            self.pathway.derivative(x[0:2], e)
+            + self.oscillator.derivative(x[2:4], e, w)
+            + self.delay.derivative(x[4:], u)
         )
 
     def matrices(self, w: Float[Array, ""]):

@@ -27,6 +27,10 @@ def pade_coefficients(order: int) -> tuple[list[float], list[float]]:
     return [(-1) ** k * ck for k, ck in enumerate(c)], c
 
 
+def _is_zero(x) -> bool:
+    return isinstance(x, float) and x == 0.0
+
+
 class PadeDelay(eqx.Module):
     """Order-`n` Pade approximation `N(tau s) / D(tau s)` of `exp(-tau s)`, as a state space.
 
@@ -62,19 +66,23 @@ class PadeDelay(eqx.Module):
         n = self.order
         feed = float((-1) ** n)
         t_n = self.tau**n
-        # Strictly proper remainder N - feed * D, coefficients of s^0 .. s^(n-1).
-        c = [(num[k] - feed * den[k]) * t_n for k in range(n)]
+        # Strictly proper remainder N - feed * D, coefficients of s^0 .. s^(n-1); those
+        # with k = n (mod 2) vanish identically (num_k = (-1)^k c_k), so keep them exact.
+        c = [0.0 if (n - k) % 2 == 0 else (num[k] - feed * den[k]) * t_n for k in range(n)]
         return den[:n], c, 1.0 / t_n, feed
 
-    def derivative(self, v: Float[Array, " n"], u: Float[Array, ""]) -> Float[Array, " n"]:
+    def derivative(self, v, u):
+        """`v'` for the state tuple `v = (v1, ..., vn)` and input `u` (elementwise)."""
         a, _, b, _ = self._companion()
         n = self.order
-        last = -sum(a[k] * v[k] for k in range(n)) + b * u
-        return jnp.stack([v[k + 1] for k in range(n - 1)] + [last])
+        last = b * u - sum(a[k] * v[k] for k in range(n))
+        return tuple(v[1:]) + (last,)
 
-    def output(self, v: Float[Array, " n"], u: Float[Array, ""]) -> Float[Array, ""]:
+    def output(self, v, u):
+        """`y = C_v v + (-1)^n u`; zero coefficients of `C_v` are skipped."""
         _, c, _, feed = self._companion()
-        return sum(c[k] * v[k] for k in range(self.order)) + feed * u
+        terms = [c[k] * v[k] for k in range(self.order) if not _is_zero(c[k])]
+        return sum(terms, feed * u)
 
     def state_space(self):
         """`(A_v, D_v, C_v, d)`: `v' = A_v v + D_v u`, `y = C_v v + d u`."""
@@ -84,7 +92,7 @@ class PadeDelay(eqx.Module):
         last = -jnp.stack(a)
         amat = jnp.concatenate([upper, last[None, :]], axis=0)
         bvec = jnp.zeros(n, dtype=self.tau.dtype).at[n - 1].set(b)
-        return amat, bvec, jnp.stack(c), feed
+        return amat, bvec, jnp.stack([jnp.asarray(ck, self.tau.dtype) for ck in c]), feed
 
     def transfer(self, s: Complex[Array, "*s"]) -> Complex[Array, "*s"]:
         num, den = ([as_complex(c, s) for c in p] for p in self.polynomials())

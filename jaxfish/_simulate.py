@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import diffrax
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
@@ -15,7 +14,7 @@ from ._identifier import AdaptiveIdentifier
 from ._model import TrackingModel
 from ._steady_state import phasor, steady_window
 from ._stimulus import AbstractStimulus
-from ._system import initial_state, observe, vector_field
+from ._system import array_vector_field, initial_state, observe
 from ._validation import check_finite, check_positive, is_concrete
 
 DEFAULT_THETA0 = -((2.0 * np.pi * 0.1) ** 2)
@@ -129,7 +128,7 @@ def make_controller(solver, stepsize_controller, rtol, atol, dt0):
 @eqx.filter_jit
 def _solve(model, identifier, stimulus, y0, t1, ts, solver, controller, dt0, max_steps, adjoint):
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(vector_field),
+        diffrax.ODETerm(array_vector_field),
         solver,
         t0=0.0,
         t1=t1,
@@ -142,7 +141,7 @@ def _solve(model, identifier, stimulus, y0, t1, ts, solver, controller, dt0, max
         adjoint=adjoint,
         throw=False,
     )
-    sig = jax.vmap(lambda y: observe(model, identifier, stimulus, y))(sol.ys)
+    sig = observe(model, identifier, stimulus, tuple(sol.ys[:, i] for i in range(y0.shape[0])))
     ok = sol.result == diffrax.RESULTS.successful
     return sig, sol.stats["num_steps"], ok
 
@@ -208,7 +207,7 @@ def simulate(
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     model, identifier, stimulus = _cast((model, identifier, stimulus), dtype)
     theta0 = jnp.asarray(theta0, dtype)
-    y0 = initial_state(model, identifier, stimulus, theta0, *y0_parts)
+    y0 = jnp.stack(initial_state(model, identifier, stimulus, theta0, *y0_parts))
     t1 = jnp.asarray(t1, dtype)
     sig, steps, ok = _solve(
         model, identifier, stimulus, y0, t1, ts.astype(dtype), solver, controller, dt0,

@@ -138,7 +138,9 @@ def sweep(
       `[0, t1]`.
     - `sort`: group trajectories of similar step counts (by stimulus frequency) into the
       same chunk, so no chunk waits for one hard trajectory; results keep input order.
-    - `devices`: devices to shard each chunk over (default all local CPU devices).
+    - `devices`: devices to shard each chunk over (default `jax.devices()`: all local
+      CPU devices, or every process's under `jax.distributed`, where each process runs
+      the same call and all receive the full result).
     - `dtype`: float64 (default) or float32.
     """
     _check_types(model, identifier, stimulus)
@@ -163,12 +165,14 @@ def sweep(
     runner = ShardedRunner(settings, devices)
     chunk = chunk_size or 2048 * runner.num_devices
     store = None if out is None else SweepStore(out, _fingerprint_inputs(
-        (model, identifier, stimulus, y0, settings, chunk, sort)))
+        (model, identifier, stimulus, y0, settings, chunk, sort)),
+        writer=jax.process_index() == 0)
     results = [None] * ((n + chunk - 1) // chunk)
+    finished = _finished_chunks(store, len(results), runner.multiprocess)
     bar = _progress(len(results), progress)
     for i in range(len(results)):
         idx = order[i * chunk:(i + 1) * chunk]
-        results[i] = store.load(i) if store is not None and store.has(i) else None
+        results[i] = store.load(i) if finished[i] else None
         if results[i] is None:
             lanes = _take((model, identifier, stimulus, y0), idx)
             results[i] = runner.run(lanes, size=chunk if len(results) > 1 else None)
@@ -179,12 +183,25 @@ def sweep(
     return _assemble(results, order, n)
 
 
+def _finished_chunks(store, count: int, multiprocess: bool) -> np.ndarray:
+    """Which chunks are on disk; under jax.distributed process 0 decides for everyone, so
+    all processes enter the same sharded computations (`out` must be a shared path)."""
+    if store is None:
+        return np.zeros(count, bool)
+    done = np.array([store.has(i) for i in range(count)], bool)
+    if multiprocess:
+        from jax.experimental import multihost_utils
+
+        done = np.asarray(multihost_utils.broadcast_one_to_all(done))
+    return done
+
+
 def _initial_states(model, identifier, stimulus, theta0, r_hat0):
     nx = model.num_states
 
     def one(m, i, s, th, rh):
         zeros = jnp.zeros(nx, th.dtype)
-        return initial_state(m, i, s, th, rh, zeros, zeros)
+        return jnp.stack(initial_state(m, i, s, th, rh, zeros, zeros))
 
     return jax.vmap(one)(model, identifier, stimulus, theta0, r_hat0)
 

@@ -15,10 +15,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._lanes import DONE, as_lanes, integrate, lane_vector_field
+from ._lanes import DONE, as_lanes, integrate
 from ._steady_state import steady_window
 from ._stimulus import Sine
-from ._system import layout_of, observe, vector_field
+from ._system import layout_of, vector_field
 
 NUM_QUADRATURES = 9  # see `_quadrature_rates`
 
@@ -41,21 +41,20 @@ class SweepSettings(eqx.Module):
 
 
 def _quadrature_rates(y, args):
-    """Integrands of the window quadratures for one system (single-sine stimulus)."""
+    """Integrands of the window quadratures (single-sine stimulus), elementwise."""
     model, identifier, stimulus, _ = args
-    sig = observe(model, identifier, stimulus, y)
-    w0 = stimulus.ideal_omega
-    r1, c1 = sig["r"][0], sig["r"][1] / w0  # A sin, A cos of the stimulus phase
-    return jnp.stack([
-        sig["y"] * r1, sig["y"] * c1, r1 * r1, c1 * c1, r1 * c1,
-        sig["y_ideal"] * r1, sig["y_ideal"] * c1, sig["e"] ** 2, sig["e_ideal"] ** 2,
-    ])
+    s, r_hat, _, x, x_ideal = layout_of(model, stimulus).split(y)
+    r = stimulus.output(s)
+    y_fish, y_ideal = model.output(x), model.output(x_ideal)
+    r1, c1 = r[0], r[1] / stimulus.ideal_omega  # A sin, A cos of the stimulus phase
+    e, e_ideal = r_hat[0] - y_fish, r1 - y_ideal
+    return (y_fish * r1, y_fish * c1, r1 * r1, c1 * c1, r1 * c1, y_ideal * r1, y_ideal * c1,
+            e * e, e_ideal * e_ideal)
 
 
 def _augmented_field(y_aug, args):
-    n = y_aug.shape[0] - NUM_QUADRATURES
-    y = y_aug[:n]
-    return jnp.concatenate([vector_field(0.0, y, args), _quadrature_rates(y, args)])
+    y = y_aug[: len(y_aug) - NUM_QUADRATURES]
+    return vector_field(y, args) + _quadrature_rates(y, args)
 
 
 def _outside_band(y, args, band):
@@ -66,14 +65,12 @@ def _outside_band(y, args, band):
 
 
 def _convergence_observer(args, band, n):
-    outside = jax.vmap(lambda y, a: _outside_band(y[:n], a, band))
-
-    def observe_step(t, y_lanes, t_conv):
-        out = outside(jnp.stack(y_lanes, axis=1), args)
+    def observe_step(t, y, t_conv):
+        out = _outside_band(y[:n], args, band)
         # inf while outside the band; the first step end of the final inside-run.
         return jnp.where(out, jnp.inf, jnp.where(jnp.isinf(t_conv), t, t_conv))
 
-    return observe_step, outside
+    return observe_step
 
 
 def _window_metrics(q: Float[Array, "9 N"], window):
@@ -105,15 +102,14 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         t_w = t1 * (1.0 - settings.window_fraction)
     kw = dict(method=settings.method, rtol=settings.rtol, atol=settings.atol, dt=settings.dt,
               max_steps=settings.max_steps)
-    observe_step, outside = _convergence_observer(args, settings.band, n)
-    conv0 = jnp.where(outside(y0, args), jnp.inf, 0.0).astype(y0.dtype)
-    f1 = lane_vector_field(lambda y, a: vector_field(0.0, y, a))
-    first = integrate(f1, as_lanes(y0), args, jnp.zeros_like(t1), t_w, observe=observe_step,
-                      observed0=conv0, **kw)
+    observe_step = _convergence_observer(args, settings.band, n)
+    lanes = as_lanes(y0)
+    conv0 = jnp.where(_outside_band(lanes, args, settings.band), jnp.inf, 0.0).astype(y0.dtype)
+    first = integrate(vector_field, lanes, args, jnp.zeros_like(t1), t_w,
+                      observe=observe_step, observed0=conv0, **kw)
     zeros = tuple(jnp.zeros((n_lanes,), y0.dtype) for _ in range(NUM_QUADRATURES))
-    f2 = lane_vector_field(_augmented_field)
-    second = integrate(f2, first.y + zeros, args, t_w, t1, observe=observe_step,
-                       observed0=first.observed, **kw)
+    second = integrate(_augmented_field, first.y + zeros, args, t_w, t1,
+                       observe=observe_step, observed0=first.observed, **kw)
     y_final = jnp.stack(second.y[:n], axis=1)
     q = jnp.stack(second.y[n:])
     status = jnp.where(first.status != DONE, first.status, second.status)
@@ -125,11 +121,8 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
 
 
 def _final_metrics(model, identifier, stimulus, y_final, q, window, single):
-    def split(y, m, s):
-        return layout_of(m, s).split(y)
-
-    parts = jax.vmap(split)(y_final, model, stimulus)
-    _, r_hat, theta_hat, x, x_ideal = parts
+    _, r_hat, theta_hat, x, x_ideal = layout_of(model, stimulus).split(as_lanes(y_final))
+    r_hat, x, x_ideal = (jnp.stack(v, axis=1) for v in (r_hat, x, x_ideal))
     out = dict(x_final=x, x_ideal_final=x_ideal, theta_hat_final=theta_hat, r_hat_final=r_hat,
                l_final=jnp.linalg.norm(x - x_ideal, axis=1))
     metrics = _window_metrics(q, window)

@@ -24,7 +24,8 @@ import numpy as np
 
 
 class SweepStore:
-    def __init__(self, out, fingerprint_parts: list):
+    def __init__(self, out, fingerprint_parts: list, writer: bool = True):
+        self.writer = writer  # under jax.distributed only process 0 writes
         self.path = pathlib.Path(out)
         self.path.mkdir(parents=True, exist_ok=True)
         self.fingerprint = _digest(fingerprint_parts)
@@ -36,7 +37,7 @@ class SweepStore:
                     f"out={str(self.path)!r} holds results of a different sweep (inputs or "
                     "settings differ); use a new directory or delete it"
                 )
-        else:
+        elif writer:
             from . import __version__
 
             _atomic_write(manifest, json.dumps(
@@ -49,6 +50,8 @@ class SweepStore:
         return self._file(i).exists()
 
     def save(self, i: int, index: np.ndarray, result: dict[str, np.ndarray]) -> None:
+        if not self.writer:
+            return
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -61,7 +64,7 @@ class SweepStore:
                 for j in range(value.shape[1]):
                     columns[f"{key}_{j}"] = value[:, j]
         # Names starting with "." or "_" are skipped by pandas/pyarrow dataset reads.
-        tmp = self.path / f".{self._file(i).name}.tmp"
+        tmp = self.path / f".{self._file(i).name}.{os.getpid()}.tmp"
         pq.write_table(pa.table(columns), tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
@@ -94,7 +97,7 @@ def _digest(parts: list) -> str:
 
 
 def _atomic_write(path: pathlib.Path, data: bytes) -> None:
-    tmp = path.parent / f".{path.name}.tmp"
+    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
     with open(tmp, "wb") as fh:
         fh.write(data)
         fh.flush()

@@ -87,10 +87,13 @@ def test_chunks_devices_and_order_do_not_change_results(batch, result):
         jf.sweep(model, ident, stim, chunk_size=6, sort=False, **kw),
         jf.sweep(model, ident, stim, devices=jax.devices()[:1], **kw),
     ]
+    # Each lane runs the same vectorised arithmetic whatever its chunk, position or
+    # device, so the results are bitwise identical.
     for other in variants:
-        for name in ("x_final", "theta_hat_final", "gain", "phase_deg", "convergence_time"):
+        for name in ("x_final", "theta_hat_final", "gain", "phase_deg", "convergence_time",
+                     "num_steps"):
             a, b = np.asarray(getattr(result, name)), np.asarray(getattr(other, name))
-            assert_allclose(b, a, rtol=1e-12, atol=1e-14, err_msg=name)
+            np.testing.assert_array_equal(b, a, err_msg=name)
 
 
 def test_grid_and_broadcasting():

@@ -1,0 +1,52 @@
+"""The same sweep SPMD over two processes (jax.distributed, gloo on 127.0.0.1)."""
+
+import socket
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+import jaxfish as jf
+
+_WORKER = textwrap.dedent("""
+    import sys
+    import numpy as np
+    import jax
+    pid, port, out = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.config.update("jax_num_cpu_devices", 1)
+    jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2,
+                               process_id=pid, initialization_timeout=120)
+    import jaxfish as jf
+    assert jax.device_count() == 2 and jax.local_device_count() == 1
+    f = np.linspace(0.2, 2.0, 20)
+    res = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(f), t1=15.0,
+                   chunk_size=16, progress=False)
+    np.savez(f"{out}/p{pid}.npz", x=np.asarray(res.x_final), gain=np.asarray(res.gain),
+             steps=np.asarray(res.num_steps))
+    jax.distributed.shutdown()
+""")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_match_one_process(tmp_path):
+    port = str(_free_port())
+    procs = [subprocess.Popen([sys.executable, "-c", _WORKER, str(i), port, str(tmp_path)])
+             for i in range(2)]
+    for p in procs:
+        assert p.wait(timeout=600) == 0
+    f = np.linspace(0.2, 2.0, 20)
+    ref = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(f), t1=15.0,
+                   chunk_size=16, progress=False)
+    for i in range(2):
+        got = np.load(tmp_path / f"p{i}.npz")
+        # Same mesh size and lane placement as one process with two devices: bitwise equal.
+        np.testing.assert_array_equal(got["x"], np.asarray(ref.x_final))
+        np.testing.assert_array_equal(got["gain"], np.asarray(ref.gain))
+        np.testing.assert_array_equal(got["steps"], np.asarray(ref.num_steps))
