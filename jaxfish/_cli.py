@@ -31,6 +31,20 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     s.set_defaults(run=_commands.simulate_command)
 
+    w = sub.add_parser("sweep", help="a cartesian grid of trajectories, summarised")
+    w.add_argument("--grid", action="append", default=[], metavar="NAME=SPEC",
+                   help="an axis: NAME=start:stop:num (linspace) or NAME=v1,v2,... over a "
+                   "field of TrackingModel, AdaptiveIdentifier or Sine, or theta0 "
+                   "(repeatable; default freq_hz=0.1:2.05:64)")
+    w.add_argument("--t1", type=float, default=30.0, help="duration (s)")
+    w.add_argument("--rtol", type=float, default=1e-8)
+    w.add_argument("--atol", type=float, default=1e-8)
+    w.add_argument("--chunk-size", type=int, default=None)
+    w.add_argument("--out", type=pathlib.Path, default=None,
+                   help="directory for resumable Parquet results")
+    w.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    w.set_defaults(run=_commands.sweep_command)
+
     r = sub.add_parser("reproduce", help="the paper's Fig. 3 on the default parameter set")
     r.add_argument("--out", type=pathlib.Path, default=pathlib.Path("jaxfish-out"),
                    help="output directory for the PNG figures (default ./jaxfish-out)")

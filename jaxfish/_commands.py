@@ -44,15 +44,50 @@ def simulate_command(args) -> dict:
     return out
 
 
+def parse_axis(spec: str) -> tuple[str, np.ndarray]:
+    """`NAME=start:stop:num` or `NAME=v1,v2,...` -> (name, values)."""
+    name, sep, values = spec.partition("=")
+    if not sep or not name:
+        raise SystemExit(f"--grid {spec!r}: expected NAME=start:stop:num or NAME=v1,v2")
+    try:
+        if ":" in values:
+            start, stop, num = values.split(":")
+            return name, np.linspace(float(start), float(stop), int(num))
+        return name, np.array([float(v) for v in values.split(",")])
+    except ValueError as err:
+        raise SystemExit(f"--grid {spec!r}: {err}") from err
+
+
+def sweep_command(args) -> dict:
+    import time
+
+    from ._grid import grid
+    from ._sweep import sweep
+
+    axes = dict(parse_axis(s) for s in args.grid) or {"freq_hz": np.linspace(0.1, 2.05, 64)}
+    g = grid(**axes)
+    start = time.perf_counter()
+    res = sweep(g.model, g.identifier, g.stimulus, t1=args.t1, theta0=g.theta0,
+                rtol=args.rtol, atol=args.atol, chunk_size=args.chunk_size, out=args.out,
+                progress=not args.json)
+    jax.block_until_ready(res.x_final)
+    elapsed = time.perf_counter() - start
+    out = {"axes": {k: [float(v.min()), float(v.max()), int(v.size)] for k, v in axes.items()},
+           "t1": args.t1, "devices": len(jax.devices()), "sweep_time_s": round(elapsed, 3),
+           "trajectories_per_s": round(g.size / elapsed, 1)}
+    out.update(res.summary())
+    if args.out is not None:
+        out["out"] = str(args.out)
+    return out
+
+
 def _bode_points(model, ident, freqs_hz, t1):
-    """Steady-state gain/phase of the adaptive loop simulated at each frequency (vmapped)."""
+    """Steady-state gain/phase of the adaptive loop simulated at each frequency (a sweep)."""
+    from ._sweep import sweep
 
-    def one(f):
-        traj = simulate(model, ident, Sine(f), t1=t1, ts=jnp.linspace(0.0, t1, 20 * int(t1) + 1))
-        ss = traj.steady_state()
-        return ss["gain"], ss["phase_deg"], traj.convergence_time()
-
-    return jax.vmap(one)(jnp.asarray(freqs_hz))
+    res = sweep(model, ident, Sine(jnp.asarray(freqs_hz)), t1=t1, rtol=1e-9, atol=1e-9,
+                progress=False)
+    return res.gain, res.phase_deg, res.convergence_time
 
 
 def reproduce_command(args) -> dict:
