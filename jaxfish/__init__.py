@@ -57,4 +57,13 @@ from ._model import TrackingModel as TrackingModel
 from ._pade import PadeDelay as PadeDelay
 from ._simulate import Trajectory as Trajectory, simulate as simulate
 from ._stimulus import AbstractStimulus as AbstractStimulus, Sine as Sine, SumOfSines as SumOfSines
+from ._sum_of_sines import (
+    LIMBS_STIMULUS_HZ as LIMBS_STIMULUS_HZ,
+    fit_sum_of_sines as fit_sum_of_sines,
+    limbs_stimulus as limbs_stimulus,
+    load_shuttle as load_shuttle,
+    log_complex_cost as log_complex_cost,
+    spectral_response as spectral_response,
+    sum_of_sines_response as sum_of_sines_response,
+)
 from ._sweep import SweepResult as SweepResult, sweep as sweep

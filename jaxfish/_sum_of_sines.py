@@ -1,0 +1,116 @@
+"""Sum-of-sines stimuli: fitting a recorded refuge trajectory, and per-frequency responses.
+
+The LIMBS stimulus is 13 sines at 0.05 Hz x primes 2..41, so a 20 s window at 25 Hz
+holds a whole number of periods of every component and each lies on a DFT bin. The
+per-frequency response of a simulated fish is then `Y(f_k) / R(f_k)` of the windowed
+DFTs, exactly as the experiments are analysed (numpy's `exp(-j w t)` convention: a lag
+is a negative phase, the convention of the data's `cp`, `gain` and `phase_deg`).
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Complex, Float
+
+from ._simulate import DEFAULT_THETA0, simulate
+from ._stimulus import SumOfSines
+from ._validation import check_finite, check_positive
+
+#: The LIMBS refuge's component frequencies (Hz): 0.05 x primes 2..41.
+LIMBS_STIMULUS_HZ = 0.05 * np.array([2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41])
+
+
+def fit_sum_of_sines(ts, signal, freqs_hz) -> tuple[SumOfSines, float]:
+    """Least-squares amplitudes and phases of `signal(t)` at known frequencies.
+
+    Fits `signal ~ c + sum_k A_k sin(2 pi f_k t + phi_k)` and returns the `SumOfSines`
+    (without the offset `c`) and the RMS of the residual, in the signal's unit.
+    """
+    ts, signal, freqs = (np.asarray(v, dtype=float) for v in (ts, signal, freqs_hz))
+    if ts.ndim != 1 or signal.shape != ts.shape:
+        raise ValueError(f"ts and signal must be 1-D of equal length, got {ts.shape} and "
+                         f"{signal.shape}")
+    check_finite("signal", signal)
+    check_finite("ts", ts)
+    check_positive("freqs_hz", freqs)
+    w = 2 * np.pi * freqs
+    basis = np.concatenate([np.sin(np.outer(ts, w)), np.cos(np.outer(ts, w)),
+                            np.ones((ts.size, 1))], axis=1)
+    coef, *_ = np.linalg.lstsq(basis, signal, rcond=None)
+    a, b = coef[: w.size], coef[w.size : 2 * w.size]
+    # a sin + b cos = A sin(. + phi) with A = hypot(a, b), phi = atan2(b, a).
+    stim = SumOfSines(freqs, np.hypot(a, b), np.arctan2(b, a))
+    residual = signal - basis @ coef
+    return stim, float(np.sqrt(np.mean(residual**2)))
+
+
+def load_shuttle(path) -> tuple[np.ndarray, np.ndarray]:
+    """The LIMBS refuge trajectory `shuttle.mat`: `(ts, x)`, 25 Hz, metres."""
+    import scipy.io
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no shuttle file at {str(path)!r}")
+    try:
+        mat = scipy.io.loadmat(path, squeeze_me=True)
+    except Exception as err:  # scipy raises several types for non-MATLAB files
+        raise ValueError(f"{str(path)!r} is not a MATLAB .mat file: {err}") from err
+    if "shuttle" not in mat:
+        raise ValueError(f"{str(path)!r} has no variable 'shuttle'")
+    x = np.asarray(mat["shuttle"], dtype=float).ravel()
+    return np.arange(x.size) / 25.0, x
+
+
+def limbs_stimulus(scale: float = 1.0) -> SumOfSines:
+    """The LIMBS sum-of-sines refuge as documented (no data file needed).
+
+    Amplitudes are equal in velocity, `0.15 cm Hz / f` (REFERENCES.md), given in cm
+    times `scale`; phases are zero. `fit_sum_of_sines(*load_shuttle(path), ...)` gives
+    the recorded amplitudes and phases instead.
+    """
+    return SumOfSines(LIMBS_STIMULUS_HZ, scale * 0.15 / LIMBS_STIMULUS_HZ,
+                      np.zeros_like(LIMBS_STIMULUS_HZ))
+
+
+def spectral_response(ts, y, r, freqs_hz) -> Complex[Array, "... K"]:
+    """`Y(f_k) / R(f_k)` from DFTs of uniformly sampled `y` and `r` (last axis time).
+
+    `ts` must span a whole number of periods of every `f_k` (e.g. 20 s for multiples of
+    0.05 Hz) so that the components do not leak into each other.
+    """
+    ts = jnp.asarray(ts)
+    arg = 2 * jnp.pi * jnp.outer(ts - ts[0], jnp.asarray(freqs_hz, ts.dtype))
+    phase = jnp.exp(jax.lax.complex(jnp.zeros_like(arg), -arg))
+    ycast, rcast = (jnp.asarray(v).astype(phase.dtype) for v in (y, r))
+    return (ycast @ phase) / (rcast @ phase)
+
+
+def sum_of_sines_response(model, identifier, stimulus: SumOfSines, *, t1: float = 40.0,
+                          window: float = 20.0, sample_rate: float = 25.0,
+                          theta0=DEFAULT_THETA0, **simulate_kw) -> dict[str, Float[Array, ...]]:
+    """Per-frequency closed-loop response of the adaptive and the ideal loop to `stimulus`.
+
+    Simulates `[0, t1]` and analyses the last `window` seconds sampled at `sample_rate`,
+    like the experiments (20 s at 25 Hz). Returns `freq_hz`, `response` (complex, `y` vs
+    `r1`), `response_ideal`, `gain`, `phase_deg` and the trajectory `traj` (at the samples).
+    """
+    if window > t1:
+        raise ValueError(f"window ({window} s) must not exceed t1 ({t1} s)")
+    n = int(round(window * sample_rate))
+    ts = t1 - window + jnp.arange(n, dtype=float) / sample_rate
+    traj = simulate(model, identifier, stimulus, t1=t1, ts=ts, theta0=theta0, **simulate_kw)
+    freqs = stimulus.freqs_hz
+    h = spectral_response(traj.ts, traj.y, traj.r[:, 0], freqs)
+    h_ideal = spectral_response(traj.ts, traj.y_ideal, traj.r[:, 0], freqs)
+    return dict(freq_hz=freqs, response=h, response_ideal=h_ideal, gain=jnp.abs(h),
+                phase_deg=jnp.degrees(jnp.angle(h)), traj=traj)
+
+
+def log_complex_cost(model_response, data_response) -> Float[Array, ...]:
+    """`sum_f |log(model / data)|^2` (principal log), the cost of `jf.fit_open_loop`."""
+    ratio = jnp.asarray(model_response) / jnp.asarray(data_response)
+    return jnp.sum(jnp.abs(jnp.log(ratio)) ** 2, axis=-1)
