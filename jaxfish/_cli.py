@@ -9,6 +9,7 @@ import sys
 import time
 
 from . import _commands
+from ._sos_commands import add_sos_parser
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -44,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="directory for resumable Parquet results")
     w.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     w.set_defaults(run=_commands.sweep_command)
+
+    add_sos_parser(sub)
 
     r = sub.add_parser("reproduce", help="the paper's Fig. 3 on the default parameter set")
     r.add_argument("--out", type=pathlib.Path, default=pathlib.Path("jaxfish-out"),

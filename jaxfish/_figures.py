@@ -56,6 +56,12 @@ def bode_figure(curves, points, path: pathlib.Path, *, title: str = "") -> pathl
         ax_g.plot(f, gain, ls="none", label=label, **style)
         ax_p.plot(f, phase, ls="none", label=label, **style)
     ax_g.set_xscale("log")
+    gains = [np.abs(np.asarray(h)) for _, _, h, _ in curves] + [np.asarray(g) for _, _, g, _, _
+                                                                in points]
+    allg = np.concatenate([g.ravel() for g in gains])
+    allg = allg[np.isfinite(allg) & (allg > 0)]
+    if allg.size and allg.max() / allg.min() > 20:
+        ax_g.set_yscale("log")  # keep small gains readable next to runaway ones
     ax_g.set_ylabel("gain")
     ax_p.set_ylabel("phase (deg)")
     ax_p.set_xlabel("frequency (Hz)")
@@ -64,6 +70,24 @@ def bode_figure(curves, points, path: pathlib.Path, *, title: str = "") -> pathl
         ax.grid(True, which="both", alpha=0.3)
     if title:
         ax_g.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def sos_identifier_figure(ts, omegas, gammas, freqs_hz, path: pathlib.Path) -> pathlib.Path:
+    """`omega_hat(t)` under a sum of sines, one line per adaptive gain, with the stimulus
+    component frequencies as horizontal lines."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for f in np.asarray(freqs_hz):
+        ax.axhline(f, color="0.85", lw=0.8, zorder=0)
+    for g, w in zip(gammas, omegas):
+        ax.plot(np.asarray(ts), np.asarray(w) / (2 * np.pi), lw=1.2, label=f"gamma = {g:g}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(r"$\hat\omega / 2\pi$ (Hz)")
+    ax.set_title("Identifier under the 13-sine refuge (grey: stimulus frequencies)", fontsize=10)
+    ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
