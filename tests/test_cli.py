@@ -1,0 +1,52 @@
+"""The command line, run as a user would (a subprocess per command)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+
+def _run(*args, tmp_path):
+    env = dict(os.environ, JAXFISH_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.run([sys.executable, "-m", "jaxfish", *args], capture_output=True,
+                          text=True, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def test_help_lists_commands(tmp_path):
+    out = _run("--help", tmp_path=tmp_path).stdout
+    for cmd in ("simulate", "sweep", "reproduce", "sumofsines"):
+        assert cmd in out
+
+
+def test_simulate_json(tmp_path):
+    proc = _run("simulate", "--freq-hz", "0.55", "--t1", "30", "--json", tmp_path=tmp_path)
+    result = json.loads(proc.stdout)  # stdout holds exactly one JSON object
+    assert 0 < result["convergence_time_s"] < 2.5
+    assert result["final_abs_l"] < 1e-3
+    for loop in ("adaptive", "ideal"):
+        assert result[loop]["gain"] == pytest.approx(result["analytic"]["gain"], rel=1e-3)
+
+
+def test_reproduce_writes_figures(tmp_path):
+    out = tmp_path / "figs"
+    proc = _run("reproduce", "--out", str(out), "--json", tmp_path=tmp_path)
+    result = json.loads(proc.stdout)
+    for name in ("fig3a_identifier.png", "fig3b_bode.png"):
+        png = out / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert 0 < result["fig3a"]["convergence_time_s"] <= 2.5
+    for point in result["fig3b"].values():  # simulated steady state on the analytic curve
+        assert point["gain"] == pytest.approx(point["analytic_gain"], rel=1e-4)
+        assert point["phase_deg"] == pytest.approx(point["analytic_phase_deg"], abs=0.05)
+
+
+def test_sweep_json_and_out(tmp_path):
+    proc = _run("sweep", "--grid", "freq_hz=0.2,1.0", "--grid", "k4=1:3:3", "--t1", "15",
+                "--out", str(tmp_path / "sw"), "--json", tmp_path=tmp_path)
+    result = json.loads(proc.stdout)
+    assert result["n"] == 6 and result["n_finite"] == 6
+    assert (tmp_path / "sw" / "_manifest.json").exists()
