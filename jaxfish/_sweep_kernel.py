@@ -3,7 +3,8 @@
 Each lane runs in two phases with its own adaptive steps (`_lanes.integrate`):
 `[0, t_w]` and the steady-state window `[t_w, t1]`, which holds a whole number of
 stimulus periods. In the window the state is augmented with quadratures of
-`y r1`, `y r2/w0`, `r1^2`, ... so that gain, phase and RMS error are exact integrals
+`y r1`, `y r2/w0`, `e^2` (and the same for the ideal loop), so that gain, phase and RMS
+error are exact integrals
 of the continuous solution (no sampling). The convergence time of `omega_hat` is
 tracked after every accepted step.
 """
@@ -20,7 +21,7 @@ from ._steady_state import steady_window
 from ._stimulus import Sine
 from ._system import layout_of, vector_field
 
-NUM_QUADRATURES = 9  # see `_quadrature_rates`
+NUM_QUADRATURES = 6  # see `_quadrature_rates`
 
 
 class SweepSettings(eqx.Module):
@@ -48,8 +49,7 @@ def _quadrature_rates(y, args):
     y_fish, y_ideal = model.output(x), model.output(x_ideal)
     r1, c1 = r[0], r[1] / stimulus.ideal_omega  # A sin, A cos of the stimulus phase
     e, e_ideal = r_hat[0] - y_fish, r1 - y_ideal
-    return (y_fish * r1, y_fish * c1, r1 * r1, c1 * c1, r1 * c1, y_ideal * r1, y_ideal * c1,
-            e * e, e_ideal * e_ideal)
+    return y_fish * r1, y_fish * c1, y_ideal * r1, y_ideal * c1, e * e, e_ideal * e_ideal
 
 
 def _augmented_field(y_aug, args):
@@ -73,15 +73,15 @@ def _convergence_observer(args, band, n):
     return observe_step
 
 
-def _window_metrics(q: Float[Array, "9 N"], window):
-    """Gain/phase of y and y_ideal against r1 by least squares on the window, and RMS."""
-    yr, yc, rr, cc, rc, ir, ic, ee, eei = q
-    det = rr * cc - rc * rc
+def _window_metrics(q: Float[Array, "6 N"], window, amplitude):
+    """Gain/phase of y and y_ideal against r1 on a window of whole stimulus periods, where
+    `int r1^2 = int (r2/w0)^2 = A^2 W / 2` and `int r1 r2 = 0`: the Fourier coefficients
+    `y ~ a r1 + b r2/w0` give `gain = hypot(a, b)`, `phase = atan2(b, a)`. And RMS errors."""
+    yr, yc, ir, ic, ee, eei = q
+    norm = 2.0 / (amplitude**2 * window)
 
-    def gain_phase(a_num, b_num):
-        a = (a_num * cc - b_num * rc) / det
-        b = (b_num * rr - a_num * rc) / det
-        return jnp.hypot(a, b), jnp.degrees(jnp.arctan2(b, a))
+    def gain_phase(a, b):
+        return jnp.hypot(a, b) * norm, jnp.degrees(jnp.arctan2(b, a))
 
     gain, phase = gain_phase(yr, yc)
     gain_i, phase_i = gain_phase(ir, ic)
@@ -125,7 +125,8 @@ def _final_metrics(model, identifier, stimulus, y_final, q, window, single):
     r_hat, x, x_ideal = (jnp.stack(v, axis=1) for v in (r_hat, x, x_ideal))
     out = dict(x_final=x, x_ideal_final=x_ideal, theta_hat_final=theta_hat, r_hat_final=r_hat,
                l_final=jnp.linalg.norm(x - x_ideal, axis=1))
-    metrics = _window_metrics(q, window)
+    amplitude = stimulus.amplitude if single else jnp.ones_like(window)
+    metrics = _window_metrics(q, window, amplitude)
     if not single:
         # Gain and phase against r1 are defined for a single sine only.
         for key in ("gain", "phase_deg", "gain_ideal", "phase_deg_ideal"):
