@@ -4,8 +4,8 @@ tracking in the weakly electric fish *Eigenmannia virescens*.
 Importing jaxfish turns on JAX's 64-bit mode (`jax_enable_x64`): the models are
 validated in float64, and float32 stays available through `dtype=` arguments. If JAX has
 not started yet, it also exposes one CPU device per core (`jax_num_cpu_devices`), which
-`jf.sweep` shards over; set `JAXFISH_NUM_CPU_DEVICES=1` (or configure JAX first) to opt
-out.
+`jf.sweep` shards over, and turns on XLA's CPU multi-output fusion (`XLA_FLAGS`); set
+`JAXFISH_NUM_CPU_DEVICES=1` or `JAXFISH_XLA_TUNING=0` (or start JAX first) to opt out.
 """
 
 __version__ = "0.1.0"
@@ -17,21 +17,45 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 
-def _use_all_cores() -> None:
-    """Expose one CPU device per core (sweeps shard over them), unless configured."""
-    if _jax.config.jax_num_cpu_devices != -1 or "device_count" in _os.environ.get(
+def _jax_started() -> bool:
+    try:
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:  # pragma: no cover - private API moved: assume not started
+        return False
+    return backends_are_initialized()
+
+
+def _configure_jax() -> None:
+    """Before JAX starts: one CPU device per core (sweeps shard over them), and XLA CPU
+    options for batched Runge-Kutta steps: multi-output fusion, which computes the many
+    outputs of a step in shared loops instead of recomputing shared terms per output
+    (1.6x faster sweeps here), and 512-bit vectors. `JAXFISH_NUM_CPU_DEVICES` and
+    `JAXFISH_XLA_TUNING=0` opt out."""
+    if _jax_started():
+        return
+    if _jax.config.jax_num_cpu_devices == -1 and "device_count" not in _os.environ.get(
         "XLA_FLAGS", ""
     ):
-        return
-    count = int(_os.environ.get("JAXFISH_NUM_CPU_DEVICES", len(_os.sched_getaffinity(0))))
-    if count > 1:
-        try:
+        count = int(_os.environ.get("JAXFISH_NUM_CPU_DEVICES", len(_os.sched_getaffinity(0))))
+        if count > 1:
             _jax.config.update("jax_num_cpu_devices", count)
-        except RuntimeError:
-            pass  # JAX already started: keep the user's setup
+    if _os.environ.get("JAXFISH_XLA_TUNING", "1") != "0":
+        _os.environ["XLA_FLAGS"] = _tuned_xla_flags(_os.environ.get("XLA_FLAGS", ""))
 
 
-_use_all_cores()
+def _tuned_xla_flags(flags: str) -> str:
+    option = "xla_cpu_use_multi_output_fusion"
+    key = "--xla_backend_extra_options="
+    if option not in flags:
+        flags = (flags.replace(key, f"{key}{option},", 1) if key in flags
+                 else f"{flags} {key}{option}")
+    if "xla_cpu_prefer_vector_width" not in flags:
+        # Full-width AVX-512 vectors where the CPU has them (ignored elsewhere): 1.3x.
+        flags += " --xla_cpu_prefer_vector_width=512"
+    return flags.strip()
+
+
+_configure_jax()
 
 from ._blocks import DampedOscillator as DampedOscillator, SecondOrderPathway as SecondOrderPathway
 from ._fit_open_loop import (

@@ -1,51 +1,32 @@
-"""Running a chunk of lanes sharded over CPU devices, in one process or several.
+"""Running a chunk of lanes over CPU devices, in one process or several.
 
-XLA runs each device's program on its own thread, so with `jax_num_cpu_devices` (or
+XLA runs each device's work on its own thread, so with `jax_num_cpu_devices` (or
 `--xla_force_host_platform_device_count`) set to the number of cores a chunk split over
 the devices keeps every core busy. Lanes never interact, so each device integrates its
-share with its own while loop and no collectives.
+share with its own while loop and no collectives. Every device runs the *same*
+single-device program (dispatched asynchronously, one per device) rather than one SPMD
+program: that keeps each lane's arithmetic identical whatever the number of devices, so
+results are bitwise reproducible across device counts, chunk sizes and orderings.
 
-Under `jax.distributed` (one process per host) the mesh spans the devices of every
-process: each process builds the same chunk, contributes the shards of its own devices
-and receives the whole result by one all-gather (gloo on CPU).
+Under `jax.distributed` (one process per host) the devices of every process share the
+work: each process builds the same chunk, runs the shares of its own devices, and all
+processes receive the whole result by one all-gather (gloo on CPU).
 """
 
 from __future__ import annotations
-
-import functools
 
 import equinox as eqx
 import jax
 import numpy as np
 from jax.experimental import multihost_utils
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._sweep_kernel import SweepSettings, run_chunk
 
-_LANE_BLOCK = 8  # float64 lanes per AVX-512 vector
+# Lanes per device are padded to a multiple of this: whole unrolled AVX-512 loop bodies,
+# so a lane's arithmetic does not depend on where in the array it sits.
+_LANE_BLOCK = 64
 
-
-@functools.cache
-def _compiled(devices: tuple):
-    """One jitted (and, over several devices, shard_mapped) chunk function per device set,
-    so repeated sweeps reuse compiled programs."""
-    if len(devices) == 1:
-        return eqx.filter_jit(run_chunk)
-    mesh = Mesh(np.array(devices), ("lanes",))
-    lanes = PartitionSpec("lanes")
-
-    @eqx.filter_jit
-    def sharded(model, identifier, stimulus, y0, settings):
-        dynamic, static = eqx.partition(settings, eqx.is_array)
-
-        def body(model, identifier, stimulus, y0, dynamic):
-            return run_chunk(model, identifier, stimulus, y0, eqx.combine(dynamic, static))
-
-        fn = jax.shard_map(body, mesh=mesh, in_specs=(lanes,) * 4 + (PartitionSpec(),),
-                           out_specs=lanes, check_vma=False)
-        return fn(model, identifier, stimulus, y0, dynamic)
-
-    return sharded
+_run_chunk = eqx.filter_jit(run_chunk)
 
 
 def default_devices() -> tuple:
@@ -54,53 +35,47 @@ def default_devices() -> tuple:
 
 
 class ShardedRunner:
-    """Runs `run_chunk` sharded over `devices` along the lanes."""
+    """Runs `run_chunk` with the lanes split over `devices`."""
 
     def __init__(self, settings: SweepSettings, devices=None):
-        self.devices = tuple(default_devices() if devices is None else devices)
+        devices = default_devices() if devices is None else devices
+        # Grouped by process, so the all-gather below returns shares in device order.
+        self.devices = tuple(sorted(devices, key=lambda d: (d.process_index, d.id)))
         self.settings = settings
         self.multiprocess = len({d.process_index for d in self.devices}) > 1
-        self._mesh = Mesh(np.array(self.devices), ("lanes",))
-        self._fn = _compiled(self.devices)
+        me = jax.process_index()
+        self._mine = [i for i, d in enumerate(self.devices) if d.process_index == me]
 
     @property
     def num_devices(self) -> int:
         return len(self.devices)
 
-    def _global(self, tree, spec):
-        """Host arrays (identical in every process) as global arrays on the mesh."""
-        sharding = NamedSharding(self._mesh, spec)
-
-        def make(x):
-            x = np.asarray(x)
-            return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-
-        return jax.tree_util.tree_map(lambda x: make(x) if eqx.is_array(x) else x, tree)
-
     def run(self, lanes, size: int | None = None) -> dict[str, np.ndarray]:
         """Results for the lanes of `lanes` (modules and y0 with leading axis), in order.
 
         Lanes are padded (by repeating the last) to `size` and to whole blocks of
-        `_LANE_BLOCK` lanes per device, and dealt round-robin to the devices so that each
-        gets a similar mix of easy and hard trajectories.
+        `_LANE_BLOCK` per device, and dealt round-robin to the devices so that each gets
+        a similar mix of easy and hard trajectories.
         """
         n = jax.tree_util.tree_leaves(lanes)[0].shape[0]
         d = self.num_devices
-        # Whole SIMD blocks per device: a lane's arithmetic is then the same vectorised
-        # code wherever it sits, so results do not depend on chunking.
         block = _LANE_BLOCK * d
         total = -(-max(size or n, n) // block) * block
+        per = total // d
         pad = np.concatenate([np.arange(n), np.full(total - n, n - 1)])
         deal = np.concatenate([np.arange(k, total, d) for k in range(d)])
-        taken = jax.tree_util.tree_map(lambda x: x[pad[deal]] if eqx.is_array(x) else x, lanes)
-        settings = self.settings
+        lanes = jax.tree_util.tree_map(np.asarray, lanes)
+        pending = []
+        for i in self._mine:  # asynchronous dispatch: the devices run concurrently
+            rows = pad[deal[i * per:(i + 1) * per]]
+            part = jax.tree_util.tree_map(lambda x: x[rows] if eqx.is_array(x) else x, lanes)
+            part = jax.device_put(part, self.devices[i])
+            pending.append(_run_chunk(*part, jax.device_put(self.settings, self.devices[i])))
+        local = {k: np.concatenate([np.asarray(p[k]) for p in pending]) for k in pending[0]}
+        out = local
         if self.multiprocess:
-            taken = self._global(taken, PartitionSpec("lanes"))
-            settings = self._global(settings, PartitionSpec())
-        out = self._fn(*taken, settings)
-        if self.multiprocess:
-            out = multihost_utils.process_allgather(out, tiled=True)
-        out = jax.tree_util.tree_map(np.asarray, out)
+            gathered = multihost_utils.process_allgather(local, tiled=False)
+            out = {k: np.concatenate(list(v)) for k, v in gathered.items()}
         inverse = np.empty(total, dtype=np.int64)
         inverse[deal] = np.arange(total)
         return {k: v[inverse][:n] for k, v in out.items()}
