@@ -58,16 +58,31 @@ def _tuned_xla_flags(flags: str) -> str:
 _configure_jax()
 
 from ._blocks import DampedOscillator as DampedOscillator, SecondOrderPathway as SecondOrderPathway
+from ._bode_data import BodeData as BodeData, load_bode_csv as load_bode_csv
+from ._fit_imp import (
+    IMP_VARIANTS as IMP_VARIANTS,
+    ImpFit as ImpFit,
+    bootstrap_imp as bootstrap_imp,
+    fit_imp as fit_imp,
+)
 from ._fit_open_loop import (
     OpenLoopFit as OpenLoopFit,
     fit_open_loop as fit_open_loop,
     open_loop_response as open_loop_response,
+)
+from ._fit_time import (
+    TimeDomainFit as TimeDomainFit,
+    bootstrap_time_domain as bootstrap_time_domain,
+    fit_time_domain as fit_time_domain,
+    record_trials as record_trials,
+    time_domain_cost as time_domain_cost,
 )
 from ._frequency import (
     closed_loop_matrix as closed_loop_matrix,
     frequency_response as frequency_response,
     spectral_abscissa as spectral_abscissa,
 )
+from ._gauss_newton import open_loop_uncertainty as open_loop_uncertainty
 from ._grid import Grid as Grid, grid as grid
 from ._identifier import AdaptiveIdentifier as AdaptiveIdentifier
 from ._limbs import (

@@ -9,6 +9,7 @@ import sys
 import time
 
 from . import _commands
+from ._fit_commands import add_fit_parser
 from ._sos_commands import add_sos_parser
 
 
@@ -47,6 +48,7 @@ def _parser() -> argparse.ArgumentParser:
     w.set_defaults(run=_commands.sweep_command)
 
     add_sos_parser(sub)
+    add_fit_parser(sub)
 
     r = sub.add_parser("reproduce", help="the paper's Fig. 3 on the default parameter set")
     r.add_argument("--out", type=pathlib.Path, default=pathlib.Path("jaxfish-out"),

@@ -122,7 +122,7 @@ def load_limbs(path: str | os.PathLike) -> list[LimbsRecord]:
         raise FileNotFoundError(f"LIMBS file not found: {path}")
     try:
         contents = scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False)
-    except (ValueError, TypeError, MatReadError, NotImplementedError) as err:
+    except (ValueError, TypeError, IndexError, MatReadError, NotImplementedError) as err:
         raise ValueError(f"{path} is not a readable MATLAB v5 .mat file ({err})") from err
     if "fish" not in contents:
         found = sorted(k for k in contents if not k.startswith("__"))

@@ -126,7 +126,7 @@ def test_fish_lacking_a_field(tmp_path, field):
         jf.load_limbs(path)
 
 
-@pytest.mark.parametrize("text", ["this is not a MATLAB file\n" * 20, ""])
+@pytest.mark.parametrize("text", ["this is not a MATLAB file\n" * 20, "", "short"])
 def test_not_a_mat_file(tmp_path, text):
     path = tmp_path / "fakeOriginal.mat"
     path.write_text(text)

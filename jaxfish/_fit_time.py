@@ -1,0 +1,323 @@
+"""Time-domain fit of the tracking loop to raw trials (fish_x driven by refuge_x).
+
+The loss differentiates through `diffrax.diffeqsolve` (see `_time_model`): Adam steps with
+reverse-mode gradients through the checkpointed adjoint (`RecursiveCheckpointAdjoint`), then a
+Levenberg-Marquardt polish whose residual Jacobian is taken in forward mode
+(`diffrax.ForwardMode`, a handful of tangents for 4-6 parameters). All trials of all datasets
+are one ODE on a (datasets, states, trials) array: batched without a vmap around the solver.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.scipy.linalg import cho_factor, cho_solve
+from jaxtyping import Array, Bool, Float, Int
+
+from ._gauss_newton import covariance, residual_variance
+from ._time_data import TrialData, prepare_trials, record_trials
+from ._time_model import OSCILLATOR_NAMES, PATHWAY_NAMES, loop_system, periodic_response
+from ._validation import check_positive
+
+__all__ = [
+    "TimeDomainFit",
+    "bootstrap_time_domain",
+    "fit_time_domain",
+    "record_trials",
+    "time_domain_cost",
+]
+
+_Z_CLIP = 30.0
+# A generic start, not taken from any fit: k1, k2, k3, tau, k4, zeta.
+DEFAULT_INIT = (2.0, 2.0, 2.0, 0.1, 1.0, 0.5)
+
+
+class TimeDomainFit(eqx.Module):
+    """Result of [`jaxfish.fit_time_domain`][]; fields carry the dataset batch shape (N or none).
+
+    **Fields:**
+
+    - `params`: (N, P) fitted parameters, named by `names` (k1, k2, k3, tau[, k4, zeta]).
+    - `stderr`: (N, P) Gauss-Newton standard errors `sqrt(diag(s^2 (J^T J)^-1))`, `s^2 = cost /
+        (M - P)`. Valid for independent sample noise; the residuals of real trials are
+        correlated in time, which makes these optimistic (use `bootstrap_time_domain`).
+    - `cov`: (N, P, P) the corresponding covariance.
+    - `cost`: (N,) `sum (y - fish_x)^2 / sum fish_x^2` over the valid samples (the fraction of
+        the fish's variance the model leaves unexplained).
+    - `grad_norm`: (N,) norm of the cost's gradient in the internal (log) parameters.
+    - `spectral_abscissa`: (N,) largest real part of the closed-loop eigenvalues (< 0: stable).
+    - `converged`: (N,) finite cost, `grad_norm <= gtol * (1 + cost)` and a stable loop.
+    - `n_samples`: (N,) valid (non-NaN) samples used.
+    - `names`, `oscillator_hz`, `steps`, `polish_steps`, `substeps`: static configuration.
+    """
+
+    params: Float[Array, "*N P"]
+    stderr: Float[Array, "*N P"]
+    cov: Float[Array, "*N P P"]
+    cost: Float[Array, "*N"]
+    grad_norm: Float[Array, "*N"]
+    spectral_abscissa: Float[Array, "*N"]
+    converged: Bool[Array, "*N"]
+    n_samples: Int[Array, "*N"]
+    names: tuple[str, ...] = eqx.field(static=True)
+    oscillator_hz: float | None = eqx.field(static=True)
+    steps: int = eqx.field(static=True)
+    polish_steps: int = eqx.field(static=True)
+    substeps: int = eqx.field(static=True)
+
+    def as_dict(self) -> dict[str, Array]:
+        """`{name: params[..., i]}`."""
+        return {n: self.params[..., i] for i, n in enumerate(self.names)}
+
+
+def fit_time_domain(
+    fish_x: Float[Array, "*N trials S"],
+    refuge_x: Float[Array, "*N trials S"],
+    *,
+    sample_rate_hz: float = 25.0,
+    oscillator_hz: float | None = None,
+    init=None,
+    steps: int = 40,
+    polish_steps: int = 20,
+    learning_rate: float = 0.05,
+    substeps: int = 2,
+    gtol: float = 1e-6,
+) -> TimeDomainFit:
+    """Fit the loop to raw trials by differentiating through the diffrax simulation.
+
+    Each trial is taken as one period of a periodic stimulus with the fish in steady state
+    (true for the LIMBS trials: 20 s, all components multiples of 0.05 Hz). Each trial's mean is
+    removed from `refuge_x` and `fish_x` (the fish's origin is arbitrary, and the loop passes a
+    constant unchanged, so this is the least-squares offset); NaN samples of `fish_x` are left
+    out of the cost. Positivity is kept by fitting the logarithms of the parameters.
+
+    **Arguments:**
+
+    - `fish_x`, `refuge_x`: (trials, S) or (N, trials, S) positions at `sample_rate_hz`, same
+        shape. `refuge_x` must be finite; a dataset batch may pad missing trials with all-NaN
+        `fish_x` rows (and any finite `refuge_x`).
+    - `sample_rate_hz`: sampling rate (25 Hz for LIMBS).
+    - `oscillator_hz`: `None` fits the second-order pathway + Pade delay (k1, k2, k3, tau; the
+        identifier assumes a single sine, so the sum-of-sines trials are fitted without it);
+        a frequency in Hz fits the full loop with the oscillator frozen there (adds k4, zeta).
+    - `init`: starting parameters (P,), default the generic `DEFAULT_INIT`.
+    - `steps`, `polish_steps`, `learning_rate`: Adam steps (reverse mode, checkpointed
+        adjoint), then Levenberg-Marquardt steps (forward-mode Jacobian).
+    - `substeps`: fixed Tsit5 steps per sample interval (2: 1e-5 relative error at 25 Hz).
+    - `gtol`: gradient tolerance for `converged`.
+
+    **Returns:**
+
+    A [`jaxfish.TimeDomainFit`][] with the batch shape of the inputs (none for 2-D inputs).
+    """
+    data = prepare_trials(fish_x, refuge_x, sample_rate_hz)
+    names = PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES
+    z0 = _initial(init, len(names))
+    _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz)
+    omega = None if oscillator_hz is None else jnp.asarray(2 * np.pi * float(oscillator_hz))
+    out = _fit(z0, data, omega, jnp.asarray(learning_rate), steps=steps,
+               polish_steps=polish_steps, substeps=substeps)
+    params, stderr, cov, cost, gnorm, abscissa, n = out
+    converged = jnp.isfinite(cost) & (gnorm <= gtol * (1 + cost)) & (abscissa < 0)
+    out = (params, stderr, cov, cost, gnorm, abscissa, converged, n)
+    if not data.batched:
+        out = tuple(x[0] for x in out)
+    return TimeDomainFit(*out, names=names, oscillator_hz=oscillator_hz, steps=steps,
+                         polish_steps=polish_steps, substeps=substeps)
+
+
+def time_domain_cost(
+    params: Float[Array, " P"],
+    fish_x: Float[Array, "trials S"],
+    refuge_x: Float[Array, "trials S"],
+    *,
+    sample_rate_hz: float = 25.0,
+    oscillator_hz: float | None = None,
+    substeps: int = 2,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+) -> Float[Array, ""]:
+    """The cost [`jaxfish.fit_time_domain`][] minimises, at `params` (differentiable in `params`;
+    the data must be concrete). `adjoint` defaults to `RecursiveCheckpointAdjoint` with one
+    checkpoint per solver step."""
+    data = prepare_trials(fish_x, refuge_x, sample_rate_hz)
+    if data.batched:
+        raise ValueError(f"fish_x must have shape (trials, S) here, got {np.shape(fish_x)}")
+    _check_options(0, 0, substeps, 1.0, 1.0, oscillator_hz)
+    n = len(PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES)
+    if jnp.shape(params) != (n,):
+        raise ValueError(f"params must have shape ({n},), got {jnp.shape(params)}")
+    check_positive("params", params)  # skipped for traced params, e.g. under jax.grad
+    omega = None if oscillator_hz is None else 2 * jnp.pi * jnp.asarray(float(oscillator_hz))
+    return _cost(jnp.log(jnp.asarray(params))[None], data.arrays(), omega, substeps, adjoint)
+
+
+@eqx.filter_jit
+def _cost(z, data, omega, substeps, adjoint):
+    # Compiled once per data shape (the arrays are arguments, not baked-in constants).
+    r = _residuals(z, data, omega, substeps, adjoint, clip=False)
+    return jnp.sum(r**2)
+
+
+def _initial(init, n):
+    p = np.asarray(DEFAULT_INIT[:n] if init is None else init, dtype=np.float64)
+    if p.shape != (n,):
+        raise ValueError(f"init must have shape ({n},), got {p.shape}")
+    check_positive("init", p)
+    return jnp.log(jnp.asarray(p))
+
+
+def _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz):
+    for name, value, least in (("steps", steps, 0), ("polish_steps", polish_steps, 0),
+                               ("substeps", substeps, 1)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise TypeError(f"{name} must be an int, got {value!r}")
+        if value < least:
+            raise ValueError(f"{name} must be >= {least}, got {value}")
+    check_positive("learning_rate", learning_rate)
+    check_positive("gtol", gtol)
+    if oscillator_hz is not None:
+        if np.ndim(oscillator_hz) != 0:
+            raise ValueError(f"oscillator_hz must be a number or None, got {oscillator_hz!r}")
+        check_positive("oscillator_hz", oscillator_hz)
+
+
+def _residuals(z, data, omega, substeps, adjoint, clip=True):
+    """(N, trials * S) residuals `(y - fish) / scale` (zero at NaN samples) for `z` (N, P)."""
+    params = jnp.exp(jnp.clip(z, -_Z_CLIP, _Z_CLIP) if clip else z)
+    ts, coeffs, fish, mask, scale = data
+    y = periodic_response(params, ts, coeffs, omega=omega, substeps=substeps,
+                          solver=diffrax.Tsit5(), adjoint=adjoint)
+    r = jnp.where(mask, (y - fish) / scale[:, None, None], 0.0)
+    return r.reshape(r.shape[0], -1)
+
+
+@eqx.filter_jit
+def _fit(z0, data: TrialData, omega, lr, *, steps, polish_steps, substeps):
+    """All N datasets at once. Their costs are independent, so the gradient of the summed cost
+    is each dataset's own gradient, and one forward-mode pass with the same tangent for every
+    dataset gives each dataset's Jacobian column: no vmap around the solve is needed."""
+    arrays = data.arrays()
+    n = data.fish.shape[0]
+
+    def residuals(z, adjoint):
+        return _residuals(z, arrays, omega, substeps, adjoint)
+
+    def costs_and_grads(z):
+        def total(v):
+            c = jnp.sum(residuals(v, None) ** 2, axis=1)  # None: checkpointed reverse mode
+            return jnp.sum(c), c
+
+        (_, c), g = jax.value_and_grad(total, has_aux=True)(z)
+        return c, g
+
+    def residuals_and_jacobians(z):
+        def shifted(dz):
+            return residuals(z + dz, diffrax.ForwardMode())
+
+        zero = jnp.zeros(z.shape[1], z.dtype)
+        return shifted(zero), jax.jacfwd(shifted)(zero)  # (N, M), (N, M, P)
+
+    z = _adam(jnp.broadcast_to(z0, (n,) + z0.shape), costs_and_grads, lr, steps)
+    z, r, jac = _levenberg_marquardt_batch(residuals_and_jacobians, z, polish_steps)
+    return jax.vmap(functools.partial(_report, omega=omega))(z, r, jac, data.mask)
+
+
+def _adam(z0, costs_and_grads, lr, steps):
+    """Adam on every dataset at once (elementwise, so as if run separately); returns each
+    dataset's best evaluated iterate. The solve is traced once, inside the scan."""
+    if not steps:
+        return z0
+    optimiser = optax.adam(lr)
+
+    def step(carry, _):
+        z, state, z_best, c_best = carry
+        c, g = costs_and_grads(z)
+        better = c < c_best
+        z_best = jnp.where(better[:, None], z, z_best)
+        c_best = jnp.where(better, c, c_best)
+        with jax.numpy_dtype_promotion("standard"):  # optax's int32 step count
+            updates, state = optimiser.update(jnp.where(jnp.isfinite(g), g, 0.0), state)
+        return (optax.apply_updates(z, updates), state, z_best, c_best), None
+
+    init = (z0, optimiser.init(z0), z0, jnp.full(z0.shape[0], jnp.inf, z0.dtype))
+    (_, _, z_best, _), _ = jax.lax.scan(step, init, length=steps)
+    return z_best
+
+
+def _levenberg_marquardt_batch(res_jac, z0, n_steps):
+    """Levenberg-Marquardt with its own damping and accept/reject decision per dataset (the
+    step as in `fit_open_loop`). Each iteration evaluates the previous candidate, accepts it
+    if it lowers the cost, and proposes the next one from the accepted point, so the residual
+    Jacobian is traced once, inside the scan; returns the accepted point."""
+
+    def solve(jac, r, lam):
+        hess, grad = jac.T @ jac, jac.T @ r
+        d = jnp.diag(hess)
+        damping = lam * (d + 1e-12 * jnp.max(d) + jnp.finfo(d.dtype).tiny)
+        return cho_solve(cho_factor(hess + jnp.diag(damping), lower=True), grad)
+
+    def step(carry, _):
+        candidate, z, r, jac, cost, lam = carry
+        r_new, jac_new = res_jac(candidate)
+        c_new = jnp.sum(r_new**2, axis=1)
+        ok = c_new < cost  # False for NaN
+        lam = jnp.where(jnp.isfinite(cost), jnp.where(ok, lam / 3, lam * 4), lam)
+        lam = jnp.clip(lam, 1e-12, 1e12)
+
+        def keep(new, old):
+            return jnp.where(ok.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+
+        z, r, jac, cost = keep(candidate, z), keep(r_new, r), keep(jac_new, jac), keep(c_new, cost)
+        return (z - jax.vmap(solve)(jac, r, lam), z, r, jac, cost, lam), None
+
+    n = z0.shape[0]
+    shapes = jax.eval_shape(res_jac, z0)
+    init = (z0, z0, jnp.zeros(shapes[0].shape, z0.dtype), jnp.zeros(shapes[1].shape, z0.dtype),
+            jnp.full(n, jnp.inf, z0.dtype), jnp.full(n, 1e-3, z0.dtype))
+    (_, z, r, jac, _, _), _ = jax.lax.scan(step, init, length=n_steps + 1)
+    return z, r, jac
+
+
+def _report(z, r, jac, mask, *, omega):
+    """Parameters, Gauss-Newton uncertainty and stability of one dataset."""
+    cost, p = r @ r, jnp.exp(jnp.clip(z, -_Z_CLIP, _Z_CLIP))
+    n = jnp.sum(mask)
+    cov_z, _ = covariance(jac, residual_variance(cost, n, z.shape[0]))
+    cov = cov_z * jnp.outer(p, p)  # z = log p
+    acl, _, _ = loop_system(p, omega)
+    abscissa = jnp.max(jnp.linalg.eigvals(acl).real)
+    stderr = jnp.sqrt(jnp.diag(cov))
+    return p, stderr, cov, cost, jnp.linalg.norm(2 * jac.T @ r), abscissa, n
+
+
+def bootstrap_time_domain(fish_x, refuge_x, *, key, n_resamples: int = 20, **options):
+    """Trial bootstrap: refit `n_resamples` data sets of trials drawn with replacement.
+
+    Trials are the independent units of the experiment, so this keeps the within-trial
+    correlation of the residuals that makes the Gauss-Newton errors optimistic. All resamples
+    run as one dataset batch of [`jaxfish.fit_time_domain`][] (`options` are passed on).
+
+    **Arguments:**
+
+    - `fish_x`, `refuge_x`: (trials, S) arrays of one dataset.
+    - `key`: a `jax.random` key (required).
+    - `n_resamples`: number of resampled data sets (>= 2).
+
+    **Returns:**
+
+    The batched [`jaxfish.TimeDomainFit`][]; e.g. `boot.params.std(axis=0)`.
+    """
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, int) or n_resamples < 2:
+        raise ValueError(f"n_resamples must be an int >= 2, got {n_resamples!r}")
+    fish, refuge = np.asarray(fish_x), np.asarray(refuge_x)
+    if fish.ndim != 2 or fish.shape != refuge.shape:
+        raise ValueError(f"fish_x and refuge_x must be (trials, S) of one dataset, got "
+                         f"{fish.shape} and {refuge.shape}")
+    rows = np.asarray(jax.random.randint(key, (n_resamples, fish.shape[0]), 0, fish.shape[0]))
+    return fit_time_domain(fish[rows], refuge[rows], **options)

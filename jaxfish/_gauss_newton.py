@@ -1,0 +1,182 @@
+"""Least-squares machinery shared by the IMP and time-domain fits (JAX): identifiability and
+uncertainty from the residual Jacobian, and an Adam + Levenberg-Marquardt minimiser.
+
+Everything works on one problem and runs under `jit`/`vmap`: singular values, numerical rank
+and condition number of the Jacobian, the Gauss-Newton covariance `sigma^2 (J^T J)^+` (a
+pseudo-inverse, so it also exists for rank-deficient fits) and the standard errors of derived
+quantities, reported as `inf` when the quantity moves along the Jacobian's null space (it is
+then not identified by the data).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optax
+from jax.scipy.linalg import cho_factor, cho_solve
+from jaxtyping import Array, Float, Int
+
+
+class JacobianSummary(eqx.Module):
+    """Rank diagnostics of an (M, P) residual Jacobian `J` (with respect to the fit's internal,
+    logarithmic parameters, so the numbers compare relative sensitivities).
+
+    **Fields:**
+
+    - `singular_values`: (P,) in decreasing order; zeros pad them when P > M.
+    - `rank`: number of singular values above `max(M, P) * eps * s_max` (numpy's rule).
+    - `condition_number`: `s_max / s_min` over all P (`inf` if some `s` is exactly 0).
+    """
+
+    singular_values: Float[Array, "*N P"]
+    rank: Int[Array, "*N"]
+    condition_number: Float[Array, "*N"]
+
+
+def _svd(jac):
+    m, p = jac.shape
+    _, s, vt = jnp.linalg.svd(jac, full_matrices=True)
+    s = jnp.concatenate([s, jnp.zeros(max(p - m, 0), s.dtype)])
+    tol = max(m, p) * jnp.finfo(jac.dtype).eps * s[0]
+    return s, vt, s > tol
+
+
+def summarise(jac: Float[Array, "M P"]) -> JacobianSummary:
+    """Singular values, numerical rank and condition number of `jac`."""
+    s, _, keep = _svd(jac)
+    cond = jnp.where(s[-1] > 0, s[0] / jnp.where(s[-1] > 0, s[-1], 1.0), jnp.inf)
+    return JacobianSummary(s, jnp.sum(keep), cond)
+
+
+def covariance(
+    jac: Float[Array, "M P"], sigma2: Float[Array, ""]
+) -> tuple[Float[Array, "P P"], Float[Array, "P P"]]:
+    """`sigma2 (J^T J)^+` and an orthonormal null-space projector of `J` (P, P).
+
+    The pseudo-inverse drops the directions the data do not determine, so on its own it would
+    understate their uncertainty (as zero); [`derived_stderr`][] uses the projector to report
+    those as `inf` instead.
+    """
+    s, vt, keep = _svd(jac)
+    inv_s2 = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0) ** 2, 0.0)
+    cov = sigma2 * (vt.T * inv_s2) @ vt
+    null = (vt.T * (~keep).astype(vt.dtype)) @ vt
+    return cov, null
+
+
+def derived_stderr(
+    grad: Float[Array, "K P"], cov: Float[Array, "P P"], null: Float[Array, "P P"]
+) -> Float[Array, " K"]:
+    """Delta-method standard errors `sqrt(diag(G C G^T))` of K derived quantities with gradient
+    `G` (K, P); `inf` where a row of `G` has a null-space component above 1e-6 of its norm (the
+    data do not determine the quantity), NaN where the row is zero (the quantity is pinned at
+    the floor of a reparametrisation, e.g. a gain fitted to 0, where no local error exists)."""
+    var = jnp.einsum("kp,pq,kq->k", grad, cov, grad)
+    size = jnp.linalg.norm(grad, axis=1)
+    unidentified = jnp.linalg.norm(grad @ null, axis=1) > 1e-6 * size
+    se = jnp.where(unidentified, jnp.inf, jnp.sqrt(jnp.maximum(var, 0.0)))
+    return jnp.where(size > 0, se, jnp.nan)
+
+
+def residual_variance(
+    cost: Float[Array, ""], n_residuals: int | Array, rank: Int[Array, ""]
+) -> Float[Array, ""]:
+    """`cost / (M - rank)`, the residual variance estimate (NaN without degrees of freedom)."""
+    dof = n_residuals - rank
+    return jnp.where(dof > 0, cost / jnp.maximum(dof, 1).astype(cost.dtype), jnp.nan)
+
+
+def open_loop_uncertainty(fit, freq_hz, cp) -> tuple[Float[Array, "*N 4"], Float[Array, "*N 4 4"]]:
+    """Gauss-Newton standard errors of a [`jaxfish.fit_open_loop`][] result.
+
+    Linearises the residuals `log(CP_model / cp)` (real and imaginary parts, JAX forward mode)
+    in the natural parameters k1, k2, k3, tau at `fit.params`; `sigma^2 = cost / (2F - rank)`.
+
+    **Arguments:**
+
+    - `fit`: the [`jaxfish.OpenLoopFit`][] of `cp`.
+    - `freq_hz`, `cp`: the data it was fitted to ((F,), and (F,) or (N, F)).
+
+    **Returns:**
+
+    `(stderr, cov)` of shapes (N, 4) and (N, 4, 4) (no N for one dataset); `inf` entries mark
+    parameters the data do not determine.
+    """
+    from ._fit_open_loop import OpenLoopFit
+
+    if not isinstance(fit, OpenLoopFit):
+        raise TypeError(f"fit must be a jf.OpenLoopFit, got {type(fit).__name__}")
+    cp = jnp.asarray(cp)
+    if cp.shape != fit.params.shape[:-1] + (jnp.shape(freq_hz)[0],):
+        raise ValueError(f"cp {cp.shape} does not match fit.params {fit.params.shape} and "
+                         f"freq_hz {jnp.shape(freq_hz)}")
+    w = 2 * jnp.pi * jnp.asarray(freq_hz, fit.params.dtype)
+    flat_p, flat_cp = fit.params.reshape(-1, 4), cp.reshape(-1, cp.shape[-1])
+    stderr, cov = _open_loop_uncertainty(flat_p, flat_cp, w)
+    return stderr.reshape(fit.params.shape), cov.reshape(fit.params.shape + (4,))
+
+
+@jax.jit
+def _open_loop_uncertainty(params, cp, w):
+    from ._fit_open_loop import _response
+
+    def one(p, data):
+        def res(q):
+            d = jnp.log(_response(q, w) / data)
+            return jnp.concatenate([d.real, d.imag])
+
+        r, jac = res(p), jax.jacfwd(res)(p)
+        summary = summarise(jac)
+        cov, null = covariance(jac, residual_variance(r @ r, r.shape[0], summary.rank))
+        return derived_stderr(jnp.eye(4, dtype=p.dtype), cov, null), cov
+
+    return jax.vmap(one)(params, cp)
+
+
+def adam_then_levenberg_marquardt(res, z0: Float[Array, " P"], lr, steps: int, polish_steps: int):
+    """Minimise `|r(z)|^2` from `z0`: `steps` Adam steps (optax), then `polish_steps`
+    Levenberg-Marquardt steps, in one `lax.scan`.
+
+    Each iteration evaluates `res(candidate) -> (r, J)` once, then proposes the next
+    candidate, so the residual Jacobian is traced and compiled once for both phases. Adam's
+    iterates are all accepted (it may go uphill) and the best is kept; the polish starts from
+    that best and accepts only steps that lower the cost (Marquardt's diagonal scaling,
+    floored as in `fit_open_loop`). Returns `(z, r, J)` at the best point evaluated.
+    """
+    optimiser = optax.adam(lr)
+    shapes = jax.eval_shape(res, z0)
+
+    def step(carry, i):
+        cand, z, r, jac, lam, state, best = carry
+        r_new, jac_new = res(cand)
+        c_new = r_new @ r_new
+        improved = c_new < best[1] @ best[1]  # False for NaN
+        best = tuple(jnp.where(improved, n, b) for n, b in zip((cand, r_new, jac_new), best))
+        adam = i < steps
+        ok = c_new < r @ r
+        accept = adam | ok
+        z, r, jac = (jnp.where(accept, n, o) for n, o in ((cand, z), (r_new, r), (jac_new, jac)))
+        lam = jnp.where(adam, lam, jnp.clip(jnp.where(ok, lam / 3, lam * 4), 1e-12, 1e12))
+        # The polish continues from the best point Adam reached.
+        z, r, jac = (jnp.where(i == steps - 1, b, x) for b, x in zip(best, (z, r, jac)))
+        hess, grad = jac.T @ jac, jac.T @ r
+        with jax.numpy_dtype_promotion("standard"):  # optax's int32 step count
+            updates, new_state = optimiser.update(jnp.where(jnp.isfinite(grad), 2 * grad, 0.0),
+                                                  state)
+        d = jnp.diag(hess)
+        damping = lam * (d + 1e-12 * jnp.max(d) + jnp.finfo(d.dtype).tiny)
+        lm = z - cho_solve(cho_factor(hess + jnp.diag(damping), lower=True), grad)
+        next_adam = i + 1 < steps
+        cand = jnp.where(next_adam, optax.apply_updates(z, updates), lm)
+        state = jax.tree_util.tree_map(functools.partial(jnp.where, next_adam), new_state, state)
+        return (cand, z, r, jac, lam, state, best), None
+
+    # Placeholders with infinite cost: the first evaluation (of z0) is always accepted.
+    r0 = jnp.full(shapes[0].shape, jnp.inf, z0.dtype)
+    jac0 = jnp.zeros(shapes[1].shape, z0.dtype)
+    init = (z0, z0, r0, jac0, jnp.asarray(1e-3, z0.dtype), optimiser.init(z0), (z0, r0, jac0))
+    (*_, best), _ = jax.lax.scan(step, init, jnp.arange(steps + polish_steps + 1))
+    return best
