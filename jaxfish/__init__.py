@@ -57,6 +57,7 @@ def _tuned_xla_flags(flags: str) -> str:
 
 _configure_jax()
 
+from ._assumptions import identifier_floquet_rate as identifier_floquet_rate
 from ._blocks import DampedOscillator as DampedOscillator, SecondOrderPathway as SecondOrderPathway
 from ._bode_data import BodeData as BodeData, load_bode_csv as load_bode_csv
 from ._fit_imp import (
@@ -93,8 +94,21 @@ from ._limbs import (
     stack_limbs as stack_limbs,
 )
 from ._model import TrackingModel as TrackingModel
+from ._monte_carlo import (
+    MONTE_CARLO_RANGES as MONTE_CARLO_RANGES,
+    monte_carlo_stability as monte_carlo_stability,
+)
+from ._monte_carlo_result import (
+    MonteCarloResult as MonteCarloResult,
+    fit_decay_rate as fit_decay_rate,
+)
 from ._pade import PadeDelay as PadeDelay
 from ._simulate import Trajectory as Trajectory, simulate as simulate
+from ._stability import (
+    StabilityMap as StabilityMap,
+    spectral_abscissa_batched as spectral_abscissa_batched,
+    stability_map as stability_map,
+)
 from ._stimulus import AbstractStimulus as AbstractStimulus, Sine as Sine, SumOfSines as SumOfSines
 from ._sum_of_sines import (
     LIMBS_STIMULUS_HZ as LIMBS_STIMULUS_HZ,
@@ -106,3 +120,4 @@ from ._sum_of_sines import (
     sum_of_sines_response as sum_of_sines_response,
 )
 from ._sweep import SweepResult as SweepResult, sweep as sweep
+from ._worst_case import worst_case_search as worst_case_search

@@ -11,6 +11,7 @@ import time
 from . import _commands
 from ._fit_commands import add_fit_parser
 from ._sos_commands import add_sos_parser
+from ._stability_commands import add_stability_parser
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -49,6 +50,7 @@ def _parser() -> argparse.ArgumentParser:
 
     add_sos_parser(sub)
     add_fit_parser(sub)
+    add_stability_parser(sub)
 
     r = sub.add_parser("reproduce", help="the paper's Fig. 3 on the default parameter set")
     r.add_argument("--out", type=pathlib.Path, default=pathlib.Path("jaxfish-out"),

@@ -1,0 +1,318 @@
+"""`monte_carlo_stability`: Propositions 1 and 2 tested on random systems, rates measured.
+
+Each sample draws gains, identifier settings, a single-sine stimulus and initial
+conditions from a box; `lambda = -spectral_abscissa` comes from the characteristic
+polynomial (`_stability`), the trajectory from `jf.simulate` (vmapped over a chunk and
+sharded over the CPU devices), and the exponential rates of the identifier error
+`|(r_hat - r, theta_hat - theta)|` (`nu`) and of `|l(t)|` from log-linear least squares
+over a window where the decay is clean (`fit_decay_rate`). Prop. 2 predicts that
+`|l|` decays at least at `min(lambda, nu)`.
+"""
+
+from __future__ import annotations
+
+import functools
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+
+from ._assumptions import identifier_floquet_rate
+from ._identifier import AdaptiveIdentifier, safe_sqrt
+from ._model import TrackingModel
+from ._monte_carlo_result import BASE_KEYS, MonteCarloResult, measure_rates
+from ._simulate import simulate
+from ._stability import spectral_abscissa_batched
+from ._stimulus import Sine
+from ._sweep_store import SweepStore
+
+TWO_PI = 2.0 * np.pi
+
+# Uniform sampling ranges (lo, hi); lo == hi fixes a value. Am = [[-am_a, 1], [-am_b, -am_c]]
+# (Hurwitz: trace < 0 and det = am_a am_c + am_b > 0); Q = L L^T + q_eps I with L lower
+# triangular (diagonal q_diag, off-diagonal q_offdiag); r_hat0 = r(0) + amplitude *
+# (u1, w0 u2) with u1, u2 from r_hat0_offset (so it starts "a few amplitudes" away).
+DEFAULT_RANGES: dict[str, tuple[float, float]] = {
+    "k1": (2.5, 3.8), "k2": (0.4, 4.6), "k3": (1.5, 4.1),  # fish "hope" fits (REFERENCES)
+    "tau": (0.078, 0.149),
+    "k4": (0.5, 6.0), "zeta": (0.02, 1.0),
+    "gamma": (50.0, 400.0),
+    "am_a": (1.0, 8.0), "am_b": (0.0, 16.0), "am_c": (1.0, 8.0),
+    "q_diag": (0.3, 2.0), "q_offdiag": (-1.0, 1.0), "q_eps": (0.1, 0.1),
+    "freq_hz": (0.1, 2.05), "amplitude": (0.3, 2.0), "phase": (0.0, TWO_PI),
+    "theta0": (-((TWO_PI * 2.5) ** 2), 20.0),
+    "r_hat0_offset": (-3.0, 3.0),
+}
+#: Public name of the default sampling box.
+MONTE_CARLO_RANGES = DEFAULT_RANGES
+_POSITIVE = ("k3", "tau", "gamma", "am_a", "am_c", "q_diag", "q_eps", "freq_hz", "amplitude")
+_NONNEGATIVE = ("zeta", "am_b")
+_SCALARS = tuple(k for k in DEFAULT_RANGES if k != "r_hat0_offset")
+
+
+def check_ranges(ranges: dict | None) -> dict[str, tuple[float, float]]:
+    """`DEFAULT_RANGES` updated by `ranges`, validated (ValueError naming the key)."""
+    if ranges is not None and not isinstance(ranges, dict):
+        raise TypeError(f"ranges must be a dict of (lo, hi) pairs, got {type(ranges).__name__}")
+    out = dict(DEFAULT_RANGES)
+    for key, value in (ranges or {}).items():
+        if key not in DEFAULT_RANGES:
+            raise ValueError(f"unknown range {key!r}; known: {', '.join(DEFAULT_RANGES)}")
+        try:
+            lo, hi = (float(v) for v in value)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"ranges[{key!r}] must be a pair (lo, hi), got {value!r}") from err
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+            raise ValueError(f"ranges[{key!r}] must be finite with lo <= hi, got {value!r}")
+        if (key in _POSITIVE and lo <= 0) or (key in _NONNEGATIVE and lo < 0):
+            sign = "> 0" if key in _POSITIVE else ">= 0"
+            raise ValueError(f"ranges[{key!r}] must be {sign}, got {value!r}")
+        out[key] = (lo, hi)
+    return out
+
+
+def _check_key(key):
+    if isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return key
+    if isinstance(key, (jax.Array, np.ndarray)) and key.shape == (2,) and key.dtype == np.uint32:
+        return jax.random.wrap_key_data(jnp.asarray(key))
+    raise TypeError("key must be a JAX PRNG key (jax.random.key(seed)), got "
+                    f"{type(key).__name__}")
+
+
+def sample_parameters(key, n: int, ranges: dict | None = None) -> dict[str, np.ndarray]:
+    """Draw `n` samples: scalars `(n,)`, `Am`, `Q` `(n, 2, 2)`, `r_hat0` `(n, 2)`.
+
+    Sample `i` uses `fold_in(key, i)`, split once per quantity, so it does not depend on
+    `n` or on chunking: the first 1024 samples of a 4096-sample run are the 1024-run.
+    """
+    key, ranges = _check_key(key), check_ranges(ranges)
+    names = _SCALARS + ("u1", "u2")
+    span = {**ranges, "u1": ranges["r_hat0_offset"], "u2": ranges["r_hat0_offset"]}
+    lo = jnp.array([span[k][0] for k in names])
+    hi = jnp.array([span[k][1] for k in names])
+    # Fixed blocks of sample indices: one compiled program for every n.
+    draws = np.concatenate([np.asarray(_draw(key, jnp.arange(i, i + _BLOCK), lo, hi))
+                            for i in range(0, n, _BLOCK)])[:n]
+    s = {k: draws[:, j] for j, k in enumerate(names)}
+    return {k: np.asarray(v) for k, v in complete_sample(s).items()}
+
+
+_BLOCK = 256
+
+
+@jax.jit
+def _draw(key, idx, lo, hi):
+    """Uniform draws `(len(idx), len(lo))`: sample `i`, quantity `j` from the `j`-th key of
+    `split(fold_in(key, i))`."""
+
+    def one(i):
+        keys = jax.random.split(jax.random.fold_in(key, i), lo.shape[0])
+        return jax.vmap(lambda k, a, b: jax.random.uniform(k, (), minval=a, maxval=b))(
+            keys, lo, hi)
+
+    return jax.vmap(one)(idx)
+
+
+def complete_sample(c: dict) -> dict:
+    """Box coordinates -> also `Am`, `Q` (`(..., 2, 2)`) and `r_hat0` (`(..., 2)`), in jnp
+    (differentiable; `u1, u2` are the offsets of `r_hat0` from `r(0)` in amplitudes)."""
+    c = dict(c)
+    one = jnp.ones_like(c["am_a"])
+    am = jnp.stack([jnp.stack([-c["am_a"], one], -1), jnp.stack([-c["am_b"], -c["am_c"]], -1)],
+                   -2)
+    low = jnp.stack([jnp.stack([c["q_diag"], 0 * one], -1),
+                     jnp.stack([c["q_offdiag"], c["q_diag"]], -1)], -2)
+    q = low @ jnp.swapaxes(low, -1, -2) + c["q_eps"][..., None, None] * jnp.eye(2)
+    w0, a, phi = TWO_PI * c["freq_hz"], c["amplitude"], c["phase"]
+    r_hat0 = jnp.stack([a * jnp.sin(phi) + a * c["u1"],
+                        a * w0 * jnp.cos(phi) + a * w0 * c["u2"]], -1)
+    return {**c, "Am": am, "Q": 0.5 * (q + jnp.swapaxes(q, -1, -2)), "r_hat0": r_hat0}
+
+
+def sample_modules(s: dict):
+    """`(model, identifier, stimulus)` batched over the samples of `s` (leading axis)."""
+    model = TrackingModel(*(jnp.asarray(s[k]) for k in ("k1", "k2", "k3", "k4", "zeta", "tau")))
+    ident = AdaptiveIdentifier(jnp.asarray(s["Am"]), jnp.asarray(s["Q"]), jnp.asarray(s["gamma"]))
+    stim = Sine(jnp.asarray(s["freq_hz"]), jnp.asarray(s["amplitude"]), jnp.asarray(s["phase"]))
+    return model, ident, stim
+
+
+def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_steps) -> dict:
+    """One simulated sample reduced to the signals the rates need (sampled at `ts`)."""
+    traj = simulate(model, ident, stim, t1=t1, ts=ts, theta0=theta0, r_hat0=r_hat0,
+                    rtol=rtol, atol=atol, max_steps=max_steps)
+    w0 = stim.ideal_omega
+    d_r = traj.r_hat - traj.r
+    # safe_sqrt: l(0) = 0, and the norm's gradient there must be finite for the search.
+    return dict(
+        id_err=safe_sqrt(jnp.sum(d_r**2, -1) + (traj.theta_hat + w0**2) ** 2),
+        l_norm=safe_sqrt(jnp.sum(traj.l**2, -1)),
+        x_norm=safe_sqrt(jnp.sum(traj.x**2, -1)),
+        convergence_time=traj.convergence_time(),
+        theta_hat_max=jnp.max(traj.theta_hat),
+        success=traj.success,
+        num_steps=traj.num_steps,
+    )
+
+
+@functools.cache
+def _chunk_program(devices: tuple, t1: float, num_ts: int, rtol: float, atol: float,
+                   max_steps: int):
+    ts = np.linspace(0.0, t1, num_ts)
+
+    def run(model, ident, stim, theta0, r_hat0):
+        fn = functools.partial(series_of, ts=ts, t1=t1, rtol=rtol, atol=atol,
+                               max_steps=max_steps)
+        return jax.vmap(fn)(model, ident, stim, theta0, r_hat0)
+
+    if len(devices) == 1:
+        return jax.jit(run)
+    spec = PartitionSpec("lanes")
+    mesh = Mesh(np.array(devices), ("lanes",))
+    return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=spec, out_specs=spec,
+                                 check_vma=False))
+
+
+def _simulate_chunk(s, idx, program, size):
+    """Simulate the samples `idx` (padded to `size` by repeating the last) -> numpy dict."""
+    take = np.concatenate([idx, np.full(size - idx.size, idx[-1])])
+    sub = {k: v[take] for k, v in s.items()}
+    model, ident, stim = sample_modules(sub)
+    out = program(model, ident, stim, jnp.asarray(sub["theta0"]), jnp.asarray(sub["r_hat0"]))
+    return {k: np.asarray(v)[: idx.size] for k, v in out.items()}
+
+
+def _run(s, idx_all, program, size, store, progress, desc):
+    """Simulate the samples `idx_all` in chunks of `size` (resuming from `store`); the
+    series come back in the order of `idx_all`."""
+    chunks = [idx_all[i:i + size] for i in range(0, idx_all.size, size)]
+    series = {}
+    for i, idx in enumerate(_bar(chunks, progress, desc)):
+        part = store.load(i) if store is not None and store.has(i) else None
+        if part is None:
+            part = _simulate_chunk(s, idx, program, size)
+            if store is not None:
+                store.save(i, idx, part)
+        for k, v in part.items():
+            series.setdefault(k, np.zeros((idx_all.size,) + v.shape[1:], v.dtype))[
+                i * size:i * size + idx.size] = v
+    return series
+
+
+def monte_carlo_stability(
+    key,
+    n: int,
+    ranges: dict | None = None,
+    *,
+    t1: float = 60.0,
+    extend: float = 4.0,
+    extensions: int = 2,
+    sample_hz: float = 20.0,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    max_steps: int = 400_000,
+    chunk_size: int = 64,
+    floor: float = 1e-10,
+    start_fraction: float = 1e-2,
+    threshold: float = 0.9,
+    out=None,
+    progress: bool = True,
+    devices=None,
+) -> MonteCarloResult:
+    """Sample `n` random systems, simulate each, and test Prop. 2's rate `min(lambda, nu)`.
+
+    **Arguments:**
+
+    - `key`: a JAX PRNG key (required: results are reproducible from it).
+    - `n`: number of samples.
+    - `ranges`: overrides of `DEFAULT_RANGES` (keys and meanings documented there).
+    - `t1`, `sample_hz`: duration (s) and sampling rate (Hz) of the saved signals.
+    - `extend`, `extensions`: samples without a clean fit window for `nu` or `|l|` within
+      `t1` (slow identifiers) are simulated again over `extend * t1` and measured there,
+      up to `extensions` times (`t1 extend^k`; `extend=1` turns this off). Every sample
+      gets the same rule, whether it passes or not.
+    - `rtol`, `atol`, `max_steps`: solver settings (tight: the rates are fitted down to
+      `floor`, and the identifier error's own floor is about `1e-13 (1 + w0^2)`).
+    - `chunk_size`: samples per compiled call (sharded over `devices`).
+    - `floor`, `start_fraction`: the fit-window rule of `fit_decay_rate` (the identifier
+      error's floor is scaled by `1 + w0^2`, since `theta ~ -w0^2` carries that error).
+    - `threshold`: a sample meets Prop. 2 if its `|l|` rate >= `threshold min(lambda, nu)`.
+    - `out`: directory; each finished chunk is written there (Parquet) and a rerun with
+      the same arguments resumes without recomputing it.
+    - `progress`: a progress bar on stderr.
+
+    **Returns:**
+
+    A `MonteCarloResult` (per-sample arrays, `.summary()`, `.counterexamples()`).
+    """
+    _check_settings(n, chunk_size, extend, extensions, t1=t1, sample_hz=sample_hz, rtol=rtol,
+                    atol=atol, floor=floor, start_fraction=start_fraction)
+    s = sample_parameters(key, n, ranges)
+    model, ident, stim = sample_modules(s)
+    lam = -np.asarray(spectral_abscissa_batched(model, TWO_PI * s["freq_hz"]))
+    devices = tuple(jax.local_devices() if devices is None else devices)
+    size = -(-chunk_size // len(devices)) * len(devices)
+    fingerprint = ["monte_carlo_stability", np.asarray(jax.random.key_data(_check_key(key))),
+                   n, repr(sorted(check_ranges(ranges).items())), sample_hz, rtol, atol,
+                   max_steps, size, *(s[k] for k in sorted(s))]
+    fit = dict(floor=floor, start_fraction=start_fraction)
+
+    def run(idx, duration, sub, desc):
+        num_ts = int(round(sample_hz * duration)) + 1
+        steps = int(max_steps * duration / t1)  # the step count grows with the duration
+        program = _chunk_program(devices, float(duration), num_ts, float(rtol), float(atol),
+                                 steps)
+        store = None if out is None else SweepStore(
+            pathlib.Path(out) / sub, fingerprint + [duration, idx])
+        # A short run (the extended pass) gets a chunk no larger than it needs.
+        run_size = min(size, -(-idx.size // len(devices)) * len(devices))
+        series = _run(s, idx, program, run_size, store, progress, desc)
+        return series, np.linspace(0.0, duration, num_ts)
+
+    # Chunks of similar cost: the step count grows about linearly with the frequency.
+    order = np.argsort(s["freq_hz"], kind="stable")
+    series, ts = run(order, t1, "main", "jaxfish monte carlo")
+    series = {k: v[np.argsort(order)] for k, v in series.items()}
+    m = measure_rates(s, lam, series, ts, **fit)
+    m["t1_used"] = np.full(n, float(t1))
+    for k in BASE_KEYS:  # the measurement within t1 itself, before any longer run
+        m[k + "_base"] = m[k].copy()
+    for p in range(1, extensions + 1 if extend > 1 else 1):
+        slow = np.flatnonzero(m["finite"] & ~(m["nu_clean"] & m["l_clean"]))
+        if not slow.size:
+            break
+        duration = t1 * extend**p
+        long_series, long_ts = run(slow, duration, "extended" + ("" if p == 1 else f"-{p}"),
+                                   f"jaxfish monte carlo ({duration:g} s)")
+        sub = {k: v[slow] for k, v in s.items()}
+        for k, v in measure_rates(sub, lam[slow], long_series, long_ts, **fit).items():
+            m[k][slow] = v
+        m["t1_used"][slow] = duration
+    m["nu_floquet"] = identifier_floquet_rate(ident, stim)
+    return MonteCarloResult.build(s, m, series, ts, threshold)
+
+
+def _check_settings(n, chunk_size, extend, extensions, **positive):
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    for name, v in positive.items():
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+    if not (np.isfinite(extend) and extend >= 1):
+        raise ValueError(f"extend must be >= 1, got {extend!r}")
+    if not (isinstance(extensions, int) and extensions >= 0):
+        raise ValueError(f"extensions must be an integer >= 0, got {extensions!r}")
+    if not (isinstance(chunk_size, int) and chunk_size >= 1):
+        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+
+
+def _bar(items, enabled, desc):
+    if not enabled or len(items) <= 1:
+        return items
+    from tqdm.auto import tqdm
+
+    return tqdm(items, desc=desc, unit="chunk", file=sys.stderr)

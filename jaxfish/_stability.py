@@ -1,0 +1,280 @@
+"""Stability maps: the spectral abscissa of the ideal loop over dense parameter grids.
+
+`jf.spectral_abscissa` builds `closed_loop_matrix` and calls LAPACK's `geev` once per
+matrix, about 14 us per 6x6 matrix on one CPU core (6.5 s for a 256 x 256 x 7 grid).
+Here no matrix is formed: the characteristic polynomial of `A_c + D F - B C` follows
+exactly from the loop's transfer-function pieces,
+
+    det(sI - H) = d1 d2 dP + (n1 d2 + n2 d1) nP,
+
+(pathway `n1/d1`, oscillator `n2/d2`, Pade delay `nP/dP`: the open-loop poles times
+`1 + L(s)`), and its roots come from a batched Aberth-Ehrlich iteration written
+elementwise over the batch, so XLA fuses it into one loop that runs in cache on
+chunks of polynomials, chunks sharded over the CPU devices. Aberth converges cubically
+from a circle of starting points (15-25 iterations for these polynomials); the rare
+polynomial that has not converged after `max_iter` iterations (a near-multiple root)
+is recomputed with LAPACK, so the result always matches `numpy.linalg.eigvals`.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+from jaxtyping import Array, Bool, Complex, Float
+
+from ._frequency import closed_loop_matrix
+from ._model import TrackingModel
+from ._validation import check_finite, check_nonnegative, check_positive
+
+_MODEL_FIELDS = ("k1", "k2", "k3", "k4", "zeta", "tau")
+
+
+def _polymul(a, b):
+    out = [0.0] * (len(a) + len(b) - 1)
+    for i, x in enumerate(a):
+        for j, y in enumerate(b):
+            out[i + j] = out[i + j] + x * y
+    return out
+
+
+def _polyadd(a, b):
+    n = max(len(a), len(b))
+    return [sum(p[k] for p in (a, b) if k < len(p)) for k in range(n)]
+
+
+def characteristic_polynomial(model: TrackingModel, omega) -> Float[Array, "... m"]:
+    """Coefficients of `det(sI - closed_loop_matrix(model, omega))`, lowest power first.
+
+    The polynomial is monic of degree `model.num_states`; the fields of `model` and
+    `omega` (rad/s) broadcast against each other (no vmap: everything is elementwise).
+    """
+    w = jnp.asarray(omega, dtype=model.k1.dtype)
+    zero, one = jnp.zeros_like(model.k3), jnp.ones_like(model.k3)
+    n1, d1 = [model.k2, model.k1], [zero, model.k3, one]
+    n2, d2 = [model.k4], [w * w, 2.0 * model.zeta * w, one]
+    n_pade, d_pade = model.delay.polynomials()
+    loop = _polymul(_polyadd(_polymul(n1, d2), _polymul(n2, d1)), n_pade)
+    coeffs = _polyadd(_polymul(_polymul(d1, d2), d_pade), loop)
+    return jnp.stack(jnp.broadcast_arrays(*coeffs), axis=-1)
+
+
+def polynomial_roots(
+    coeffs: Float[Array, "... m"], *, max_iter: int = 100, tol: float = 1e-12
+) -> tuple[Complex[Array, "... m-1"], Bool[Array, ...]]:
+    """All roots of monic real polynomials by the Aberth-Ehrlich iteration.
+
+    **Arguments:**
+
+    - `coeffs`: coefficients, lowest power first, leading (last) coefficient 1.
+    - `max_iter`: iteration cap; `tol`: stop once every root of the batch moves by less
+      than `tol` relative to its modulus (one more cubic step then lands at rounding).
+
+    **Returns:**
+
+    `(roots, converged)`: roots `(..., m-1)` complex and a per-polynomial flag.
+    """
+    n = coeffs.shape[-1] - 1
+    cdtype = jnp.complex128 if coeffs.dtype == jnp.float64 else jnp.complex64
+    c = [coeffs[..., k].astype(cdtype) for k in range(n + 1)]
+    # Start on a circle of the Fujiwara radius scale, rotated off the real axis so that
+    # conjugate pairs separate at once.
+    radius = jnp.max(jnp.abs(coeffs[..., :-1]) ** (1.0 / (n - np.arange(n))), axis=-1)
+    z0 = tuple(radius.astype(cdtype) * complex(np.exp(1j * (2 * np.pi * k / n + 0.4)))
+               for k in range(n))
+
+    def horner(x):
+        p, dp = c[n] + 0 * x, 0 * x
+        for k in range(n - 1, -1, -1):
+            dp = dp * x + p
+            p = p * x + c[k]
+        return p, dp
+
+    def body(state):
+        i, z, _ = state
+        new, change = [], jnp.zeros(coeffs.shape[:-1], coeffs.dtype)
+        # 1 / (z_a - z_b) is antisymmetric: one division per pair.
+        inv = {(a, b): 1.0 / (z[a] - z[b]) for a in range(n) for b in range(a + 1, n)}
+        for a in range(n):
+            p, dp = horner(z[a])
+            repel = sum(inv[(a, b)] if a < b else -inv[(b, a)] for b in range(n) if b != a)
+            # The Aberth step (p/p') / (1 - (p/p') repel), with one division.
+            step = p / (dp - p * repel)
+            new.append(z[a] - step)
+            change = jnp.maximum(change, jnp.abs(step) / (jnp.abs(z[a]) + 1e-300))
+        return i + 1, tuple(new), change
+
+    def cond(state):
+        i, _, change = state
+        return (i < max_iter) & (jnp.max(change) > tol)
+
+    init = (0, z0, jnp.full(coeffs.shape[:-1], jnp.inf, coeffs.dtype))
+    _, z, change = jax.lax.while_loop(cond, body, init)
+    ok = (change <= tol) & jnp.all(jnp.isfinite(jnp.stack(z, -1)), axis=-1)
+    return jnp.stack(z, axis=-1), ok
+
+
+@functools.cache
+def _abscissa_program(devices: tuple, chunk: int, max_iter: int):
+    """Jitted: flat coefficients (d * k * chunk, m) -> (abscissa, converged), sharded."""
+
+    def per_device(coeffs):
+        def one_chunk(cc):
+            roots, ok = polynomial_roots(cc, max_iter=max_iter)
+            return jnp.max(roots.real, axis=-1), ok
+
+        a, ok = jax.lax.map(one_chunk, coeffs.reshape(-1, chunk, coeffs.shape[-1]))
+        return a.reshape(-1), ok.reshape(-1)
+
+    if len(devices) == 1:
+        return jax.jit(per_device)
+    spec = PartitionSpec("lanes")
+    mesh = Mesh(np.array(devices), ("lanes",))
+    return jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=(spec, spec),
+                                 check_vma=False))
+
+
+def _flat_batch(model, omega):
+    omega = jnp.asarray(omega, dtype=model.k1.dtype)
+    shape = jnp.broadcast_shapes(omega.shape, *(jnp.shape(getattr(model, f))
+                                                for f in _MODEL_FIELDS))
+    return shape, omega
+
+
+def spectral_abscissa_batched(
+    model: TrackingModel,
+    omega,
+    *,
+    method: str = "roots",
+    chunk_size: int = 2048,
+    max_iter: int = 100,
+    devices=None,
+) -> Float[Array, ...]:
+    """`jf.spectral_abscissa(model, omega)` for large batches, fast.
+
+    **Arguments:**
+
+    - `model`: a `jf.TrackingModel` whose fields broadcast against `omega`.
+    - `omega`: oscillator frequency in rad/s (>= 0), any shape.
+    - `method`: `"roots"` (characteristic polynomial + batched Aberth-Ehrlich, default)
+      or `"eigvals"` (`closed_loop_matrix` + LAPACK per matrix, the reference).
+    - `chunk_size`: polynomials per fused iteration (sized to stay in cache).
+    - `max_iter`: Aberth iteration cap; polynomials not converged by then are
+      recomputed with LAPACK.
+    - `devices`: devices to shard over (default: all local devices).
+
+    **Returns:**
+
+    The largest real part of the eigenvalues, shape the broadcast batch shape.
+    """
+    if not isinstance(model, TrackingModel):
+        raise TypeError(f"model must be a jf.TrackingModel, got {type(model).__name__}")
+    check_nonnegative("omega", omega)
+    if method not in ("roots", "eigvals"):
+        raise ValueError(f"method must be 'roots' or 'eigvals', got {method!r}")
+    if not (isinstance(chunk_size, int) and chunk_size >= 8):
+        raise ValueError(f"chunk_size must be an integer >= 8, got {chunk_size!r}")
+    shape, omega = _flat_batch(model, omega)
+    if method == "eigvals":
+        mats = closed_loop_matrix(model, omega)
+        return jnp.max(jnp.linalg.eigvals(mats).real, axis=-1)
+    coeffs = jax.jit(characteristic_polynomial)(model, omega)
+    coeffs = jnp.broadcast_to(coeffs, shape + coeffs.shape[-1:]).reshape(-1, coeffs.shape[-1])
+    check_finite("model", coeffs)
+    devices = tuple(jax.local_devices() if devices is None else devices)
+    n, d = coeffs.shape[0], len(devices)
+    per_device = -(-n // d)
+    chunk = min(chunk_size, -(-per_device // 8) * 8)
+    total = -(-n // (d * chunk)) * d * chunk
+    padded = jnp.concatenate([coeffs, jnp.broadcast_to(coeffs[-1:], (total - n,) +
+                                                       coeffs.shape[1:])])
+    absc, ok = _abscissa_program(devices, chunk, max_iter)(padded)
+    absc, ok = np.array(absc[:n]), np.asarray(ok[:n])
+    if not ok.all():
+        # Near-multiple roots converge only linearly: hand the few stragglers to LAPACK.
+        bad = np.flatnonzero(~ok)
+        mats = np.asarray(closed_loop_matrix(_take_flat(model, shape, bad),
+                                             jnp.broadcast_to(omega, shape).reshape(-1)[bad]))
+        absc[bad] = np.linalg.eigvals(mats).real.max(axis=-1)
+    return jnp.asarray(absc.reshape(shape))
+
+
+def _take_flat(model, shape, idx):
+    fields = {f: jnp.broadcast_to(getattr(model, f), shape).reshape(-1)[idx]
+              for f in _MODEL_FIELDS}
+    return TrackingModel(**fields, pade_order=model.pade_order)
+
+
+class StabilityMap(eqx.Module):
+    """The spectral abscissa of the ideal loop on a cartesian grid.
+
+    `abscissa` has shape `tuple(len(v) for v in axes.values())` (axes in the order
+    given); negative means Hurwitz (Prop. 2's assumption), `-abscissa` is `lambda`.
+    `names` are the axis names (fields of `TrackingModel`, or `freq_hz` in Hz).
+    """
+
+    abscissa: Float[Array, ...]
+    axes: dict[str, Float[Array, " _"]]
+    names: tuple[str, ...] = eqx.field(static=True)
+
+    @property
+    def hurwitz(self) -> Bool[Array, ...]:
+        return self.abscissa < 0
+
+    def save(self, path) -> str:
+        """Write `abscissa` and every axis to one `.npz` file (read with `numpy.load`)."""
+        path = str(path)
+        np.savez(path, abscissa=np.asarray(self.abscissa), names=np.array(self.names),
+                 **{f"axis_{k}": np.asarray(v) for k, v in self.axes.items()})
+        return path if path.endswith(".npz") else path + ".npz"
+
+
+def stability_map(model: TrackingModel | None = None, *, method: str = "roots",
+                  chunk_size: int = 2048, devices=None, **axes) -> StabilityMap:
+    """The spectral abscissa over the cartesian product of 1-D `axes`.
+
+    **Arguments:**
+
+    - `model`: fields not on an axis keep this model's values (default `TrackingModel()`).
+    - `axes`: one or more named 1-D arrays, fields of `TrackingModel` (`k1, k2, k3, k4,
+      zeta, tau`) or `freq_hz` (the oscillator tuned to the stimulus, in Hz), e.g.
+      `stability_map(freq_hz=f, k4=k, zeta=z)` for a `(len(f), len(k), len(z))` map.
+    - `method`, `chunk_size`, `devices`: as in `spectral_abscissa_batched`.
+
+    **Returns:**
+
+    A `StabilityMap`.
+    """
+    model = TrackingModel() if model is None else model
+    if not isinstance(model, TrackingModel):
+        raise TypeError(f"model must be a jf.TrackingModel, got {type(model).__name__}")
+    if not axes:
+        raise ValueError("stability_map needs at least one axis, e.g. k4=..., zeta=...")
+    values = {}
+    for i, (name, v) in enumerate(axes.items()):
+        if name not in _MODEL_FIELDS + ("freq_hz",):
+            raise ValueError(f"unknown axis {name!r}: use one of {_MODEL_FIELDS + ('freq_hz',)}")
+        v = np.asarray(v, dtype=float)
+        if v.ndim != 1 or v.size == 0:
+            raise ValueError(f"axis {name!r} must be a non-empty 1-D array, got shape {v.shape}")
+        check_finite(name, v)
+        shape = [1] * len(axes)
+        shape[i] = v.size
+        values[name] = jnp.asarray(v.reshape(shape))
+    freq = values.pop("freq_hz", None)
+    if freq is None:
+        raise ValueError("stability_map needs the stimulus frequency: give freq_hz=[...]"
+                         " as an axis (one value for a single map)")
+    check_positive("freq_hz", freq)
+    fields = {f: values.get(f, getattr(model, f)) for f in _MODEL_FIELDS}
+    grid_model = TrackingModel(**fields, pade_order=model.pade_order)  # validates the values
+    absc = spectral_abscissa_batched(grid_model, 2.0 * np.pi * freq, method=method,
+                                     chunk_size=chunk_size, devices=devices)
+    full = tuple(np.asarray(v).size for v in axes.values())
+    return StabilityMap(jnp.broadcast_to(absc, full),
+                        {k: jnp.asarray(np.asarray(v, dtype=float)) for k, v in axes.items()},
+                        tuple(axes))

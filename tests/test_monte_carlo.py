@@ -1,0 +1,192 @@
+"""The Monte Carlo layer over Props. 1-2: sampling, rate fits, resume, worst-case search."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+from conftest import assert_allclose
+from reference import reference_P
+from scipy.integrate import solve_ivp
+
+import jaxfish as jf
+from jaxfish import _monte_carlo
+from jaxfish._assumptions import identifier_floquet_rate
+from jaxfish._monte_carlo import (
+    DEFAULT_RANGES,
+    monte_carlo_stability,
+    sample_modules,
+    sample_parameters,
+)
+from jaxfish._monte_carlo_result import fit_decay_rate, two_mode_rate
+from jaxfish._stability_figures import convergence_figure, rate_scatter_figure
+from jaxfish._worst_case import window_rate, worst_case_search
+
+RUN = dict(n=8, t1=30.0, chunk_size=8, extend=2.0, extensions=1, progress=False,
+           ranges={"amplitude": (0.8, 2.0)})
+
+
+@pytest.fixture(scope="module")
+def mc_out(tmp_path_factory):
+    return tmp_path_factory.mktemp("mc")
+
+
+@pytest.fixture(scope="module")
+def mc(mc_out):
+    return monte_carlo_stability(jax.random.key(7), out=str(mc_out), **RUN)
+
+
+def test_fit_decay_rate_on_known_signals():
+    t = np.linspace(0, 60, 1201)
+    # Oscillating decay down to a floor of rounding noise: the envelope fit is unbiased.
+    v = np.exp(-0.3 * t) * (1.5 + np.cos(2.1 * t)) + 1e-14
+    rate, t0, t1, clean = fit_decay_rate(t, v, floor=1e-10)
+    assert clean and 14 < t0 < 17 and t1 == 60.0  # from 1e-2 of the max to the end
+    assert_allclose(rate, 0.3, rtol=0.01, atol=0)
+    # Too slow for a clean window: fallback over the second half.
+    rate, t0, _, clean = fit_decay_rate(t, np.exp(-0.02 * t), floor=1e-10)
+    assert not clean and t0 == 30.0
+    assert_allclose(rate, 0.02, rtol=1e-6, atol=0)
+    # Growth is measured as a negative rate (envelope staircase: bias ~ period / window).
+    rate, *_ = fit_decay_rate(t, np.exp(0.1 * t) * (2 + np.sin(3 * t)), floor=1e-10)
+    assert_allclose(rate, -0.1, rtol=0.02, atol=0)
+    # The resonant two-mode response is slower than min(lam, nu) over a finite window.
+    assert two_mode_rate(0.2, 0.2, 10.0, 60.0) < 0.2 - 1.0 / 60
+
+
+def test_window_rate_in_jax_matches_numpy(mc):
+    res = mc
+    ts = np.asarray(res.ts)
+    w0 = np.asarray(res.metrics["omega0"])
+    for i in range(RUN["n"]):
+        for name, floor in (("l_norm", 1e-10), ("id_err", 1e-10 * (1 + w0[i] ** 2))):
+            v = np.asarray(res.series[name][i])
+            ref = fit_decay_rate(ts, v, floor=floor)[0]
+            assert_allclose(window_rate(ts, v, floor), ref, rtol=1e-9, atol=1e-12)
+
+
+def test_sampling_is_reproducible_prefix_stable_and_in_range():
+    key = jax.random.key(3)
+    a, b = sample_parameters(key, 64), sample_parameters(key, 300)
+    for k in a:
+        assert_allclose(a[k], b[k][:64], rtol=0, atol=0, err_msg=k)
+    # Sample i is drawn from fold_in(key, i) split once per quantity, independently.
+    names = list(DEFAULT_RANGES)[:-1] + ["u1", "u2"]
+    keys = jax.random.split(jax.random.fold_in(key, 280), len(names))
+    lo, hi = DEFAULT_RANGES["k4"]
+    k4 = jax.random.uniform(keys[names.index("k4")], (), minval=lo, maxval=hi)
+    assert_allclose(b["k4"][280], k4, rtol=0, atol=0)
+    c = sample_parameters(jax.random.key(4), 64)
+    assert not np.allclose(a["k4"], c["k4"])
+    for k, (lo, hi) in DEFAULT_RANGES.items():
+        if k in b:
+            assert lo <= b[k].min() and b[k].max() <= hi, k
+    assert (b["theta0"] > 0).any() and (b["theta0"] < 0).any()
+    assert np.all(np.linalg.eigvals(b["Am"]).real < 0)
+    assert np.all(np.linalg.eigvalsh(b["Q"]) > 0)
+    # r_hat0 starts "a few amplitudes" from r(0).
+    r0 = b["amplitude"] * np.sin(b["phase"])
+    assert np.median(np.abs(b["r_hat0"][:, 0] - r0) / b["amplitude"]) > 0.5
+
+
+@pytest.mark.parametrize("kwargs,err,match", [
+    (dict(ranges={"k9": (0, 1)}), ValueError, "unknown range"),
+    (dict(ranges={"tau": (-0.1, 0.2)}), ValueError, "tau"),
+    (dict(ranges={"k4": (3.0, 1.0)}), ValueError, "k4"),
+    (dict(ranges={"gamma": 5.0}), ValueError, "gamma"),
+    (dict(n=0), ValueError, "n must"),
+    (dict(t1=-1.0), ValueError, "t1"),
+    (dict(key=0), TypeError, "key"),
+])
+def test_monte_carlo_rejects_bad_input(kwargs, err, match):
+    args = dict(key=jax.random.key(0), n=4, progress=False)
+    args.update(kwargs)
+    with pytest.raises(err, match=match):
+        monte_carlo_stability(args.pop("key"), args.pop("n"), **args)
+
+
+def test_floquet_rate_matches_scipy_monodromy():
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        am = np.array([[-rng.uniform(1, 8), 1.0], [-rng.uniform(0, 16), -rng.uniform(1, 8)]])
+        q = np.diag(rng.uniform(0.5, 2, 2))
+        gamma, f, amp, phi = rng.uniform(50, 400), rng.uniform(0.1, 2.05), rng.uniform(
+            0.3, 2), rng.uniform(0, 6)
+        p, w = reference_P(am, q), 2 * np.pi * f
+
+        def rhs(t, y):
+            r1 = amp * np.sin(w * t + phi)
+            a = np.array([[am[0, 0], am[0, 1], 0], [am[1, 0], am[1, 1], r1],
+                          [-gamma * r1 * p[0, 1], -gamma * r1 * p[1, 1], 0]])
+            return (a @ y.reshape(3, 3)).ravel()
+
+        period = 2 * np.pi / w
+        sol = solve_ivp(rhs, (0, period), np.eye(3).ravel(), method="DOP853", rtol=1e-12,
+                        atol=1e-14)
+        rho = np.abs(np.linalg.eigvals(sol.y[:, -1].reshape(3, 3))).max()
+        nu = identifier_floquet_rate(jf.AdaptiveIdentifier(am, q, gamma), jf.Sine(f, amp, phi))
+        assert_allclose(nu, -np.log(rho) / period, rtol=1e-6, atol=1e-8)
+
+
+def test_monte_carlo_matches_direct_simulation_and_floquet(mc):
+    res = mc
+    m = {k: np.asarray(v) for k, v in res.metrics.items()}
+    assert m["finite"].all()
+    # nu from the fits agrees with the exact Floquet rate.
+    assert_allclose(m["nu"], m["nu_floquet"], rtol=0.03, atol=0)
+    # One sample again, directly (no vmap, no sharding), measured independently.
+    i = int(np.argmax(m["lam"]))
+    s = {k: np.asarray(v)[i] for k, v in res.params.items()}
+    model, ident, stim = sample_modules({k: v[None] for k, v in s.items()})
+    one = jax.tree_util.tree_map(lambda x: x[0], (model, ident, stim))
+    duration = float(m["t1_used"][i])
+    ts = np.linspace(0, duration, int(20 * duration) + 1)
+    traj = jf.simulate(*one, t1=duration, ts=ts, theta0=float(s["theta0"]), r_hat0=s["r_hat0"],
+                       rtol=1e-11, atol=1e-13)
+    rate, *_ = fit_decay_rate(ts, np.linalg.norm(np.asarray(traj.l), axis=1))
+    assert_allclose(m["rate_l"][i], rate, rtol=1e-3, atol=0)
+    lam = -float(jf.spectral_abscissa(one[0], 2 * np.pi * float(s["freq_hz"])))
+    assert_allclose(m["lam"][i], lam, rtol=0, atol=1e-10)
+    summary = res.summary()
+    assert summary["n"] == RUN["n"] and summary["failed"] == []
+    assert summary["fraction_meeting"] == np.mean(m["meets"][m["hurwitz"]])
+    json.dumps(res.counterexamples())
+
+
+def test_monte_carlo_resumes_from_out(mc, mc_out, monkeypatch):
+    assert any((mc_out / "main").glob("chunk-*.parquet"))
+
+    def boom(*args, **kwargs):
+        raise AssertionError("a finished chunk was recomputed")
+
+    monkeypatch.setattr(_monte_carlo, "_simulate_chunk", boom)
+    again = monte_carlo_stability(jax.random.key(7), out=str(mc_out), **RUN)
+    for k in ("rate_l", "nu", "lam", "convergence_time", "t1_used"):
+        assert_allclose(again.metrics[k], mc.metrics[k], rtol=0, atol=0, err_msg=k)
+    with pytest.raises(ValueError, match="different"):
+        monte_carlo_stability(jax.random.key(8), out=str(mc_out), **RUN)
+
+
+def test_monte_carlo_figures_and_csv(mc, tmp_path):
+    res = mc
+    for fig in (rate_scatter_figure(res, tmp_path / "a.png"),
+                convergence_figure(res, tmp_path / "b.png")):
+        assert fig.read_bytes()[:4] == b"\x89PNG"
+    path = res.to_csv(tmp_path / "samples.csv")
+    rows = open(path).read().splitlines()
+    assert len(rows) == RUN["n"] + 1 and "Am_01" in rows[0] and "rate_l" in rows[0]
+
+
+@pytest.mark.slow
+def test_worst_case_search_improves_and_is_checked():
+    rep = worst_case_search(jax.random.key(2), objective="rate", starts=2, steps=4, t1=30.0,
+                            names=("k4", "zeta", "gamma", "amplitude"))
+    best = rep["best"]
+    assert best["surrogate"] <= min(s["initial_surrogate"] for s in rep["starts"])
+    # The surrogate is the Monte Carlo measurement: the direct check reproduces it (unless
+    # the check needed a longer run for a clean window).
+    first = rep["check"]["history"][0]
+    assert first["t1"] == 30.0 and rep["check"]["lam"] > 0.02  # no penalty in the surrogate
+    assert_allclose(first["rate_l"], best["surrogate"], rtol=1e-6, atol=0)
+    assert np.isfinite(rep["check"]["ratio"])
+    json.dumps(rep)
