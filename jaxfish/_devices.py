@@ -26,7 +26,13 @@ from ._sweep_kernel import SweepSettings, run_chunk
 # so a lane's arithmetic does not depend on where in the array it sits.
 _LANE_BLOCK = 64
 
-_run_chunk = eqx.filter_jit(run_chunk)
+def _chunk_program(model, identifier, stimulus, y0, dynamic, static):
+    return run_chunk(model, identifier, stimulus, y0, eqx.combine(dynamic, static))
+
+
+# Plain jax.jit (not eqx.filter_jit, whose call returned only after the computation had
+# finished): the call returns at once, so the devices' shares run concurrently.
+_run_chunk = jax.jit(_chunk_program, static_argnums=5)
 
 
 def default_devices() -> tuple:
@@ -70,7 +76,8 @@ class ShardedRunner:
             rows = pad[deal[i * per:(i + 1) * per]]
             part = jax.tree_util.tree_map(lambda x: x[rows] if eqx.is_array(x) else x, lanes)
             part = jax.device_put(part, self.devices[i])
-            pending.append(_run_chunk(*part, jax.device_put(self.settings, self.devices[i])))
+            dynamic, static = eqx.partition(self.settings, eqx.is_array)
+            pending.append(_run_chunk(*part, jax.device_put(dynamic, self.devices[i]), static))
         local = {k: np.concatenate([np.asarray(p[k]) for p in pending]) for k in pending[0]}
         out = local
         if self.multiprocess:

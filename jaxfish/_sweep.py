@@ -129,7 +129,7 @@ def sweep(
     - `out`: directory; each finished chunk is written there atomically as a Parquet file
       (load all with `pandas.read_parquet(out)`), and a rerun with the same arguments
       resumes, recomputing nothing finished.
-    - `chunk_size`: trajectories per compiled call (bounds memory); default 2048 per device.
+    - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device (fastest here).
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"` or
       `"dopri5"` (default, rtol = atol = 1e-7 gives about 1e-6 on the final loop state
       over 30 s), or fixed-step `"rk4"` with step `dt`.
@@ -163,7 +163,7 @@ def sweep(
     y0 = _initial_states(model, identifier, stimulus, theta0, r_hat0)
     order = np.argsort(_difficulty(stimulus), kind="stable") if sort else np.arange(n)
     runner = ShardedRunner(settings, devices)
-    chunk = chunk_size or 2048 * runner.num_devices
+    chunk = chunk_size or 256 * runner.num_devices
     store = None if out is None else SweepStore(out, _fingerprint_inputs(
         (model, identifier, stimulus, y0, settings, chunk, sort)),
         writer=jax.process_index() == 0)
