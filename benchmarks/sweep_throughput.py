@@ -206,19 +206,21 @@ import json, resource, sys, time
 sys.path.insert(0, {here!r})
 import numpy as np, jax
 import sweep_throughput as st, baselines as bl
-n, chunk = {n}, {chunk}
+n = {n}
 p = bl.sample_problem(min(n, 8192), 1)
 reps = -(-n // p["k1"].shape[0])
 p = {{k: np.tile(v, reps)[:n] for k, v in p.items()}}
 import jaxfish as jf
-model, ident, stim, theta0 = st.jaxfish_modules(p)
-kw = dict(t1=bl.T_FINAL, theta0=theta0, rtol={tol}, atol={tol}, method={method!r},
-          progress=False, chunk_size=chunk)
+def run(q):
+    model, ident, stim, theta0 = st.jaxfish_modules(q)
+    res = jf.sweep(model, ident, stim, t1=bl.T_FINAL, theta0=theta0, rtol={tol}, atol={tol},
+                   method={method!r}, progress=False)
+    return jax.block_until_ready(res.x_final)
 t0 = time.perf_counter()
-jax.block_until_ready(jf.sweep(model, ident, stim, **kw).x_final)
+run(bl.subset_problem(p, np.arange(min(n, 512))))  # compiles the chunk program
 first = time.perf_counter() - t0
 t0 = time.perf_counter()
-jax.block_until_ready(jf.sweep(model, ident, stim, **kw).x_final)
+run(p)
 warm = time.perf_counter() - t0
 print(json.dumps(dict(n=n, first_call_s=first, warm_s=warm,
                       peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)))
@@ -230,8 +232,7 @@ def scaling(ns, setting, log) -> list[dict]:
     method, tol = setting
     rows = []
     for n in ns:
-        # Large sweeps run twice (first and warm); the second repeats the same work.
-        code = _SCALING_CHILD.format(here=str(HERE), n=n, chunk="None", tol=tol, method=method)
+        code = _SCALING_CHILD.format(here=str(HERE), n=n, tol=tol, method=method)
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
         if out.returncode != 0:
             log(out.stderr[-2000:])
@@ -239,7 +240,8 @@ def scaling(ns, setting, log) -> list[dict]:
         row = json.loads(out.stdout.strip().splitlines()[-1])
         row["us_per_trajectory"] = 1e6 * row["warm_s"] / n
         rows.append(row)
-        log(f"  N = {n:>8}: first {row['first_call_s']:.2f} s, warm {row['warm_s']:.2f} s "
+        log(f"  N = {n:>8}: compile+first chunk {row['first_call_s']:.2f} s, then all N "
+            f"{row['warm_s']:.2f} s "
             f"({row['us_per_trajectory']:.0f} us/trajectory), peak RSS "
             f"{row['peak_rss_mb']:.0f} MB")
     return rows

@@ -129,7 +129,8 @@ def sweep(
     - `out`: directory; each finished chunk is written there atomically as a Parquet file
       (load all with `pandas.read_parquet(out)`), and a rerun with the same arguments
       resumes, recomputing nothing finished.
-    - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device (fastest here).
+    - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device
+      (the fastest here).
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"` or
       `"dopri5"` (default, rtol = atol = 1e-7 gives about 1e-6 on the final loop state
       over 30 s), or fixed-step `"rk4"` with step `dt`.
