@@ -2,11 +2,10 @@
 
 Each lane runs in two phases with its own adaptive steps (`_lanes.integrate`):
 `[0, t_w]` and the steady-state window `[t_w, t1]`, which holds a whole number of
-stimulus periods. In the window the state is augmented with quadratures of
-`y r1`, `y r2/w0`, `e^2` (and the same for the ideal loop), so that gain, phase and RMS
-error are exact integrals
-of the continuous solution (no sampling). The convergence time of `omega_hat` is
-tracked after every accepted step.
+stimulus periods. In the window the state is augmented with quadratures of `y r1`,
+`y r2/w0` and `e^2` (and the same for the ideal loop), so that gain, phase and RMS error
+are exact integrals of the continuous solution (no sampling). The convergence time of
+`omega_hat` is tracked after every accepted step.
 """
 
 from __future__ import annotations
