@@ -60,6 +60,7 @@ __all__ = [
     "initial_state",
     "reference_final",
     "scipy_final",
+    "scipy_matrix_final",
     "numba_rk4_final",
     "numba_dopri5_final",
     "torchode_final",
@@ -269,6 +270,56 @@ def _make_python_rhs(c: np.ndarray):
         )
 
     return rhs
+
+
+def _make_matrix_rhs(p: dict, j: int):
+    """The paper's matrix form, as a user transcribing its equations writes it with numpy:
+    `r' = S r`, identifier with `M`, `Am`, `P`, and `x' = (A(t) + D F - B C) x + B r_hat1`."""
+    w0, k1, k2, k3, k4, tau, zeta, gamma = (float(p[k][j]) for k in (
+        "w0", "k1", "k2", "k3", "k4", "tau", "zeta", "gamma"))
+    S = np.array([[0.0, 1.0], [-w0 * w0, 0.0]])
+    M = np.array([[0.0, 0.0], [1.0, 0.0]])
+    Am = np.array([[p["a11"][j], p["a12"][j]], [p["a21"][j], p["a22"][j]]])
+    P = scipy.linalg.solve_continuous_lyapunov(Am.T, -np.eye(2))
+    B = np.array([0.0, 1.0, 0.0, 1.0, 0.0, 0.0])
+    D = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0 / tau**2])
+    F = np.array([k2, k1, k4, 0.0, 0.0, 0.0])
+    C = np.array([k2, k1, k4, 0.0, 0.0, -12.0 * tau])
+
+    def A(w):
+        a = np.zeros((6, 6))
+        a[0, 1], a[1, 1] = 1.0, -k3
+        a[2, 3], a[3, 2], a[3, 3] = 1.0, -w * w, -2.0 * zeta * w
+        a[4, 5], a[5, 4], a[5, 5] = 1.0, -12.0 / tau**2, -6.0 / tau
+        return a + np.outer(D, F) - np.outer(B, C)
+
+    H_ideal = A(w0)
+
+    def rhs(t, y):
+        r, r_hat, th, x, xi = y[0:2], y[2:4], y[4], y[5:11], y[11:17]
+        dr = r_hat - r
+        dr_hat = M.T @ r_hat + th * (M @ r) + (Am - M.T) @ dr
+        dth = -gamma * dr @ P @ (M @ r)
+        w = np.sqrt(max(-th, 0.0))
+        return np.concatenate([S @ r, dr_hat, [dth], A(w) @ x + B * r_hat[0],
+                               H_ideal @ xi + B * r[0]])
+
+    return rhs
+
+
+def scipy_matrix_final(problem: dict[str, np.ndarray], idx=None, method: str = "RK45",
+                       rtol: float = 1e-6, atol: float = 1e-6) -> np.ndarray:
+    """Like `scipy_final`, with the matrix-form vector field of `_make_matrix_rhs`."""
+    idx = np.arange(problem["w0"].shape[0]) if idx is None else np.asarray(idx)
+    y0 = initial_state(problem)[idx]
+    out = np.empty((idx.shape[0], N_STATES))
+    for j, i in enumerate(idx):
+        sol = scipy.integrate.solve_ivp(_make_matrix_rhs(problem, i), (0.0, T_FINAL), y0[j],
+                                        method=method, rtol=rtol, atol=atol)
+        if sol.status != 0:
+            raise RuntimeError(f"solve_ivp failed for trajectory {i}: {sol.message}")
+        out[j] = sol.y[:, -1]
+    return out
 
 
 def scipy_final(

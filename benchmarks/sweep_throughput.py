@@ -182,10 +182,10 @@ def time_method(fn, p, setting, repeats: int) -> tuple[dict, np.ndarray]:
             "compile_s": max(first - float(np.median(walls)), 0.0)}, out
 
 
-def scipy_time(p, setting_tol, n_sub: int) -> dict:
+def scipy_time(p, setting_tol, n_sub: int, fn=bl.scipy_final) -> dict:
     idx = np.arange(n_sub)
     t0 = time.perf_counter()
-    bl.scipy_final(p, idx, method="RK45", rtol=setting_tol, atol=setting_tol)
+    fn(p, idx, method="RK45", rtol=setting_tol, atol=setting_tol)
     per = (time.perf_counter() - t0) / n_sub
     return {"per_trajectory_s": per, "warm_min_s": per * p["k1"].shape[0],
             "extrapolated_from": n_sub}
@@ -283,15 +283,19 @@ def main(argv=None) -> dict:
         tol, err = choose_scipy(p, hard, ref[hard], log)
         if tol is not None:
             results["scipy RK45 loop"] = dict(scipy_time(p, tol, 16), setting=tol, error=err)
+            # The same algorithm with the paper's matrix form (same results to 1e-13).
+            results["scipy RK45 loop, matrix form"] = dict(
+                scipy_time(p, tol, 8, bl.scipy_matrix_final), setting=tol, error=err)
     jax_names = [k for k in results if k.startswith("jaxfish")]
     base = min(jax_names, key=lambda k: results[k]["warm_min_s"])
     numba = [results[k]["warm_min_s"] for k in results if k.startswith("numba")]
     summary = {"jaxfish": base, "jaxfish_warm_s": results[base]["warm_min_s"]}
     if numba:
         summary["ratio_to_fastest_numba"] = results[base]["warm_min_s"] / min(numba)
-    if "scipy RK45 loop" in results:
-        summary["speedup_vs_scipy"] = (results["scipy RK45 loop"]["warm_min_s"]
-                                       / results[base]["warm_min_s"])
+    for key, name in (("speedup_vs_scipy", "scipy RK45 loop"),
+                      ("speedup_vs_scipy_matrix_form", "scipy RK45 loop, matrix form")):
+        if name in results:
+            summary[key] = results[name]["warm_min_s"] / results[base]["warm_min_s"]
     out = {"machine": machine_info(), "n": args.n, "accuracy": ACCURACY, "results": results,
            "reference_vs_dop853": gap, "summary": summary}
     if args.scaling:
