@@ -66,7 +66,7 @@ def jaxfish_modules(p: dict):
     return model, ident, jf.Sine(p["f_hz"], p["amplitude"], p["phase"]), p["theta0"]
 
 
-def jaxfish_final(p: dict, setting) -> np.ndarray:
+def jaxfish_final(p: dict, setting, dtype: str = "float64") -> np.ndarray:
     import jax
 
     import jaxfish as jf
@@ -75,8 +75,25 @@ def jaxfish_final(p: dict, setting) -> np.ndarray:
     model, ident, stim, theta0 = jaxfish_modules(p)
     kw = dict(method="rk4", dt=tol) if method == "rk4" else dict(method=method, rtol=tol,
                                                                   atol=tol)
-    res = jf.sweep(model, ident, stim, t1=bl.T_FINAL, theta0=theta0, progress=False, **kw)
-    return np.asarray(jax.block_until_ready(res.x_final))
+    res = jf.sweep(model, ident, stim, t1=bl.T_FINAL, theta0=theta0, progress=False,
+                   dtype=dtype, **kw)
+    return np.asarray(jax.block_until_ready(res.x_final), np.float64)
+
+
+def float32_rows(p, ref, repeats, log) -> dict:
+    """float32 is not accuracy-matched (its rounding floor is above 1e-6): its errors
+    against the reference and its times, at several tolerances, for orientation."""
+    rows = {}
+    for tol in (1e-4, 1e-5, 1e-6):
+        fn = lambda q, s: jaxfish_final(q, s, "float32")  # noqa: E731
+        timing, out = time_method(fn, p, ("tsit5", tol), repeats)
+        err = np.abs(out - ref[:, bl.X_SLICE])
+        rows[f"jaxfish float32 tsit5 {tol:g}"] = dict(
+            timing, setting=("tsit5", tol), error=float(np.max(err)),
+            median_error=float(np.median(err)))
+        log(f"  float32 tsit5 {tol:g}: max |x - ref| = {np.max(err):.2e}, median "
+            f"{np.median(err):.2e}, warm {timing['warm_min_s']:.3f} s")
+    return rows
 
 
 def vmap_diffrax_final(p: dict, tol: float) -> np.ndarray:
@@ -287,6 +304,8 @@ def main(argv=None) -> dict:
             results["scipy RK45 loop, matrix form"] = dict(
                 scipy_time(p, tol, 8, bl.scipy_matrix_final), setting=tol, error=err)
     jax_names = [k for k in results if k.startswith("jaxfish")]
+    log("float32 (for orientation; not accuracy-matched):")
+    f32 = float32_rows(p, ref, args.repeats, log)
     base = min(jax_names, key=lambda k: results[k]["warm_min_s"])
     numba = [results[k]["warm_min_s"] for k in results if k.startswith("numba")]
     summary = {"jaxfish": base, "jaxfish_warm_s": results[base]["warm_min_s"]}
@@ -297,12 +316,14 @@ def main(argv=None) -> dict:
         if name in results:
             summary[key] = results[name]["warm_min_s"] / results[base]["warm_min_s"]
     out = {"machine": machine_info(), "n": args.n, "accuracy": ACCURACY, "results": results,
-           "reference_vs_dop853": gap, "summary": summary}
+           "float32": f32, "reference_vs_dop853": gap, "summary": summary}
     if args.scaling:
         log("scaling (jaxfish sweep, fresh process per N):")
         out["scaling"] = scaling([int(v) for v in args.scaling.split(",")],
                                  results[base]["setting"], log)
     log("\n" + _table(results, base))
+    log("\nfloat32, not accuracy-matched (max error shown):\n" + _table(
+        dict(f32, **{base: results[base]}), base))
     log(json.dumps(summary))
     if args.json:
         print(json.dumps(out, default=str))

@@ -45,11 +45,12 @@ def batch_shape(module: eqx.Module) -> tuple[int, ...]:
 
 
 def broadcast_module(module: eqx.Module, shape: tuple[int, ...]) -> eqx.Module:
-    """Give every array field the leading batch shape `shape`."""
+    """Give every array field the leading batch shape `shape` (numpy fields stay numpy)."""
     for name, value, ndim in _array_fields(module):
         core = jnp.shape(value)[jnp.ndim(value) - ndim :]
+        xp = np if isinstance(value, np.ndarray) else jnp
         module = eqx.tree_at(
-            lambda m, n=name: getattr(m, n), module, jnp.broadcast_to(value, shape + core)
+            lambda m, n=name: getattr(m, n), module, xp.broadcast_to(value, shape + core)
         )
     return module
 

@@ -17,22 +17,33 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
 from ._sweep_kernel import SweepSettings, run_chunk
+from ._system import initial_state
 
 # Lanes per device are padded to a multiple of this: whole unrolled AVX-512 loop bodies,
 # so a lane's arithmetic does not depend on where in the array it sits.
 _LANE_BLOCK = 64
 
-def _chunk_program(model, identifier, stimulus, y0, dynamic, static):
+def _initial_states(model, identifier, stimulus, theta0, r_hat0):
+    def one(m, i, s, th, rh):
+        zeros = jnp.zeros(m.num_states, th.dtype)
+        return jnp.stack(initial_state(m, i, s, th, rh, zeros, zeros))
+
+    return jax.vmap(one)(model, identifier, stimulus, theta0, r_hat0)
+
+
+def _chunk_program(model, identifier, stimulus, theta0, r_hat0, dynamic, static):
+    y0 = _initial_states(model, identifier, stimulus, theta0, r_hat0)
     return run_chunk(model, identifier, stimulus, y0, eqx.combine(dynamic, static))
 
 
 # Plain jax.jit (not eqx.filter_jit, whose call returned only after the computation had
 # finished): the call returns at once, so the devices' shares run concurrently.
-_run_chunk = jax.jit(_chunk_program, static_argnums=5)
+_run_chunk = jax.jit(_chunk_program, static_argnums=6)
 
 
 def default_devices() -> tuple:
@@ -57,7 +68,8 @@ class ShardedRunner:
         return len(self.devices)
 
     def run(self, lanes, size: int | None = None) -> dict[str, np.ndarray]:
-        """Results for the lanes of `lanes` (modules and y0 with leading axis), in order.
+        """Results for `lanes = (model, identifier, stimulus, theta0, r_hat0)` (leading
+        lane axis), in order.
 
         Lanes are padded (by repeating the last) to `size` and to whole blocks of
         `_LANE_BLOCK` per device, and dealt round-robin to the devices so that each gets

@@ -13,10 +13,9 @@ from jaxtyping import Array, Bool, Float, Int
 from ._batching import batch_shape, broadcast_module
 from ._devices import ShardedRunner
 from ._lanes import DONE, MAX_STEPS, NONFINITE
-from ._simulate import DEFAULT_THETA0, _cast, _check_types
+from ._simulate import DEFAULT_THETA0, _check_types
 from ._sweep_kernel import SweepSettings
 from ._sweep_store import SweepStore
-from ._system import initial_state
 from ._validation import check_finite, check_positive, is_concrete
 
 # Status codes reported in SweepResult.status.
@@ -84,8 +83,22 @@ def _batch_size(model, identifier, stimulus, theta0) -> int:
 
 def _difficulty(stimulus) -> np.ndarray:
     """Sort key: the adaptive step count grows about linearly with stimulus frequency."""
-    w, _, _ = jax.vmap(lambda s: s.components())(stimulus)
-    return np.asarray(jnp.max(w, axis=-1))
+    w, _, _ = stimulus.components()
+    return np.max(np.asarray(w), axis=-1)
+
+
+def _to_host(tree, dtype):
+    """Array leaves as numpy arrays, floating ones cast to `dtype`: the preparation of a
+    sweep then runs no eager JAX operation, each of which would compile anew for every
+    new batch size."""
+
+    def host(x):
+        if not eqx.is_array(x):
+            return x
+        x = np.asarray(x)
+        return x.astype(dtype) if np.issubdtype(x.dtype, np.floating) else x
+
+    return jax.tree_util.tree_map(host, tree)
 
 
 def _check_window(stimulus, t1, fraction):
@@ -142,31 +155,32 @@ def sweep(
     - `devices`: devices to shard each chunk over (default `jax.devices()`: all local
       CPU devices, or every process's under `jax.distributed`, where each process runs
       the same call and all receive the full result).
-    - `dtype`: float64 (default) or float32.
+    - `dtype`: float64 (default) or float32: twice the lanes per vector instruction, about
+      2x faster at equal tolerance, but a rounding floor (measured on the benchmark
+      problem at rtol = atol = 1e-6: median error of `x_final` 2e-6, max 4e-4).
     """
     _check_types(model, identifier, stimulus)
     check_positive("t1", t1)
     check_finite("theta0", theta0)
     n = _batch_size(model, identifier, stimulus, theta0)
-    model, identifier, stimulus = (broadcast_module(m, (n,)) for m in (model, identifier,
-                                                                       stimulus))
+    dtype = np.dtype(dtype)
+    model, identifier, stimulus = (broadcast_module(m, (n,)) for m in _to_host(
+        (model, identifier, stimulus), dtype))
     _check_window(stimulus, float(t1), window_fraction)
     if method == "rk4" and dt is None:
         raise ValueError("dt is required with method='rk4'")
-    model, identifier, stimulus = _cast((model, identifier, stimulus), dtype)
-    theta0 = jnp.broadcast_to(jnp.asarray(theta0, dtype), (n,))
-    r_hat0 = jnp.broadcast_to(jnp.asarray(r_hat0, dtype), (n, 2))
+    theta0 = np.broadcast_to(np.asarray(theta0, dtype), (n,))
+    r_hat0 = np.broadcast_to(np.asarray(r_hat0, dtype), (n, 2))
     settings = SweepSettings(
         *(jnp.asarray(v, dtype) for v in (t1, rtol, atol, 0.0 if dt is None else dt, band,
                                            window_fraction)),
         method=method, max_steps=int(max_steps),
     )
-    y0 = _initial_states(model, identifier, stimulus, theta0, r_hat0)
     order = np.argsort(_difficulty(stimulus), kind="stable") if sort else np.arange(n)
     runner = ShardedRunner(settings, devices)
     chunk = chunk_size or 256 * runner.num_devices
     store = None if out is None else SweepStore(out, _fingerprint_inputs(
-        (model, identifier, stimulus, y0, settings, chunk, sort)),
+        (model, identifier, stimulus, theta0, r_hat0, settings, chunk, sort)),
         writer=jax.process_index() == 0)
     results = [None] * ((n + chunk - 1) // chunk)
     finished = _finished_chunks(store, len(results), runner.multiprocess)
@@ -175,7 +189,7 @@ def sweep(
         idx = order[i * chunk:(i + 1) * chunk]
         results[i] = store.load(i) if finished[i] else None
         if results[i] is None:
-            lanes = _take((model, identifier, stimulus, y0), idx)
+            lanes = _take((model, identifier, stimulus, theta0, r_hat0), idx)
             results[i] = runner.run(lanes, size=chunk if len(results) > 1 else None)
             if store is not None:
                 store.save(i, idx, results[i])
@@ -195,16 +209,6 @@ def _finished_chunks(store, count: int, multiprocess: bool) -> np.ndarray:
 
         done = np.asarray(multihost_utils.broadcast_one_to_all(done))
     return done
-
-
-def _initial_states(model, identifier, stimulus, theta0, r_hat0):
-    nx = model.num_states
-
-    def one(m, i, s, th, rh):
-        zeros = jnp.zeros(nx, th.dtype)
-        return jnp.stack(initial_state(m, i, s, th, rh, zeros, zeros))
-
-    return jax.vmap(one)(model, identifier, stimulus, theta0, r_hat0)
 
 
 def _take(tree, idx):
@@ -229,7 +233,7 @@ def _assemble(results, order, n) -> SweepResult:
             merged[key] = np.where(finite.reshape((-1,) + (1,) * (v.ndim - 1)), v, np.nan)
     merged["status"] = status
     merged["finite"] = finite
-    return SweepResult(**{k: jnp.asarray(v) for k, v in merged.items()})
+    return SweepResult(**{k: jax.device_put(v) for k, v in merged.items()})
 
 
 class _NoBar:
