@@ -41,7 +41,7 @@ from ._gauss_newton import (
     summarise,
 )
 from ._model import TrackingModel
-from ._validation import check_positive
+from ._validation import check_int, check_positive
 
 __all__ = ["BodeData", "ImpFit", "bootstrap_imp", "fit_imp", "load_bode_csv", "IMP_VARIANTS"]
 
@@ -240,10 +240,7 @@ def _check_options(variant, degree, zeta, n_starts, steps, polish_steps, learnin
         raise ValueError(f"variant must be one of {IMP_VARIANTS}, got {variant!r}")
     for name, value, least in (("degree", degree, 0), ("n_starts", n_starts, 1),
                                ("steps", steps, 0), ("polish_steps", polish_steps, 0)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-            raise TypeError(f"{name} must be an int, got {value!r}")
-        if value < least:
-            raise ValueError(f"{name} must be >= {least}, got {value}")
+        check_int(name, value, least)
     if zeta is not None:
         if np.ndim(zeta) != 0:
             raise ValueError(f"zeta must be a number or None, got {zeta!r}")

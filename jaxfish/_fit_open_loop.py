@@ -17,7 +17,7 @@ import optax
 from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Bool, Complex, Float, Int
 
-from ._validation import as_float_array, check_finite, check_positive, is_concrete
+from ._validation import as_float_array, check_finite, check_int, check_positive, is_concrete
 
 __all__ = ["OpenLoopFit", "fit_open_loop", "open_loop_response"]
 
@@ -170,10 +170,7 @@ def _check_inputs(freq_hz, cp, bounds):
 def _check_options(n_starts, steps, polish_steps, learning_rate, gtol):
     for name, value, least in (("n_starts", n_starts, 1), ("steps", steps, 0),
                                ("polish_steps", polish_steps, 0)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-            raise TypeError(f"{name} must be an int, got {value!r}")
-        if value < least:
-            raise ValueError(f"{name} must be >= {least}, got {value}")
+        check_int(name, value, least)
     check_positive("learning_rate", learning_rate)
     check_positive("gtol", gtol)
 

@@ -23,7 +23,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._gauss_newton import covariance, residual_variance
 from ._time_data import TrialData, prepare_trials, record_trials
 from ._time_model import OSCILLATOR_NAMES, PATHWAY_NAMES, loop_system, periodic_response
-from ._validation import check_positive
+from ._validation import check_int, check_positive
 
 __all__ = [
     "TimeDomainFit",
@@ -175,10 +175,7 @@ def _initial(init, n):
 def _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz):
     for name, value, least in (("steps", steps, 0), ("polish_steps", polish_steps, 0),
                                ("substeps", substeps, 1)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-            raise TypeError(f"{name} must be an int, got {value!r}")
-        if value < least:
-            raise ValueError(f"{name} must be >= {least}, got {value}")
+        check_int(name, value, least)
     check_positive("learning_rate", learning_rate)
     check_positive("gtol", gtol)
     if oscillator_hz is not None:

@@ -67,6 +67,14 @@ def check_positive(name: str, x: Any) -> None:
         raise ValueError(f"{name} must be > 0, got {_show(v)}")
 
 
+def check_int(name: str, value: Any, least: int) -> None:
+    """A Python/numpy integer (not bool) `>= least`."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an int, got {value!r}")
+    if value < least:
+        raise ValueError(f"{name} must be >= {least}, got {value}")
+
+
 def check_nonnegative(name: str, x: Any) -> None:
     check_finite(name, x)
     v = _values(x)
