@@ -144,9 +144,10 @@ def sweep(
       resumes, recomputing nothing finished.
     - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device
       (the fastest here).
-    - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"` or
-      `"dopri5"` (default, rtol = atol = 1e-7 gives about 1e-6 on the final loop state
-      over 30 s), or fixed-step `"rk4"` with step `dt`.
+    - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
+      (default) or `"dopri5"`, or fixed-step `"rk4"` with step `dt`. Measured on the
+      benchmark problem (30 s, random gains): the default rtol = atol = 1e-7 leaves errors
+      up to about 1e-5 on `x_final` for the hardest trajectories; 1e-8 keeps all below 1e-6.
     - `band`: relative band of the `omega_hat` convergence time; `window_fraction`: the
       steady-state window is the whole stimulus periods within this last fraction of
       `[0, t1]`.
