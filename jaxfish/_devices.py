@@ -28,6 +28,7 @@ from ._system import initial_state
 # so a lane's arithmetic does not depend on where in the array it sits.
 _LANE_BLOCK = 64
 
+
 def _initial_states(model, identifier, stimulus, theta0, r_hat0):
     def one(m, i, s, th, rh):
         zeros = jnp.zeros(m.num_states, th.dtype)
