@@ -275,8 +275,9 @@ def _make_python_rhs(c: np.ndarray):
 def _make_matrix_rhs(p: dict, j: int):
     """The paper's matrix form, as a user transcribing its equations writes it with numpy:
     `r' = S r`, identifier with `M`, `Am`, `P`, and `x' = (A(t) + D F - B C) x + B r_hat1`."""
-    w0, k1, k2, k3, k4, tau, zeta, gamma = (float(p[k][j]) for k in (
-        "w0", "k1", "k2", "k3", "k4", "tau", "zeta", "gamma"))
+    w0, k1, k2, k3, k4, tau, zeta, gamma = (
+        float(p[k][j]) for k in ("w0", "k1", "k2", "k3", "k4", "tau", "zeta", "gamma")
+    )
     S = np.array([[0.0, 1.0], [-w0 * w0, 0.0]])
     M = np.array([[0.0, 0.0], [1.0, 0.0]])
     Am = np.array([[p["a11"][j], p["a12"][j]], [p["a21"][j], p["a22"][j]]])
@@ -301,21 +302,28 @@ def _make_matrix_rhs(p: dict, j: int):
         dr_hat = M.T @ r_hat + th * (M @ r) + (Am - M.T) @ dr
         dth = -gamma * dr @ P @ (M @ r)
         w = np.sqrt(max(-th, 0.0))
-        return np.concatenate([S @ r, dr_hat, [dth], A(w) @ x + B * r_hat[0],
-                               H_ideal @ xi + B * r[0]])
+        return np.concatenate(
+            [S @ r, dr_hat, [dth], A(w) @ x + B * r_hat[0], H_ideal @ xi + B * r[0]]
+        )
 
     return rhs
 
 
-def scipy_matrix_final(problem: dict[str, np.ndarray], idx=None, method: str = "RK45",
-                       rtol: float = 1e-6, atol: float = 1e-6) -> np.ndarray:
+def scipy_matrix_final(
+    problem: dict[str, np.ndarray],
+    idx=None,
+    method: str = "RK45",
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+) -> np.ndarray:
     """Like `scipy_final`, with the matrix-form vector field of `_make_matrix_rhs`."""
     idx = np.arange(problem["w0"].shape[0]) if idx is None else np.asarray(idx)
     y0 = initial_state(problem)[idx]
     out = np.empty((idx.shape[0], N_STATES))
     for j, i in enumerate(idx):
-        sol = scipy.integrate.solve_ivp(_make_matrix_rhs(problem, i), (0.0, T_FINAL), y0[j],
-                                        method=method, rtol=rtol, atol=atol)
+        sol = scipy.integrate.solve_ivp(
+            _make_matrix_rhs(problem, i), (0.0, T_FINAL), y0[j], method=method, rtol=rtol, atol=atol
+        )
         if sol.status != 0:
             raise RuntimeError(f"solve_ivp failed for trajectory {i}: {sol.message}")
         out[j] = sol.y[:, -1]

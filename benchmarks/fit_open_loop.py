@@ -60,8 +60,15 @@ def scipy_fit(w, cp):
     best_cost, best_x = np.inf, None
     for x0 in SCIPY_STARTS:
         sol = scipy.optimize.least_squares(
-            residuals, x0, jac=jacobian, args=(w, cp), bounds=(0.0, np.inf),
-            xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=2000,
+            residuals,
+            x0,
+            jac=jacobian,
+            args=(w, cp),
+            bounds=(0.0, np.inf),
+            xtol=1e-12,
+            ftol=1e-12,
+            gtol=1e-12,
+            max_nfev=2000,
         )
         cost = float(np.sum(np.abs(log_ratio(sol.x, w, cp)) ** 2))
         if cost < best_cost:
@@ -118,12 +125,18 @@ def run(data: Path, repeats: int) -> dict:
     for i, (s_cost, s_x) in enumerate(scipy_results):
         # Recompute jaxfish's cost here in numpy, so the ratio does not trust the fitter.
         j_cost = float(np.sum(np.abs(log_ratio(params[i], w, cp[i])) ** 2))
-        rows.append({
-            "fish": str(batch.fish[i]), "lux": float(batch.lux[i]),
-            "jaxfish_cost": j_cost, "scipy_cost": s_cost, "ratio": j_cost / s_cost,
-            "jaxfish_params": params[i].tolist(), "scipy_params": s_x.tolist(),
-            "converged": bool(fit.converged[i]),
-        })
+        rows.append(
+            {
+                "fish": str(batch.fish[i]),
+                "lux": float(batch.lux[i]),
+                "jaxfish_cost": j_cost,
+                "scipy_cost": s_cost,
+                "ratio": j_cost / s_cost,
+                "jaxfish_params": params[i].tolist(),
+                "scipy_params": s_x.tolist(),
+                "converged": bool(fit.converged[i]),
+            }
+        )
     ratios = np.array([r["ratio"] for r in rows])
     return {
         "machine": machine_info(),
@@ -149,22 +162,32 @@ def print_table(result: dict) -> None:
     m = result["machine"]
     print(f"machine: {m['platform']}, {m['cpu_count']} CPUs, backend {m['jax_backend']}")
     print("versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()))
-    print(f"{'fish':<6}{'lux':>8}{'jaxfish cost':>15}{'scipy cost':>15}{'ratio - 1':>11}  "
-          f"{'k1':>8}{'k2':>9}{'k3':>9}{'tau':>8}")
+    print(
+        f"{'fish':<6}{'lux':>8}{'jaxfish cost':>15}{'scipy cost':>15}{'ratio - 1':>11}  "
+        f"{'k1':>8}{'k2':>9}{'k3':>9}{'tau':>8}"
+    )
     for r in result["datasets"]:
         k1, k2, k3, tau = r["jaxfish_params"]
-        print(f"{r['fish']:<6}{r['lux']:>8.2f}{r['jaxfish_cost']:>15.8f}{r['scipy_cost']:>15.8f}"
-              f"{r['ratio'] - 1:>11.1e}  {k1:>8.3g}{k2:>9.3g}{k3:>9.3g}{tau:>8.4f}")
+        print(
+            f"{r['fish']:<6}{r['lux']:>8.2f}{r['jaxfish_cost']:>15.8f}{r['scipy_cost']:>15.8f}"
+            f"{r['ratio'] - 1:>11.1e}  {k1:>8.3g}{k2:>9.3g}{k3:>9.3g}{tau:>8.4f}"
+        )
     t = result["times_s"]
-    print(f"cost ratio jaxfish/scipy: min {result['ratio_min']:.12f}, "
-          f"max {result['ratio_max']:.12f}"
-          f" (limit {RATIO_LIMIT}: {'ok' if result['all_within_limit'] else 'FAILED'})")
+    print(
+        f"cost ratio jaxfish/scipy: min {result['ratio_min']:.12f}, "
+        f"max {result['ratio_max']:.12f}"
+        f" (limit {RATIO_LIMIT}: {'ok' if result['all_within_limit'] else 'FAILED'})"
+    )
     print(f"jaxfish first call (with compile): {t['jaxfish_first_call']:.3f} s")
-    print(f"jaxfish warm: median {t['jaxfish_warm_median']:.4f} s, "
-          f"min {t['jaxfish_warm_min']:.4f} s ({result['jaxfish']['n_starts']} starts)")
-    print(f"scipy least_squares loop: {t['scipy_loop_total']:.3f} s "
-          f"({result['scipy']['n_starts']} starts per dataset, "
-          f"{1e3 * t['scipy_per_least_squares']:.2f} ms per least_squares call)")
+    print(
+        f"jaxfish warm: median {t['jaxfish_warm_median']:.4f} s, "
+        f"min {t['jaxfish_warm_min']:.4f} s ({result['jaxfish']['n_starts']} starts)"
+    )
+    print(
+        f"scipy least_squares loop: {t['scipy_loop_total']:.3f} s "
+        f"({result['scipy']['n_starts']} starts per dataset, "
+        f"{1e3 * t['scipy_per_least_squares']:.2f} ms per least_squares call)"
+    )
 
 
 def main(argv=None) -> int:

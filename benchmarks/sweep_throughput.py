@@ -40,15 +40,28 @@ RK4_DTS = (0.005, 0.004, 0.003, 0.0025, 0.002, 0.0015, 0.001)
 def machine_info() -> dict:
     import jax
 
-    info = {"platform": platform.platform(), "python": platform.python_version(),
-            "cpu_count": os.cpu_count(), "jax_devices": [str(d) for d in jax.devices()]}
+    info = {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpu_count": os.cpu_count(),
+        "jax_devices": [str(d) for d in jax.devices()],
+    }
     try:
         model = [ln for ln in open("/proc/cpuinfo") if ln.startswith("model name")][0]
         info["cpu"] = model.split(":", 1)[1].strip()
     except (OSError, IndexError):
         info["cpu"] = platform.processor()
-    for mod in ("jax", "jaxlib", "diffrax", "equinox", "numpy", "scipy", "numba", "torch",
-                "torchode"):
+    for mod in (
+        "jax",
+        "jaxlib",
+        "diffrax",
+        "equinox",
+        "numpy",
+        "scipy",
+        "numba",
+        "torch",
+        "torchode",
+    ):
         try:
             info[mod] = __import__(mod).__version__
         except Exception:  # noqa: BLE001 - a missing optional package is just reported
@@ -73,10 +86,10 @@ def jaxfish_final(p: dict, setting, dtype: str = "float64") -> np.ndarray:
 
     method, tol = setting
     model, ident, stim, theta0 = jaxfish_modules(p)
-    kw = dict(method="rk4", dt=tol) if method == "rk4" else dict(method=method, rtol=tol,
-                                                                  atol=tol)
-    res = jf.sweep(model, ident, stim, t1=bl.T_FINAL, theta0=theta0, progress=False,
-                   dtype=dtype, **kw)
+    kw = dict(method="rk4", dt=tol) if method == "rk4" else dict(method=method, rtol=tol, atol=tol)
+    res = jf.sweep(
+        model, ident, stim, t1=bl.T_FINAL, theta0=theta0, progress=False, dtype=dtype, **kw
+    )
     return np.asarray(jax.block_until_ready(res.x_final), np.float64)
 
 
@@ -89,10 +102,15 @@ def float32_rows(p, ref, repeats, log) -> dict:
         timing, out = time_method(fn, p, ("tsit5", tol), repeats)
         err = np.abs(out - ref[:, bl.X_SLICE])
         rows[f"jaxfish float32 tsit5 {tol:g}"] = dict(
-            timing, setting=("tsit5", tol), error=float(np.max(err)),
-            median_error=float(np.median(err)))
-        log(f"  float32 tsit5 {tol:g}: max |x - ref| = {np.max(err):.2e}, median "
-            f"{np.median(err):.2e}, warm {timing['warm_min_s']:.3f} s")
+            timing,
+            setting=("tsit5", tol),
+            error=float(np.max(err)),
+            median_error=float(np.median(err)),
+        )
+        log(
+            f"  float32 tsit5 {tol:g}: max |x - ref| = {np.max(err):.2e}, median "
+            f"{np.median(err):.2e}, warm {timing['warm_min_s']:.3f} s"
+        )
     return rows
 
 
@@ -108,8 +126,9 @@ def vmap_diffrax_final(p: dict, tol: float) -> np.ndarray:
     @jax.jit
     def run(model, ident, stim, theta0):
         def one(m, i, s, th):
-            return jf.simulate(m, i, s, t1=bl.T_FINAL, ts=jnp.array([bl.T_FINAL]), theta0=th,
-                               rtol=tol, atol=tol).x[-1]
+            return jf.simulate(
+                m, i, s, t1=bl.T_FINAL, ts=jnp.array([bl.T_FINAL]), theta0=th, rtol=tol, atol=tol
+            ).x[-1]
 
         return jax.vmap(one)(model, ident, stim, theta0)
 
@@ -146,17 +165,18 @@ def reference(p: dict, idx: np.ndarray, log) -> np.ndarray:
     scipy DOP853 at 1e-12 on the subsample `idx` (both cached on disk)."""
     arrays = list(p.values())
     ref = _cached("numba-1e-13", arrays, lambda: bl.numba_dopri5_final(p, 1e-13, 1e-13)[0])
-    dop = _cached("dop853-1e-12", [a[idx] for a in arrays],
-                  lambda: bl.reference_final(p, idx))
+    dop = _cached("dop853-1e-12", [a[idx] for a in arrays], lambda: bl.reference_final(p, idx))
     gap = float(np.max(np.abs(ref[idx] - dop)))
-    log(f"reference: numba Dopri5 1e-13 on all {ref.shape[0]}; vs DOP853 1e-12 on "
-        f"{idx.size}: max |diff| = {gap:.1e}")
+    log(
+        f"reference: numba Dopri5 1e-13 on all {ref.shape[0]}; vs DOP853 1e-12 on "
+        f"{idx.size}: max |diff| = {gap:.1e}"
+    )
     return ref, gap
 
 
 def hard_subsample(p: dict, m: int) -> np.ndarray:
     """Half the highest-frequency trajectories (the hardest for every method), half spread."""
-    hardest = np.argsort(p["f_hz"])[-(m // 2):]
+    hardest = np.argsort(p["f_hz"])[-(m // 2) :]
     spread = np.linspace(0, p["f_hz"].size - 1, m - m // 2).astype(int)
     return np.unique(np.concatenate([hardest, spread]))
 
@@ -173,8 +193,10 @@ def choose_and_time(methods, p, idx, ref, repeats, log) -> dict:
                 continue
             timing, out = time_method(fn, p, s, repeats)
             full = float(np.max(np.abs(out - ref[:, bl.X_SLICE])))
-            log(f"  {name:24s} setting {s!s:22s} all-N max |x - ref| = {full:.2e}, "
-                f"warm {timing['warm_min_s']:.3f} s")
+            log(
+                f"  {name:24s} setting {s!s:22s} all-N max |x - ref| = {full:.2e}, "
+                f"warm {timing['warm_min_s']:.3f} s"
+            )
             if full <= ACCURACY:
                 results[name] = dict(timing, setting=s, error=full)
                 break
@@ -194,9 +216,13 @@ def time_method(fn, p, setting, repeats: int) -> tuple[dict, np.ndarray]:
         walls.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
     best = int(np.argmin(walls))
-    return {"first_call_s": first, "warm_min_s": walls[best], "warm_median_s":
-            float(np.median(walls)), "cpu_per_wall": cpus[best] / walls[best],
-            "compile_s": max(first - float(np.median(walls)), 0.0)}, out
+    return {
+        "first_call_s": first,
+        "warm_min_s": walls[best],
+        "warm_median_s": float(np.median(walls)),
+        "cpu_per_wall": cpus[best] / walls[best],
+        "compile_s": max(first - float(np.median(walls)), 0.0),
+    }, out
 
 
 def scipy_time(p, setting_tol, n_sub: int, fn=bl.scipy_final) -> dict:
@@ -204,8 +230,11 @@ def scipy_time(p, setting_tol, n_sub: int, fn=bl.scipy_final) -> dict:
     t0 = time.perf_counter()
     fn(p, idx, method="RK45", rtol=setting_tol, atol=setting_tol)
     per = (time.perf_counter() - t0) / n_sub
-    return {"per_trajectory_s": per, "warm_min_s": per * p["k1"].shape[0],
-            "extrapolated_from": n_sub}
+    return {
+        "per_trajectory_s": per,
+        "warm_min_s": per * p["k1"].shape[0],
+        "extrapolated_from": n_sub,
+    }
 
 
 def choose_scipy(p, idx, ref, log):
@@ -257,21 +286,27 @@ def scaling(ns, setting, log) -> list[dict]:
         row = json.loads(out.stdout.strip().splitlines()[-1])
         row["us_per_trajectory"] = 1e6 * row["warm_s"] / n
         rows.append(row)
-        log(f"  N = {n:>8}: compile+first chunk {row['first_call_s']:.2f} s, then all N "
+        log(
+            f"  N = {n:>8}: compile+first chunk {row['first_call_s']:.2f} s, then all N "
             f"{row['warm_s']:.2f} s "
             f"({row['us_per_trajectory']:.0f} us/trajectory), peak RSS "
-            f"{row['peak_rss_mb']:.0f} MB")
+            f"{row['peak_rss_mb']:.0f} MB"
+        )
     return rows
 
 
 def _table(results: dict, base: str) -> str:
     ref = results[base]["warm_min_s"]
-    lines = [f"{'method':26s} {'setting':>20s} {'max err x':>10s} {'warm (s)':>10s} "
-             f"{'first (s)':>10s} {'CPU/wall':>8s} {'time / jaxfish':>15s}"]
+    lines = [
+        f"{'method':26s} {'setting':>20s} {'max err x':>10s} {'warm (s)':>10s} "
+        f"{'first (s)':>10s} {'CPU/wall':>8s} {'time / jaxfish':>15s}"
+    ]
     for name, r in sorted(results.items(), key=lambda kv: kv[1]["warm_min_s"]):
-        lines.append(f"{name:26s} {r['setting']!s:>20s} {r['error']:10.2e} "
-                     f"{r['warm_min_s']:10.3f} {r.get('first_call_s', float('nan')):10.2f} "
-                     f"{r.get('cpu_per_wall', float('nan')):8.2f} {r['warm_min_s'] / ref:15.2f}")
+        lines.append(
+            f"{name:26s} {r['setting']!s:>20s} {r['error']:10.2e} "
+            f"{r['warm_min_s']:10.3f} {r.get('first_call_s', float('nan')):10.2f} "
+            f"{r.get('cpu_per_wall', float('nan')):8.2f} {r['warm_min_s'] / ref:15.2f}"
+        )
     return "\n".join(lines)
 
 
@@ -302,7 +337,8 @@ def main(argv=None) -> dict:
             results["scipy RK45 loop"] = dict(scipy_time(p, tol, 16), setting=tol, error=err)
             # The same algorithm with the paper's matrix form (same results to 1e-13).
             results["scipy RK45 loop, matrix form"] = dict(
-                scipy_time(p, tol, 8, bl.scipy_matrix_final), setting=tol, error=err)
+                scipy_time(p, tol, 8, bl.scipy_matrix_final), setting=tol, error=err
+            )
     jax_names = [k for k in results if k.startswith("jaxfish")]
     log("float32 (for orientation; not accuracy-matched):")
     f32 = float32_rows(p, ref, args.repeats, log)
@@ -311,19 +347,31 @@ def main(argv=None) -> dict:
     summary = {"jaxfish": base, "jaxfish_warm_s": results[base]["warm_min_s"]}
     if numba:
         summary["ratio_to_fastest_numba"] = results[base]["warm_min_s"] / min(numba)
-    for key, name in (("speedup_vs_scipy", "scipy RK45 loop"),
-                      ("speedup_vs_scipy_matrix_form", "scipy RK45 loop, matrix form")):
+    for key, name in (
+        ("speedup_vs_scipy", "scipy RK45 loop"),
+        ("speedup_vs_scipy_matrix_form", "scipy RK45 loop, matrix form"),
+    ):
         if name in results:
             summary[key] = results[name]["warm_min_s"] / results[base]["warm_min_s"]
-    out = {"machine": machine_info(), "n": args.n, "accuracy": ACCURACY, "results": results,
-           "float32": f32, "reference_vs_dop853": gap, "summary": summary}
+    out = {
+        "machine": machine_info(),
+        "n": args.n,
+        "accuracy": ACCURACY,
+        "results": results,
+        "float32": f32,
+        "reference_vs_dop853": gap,
+        "summary": summary,
+    }
     if args.scaling:
         log("scaling (jaxfish sweep, fresh process per N):")
-        out["scaling"] = scaling([int(v) for v in args.scaling.split(",")],
-                                 results[base]["setting"], log)
+        out["scaling"] = scaling(
+            [int(v) for v in args.scaling.split(",")], results[base]["setting"], log
+        )
     log("\n" + _table(results, base))
-    log("\nfloat32, not accuracy-matched (max error shown):\n" + _table(
-        dict(f32, **{base: results[base]}), base))
+    log(
+        "\nfloat32, not accuracy-matched (max error shown):\n"
+        + _table(dict(f32, **{base: results[base]}), base)
+    )
     log(json.dumps(summary))
     if args.json:
         print(json.dumps(out, default=str))

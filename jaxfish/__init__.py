@@ -47,8 +47,9 @@ def _tuned_xla_flags(flags: str) -> str:
     option = "xla_cpu_use_multi_output_fusion"
     key = "--xla_backend_extra_options="
     if option not in flags:
-        flags = (flags.replace(key, f"{key}{option},", 1) if key in flags
-                 else f"{flags} {key}{option}")
+        flags = (
+            flags.replace(key, f"{key}{option},", 1) if key in flags else f"{flags} {key}{option}"
+        )
     if "xla_cpu_prefer_vector_width" not in flags:
         # Full-width AVX-512 vectors where the CPU has them (ignored elsewhere): 1.3x.
         flags += " --xla_cpu_prefer_vector_width=512"

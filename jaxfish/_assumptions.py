@@ -31,9 +31,13 @@ def _error_matrix(t, ident, stim, P):
     r1 = stim.amplitude * jnp.sin(stim.ideal_omega * t + stim.phase)
     a, g = ident.Am, ident.gamma
     zero = jnp.zeros_like(r1)
-    return jnp.stack([jnp.stack([a[0, 0], a[0, 1], zero]),
-                      jnp.stack([a[1, 0], a[1, 1], r1]),
-                      jnp.stack([-g * r1 * P[0, 1], -g * r1 * P[1, 1], zero])])
+    return jnp.stack(
+        [
+            jnp.stack([a[0, 0], a[0, 1], zero]),
+            jnp.stack([a[1, 0], a[1, 1], r1]),
+            jnp.stack([-g * r1 * P[0, 1], -g * r1 * P[1, 1], zero]),
+        ]
+    )
 
 
 def _floquet_one(ident, stim, pieces, rtol, atol):
@@ -43,19 +47,25 @@ def _floquet_one(ident, stim, pieces, rtol, atol):
 
     def piece(carry, k):
         phi, log_scale = carry
-        sol = diffrax.diffeqsolve(term, diffrax.Tsit5(), k * period / pieces,
-                                  (k + 1) * period / pieces, period / (50 * pieces), phi,
-                                  stepsize_controller=diffrax.PIDController(rtol=rtol,
-                                                                            atol=atol),
-                                  max_steps=100_000)
+        sol = diffrax.diffeqsolve(
+            term,
+            diffrax.Tsit5(),
+            k * period / pieces,
+            (k + 1) * period / pieces,
+            period / (50 * pieces),
+            phi,
+            stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+            max_steps=100_000,
+        )
         phi = sol.ys[-1]
         norm = jnp.max(jnp.abs(phi))
         # Renormalise every piece: over a period a fast identifier decays by up to
         # exp(-50), and the monodromy's entries would fall below atol.
         return (phi / norm, log_scale + jnp.log(norm)), None
 
-    (phi, log_scale), _ = jax.lax.scan(piece, (jnp.eye(3, dtype=period.dtype), 0.0),
-                                       jnp.arange(pieces, dtype=period.dtype))
+    (phi, log_scale), _ = jax.lax.scan(
+        piece, (jnp.eye(3, dtype=period.dtype), 0.0), jnp.arange(pieces, dtype=period.dtype)
+    )
     return phi, log_scale, period
 
 
@@ -64,9 +74,14 @@ def _floquet_program(pieces: int, rtol: float, atol: float):
     return jax.jit(jax.vmap(lambda i, s: _floquet_one(i, s, pieces, rtol, atol)))
 
 
-def identifier_floquet_rate(identifier: AdaptiveIdentifier, stimulus: Sine, *,
-                            pieces: int = 8, rtol: float = 1e-11,
-                            atol: float = 1e-13) -> np.ndarray:
+def identifier_floquet_rate(
+    identifier: AdaptiveIdentifier,
+    stimulus: Sine,
+    *,
+    pieces: int = 8,
+    rtol: float = 1e-11,
+    atol: float = 1e-13,
+) -> np.ndarray:
     """The exact exponential rate `nu` of the identifier error (minus the largest Floquet
     exponent of its periodic linear error system), batched over the modules' axes.
 
@@ -86,8 +101,12 @@ def identifier_floquet_rate(identifier: AdaptiveIdentifier, stimulus: Sine, *,
     if not isinstance(stimulus, Sine):
         raise TypeError(f"stimulus must be a jf.Sine, got {type(stimulus).__name__}")
     shape = tuple(np.broadcast_shapes(batch_shape(identifier), batch_shape(stimulus)))
-    flat = [jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[len(shape):]),
-                                   broadcast_module(m, shape)) for m in (identifier, stimulus)]
+    flat = [
+        jax.tree_util.tree_map(
+            lambda x: x.reshape((-1,) + x.shape[len(shape) :]), broadcast_module(m, shape)
+        )
+        for m in (identifier, stimulus)
+    ]
     phi, log_scale, period = (np.asarray(v) for v in _floquet_program(pieces, rtol, atol)(*flat))
     rho = np.abs(np.linalg.eigvals(phi)).max(axis=-1)
     return (-(np.log(rho) + log_scale) / period).reshape(shape)
@@ -100,19 +119,36 @@ def amplitude_scaling(amplitudes, *, freq_hz: float = 0.55, identifier=None) -> 
     ident = AdaptiveIdentifier() if identifier is None else identifier
     nu = identifier_floquet_rate(ident, Sine(freq_hz, jnp.asarray(amps)))
     slope = np.polyfit(np.log(amps), np.log(nu), 1)[0]
-    return {"freq_hz": freq_hz, "gamma": float(ident.gamma), "amplitudes": amps.tolist(),
-            "nu": nu.tolist(), "nu_over_gamma_a2": (nu / (float(ident.gamma) * amps**2)).tolist(),
-            "slope": float(slope)}
+    return {
+        "freq_hz": freq_hz,
+        "gamma": float(ident.gamma),
+        "amplitudes": amps.tolist(),
+        "nu": nu.tolist(),
+        "nu_over_gamma_a2": (nu / (float(ident.gamma) * amps**2)).tolist(),
+        "slope": float(slope),
+    }
 
 
-def _measure(model, ident, stim, *, t1, theta0=DEFAULT_THETA0, r_hat0=(0.5, -1.0),
-             sample_hz=20.0, rtol=1e-10, atol=1e-12) -> dict:
+def _measure(
+    model,
+    ident,
+    stim,
+    *,
+    t1,
+    theta0=DEFAULT_THETA0,
+    r_hat0=(0.5, -1.0),
+    sample_hz=20.0,
+    rtol=1e-10,
+    atol=1e-12,
+) -> dict:
     ts = np.linspace(0.0, t1, int(round(sample_hz * t1)) + 1)
-    traj = simulate(model, ident, stim, t1=t1, ts=ts, theta0=theta0, r_hat0=r_hat0,
-                    rtol=rtol, atol=atol)
+    traj = simulate(
+        model, ident, stim, t1=t1, ts=ts, theta0=theta0, r_hat0=r_hat0, rtol=rtol, atol=atol
+    )
     w0 = float(stim.ideal_omega)
-    err = np.sqrt(np.sum(np.asarray(traj.r_hat - traj.r) ** 2, -1)
-                  + (np.asarray(traj.theta_hat) + w0**2) ** 2)
+    err = np.sqrt(
+        np.sum(np.asarray(traj.r_hat - traj.r) ** 2, -1) + (np.asarray(traj.theta_hat) + w0**2) ** 2
+    )
     l_norm = np.linalg.norm(np.asarray(traj.l), axis=-1)
     th = np.asarray(traj.theta_hat)
     return dict(
@@ -120,15 +156,18 @@ def _measure(model, ident, stim, *, t1, theta0=DEFAULT_THETA0, r_hat0=(0.5, -1.0
         nu=fit_decay_rate(ts, err, floor=1e-10 * (1 + w0**2))[0],
         rate_l=fit_decay_rate(ts, l_norm, floor=1e-10)[0],
         rate_x_ideal=fit_decay_rate(ts, np.linalg.norm(np.asarray(traj.x_ideal), axis=-1))[0],
-        theta_hat_max=float(th.max()), time_theta_hat_positive=float(np.sum(th > 0) / sample_hz),
+        theta_hat_max=float(th.max()),
+        time_theta_hat_positive=float(np.sum(th > 0) / sample_hz),
         omega_hat_min=float(np.min(np.asarray(traj.omega_hat)[ts > 0])),
         convergence_time=float(traj.convergence_time()),
         final_abs_l=float(l_norm[-1]),
-        final_omega_error=float(abs(float(traj.omega_hat[-1]) - w0)))
+        final_omega_error=float(abs(float(traj.omega_hat[-1]) - w0)),
+    )
 
 
-def theta_positive_study(freq_hz: float = 0.55, *, omega_min_hz: float = 0.05,
-                         t1: float = 40.0) -> dict:
+def theta_positive_study(
+    freq_hz: float = 0.55, *, omega_min_hz: float = 0.05, t1: float = 40.0
+) -> dict:
     """The defaults at `freq_hz` from `theta0 = -(2 pi 0.1)^2`: `theta_hat > 0` in the
     transient (`omega_hat` clamped to 0) against the projection floor `omega_min`, and
     a floor above the stimulus frequency (where the projection blocks convergence)."""
@@ -141,12 +180,19 @@ def theta_positive_study(freq_hz: float = 0.55, *, omega_min_hz: float = 0.05,
     return out
 
 
-def non_hurwitz_study(freqs_hz=(0.25, 0.95, 1.45), *, k4: float = 32.0, zeta: float = 0.1,
-                      t1: float = 40.0) -> dict:
+def non_hurwitz_study(
+    freqs_hz=(0.25, 0.95, 1.45), *, k4: float = 32.0, zeta: float = 0.1, t1: float = 40.0
+) -> dict:
     """The default gains with a strong oscillator (`k4`, `zeta`): Hurwitz at low
     frequency, not above ~0.5 Hz. Per frequency: the spectral abscissa and the measured
     rates of `|l|` and `|x_ideal|` (negative = growth)."""
     model = TrackingModel(k4=k4, zeta=zeta)
-    return {"k4": k4, "zeta": zeta, "freqs_hz": list(freqs_hz),
-            "cases": [{"freq_hz": f, **_measure(model, AdaptiveIdentifier(), Sine(f), t1=t1)}
-                      for f in freqs_hz]}
+    return {
+        "k4": k4,
+        "zeta": zeta,
+        "freqs_hz": list(freqs_hz),
+        "cases": [
+            {"freq_hz": f, **_measure(model, AdaptiveIdentifier(), Sine(f), t1=t1)}
+            for f in freqs_hz
+        ],
+    }

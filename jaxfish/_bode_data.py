@@ -46,10 +46,12 @@ class BodeData(eqx.Module):
     freq_hz: Float[Array, " F"] = eqx.field(converter=as_float_array("freq_hz"))
     gain: Float[Array, "*N F"] = eqx.field(converter=as_float_array("gain"))
     phase_deg: Float[Array, "*N F"] = eqx.field(converter=as_float_array("phase_deg"))
-    gain_sd: Float[Array, "*N F"] | None = eqx.field(default=None,
-                                                    converter=_optional_array("gain_sd"))
+    gain_sd: Float[Array, "*N F"] | None = eqx.field(
+        default=None, converter=_optional_array("gain_sd")
+    )
     phase_sd_deg: Float[Array, "*N F"] | None = eqx.field(
-        default=None, converter=_optional_array("phase_sd_deg"))
+        default=None, converter=_optional_array("phase_sd_deg")
+    )
     source: str = eqx.field(default="", static=True)
 
     def __check_init__(self):
@@ -60,14 +62,17 @@ class BodeData(eqx.Module):
         if is_concrete(f) and np.unique(np.asarray(f)).size != f.shape[0]:
             raise ValueError("freq_hz must not repeat a frequency")
         if self.gain.ndim not in (1, 2) or self.gain.shape[-1] != f.shape[0]:
-            raise ValueError(f"gain must have shape ({f.shape[0]},) or (N, {f.shape[0]}) to match "
-                             f"freq_hz, got {self.gain.shape}")
+            raise ValueError(
+                f"gain must have shape ({f.shape[0]},) or (N, {f.shape[0]}) to match "
+                f"freq_hz, got {self.gain.shape}"
+            )
         check_positive("gain", self.gain)
         for name in ("phase_deg",) + _OPTIONAL:
             value = getattr(self, name)
             if value is not None and value.shape != self.gain.shape:
-                raise ValueError(f"{name} must have the shape of gain {self.gain.shape}, "
-                                 f"got {value.shape}")
+                raise ValueError(
+                    f"{name} must have the shape of gain {self.gain.shape}, got {value.shape}"
+                )
         check_finite("phase_deg", self.phase_deg)
         for name in _OPTIONAL:
             if getattr(self, name) is not None:
@@ -85,8 +90,9 @@ class BodeData(eqx.Module):
         or batch (N, F), for demonstrations. These are **sum-of-sines** responses, not the
         single-sine data of the paper's Fig. 3B; no standard deviations are stored."""
         if not isinstance(data, (LimbsRecord, LimbsBatch)):
-            raise TypeError(f"data must be a jf.LimbsRecord or jf.LimbsBatch, got "
-                            f"{type(data).__name__}")
+            raise TypeError(
+                f"data must be a jf.LimbsRecord or jf.LimbsBatch, got {type(data).__name__}"
+            )
         if isinstance(data, LimbsRecord):
             source = f"LIMBS {data.fish} {data.lux:g} lx (sum-of-sines gainMeanClean)"
         else:
@@ -137,15 +143,18 @@ def load_bode_csv(path: str | os.PathLike) -> BodeData:
     columns = {c: [] for c in _REQUIRED + _OPTIONAL if c in header}
     for line_no, row in enumerate(rows[1:], start=2):
         if len(row) != len(header):
-            raise ValueError(f"{path}: data row {line_no - 1} has {len(row)} fields, the header "
-                             f"has {len(header)}")
+            raise ValueError(
+                f"{path}: data row {line_no - 1} has {len(row)} fields, the header "
+                f"has {len(header)}"
+            )
         for c, values in columns.items():
             cell = row[header.index(c)].strip()
             try:
                 values.append(float(cell))
             except ValueError as err:
-                raise ValueError(f"{path}: data row {line_no - 1}, column {c}: {cell!r} is not "
-                                 "a number") from err
+                raise ValueError(
+                    f"{path}: data row {line_no - 1}, column {c}: {cell!r} is not a number"
+                ) from err
     arrays = {c: np.asarray(v) for c, v in columns.items()}
     try:
         return BodeData(**arrays, source=str(path))

@@ -20,8 +20,9 @@ def _parser() -> argparse.ArgumentParser:
         description="Simulate, fit and stress-test adaptive internal-model tracking models "
         "of the weakly electric fish Eigenmannia virescens.",
     )
-    p.add_argument("--no-cache", action="store_true",
-                   help="do not use JAX's persistent compilation cache")
+    p.add_argument(
+        "--no-cache", action="store_true", help="do not use JAX's persistent compilation cache"
+    )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("simulate", help="one trajectory: convergence, |l|, steady-state gain")
@@ -35,16 +36,22 @@ def _parser() -> argparse.ArgumentParser:
     s.set_defaults(run=_commands.simulate_command)
 
     w = sub.add_parser("sweep", help="a cartesian grid of trajectories, summarised")
-    w.add_argument("--grid", action="append", default=[], metavar="NAME=SPEC",
-                   help="an axis: NAME=start:stop:num (linspace) or NAME=v1,v2,... over a "
-                   "field of TrackingModel, AdaptiveIdentifier or Sine, or theta0 "
-                   "(repeatable; default freq_hz=0.1:2.05:64)")
+    w.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="NAME=SPEC",
+        help="an axis: NAME=start:stop:num (linspace) or NAME=v1,v2,... over a "
+        "field of TrackingModel, AdaptiveIdentifier or Sine, or theta0 "
+        "(repeatable; default freq_hz=0.1:2.05:64)",
+    )
     w.add_argument("--t1", type=float, default=30.0, help="duration (s)")
     w.add_argument("--rtol", type=float, default=1e-8)
     w.add_argument("--atol", type=float, default=1e-8)
     w.add_argument("--chunk-size", type=int, default=None)
-    w.add_argument("--out", type=pathlib.Path, default=None,
-                   help="directory for resumable Parquet results")
+    w.add_argument(
+        "--out", type=pathlib.Path, default=None, help="directory for resumable Parquet results"
+    )
     w.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     w.set_defaults(run=_commands.sweep_command)
 
@@ -53,8 +60,12 @@ def _parser() -> argparse.ArgumentParser:
     add_stability_parser(sub)
 
     r = sub.add_parser("reproduce", help="the paper's Fig. 3 on the default parameter set")
-    r.add_argument("--out", type=pathlib.Path, default=pathlib.Path("jaxfish-out"),
-                   help="output directory for the PNG figures (default ./jaxfish-out)")
+    r.add_argument(
+        "--out",
+        type=pathlib.Path,
+        default=pathlib.Path("jaxfish-out"),
+        help="output directory for the PNG figures (default ./jaxfish-out)",
+    )
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.set_defaults(run=_commands.reproduce_command)
     return p

@@ -37,8 +37,9 @@ def simulate_command(args) -> dict:
     ident = AdaptiveIdentifier() if args.gamma is None else AdaptiveIdentifier(gamma=args.gamma)
     model = TrackingModel()
     theta0 = DEFAULT_THETA0 if args.theta0 is None else args.theta0
-    traj = simulate(model, ident, Sine(args.freq_hz, args.amplitude, args.phase), t1=args.t1,
-                    theta0=theta0)
+    traj = simulate(
+        model, ident, Sine(args.freq_hz, args.amplitude, args.phase), t1=args.t1, theta0=theta0
+    )
     out = {"freq_hz": args.freq_hz, "t1": args.t1, "theta0": theta0}
     out.update(_summary(model, traj))
     return out
@@ -67,14 +68,27 @@ def sweep_command(args) -> dict:
     axes = dict(parse_axis(s) for s in args.grid) or {"freq_hz": np.linspace(0.1, 2.05, 64)}
     g = grid(**axes)
     start = time.perf_counter()
-    res = sweep(g.model, g.identifier, g.stimulus, t1=args.t1, theta0=g.theta0,
-                rtol=args.rtol, atol=args.atol, chunk_size=args.chunk_size, out=args.out,
-                progress=not args.json)
+    res = sweep(
+        g.model,
+        g.identifier,
+        g.stimulus,
+        t1=args.t1,
+        theta0=g.theta0,
+        rtol=args.rtol,
+        atol=args.atol,
+        chunk_size=args.chunk_size,
+        out=args.out,
+        progress=not args.json,
+    )
     jax.block_until_ready(res.x_final)
     elapsed = time.perf_counter() - start
-    out = {"axes": {k: [float(v.min()), float(v.max()), int(v.size)] for k, v in axes.items()},
-           "t1": args.t1, "devices": len(jax.devices()), "sweep_time_s": round(elapsed, 3),
-           "trajectories_per_s": round(g.size / elapsed, 1)}
+    out = {
+        "axes": {k: [float(v.min()), float(v.max()), int(v.size)] for k, v in axes.items()},
+        "t1": args.t1,
+        "devices": len(jax.devices()),
+        "sweep_time_s": round(elapsed, 3),
+        "trajectories_per_s": round(g.size / elapsed, 1),
+    }
     out.update(res.summary())
     if args.out is not None:
         out["out"] = str(args.out)
@@ -85,8 +99,9 @@ def _bode_points(model, ident, freqs_hz, t1):
     """Steady-state gain/phase of the adaptive loop simulated at each frequency (a sweep)."""
     from ._sweep import sweep
 
-    res = sweep(model, ident, Sine(jnp.asarray(freqs_hz)), t1=t1, rtol=1e-9, atol=1e-9,
-                progress=False)
+    res = sweep(
+        model, ident, Sine(jnp.asarray(freqs_hz)), t1=t1, rtol=1e-9, atol=1e-9, progress=False
+    )
     return res.gain, res.phase_deg, res.convergence_time
 
 
@@ -97,7 +112,8 @@ def reproduce_command(args) -> dict:
     print("Fig. 3A: identifier at 0.55 Hz ...", file=sys.stderr)
     traj = simulate(model, ident, Sine(0.55), t1=10.0, ts=jnp.linspace(0.0, 10.0, 2001))
     fig_a = identifier_figure(
-        traj, out_dir / "fig3a_identifier.png",
+        traj,
+        out_dir / "fig3a_identifier.png",
         title="Adaptive identifier, 0.55 Hz refuge (jaxfish defaults)",
     )
     print("Fig. 3B: adaptive loop at six frequencies ...", file=sys.stderr)
@@ -105,24 +121,48 @@ def reproduce_command(args) -> dict:
     f = np.geomspace(0.05, 3.0, 200)
     pathway_only = TrackingModel(model.k1, model.k2, model.k3, 0.0, model.zeta, model.tau)
     fig_b = bode_figure(
-        [("adaptive-IMP model, ideal loop", f, frequency_response(model, f),
-          dict(color="0.4", lw=2)),
-         ("second-order pathway only (k4 = 0)", f, frequency_response(pathway_only, f),
-          dict(color="tab:blue", lw=1, ls="--"))],
-        [("adaptive loop, simulated (steady state)", np.array(BODE_FREQS_HZ), np.asarray(gain),
-          np.asarray(phase), dict(marker="o", color="tab:orange"))],
+        [
+            (
+                "adaptive-IMP model, ideal loop",
+                f,
+                frequency_response(model, f),
+                dict(color="0.4", lw=2),
+            ),
+            (
+                "second-order pathway only (k4 = 0)",
+                f,
+                frequency_response(pathway_only, f),
+                dict(color="tab:blue", lw=1, ls="--"),
+            ),
+        ],
+        [
+            (
+                "adaptive loop, simulated (steady state)",
+                np.array(BODE_FREQS_HZ),
+                np.asarray(gain),
+                np.asarray(phase),
+                dict(marker="o", color="tab:orange"),
+            )
+        ],
         out_dir / "fig3b_bode.png",
         title="Closed-loop Bode plot of the adaptive-IMP model (defaults)",
     )
     analytic = frequency_response(model, np.array(BODE_FREQS_HZ))
     return {
         "figures": [str(fig_a), str(fig_b)],
-        "fig3a": {"freq_hz": 0.55, "convergence_time_s": float(traj.convergence_time()),
-                  "final_omega_hat_hz": float(traj.omega_hat[-1] / (2 * np.pi))},
+        "fig3a": {
+            "freq_hz": 0.55,
+            "convergence_time_s": float(traj.convergence_time()),
+            "final_omega_hat_hz": float(traj.omega_hat[-1] / (2 * np.pi)),
+        },
         "fig3b": {
-            str(fr): {"gain": float(g), "phase_deg": float(p), "analytic_gain": float(abs(h)),
-                      "analytic_phase_deg": float(np.degrees(np.angle(h))),
-                      "convergence_time_s": float(tc)}
+            str(fr): {
+                "gain": float(g),
+                "phase_deg": float(p),
+                "analytic_gain": float(abs(h)),
+                "analytic_phase_deg": float(np.degrees(np.angle(h))),
+                "convergence_time_s": float(tc),
+            }
             for fr, g, p, h, tc in zip(BODE_FREQS_HZ, gain, phase, np.asarray(analytic), tconv)
         },
     }

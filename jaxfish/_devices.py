@@ -86,7 +86,7 @@ class ShardedRunner:
         lanes = jax.tree_util.tree_map(np.asarray, lanes)
         pending = []
         for i in self._mine:  # asynchronous dispatch: the devices run concurrently
-            rows = pad[deal[i * per:(i + 1) * per]]
+            rows = pad[deal[i * per : (i + 1) * per]]
             part = jax.tree_util.tree_map(lambda x: x[rows] if eqx.is_array(x) else x, lanes)
             part = jax.device_put(part, self.devices[i])
             dynamic, static = eqx.partition(self.settings, eqx.is_array)

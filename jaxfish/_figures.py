@@ -17,15 +17,27 @@ def identifier_figure(traj, path: pathlib.Path, *, title: str = "") -> pathlib.P
     fig, axes = plt.subplots(3, 1, figsize=(6.4, 6.4), sharex=True)
     for ax, i, label in ((axes[0], 0, "position $r_1$"), (axes[1], 1, "velocity $r_2$")):
         ax.plot(t, np.asarray(traj.r[:, i]), color="tab:red", lw=1.5, label="refuge $r$")
-        ax.plot(t, np.asarray(traj.r_hat[:, i]), "--", color="tab:green", lw=1.5,
-                label=r"identified $\hat r$")
+        ax.plot(
+            t,
+            np.asarray(traj.r_hat[:, i]),
+            "--",
+            color="tab:green",
+            lw=1.5,
+            label=r"identified $\hat r$",
+        )
         ax.set_ylabel(label)
     axes[0].legend(loc="upper right", fontsize=8)
     f0 = float(traj.omega_ref) / (2 * np.pi)
     axes[2].axhline(f0, color="tab:red", lw=1.5, label=f"$f_0$ = {f0:.3g} Hz")
     axes[2].axhspan(0.98 * f0, 1.02 * f0, color="tab:red", alpha=0.15, label="2% band")
-    axes[2].plot(t, np.asarray(traj.omega_hat) / (2 * np.pi), "--", color="tab:green", lw=1.5,
-                 label=r"$\hat\omega / 2\pi$")
+    axes[2].plot(
+        t,
+        np.asarray(traj.omega_hat) / (2 * np.pi),
+        "--",
+        color="tab:green",
+        lw=1.5,
+        label=r"$\hat\omega / 2\pi$",
+    )
     tc = float(traj.convergence_time())
     if np.isfinite(tc):
         axes[2].axvline(tc, color="0.4", lw=0.8, ls=":")
@@ -56,8 +68,9 @@ def bode_figure(curves, points, path: pathlib.Path, *, title: str = "") -> pathl
         ax_g.plot(f, gain, ls="none", label=label, **style)
         ax_p.plot(f, phase, ls="none", label=label, **style)
     ax_g.set_xscale("log")
-    gains = [np.abs(np.asarray(h)) for _, _, h, _ in curves] + [np.asarray(g) for _, _, g, _, _
-                                                                in points]
+    gains = [np.abs(np.asarray(h)) for _, _, h, _ in curves] + [
+        np.asarray(g) for _, _, g, _, _ in points
+    ]
     allg = np.concatenate([g.ravel() for g in gains])
     allg = allg[np.isfinite(allg) & (allg > 0)]
     if allg.size and allg.max() / allg.min() > 20:

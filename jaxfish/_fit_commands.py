@@ -25,26 +25,54 @@ _SHARED = ("k1", "k2", "k3", "tau")
 def add_fit_parser(subparsers) -> argparse.ArgumentParser:
     """Add the `fit` command to the `jaxfish` sub-parsers."""
     f = subparsers.add_parser(
-        "fit", help="fit one dataset (open loop, IMP of Fig. 3B, time domain); Bode PNG")
-    f.add_argument("--data", type=pathlib.Path, default=None,
-                   help="a LIMBS *Original.mat file, a directory of them (default "
-                   "$JAXFISH_DATA), or for --kind imp a Bode CSV (freq_hz,gain,phase_deg"
-                   "[,gain_sd,phase_sd_deg])")
+        "fit", help="fit one dataset (open loop, IMP of Fig. 3B, time domain); Bode PNG"
+    )
+    f.add_argument(
+        "--data",
+        type=pathlib.Path,
+        default=None,
+        help="a LIMBS *Original.mat file, a directory of them (default "
+        "$JAXFISH_DATA), or for --kind imp a Bode CSV (freq_hz,gain,phase_deg"
+        "[,gain_sd,phase_sd_deg])",
+    )
     f.add_argument("--fish", default="hope", help="fish name, when --data is a directory")
-    f.add_argument("--lux", type=float, default=None,
-                   help="illumination: the nearest level is used (default the brightest)")
-    f.add_argument("--kind", choices=("open", "imp", "time"), default="open",
-                   help="open: second-order open loop to cp; imp: tuned IMP loop to gain/phase; "
-                   "time: loop to the raw trials through the diffrax simulation")
-    f.add_argument("--variant", choices=IMP_VARIANTS, default="smooth",
-                   help="--kind imp: how k4, zeta vary with frequency")
+    f.add_argument(
+        "--lux",
+        type=float,
+        default=None,
+        help="illumination: the nearest level is used (default the brightest)",
+    )
+    f.add_argument(
+        "--kind",
+        choices=("open", "imp", "time"),
+        default="open",
+        help="open: second-order open loop to cp; imp: tuned IMP loop to gain/phase; "
+        "time: loop to the raw trials through the diffrax simulation",
+    )
+    f.add_argument(
+        "--variant",
+        choices=IMP_VARIANTS,
+        default="smooth",
+        help="--kind imp: how k4, zeta vary with frequency",
+    )
     f.add_argument("--degree", type=int, default=1, help="--variant smooth: polynomial degree")
-    f.add_argument("--zeta", default="0.1",
-                   help="--kind imp: fixed zeta, or 'fit' (only k4/zeta is identifiable)")
-    f.add_argument("--oscillator-hz", type=float, default=None,
-                   help="--kind time: freeze the oscillator here (default: pathway + delay)")
-    f.add_argument("--out", type=pathlib.Path, default=pathlib.Path("jaxfish-out"),
-                   help="output directory for the PNG (default ./jaxfish-out)")
+    f.add_argument(
+        "--zeta",
+        default="0.1",
+        help="--kind imp: fixed zeta, or 'fit' (only k4/zeta is identifiable)",
+    )
+    f.add_argument(
+        "--oscillator-hz",
+        type=float,
+        default=None,
+        help="--kind time: freeze the oscillator here (default: pathway + delay)",
+    )
+    f.add_argument(
+        "--out",
+        type=pathlib.Path,
+        default=pathlib.Path("jaxfish-out"),
+        help="output directory for the PNG (default ./jaxfish-out)",
+    )
     f.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     f.set_defaults(run=fit_command)
     return f
@@ -65,11 +93,13 @@ def fit_command(args) -> dict:
 
 def _load(args):
     """`(description, LimbsRecord or None, BodeData or None)` for the arguments."""
-    path = args.data or (pathlib.Path(os.environ["JAXFISH_DATA"])
-                         if "JAXFISH_DATA" in os.environ else None)
+    path = args.data or (
+        pathlib.Path(os.environ["JAXFISH_DATA"]) if "JAXFISH_DATA" in os.environ else None
+    )
     if path is None:
-        raise ValueError("give --data (a LIMBS .mat file or directory, or a Bode CSV) or set "
-                         "$JAXFISH_DATA")
+        raise ValueError(
+            "give --data (a LIMBS .mat file or directory, or a Bode CSV) or set $JAXFISH_DATA"
+        )
     if path.suffix.lower() == ".csv":
         if args.kind != "imp":
             raise ValueError(f"a Bode CSV holds gain/phase only: use --kind imp, not {args.kind}")
@@ -82,10 +112,18 @@ def _load(args):
     i = int(np.argmax(lux) if args.lux is None else np.argmin(np.abs(np.log(lux / args.lux))))
     record = records[i]
     if args.lux is not None and not np.isclose(record.lux, args.lux, rtol=0.1):
-        print(f"jaxfish fit: no {args.lux:g} lx level, using {record.lux:g} lx "
-              f"(levels: {sorted(set(lux.tolist()))})", file=sys.stderr)
-    source = {"file": str(path), "fish": record.fish, "lux": record.lux,
-              "lux_requested": args.lux, "trials": int(record.fish_x.shape[0])}
+        print(
+            f"jaxfish fit: no {args.lux:g} lx level, using {record.lux:g} lx "
+            f"(levels: {sorted(set(lux.tolist()))})",
+            file=sys.stderr,
+        )
+    source = {
+        "file": str(path),
+        "fish": record.fish,
+        "lux": record.lux,
+        "lux_requested": args.lux,
+        "trials": int(record.fish_x.shape[0]),
+    }
     return source, record, BodeData.from_limbs(record)
 
 
@@ -119,41 +157,66 @@ def _fit_open(args, record, bode, out_dir):
     cp = open_loop_response(fit.params, _DENSE_HZ)
     at_data = np.asarray(fit.response(record.freq_hz))
     title = f"{record.fish}, {record.lux:g} lx: second-order open-loop fit (closed loop shown)"
-    fig = _figure(out_dir, args, record,
-                  [("fit: CP/(1+CP), exact delay", _DENSE_HZ, cp / (1 + cp), dict(color="0.3"))],
-                  [_data_points("data: cp/(1+cp)", record.freq_hz, record.cp / (1 + record.cp),
-                                at_data / (1 + at_data))],
-                  title)
-    return {"params": dict(zip(_SHARED, _numbers(fit.params))),
-            "stderr": dict(zip(_SHARED, _numbers(stderr))), "cost": _numbers(fit.cost),
-            "converged": bool(fit.converged), "figure": fig}
+    fig = _figure(
+        out_dir,
+        args,
+        record,
+        [("fit: CP/(1+CP), exact delay", _DENSE_HZ, cp / (1 + cp), dict(color="0.3"))],
+        [
+            _data_points(
+                "data: cp/(1+cp)",
+                record.freq_hz,
+                record.cp / (1 + record.cp),
+                at_data / (1 + at_data),
+            )
+        ],
+        title,
+    )
+    return {
+        "params": dict(zip(_SHARED, _numbers(fit.params))),
+        "stderr": dict(zip(_SHARED, _numbers(stderr))),
+        "cost": _numbers(fit.cost),
+        "converged": bool(fit.converged),
+        "figure": fig,
+    }
 
 
 def _fit_imp(args, record, bode, out_dir):
     zeta = None if str(args.zeta).lower() == "fit" else float(args.zeta)
     fit = fit_imp(bode, variant=args.variant, degree=args.degree, zeta=zeta)
     what = "Bode CSV" if record is None else f"{record.fish}, {record.lux:g} lx (sum-of-sines)"
-    fig = _figure(out_dir, args, record,
-                  [(f"IMP fit ({args.variant})", _DENSE_HZ, fit.response(_DENSE_HZ),
-                    dict(color="0.3"))],
-                  [_data_points("data", bode.freq_hz, bode.response, fit.response())],
-                  f"{what}: IMP fit, {args.variant}, zeta {'fitted' if zeta is None else zeta}")
+    fig = _figure(
+        out_dir,
+        args,
+        record,
+        [(f"IMP fit ({args.variant})", _DENSE_HZ, fit.response(_DENSE_HZ), dict(color="0.3"))],
+        [_data_points("data", bode.freq_hz, bode.response, fit.response())],
+        f"{what}: IMP fit, {args.variant}, zeta {'fitted' if zeta is None else zeta}",
+    )
     return {
-        "variant": args.variant, "zeta_fixed": zeta,
-        "note": None if record is None else "LIMBS gainMeanClean/phaseMeanClean: sum-of-sines "
+        "variant": args.variant,
+        "zeta_fixed": zeta,
+        "note": None
+        if record is None
+        else "LIMBS gainMeanClean/phaseMeanClean: sum-of-sines "
         "data, not the single-sine data of the paper's Fig. 3B",
         "freq_hz": _numbers(fit.freq_hz),
         "shared": dict(zip(_SHARED, _numbers(fit.shared))),
         "stderr_shared": dict(zip(_SHARED, _numbers(fit.stderr_shared))),
-        "k4": _numbers(fit.k4), "stderr_k4": _numbers(fit.stderr_k4),
-        "zeta": _numbers(fit.zeta), "stderr_zeta": _numbers(fit.stderr_zeta),
-        "k4_over_zeta": _numbers(fit.k4 / fit.zeta), "stderr_k4_over_zeta":
-        _numbers(fit.stderr_ratio),
+        "k4": _numbers(fit.k4),
+        "stderr_k4": _numbers(fit.stderr_k4),
+        "zeta": _numbers(fit.zeta),
+        "stderr_zeta": _numbers(fit.stderr_zeta),
+        "k4_over_zeta": _numbers(fit.k4 / fit.zeta),
+        "stderr_k4_over_zeta": _numbers(fit.stderr_ratio),
         "stderr_null_means": "not identified by the data (infinite) or pinned at 0",
-        "n_params": int(fit.z.shape[-1]), "jacobian_rank": int(fit.rank),
+        "n_params": int(fit.z.shape[-1]),
+        "jacobian_rank": int(fit.rank),
         "condition_number": _numbers(fit.condition_number),
-        "identifiable": bool(fit.identifiable), "cost": _numbers(fit.cost),
-        "converged": bool(fit.converged), "figure": fig,
+        "identifiable": bool(fit.identifiable),
+        "cost": _numbers(fit.cost),
+        "converged": bool(fit.converged),
+        "figure": fig,
     }
 
 
@@ -174,21 +237,37 @@ def _fit_time(args, record, bode, out_dir):
     freq_stderr, _ = open_loop_uncertainty(freq, record.freq_hz, record.cp)
     cp = open_loop_response(freq.params, _DENSE_HZ)
     curve = _closed_loop(fit.params, _DENSE_HZ, args.oscillator_hz)
-    fig = _figure(out_dir, args, record,
-                  [("time-domain fit (Pade delay)", _DENSE_HZ, curve, dict(color="0.3")),
-                   ("frequency-domain fit of cp", _DENSE_HZ, cp / (1 + cp),
-                    dict(color="tab:blue", ls="--"))],
-                  [_data_points("data: cp/(1+cp)", record.freq_hz, record.cp / (1 + record.cp),
-                                _closed_loop(fit.params, record.freq_hz, args.oscillator_hz))],
-                  f"{record.fish}, {record.lux:g} lx: time-domain fit to "
-                  f"{fish.shape[0]} trials")
+    fig = _figure(
+        out_dir,
+        args,
+        record,
+        [
+            ("time-domain fit (Pade delay)", _DENSE_HZ, curve, dict(color="0.3")),
+            (
+                "frequency-domain fit of cp",
+                _DENSE_HZ,
+                cp / (1 + cp),
+                dict(color="tab:blue", ls="--"),
+            ),
+        ],
+        [
+            _data_points(
+                "data: cp/(1+cp)",
+                record.freq_hz,
+                record.cp / (1 + record.cp),
+                _closed_loop(fit.params, record.freq_hz, args.oscillator_hz),
+            )
+        ],
+        f"{record.fish}, {record.lux:g} lx: time-domain fit to {fish.shape[0]} trials",
+    )
     model_cp = open_loop_response(np.asarray(fit.params)[:4], record.freq_hz)
     return {
         "oscillator_hz": args.oscillator_hz,
         "params": dict(zip(fit.names, _numbers(fit.params))),
         "stderr": dict(zip(fit.names, _numbers(fit.stderr))),
         "stderr_note": "Gauss-Newton, assumes independent samples: optimistic for real trials",
-        "cost_fvu": _numbers(fit.cost), "converged": bool(fit.converged),
+        "cost_fvu": _numbers(fit.cost),
+        "converged": bool(fit.converged),
         "spectral_abscissa": _numbers(fit.spectral_abscissa),
         "frequency_domain": {
             "params": dict(zip(_SHARED, _numbers(freq.params))),
@@ -196,7 +275,8 @@ def _fit_time(args, record, bode, out_dir):
             "cost_open_loop": _numbers(freq.cost),
             "cost_fvu": _numbers(time_domain_cost(freq.params, fish, refuge)),
         },
-        "time_params_cost_open_loop": None if args.oscillator_hz is not None else _numbers(
-            np.sum(np.abs(np.log(np.asarray(model_cp) / record.cp)) ** 2)),
+        "time_params_cost_open_loop": None
+        if args.oscillator_hz is not None
+        else _numbers(np.sum(np.abs(np.log(np.asarray(model_cp) / record.cp)) ** 2)),
         "figure": fig,
     }

@@ -120,16 +120,23 @@ class ImpFit(eqx.Module):
         new = jnp.log(jnp.asarray(freq_hz, self.freq_hz.dtype))
         old = jnp.log(self.freq_hz)
         if self.variant in ("smooth", "constant"):
-            gk, gz, off = _designs(self.variant, np.asarray(self.freq_hz), self.degree,
-                                   self.zeta_fixed, at=np.asarray(new))
+            gk, gz, off = _designs(
+                self.variant,
+                np.asarray(self.freq_hz),
+                self.degree,
+                self.zeta_fixed,
+                at=np.asarray(new),
+            )
             qk = gk.shape[1]
-            log_k4 = self.z[..., 4:4 + qk] @ gk.T
-            log_zeta = self.z[..., 4 + qk:] @ gz.T + off
+            log_k4 = self.z[..., 4 : 4 + qk] @ gk.T
+            log_zeta = self.z[..., 4 + qk :] @ gz.T + off
         else:
             interp = jax.vmap(functools.partial(jnp.interp, new, old))
             shape = self.k4.shape[:-1] + new.shape
-            log_k4, log_zeta = (interp(jnp.log(v).reshape(-1, v.shape[-1])).reshape(shape)
-                                for v in (self.k4, self.zeta))
+            log_k4, log_zeta = (
+                interp(jnp.log(v).reshape(-1, v.shape[-1])).reshape(shape)
+                for v in (self.k4, self.zeta)
+            )
         k1, k2, k3, tau = (self.shared[..., i, None] for i in range(4))
         model = TrackingModel(k1, k2, k3, jnp.exp(log_k4), jnp.exp(log_zeta), tau)
         return frequency_response(model, jnp.exp(new))
@@ -200,8 +207,9 @@ def fit_imp(
     An [`jaxfish.ImpFit`][] with the data's batch shape.
     """
     if not isinstance(data, BodeData):
-        raise TypeError(f"data must be a jf.BodeData (see jf.load_bode_csv), got "
-                        f"{type(data).__name__}")
+        raise TypeError(
+            f"data must be a jf.BodeData (see jf.load_bode_csv), got {type(data).__name__}"
+        )
     _check_options(variant, degree, zeta, n_starts, steps, polish_steps, learning_rate, gtol)
     weights = _weights(data, absolute_sigma)
     freq = np.asarray(data.freq_hz, dtype=np.float64)
@@ -211,14 +219,28 @@ def fit_imp(
     z0 = _with_init(_starts(freq, np.asarray(response), gk, gz, off, n_starts), init)
     obs = jnp.concatenate([jnp.log(jnp.abs(response)), jnp.angle(response)], axis=-1)
     designs = (jnp.asarray(gk), jnp.asarray(gz), jnp.asarray(off))
-    out = _fit(jnp.asarray(freq), obs, jnp.broadcast_to(weights, obs.shape), jnp.asarray(z0),
-               jnp.asarray(learning_rate), designs, steps=steps, polish_steps=polish_steps,
-               absolute_sigma=absolute_sigma)
+    out = _fit(
+        jnp.asarray(freq),
+        obs,
+        jnp.broadcast_to(weights, obs.shape),
+        jnp.asarray(z0),
+        jnp.asarray(learning_rate),
+        designs,
+        steps=steps,
+        polish_steps=polish_steps,
+        absolute_sigma=absolute_sigma,
+    )
     out["converged"] = jnp.isfinite(out["cost"]) & (out["grad_norm"] <= gtol * (1 + out["cost"]))
     if not batched:
         out = {k: v[0] for k, v in out.items()}
-    return ImpFit(freq_hz=jnp.asarray(freq), **out, variant=variant, degree=degree,
-                  zeta_fixed=None if zeta is None else float(zeta), absolute_sigma=absolute_sigma)
+    return ImpFit(
+        freq_hz=jnp.asarray(freq),
+        **out,
+        variant=variant,
+        degree=degree,
+        zeta_fixed=None if zeta is None else float(zeta),
+        absolute_sigma=absolute_sigma,
+    )
 
 
 def _with_init(z0, init):
@@ -227,8 +249,9 @@ def _with_init(z0, init):
         return z0
     init = np.asarray(init, dtype=np.float64)
     if init.shape != z0.shape[-1:]:
-        raise ValueError(f"init must have shape ({z0.shape[-1]},) for this variant, got "
-                         f"{init.shape}")
+        raise ValueError(
+            f"init must have shape ({z0.shape[-1]},) for this variant, got {init.shape}"
+        )
     if not np.all(np.isfinite(init)):
         raise ValueError("init must be finite")
     z0[:, 0] = init
@@ -238,8 +261,12 @@ def _with_init(z0, init):
 def _check_options(variant, degree, zeta, n_starts, steps, polish_steps, learning_rate, gtol):
     if variant not in IMP_VARIANTS:
         raise ValueError(f"variant must be one of {IMP_VARIANTS}, got {variant!r}")
-    for name, value, least in (("degree", degree, 0), ("n_starts", n_starts, 1),
-                               ("steps", steps, 0), ("polish_steps", polish_steps, 0)):
+    for name, value, least in (
+        ("degree", degree, 0),
+        ("n_starts", n_starts, 1),
+        ("steps", steps, 0),
+        ("polish_steps", polish_steps, 0),
+    ):
         check_int(name, value, least)
     if zeta is not None:
         if np.ndim(zeta) != 0:
@@ -274,20 +301,25 @@ def _starts(freq, response, gk, gz, off, n_starts):
     pade = (1 - x / 2 + x**2 / 12) / (1 + x / 2 + x**2 / 12)  # (S, F)
     denom = np.where(np.abs(1 - response) < 1e-9, 1e-9, 1 - response)
     h = (response / denom)[:, None, :] / pade  # (N, S, F)
-    basis = np.stack(np.broadcast_arrays(1 / (s + k3[:, None]), 1 / (s * (s + k3[:, None])),
-                                         -0.5j / w**2 + 0 * k3[:, None]), axis=-1)  # (S, F, 3)
+    basis = np.stack(
+        np.broadcast_arrays(
+            1 / (s + k3[:, None]), 1 / (s * (s + k3[:, None])), -0.5j / w**2 + 0 * k3[:, None]
+        ),
+        axis=-1,
+    )  # (S, F, 3)
     a = basis[None] / np.abs(h)[..., None]
     b = h / np.abs(h)
     a_real = np.concatenate([a.real, a.imag], axis=-2)
     b_real = np.concatenate([b.real, b.imag], axis=-1)
-    coef = np.linalg.solve(np.einsum("nsfi,nsfj->nsij", a_real, a_real) + 1e-12 * np.eye(3),
-                           np.einsum("nsfi,nsf->nsi", a_real, b_real)[..., None])[..., 0]
+    coef = np.linalg.solve(
+        np.einsum("nsfi,nsfj->nsij", a_real, a_real) + 1e-12 * np.eye(3),
+        np.einsum("nsfi,nsf->nsi", a_real, b_real)[..., None],
+    )[..., 0]
     k1, k2, g = (np.clip(coef[..., i], 1e-3, None) for i in range(3))
     zeta0 = np.exp(off.mean()) if gz.shape[1] == 0 else 0.1
     shared = np.log(np.stack(np.broadcast_arrays(k1, k2, k3, np.maximum(tau, 1e-3)), -1))
     n = freq.shape[0]
-    ck = np.einsum("qf,nsf->nsq", np.linalg.pinv(gk), np.log(g * zeta0)[..., None]
-                   * np.ones(n))
+    ck = np.einsum("qf,nsf->nsq", np.linalg.pinv(gk), np.log(g * zeta0)[..., None] * np.ones(n))
     cz = np.linalg.pinv(gz) @ (np.full(n, np.log(0.1)) - off)
     cz = np.broadcast_to(cz, ck.shape[:2] + cz.shape)
     return np.concatenate([shared, ck, cz], axis=-1)
@@ -297,8 +329,8 @@ def _unpack(z, designs):
     gk, gz, off = designs
     zc = jnp.clip(z, -_Z_CLIP, _Z_CLIP)
     qk = gk.shape[1]
-    log_k4 = jnp.clip(gk @ zc[4:4 + qk], -_Z_CLIP, _Z_CLIP)
-    log_zeta = jnp.clip(gz @ zc[4 + qk:] + off, -_Z_CLIP, _Z_CLIP)
+    log_k4 = jnp.clip(gk @ zc[4 : 4 + qk], -_Z_CLIP, _Z_CLIP)
+    log_zeta = jnp.clip(gz @ zc[4 + qk :] + off, -_Z_CLIP, _Z_CLIP)
     return jnp.exp(zc[:4]), jnp.exp(log_k4), jnp.exp(log_zeta)
 
 
@@ -315,15 +347,15 @@ def _residuals(z, freq, obs, weight, designs):
 def _fit(freq, obs, weight, z0, lr, designs, *, steps, polish_steps, absolute_sigma):
     def one_start(z, o, w):
         res = functools.partial(_residuals, freq=freq, obs=o, weight=w, designs=designs)
-        return adam_then_levenberg_marquardt(lambda v: (res(v), jax.jacfwd(res)(v)), z, lr,
-                                             steps, polish_steps)
+        return adam_then_levenberg_marquardt(
+            lambda v: (res(v), jax.jacfwd(res)(v)), z, lr, steps, polish_steps
+        )
 
     def one_dataset(zs, o, w):
         z, r, jac = jax.vmap(one_start, in_axes=(0, None, None))(zs, o, w)
         cost = jnp.sum(r**2, axis=1)
         best = jnp.argmin(jnp.where(jnp.isfinite(cost), cost, jnp.inf))
-        return _report(z[best], r[best], jac[best], designs, absolute_sigma) | {
-            "start_index": best}
+        return _report(z[best], r[best], jac[best], designs, absolute_sigma) | {"start_index": best}
 
     return jax.vmap(one_dataset)(z0, obs, weight)
 
@@ -333,8 +365,9 @@ def _report(z, r, jac, designs, absolute_sigma):
     Jacobian `jac`)."""
     cost = r @ r
     summary = summarise(jac)
-    sigma2 = (jnp.ones_like(cost) if absolute_sigma
-              else residual_variance(cost, r.shape[0], summary.rank))
+    sigma2 = (
+        jnp.ones_like(cost) if absolute_sigma else residual_variance(cost, r.shape[0], summary.rank)
+    )
     cov, null = covariance(jac, sigma2)
 
     def derived(v):
@@ -345,14 +378,24 @@ def _report(z, r, jac, designs, absolute_sigma):
     shared, k4, zeta = _unpack(z, designs)
     n = k4.shape[0]
     if designs[1].shape[1] == 0:  # zeta fixed: known exactly
-        se = se.at[4 + n:4 + 2 * n].set(0.0)
+        se = se.at[4 + n : 4 + 2 * n].set(0.0)
     return dict(
-        shared=shared, k4=k4, zeta=zeta, z=z, cost=cost,
-        grad_norm=jnp.linalg.norm(2 * jac.T @ r), jacobian=jac,
-        singular_values=summary.singular_values, rank=summary.rank,
-        condition_number=summary.condition_number, sigma2=sigma2, cov=cov,
-        stderr_shared=se[:4], stderr_k4=se[4:4 + n], stderr_zeta=se[4 + n:4 + 2 * n],
-        stderr_ratio=se[4 + 2 * n:],
+        shared=shared,
+        k4=k4,
+        zeta=zeta,
+        z=z,
+        cost=cost,
+        grad_norm=jnp.linalg.norm(2 * jac.T @ r),
+        jacobian=jac,
+        singular_values=summary.singular_values,
+        rank=summary.rank,
+        condition_number=summary.condition_number,
+        sigma2=sigma2,
+        cov=cov,
+        stderr_shared=se[:4],
+        stderr_k4=se[4 : 4 + n],
+        stderr_zeta=se[4 + n : 4 + 2 * n],
+        stderr_ratio=se[4 + 2 * n :],
     )
 
 
@@ -383,8 +426,10 @@ def bootstrap_imp(fit: ImpFit, data: BodeData, *, key, n_resamples: int = 100, *
     if isinstance(n_resamples, bool) or not isinstance(n_resamples, int) or n_resamples < 2:
         raise ValueError(f"n_resamples must be an int >= 2, got {n_resamples!r}")
     if not np.isfinite(float(fit.sigma2)):
-        raise ValueError("fit has no residual degrees of freedom (sigma2 is NaN): give SDs and "
-                         "absolute_sigma=True, or use a variant with fewer parameters")
+        raise ValueError(
+            "fit has no residual degrees of freedom (sigma2 is NaN): give SDs and "
+            "absolute_sigma=True, or use a variant with fewer parameters"
+        )
     key_mag, key_phase = jax.random.split(key)
     sd = jnp.sqrt(fit.sigma2) / _weights(data, fit.absolute_sigma)
     n = fit.freq_hz.shape[0]
@@ -392,10 +437,27 @@ def bootstrap_imp(fit: ImpFit, data: BodeData, *, key, n_resamples: int = 100, *
     e_mag = sd[:n] * jax.random.normal(key_mag, shape, dtype=sd.dtype)
     e_phase = sd[n:] * jax.random.normal(key_phase, shape, dtype=sd.dtype)
     t = fit.response()
-    sds = {} if data.gain_sd is None else dict(
-        gain_sd=jnp.broadcast_to(data.gain_sd, shape),
-        phase_sd_deg=jnp.broadcast_to(data.phase_sd_deg, shape))
-    synthetic = BodeData(fit.freq_hz, jnp.abs(t) * jnp.exp(e_mag),
-                         jnp.degrees(jnp.angle(t) + e_phase), **sds, source="bootstrap")
-    return fit_imp(synthetic, variant=fit.variant, degree=fit.degree, zeta=fit.zeta_fixed,
-                   absolute_sigma=fit.absolute_sigma, init=fit.z, **options)
+    sds = (
+        {}
+        if data.gain_sd is None
+        else dict(
+            gain_sd=jnp.broadcast_to(data.gain_sd, shape),
+            phase_sd_deg=jnp.broadcast_to(data.phase_sd_deg, shape),
+        )
+    )
+    synthetic = BodeData(
+        fit.freq_hz,
+        jnp.abs(t) * jnp.exp(e_mag),
+        jnp.degrees(jnp.angle(t) + e_phase),
+        **sds,
+        source="bootstrap",
+    )
+    return fit_imp(
+        synthetic,
+        variant=fit.variant,
+        degree=fit.degree,
+        zeta=fit.zeta_fixed,
+        absolute_sigma=fit.absolute_sigma,
+        init=fit.z,
+        **options,
+    )

@@ -168,8 +168,11 @@ def _check_inputs(freq_hz, cp, bounds):
 
 
 def _check_options(n_starts, steps, polish_steps, learning_rate, gtol):
-    for name, value, least in (("n_starts", n_starts, 1), ("steps", steps, 0),
-                               ("polish_steps", polish_steps, 0)):
+    for name, value, least in (
+        ("n_starts", n_starts, 1),
+        ("steps", steps, 0),
+        ("polish_steps", polish_steps, 0),
+    ):
         check_int(name, value, least)
     check_positive("learning_rate", learning_rate)
     check_positive("gtol", gtol)

@@ -121,15 +121,28 @@ def fit_time_domain(
     z0 = _initial(init, len(names))
     _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz)
     omega = None if oscillator_hz is None else jnp.asarray(2 * np.pi * float(oscillator_hz))
-    out = _fit(z0, data, omega, jnp.asarray(learning_rate), steps=steps,
-               polish_steps=polish_steps, substeps=substeps)
+    out = _fit(
+        z0,
+        data,
+        omega,
+        jnp.asarray(learning_rate),
+        steps=steps,
+        polish_steps=polish_steps,
+        substeps=substeps,
+    )
     params, stderr, cov, cost, gnorm, abscissa, n = out
     converged = jnp.isfinite(cost) & (gnorm <= gtol * (1 + cost)) & (abscissa < 0)
     out = (params, stderr, cov, cost, gnorm, abscissa, converged, n)
     if not data.batched:
         out = tuple(x[0] for x in out)
-    return TimeDomainFit(*out, names=names, oscillator_hz=oscillator_hz, steps=steps,
-                         polish_steps=polish_steps, substeps=substeps)
+    return TimeDomainFit(
+        *out,
+        names=names,
+        oscillator_hz=oscillator_hz,
+        steps=steps,
+        polish_steps=polish_steps,
+        substeps=substeps,
+    )
 
 
 def time_domain_cost(
@@ -173,8 +186,11 @@ def _initial(init, n):
 
 
 def _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz):
-    for name, value, least in (("steps", steps, 0), ("polish_steps", polish_steps, 0),
-                               ("substeps", substeps, 1)):
+    for name, value, least in (
+        ("steps", steps, 0),
+        ("polish_steps", polish_steps, 0),
+        ("substeps", substeps, 1),
+    ):
         check_int(name, value, least)
     check_positive("learning_rate", learning_rate)
     check_positive("gtol", gtol)
@@ -188,8 +204,9 @@ def _residuals(z, data, omega, substeps, adjoint, clip=True):
     """(N, trials * S) residuals `(y - fish) / scale` (zero at NaN samples) for `z` (N, P)."""
     params = jnp.exp(jnp.clip(z, -_Z_CLIP, _Z_CLIP) if clip else z)
     ts, coeffs, fish, mask, scale = data
-    y = periodic_response(params, ts, coeffs, omega=omega, substeps=substeps,
-                          solver=diffrax.Tsit5(), adjoint=adjoint)
+    y = periodic_response(
+        params, ts, coeffs, omega=omega, substeps=substeps, solver=diffrax.Tsit5(), adjoint=adjoint
+    )
     r = jnp.where(mask, (y - fish) / scale[:, None, None], 0.0)
     return r.reshape(r.shape[0], -1)
 
@@ -275,8 +292,14 @@ def _levenberg_marquardt_batch(res_jac, z0, n_steps):
 
     n = z0.shape[0]
     shapes = jax.eval_shape(res_jac, z0)
-    init = (z0, z0, jnp.zeros(shapes[0].shape, z0.dtype), jnp.zeros(shapes[1].shape, z0.dtype),
-            jnp.full(n, jnp.inf, z0.dtype), jnp.full(n, 1e-3, z0.dtype))
+    init = (
+        z0,
+        z0,
+        jnp.zeros(shapes[0].shape, z0.dtype),
+        jnp.zeros(shapes[1].shape, z0.dtype),
+        jnp.full(n, jnp.inf, z0.dtype),
+        jnp.full(n, 1e-3, z0.dtype),
+    )
     (_, z, r, jac, _, _), _ = jax.lax.scan(step, init, length=n_steps + 1)
     return z, r, jac
 
@@ -314,7 +337,9 @@ def bootstrap_time_domain(fish_x, refuge_x, *, key, n_resamples: int = 20, **opt
         raise ValueError(f"n_resamples must be an int >= 2, got {n_resamples!r}")
     fish, refuge = np.asarray(fish_x), np.asarray(refuge_x)
     if fish.ndim != 2 or fish.shape != refuge.shape:
-        raise ValueError(f"fish_x and refuge_x must be (trials, S) of one dataset, got "
-                         f"{fish.shape} and {refuge.shape}")
+        raise ValueError(
+            f"fish_x and refuge_x must be (trials, S) of one dataset, got "
+            f"{fish.shape} and {refuge.shape}"
+        )
     rows = np.asarray(jax.random.randint(key, (n_resamples, fish.shape[0]), 0, fish.shape[0]))
     return fit_time_domain(fish[rows], refuge[rows], **options)

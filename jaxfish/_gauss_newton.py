@@ -111,8 +111,10 @@ def open_loop_uncertainty(fit, freq_hz, cp) -> tuple[Float[Array, "*N 4"], Float
         raise TypeError(f"fit must be a jf.OpenLoopFit, got {type(fit).__name__}")
     cp = jnp.asarray(cp)
     if cp.shape != fit.params.shape[:-1] + (jnp.shape(freq_hz)[0],):
-        raise ValueError(f"cp {cp.shape} does not match fit.params {fit.params.shape} and "
-                         f"freq_hz {jnp.shape(freq_hz)}")
+        raise ValueError(
+            f"cp {cp.shape} does not match fit.params {fit.params.shape} and "
+            f"freq_hz {jnp.shape(freq_hz)}"
+        )
     w = 2 * jnp.pi * jnp.asarray(freq_hz, fit.params.dtype)
     flat_p, flat_cp = fit.params.reshape(-1, 4), cp.reshape(-1, cp.shape[-1])
     stderr, cov = _open_loop_uncertainty(flat_p, flat_cp, w)
@@ -164,8 +166,9 @@ def adam_then_levenberg_marquardt(res, z0: Float[Array, " P"], lr, steps: int, p
         z, r, jac = (jnp.where(i == steps - 1, b, x) for b, x in zip(best, (z, r, jac)))
         hess, grad = jac.T @ jac, jac.T @ r
         with jax.numpy_dtype_promotion("standard"):  # optax's int32 step count
-            updates, new_state = optimiser.update(jnp.where(jnp.isfinite(grad), 2 * grad, 0.0),
-                                                  state)
+            updates, new_state = optimiser.update(
+                jnp.where(jnp.isfinite(grad), 2 * grad, 0.0), state
+            )
         d = jnp.diag(hess)
         damping = lam * (d + 1e-12 * jnp.max(d) + jnp.finfo(d.dtype).tiny)
         lm = z - cho_solve(cho_factor(hess + jnp.diag(damping), lower=True), grad)

@@ -88,11 +88,21 @@ def grid(model=None, identifier=None, stimulus=None, *, theta0=DEFAULT_THETA0, *
             theta = values
             continue
         key = _owner(name, modules)
-        modules[key] = eqx.tree_at(lambda m, n=name: getattr(m, n), modules[key],
-                                   jnp.asarray(values), is_leaf=lambda x: x is None)
+        modules[key] = eqx.tree_at(
+            lambda m, n=name: getattr(m, n),
+            modules[key],
+            jnp.asarray(values),
+            is_leaf=lambda x: x is None,
+        )
     for key, module in modules.items():
         # Rebuild so the new values are converted and validated like any input.
         fields = {f.name: getattr(module, f.name) for f in dataclasses.fields(module)}
         modules[key] = type(module)(**fields)
-    return Grid(modules["model"], modules["identifier"], modules["stimulus"],
-                jnp.asarray(theta), axes, coords)
+    return Grid(
+        modules["model"],
+        modules["identifier"],
+        modules["stimulus"],
+        jnp.asarray(theta),
+        axes,
+        coords,
+    )

@@ -46,8 +46,13 @@ def tableau_of(method: str) -> Tableau:
     if method in ("tsit5", "dopri5"):
         t = (diffrax.Tsit5 if method == "tsit5" else diffrax.Dopri5).tableau
         a = tuple(tuple(float(v) for v in row) for row in t.a_lower)
-        return Tableau(a, tuple(float(v) for v in t.b_sol), tuple(float(v) for v in t.b_error),
-                       error_order=5, fsal=True)
+        return Tableau(
+            a,
+            tuple(float(v) for v in t.b_sol),
+            tuple(float(v) for v in t.b_error),
+            error_order=5,
+            fsal=True,
+        )
     if method == "rk4":
         a = ((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0))
         return Tableau(a, (1 / 6, 1 / 3, 1 / 3, 1 / 6), None, error_order=4, fsal=False)
@@ -72,8 +77,11 @@ def rk_step(f, tab: Tableau, y: Lanes, k1: Lanes, h: Array, args):
     else:
         y1 = _axpy(y, h, list(zip(tab.b, ks)))
         k_last = None
-    err = None if tab.b_error is None else _axpy(tuple(jnp.zeros_like(v) for v in y), h,
-                                                  list(zip(tab.b_error, ks)))
+    err = (
+        None
+        if tab.b_error is None
+        else _axpy(tuple(jnp.zeros_like(v) for v in y), h, list(zip(tab.b_error, ks)))
+    )
     return y1, k_last, err
 
 
@@ -97,8 +105,11 @@ def initial_step(f, y0: Lanes, k0: Lanes, args, order: int, rtol, atol, span: Ar
     k1 = f(y1, args)
     d2 = jnp.sqrt(sum(jnp.square((a - b) / s) for a, b, s in zip(k1, k0, scale)) / n) / h0
     dmax = jnp.maximum(d1, d2)
-    h1 = jnp.where(dmax <= 1e-15, jnp.maximum(1e-6, h0 * 1e-3),
-                   (0.01 / jnp.maximum(dmax, 1e-300)) ** (1.0 / order))
+    h1 = jnp.where(
+        dmax <= 1e-15,
+        jnp.maximum(1e-6, h0 * 1e-3),
+        (0.01 / jnp.maximum(dmax, 1e-300)) ** (1.0 / order),
+    )
     return jnp.minimum(jnp.minimum(100 * h0, h1), span)
 
 
@@ -161,8 +172,11 @@ def integrate(
         dt = 0.0
     k0 = f(y0, args)
     span = t1 - t0
-    h0 = (initial_step(f, y0, k0, args, tab.error_order, rtol, atol, span) if adaptive
-          else jnp.full_like(span, dt))
+    h0 = (
+        initial_step(f, y0, k0, args, tab.error_order, rtol, atol, span)
+        if adaptive
+        else jnp.full_like(span, dt)
+    )
     zero = jnp.zeros(span.shape, jnp.int32)
     status0 = jnp.where(span > 0, RUNNING, DONE).astype(jnp.int32)
 

@@ -36,13 +36,22 @@ TWO_PI = 2.0 * np.pi
 # triangular (diagonal q_diag, off-diagonal q_offdiag); r_hat0 = r(0) + amplitude *
 # (u1, w0 u2) with u1, u2 from r_hat0_offset (so it starts "a few amplitudes" away).
 DEFAULT_RANGES: dict[str, tuple[float, float]] = {
-    "k1": (2.5, 3.8), "k2": (0.4, 4.6), "k3": (1.5, 4.1),  # fish "hope" fits (REFERENCES)
+    "k1": (2.5, 3.8),
+    "k2": (0.4, 4.6),
+    "k3": (1.5, 4.1),  # fish "hope" fits (REFERENCES)
     "tau": (0.078, 0.149),
-    "k4": (0.5, 6.0), "zeta": (0.02, 1.0),
+    "k4": (0.5, 6.0),
+    "zeta": (0.02, 1.0),
     "gamma": (50.0, 400.0),
-    "am_a": (1.0, 8.0), "am_b": (0.0, 16.0), "am_c": (1.0, 8.0),
-    "q_diag": (0.3, 2.0), "q_offdiag": (-1.0, 1.0), "q_eps": (0.1, 0.1),
-    "freq_hz": (0.1, 2.05), "amplitude": (0.3, 2.0), "phase": (0.0, TWO_PI),
+    "am_a": (1.0, 8.0),
+    "am_b": (0.0, 16.0),
+    "am_c": (1.0, 8.0),
+    "q_diag": (0.3, 2.0),
+    "q_offdiag": (-1.0, 1.0),
+    "q_eps": (0.1, 0.1),
+    "freq_hz": (0.1, 2.05),
+    "amplitude": (0.3, 2.0),
+    "phase": (0.0, TWO_PI),
     "theta0": (-((TWO_PI * 2.5) ** 2), 20.0),
     "r_hat0_offset": (-3.0, 3.0),
 }
@@ -79,8 +88,7 @@ def _check_key(key):
         return key
     if isinstance(key, (jax.Array, np.ndarray)) and key.shape == (2,) and key.dtype == np.uint32:
         return jax.random.wrap_key_data(jnp.asarray(key))
-    raise TypeError("key must be a JAX PRNG key (jax.random.key(seed)), got "
-                    f"{type(key).__name__}")
+    raise TypeError(f"key must be a JAX PRNG key (jax.random.key(seed)), got {type(key).__name__}")
 
 
 def sample_parameters(key, n: int, ranges: dict | None = None) -> dict[str, np.ndarray]:
@@ -95,8 +103,9 @@ def sample_parameters(key, n: int, ranges: dict | None = None) -> dict[str, np.n
     lo = jnp.array([span[k][0] for k in names])
     hi = jnp.array([span[k][1] for k in names])
     # Fixed blocks of sample indices: one compiled program for every n.
-    draws = np.concatenate([np.asarray(_draw(key, jnp.arange(i, i + _BLOCK), lo, hi))
-                            for i in range(0, n, _BLOCK)])[:n]
+    draws = np.concatenate(
+        [np.asarray(_draw(key, jnp.arange(i, i + _BLOCK), lo, hi)) for i in range(0, n, _BLOCK)]
+    )[:n]
     s = {k: draws[:, j] for j, k in enumerate(names)}
     return {k: np.asarray(v) for k, v in complete_sample(s).items()}
 
@@ -111,8 +120,7 @@ def _draw(key, idx, lo, hi):
 
     def one(i):
         keys = jax.random.split(jax.random.fold_in(key, i), lo.shape[0])
-        return jax.vmap(lambda k, a, b: jax.random.uniform(k, (), minval=a, maxval=b))(
-            keys, lo, hi)
+        return jax.vmap(lambda k, a, b: jax.random.uniform(k, (), minval=a, maxval=b))(keys, lo, hi)
 
     return jax.vmap(one)(idx)
 
@@ -122,14 +130,15 @@ def complete_sample(c: dict) -> dict:
     (differentiable; `u1, u2` are the offsets of `r_hat0` from `r(0)` in amplitudes)."""
     c = dict(c)
     one = jnp.ones_like(c["am_a"])
-    am = jnp.stack([jnp.stack([-c["am_a"], one], -1), jnp.stack([-c["am_b"], -c["am_c"]], -1)],
-                   -2)
-    low = jnp.stack([jnp.stack([c["q_diag"], 0 * one], -1),
-                     jnp.stack([c["q_offdiag"], c["q_diag"]], -1)], -2)
+    am = jnp.stack([jnp.stack([-c["am_a"], one], -1), jnp.stack([-c["am_b"], -c["am_c"]], -1)], -2)
+    low = jnp.stack(
+        [jnp.stack([c["q_diag"], 0 * one], -1), jnp.stack([c["q_offdiag"], c["q_diag"]], -1)], -2
+    )
     q = low @ jnp.swapaxes(low, -1, -2) + c["q_eps"][..., None, None] * jnp.eye(2)
     w0, a, phi = TWO_PI * c["freq_hz"], c["amplitude"], c["phase"]
-    r_hat0 = jnp.stack([a * jnp.sin(phi) + a * c["u1"],
-                        a * w0 * jnp.cos(phi) + a * w0 * c["u2"]], -1)
+    r_hat0 = jnp.stack(
+        [a * jnp.sin(phi) + a * c["u1"], a * w0 * jnp.cos(phi) + a * w0 * c["u2"]], -1
+    )
     return {**c, "Am": am, "Q": 0.5 * (q + jnp.swapaxes(q, -1, -2)), "r_hat0": r_hat0}
 
 
@@ -143,8 +152,18 @@ def sample_modules(s: dict):
 
 def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_steps) -> dict:
     """One simulated sample reduced to the signals the rates need (sampled at `ts`)."""
-    traj = simulate(model, ident, stim, t1=t1, ts=ts, theta0=theta0, r_hat0=r_hat0,
-                    rtol=rtol, atol=atol, max_steps=max_steps)
+    traj = simulate(
+        model,
+        ident,
+        stim,
+        t1=t1,
+        ts=ts,
+        theta0=theta0,
+        r_hat0=r_hat0,
+        rtol=rtol,
+        atol=atol,
+        max_steps=max_steps,
+    )
     w0 = stim.ideal_omega
     d_r = traj.r_hat - traj.r
     # safe_sqrt: l(0) = 0, and the norm's gradient there must be finite for the search.
@@ -160,21 +179,20 @@ def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_ste
 
 
 @functools.cache
-def _chunk_program(devices: tuple, t1: float, num_ts: int, rtol: float, atol: float,
-                   max_steps: int):
+def _chunk_program(
+    devices: tuple, t1: float, num_ts: int, rtol: float, atol: float, max_steps: int
+):
     ts = np.linspace(0.0, t1, num_ts)
 
     def run(model, ident, stim, theta0, r_hat0):
-        fn = functools.partial(series_of, ts=ts, t1=t1, rtol=rtol, atol=atol,
-                               max_steps=max_steps)
+        fn = functools.partial(series_of, ts=ts, t1=t1, rtol=rtol, atol=atol, max_steps=max_steps)
         return jax.vmap(fn)(model, ident, stim, theta0, r_hat0)
 
     if len(devices) == 1:
         return jax.jit(run)
     spec = PartitionSpec("lanes")
     mesh = Mesh(np.array(devices), ("lanes",))
-    return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=spec, out_specs=spec,
-                                 check_vma=False))
+    return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
 
 
 def _simulate_chunk(s, idx, program, size):
@@ -189,7 +207,7 @@ def _simulate_chunk(s, idx, program, size):
 def _run(s, idx_all, program, size, store, progress, desc):
     """Simulate the samples `idx_all` in chunks of `size` (resuming from `store`); the
     series come back in the order of `idx_all`."""
-    chunks = [idx_all[i:i + size] for i in range(0, idx_all.size, size)]
+    chunks = [idx_all[i : i + size] for i in range(0, idx_all.size, size)]
     series = {}
     for i, idx in enumerate(_bar(chunks, progress, desc)):
         part = store.load(i) if store is not None and store.has(i) else None
@@ -199,7 +217,8 @@ def _run(s, idx_all, program, size, store, progress, desc):
                 store.save(i, idx, part)
         for k, v in part.items():
             series.setdefault(k, np.zeros((idx_all.size,) + v.shape[1:], v.dtype))[
-                i * size:i * size + idx.size] = v
+                i * size : i * size + idx.size
+            ] = v
     return series
 
 
@@ -249,25 +268,46 @@ def monte_carlo_stability(
 
     A `MonteCarloResult` (per-sample arrays, `.summary()`, `.counterexamples()`).
     """
-    _check_settings(n, chunk_size, extend, extensions, t1=t1, sample_hz=sample_hz, rtol=rtol,
-                    atol=atol, floor=floor, start_fraction=start_fraction)
+    _check_settings(
+        n,
+        chunk_size,
+        extend,
+        extensions,
+        t1=t1,
+        sample_hz=sample_hz,
+        rtol=rtol,
+        atol=atol,
+        floor=floor,
+        start_fraction=start_fraction,
+    )
     s = sample_parameters(key, n, ranges)
     model, ident, stim = sample_modules(s)
     lam = -np.asarray(spectral_abscissa_batched(model, TWO_PI * s["freq_hz"]))
     devices = tuple(jax.local_devices() if devices is None else devices)
     size = -(-chunk_size // len(devices)) * len(devices)
-    fingerprint = ["monte_carlo_stability", np.asarray(jax.random.key_data(_check_key(key))),
-                   n, repr(sorted(check_ranges(ranges).items())), sample_hz, rtol, atol,
-                   max_steps, size, *(s[k] for k in sorted(s))]
+    fingerprint = [
+        "monte_carlo_stability",
+        np.asarray(jax.random.key_data(_check_key(key))),
+        n,
+        repr(sorted(check_ranges(ranges).items())),
+        sample_hz,
+        rtol,
+        atol,
+        max_steps,
+        size,
+        *(s[k] for k in sorted(s)),
+    ]
     fit = dict(floor=floor, start_fraction=start_fraction)
 
     def run(idx, duration, sub, desc):
         num_ts = int(round(sample_hz * duration)) + 1
         steps = int(max_steps * duration / t1)  # the step count grows with the duration
-        program = _chunk_program(devices, float(duration), num_ts, float(rtol), float(atol),
-                                 steps)
-        store = None if out is None else SweepStore(
-            pathlib.Path(out) / sub, fingerprint + [duration, idx])
+        program = _chunk_program(devices, float(duration), num_ts, float(rtol), float(atol), steps)
+        store = (
+            None
+            if out is None
+            else SweepStore(pathlib.Path(out) / sub, fingerprint + [duration, idx])
+        )
         # A short run (the extended pass) gets a chunk no larger than it needs.
         run_size = min(size, -(-idx.size // len(devices)) * len(devices))
         series = _run(s, idx, program, run_size, store, progress, desc)
@@ -286,8 +326,12 @@ def monte_carlo_stability(
         if not slow.size:
             break
         duration = t1 * extend**p
-        long_series, long_ts = run(slow, duration, "extended" + ("" if p == 1 else f"-{p}"),
-                                   f"jaxfish monte carlo ({duration:g} s)")
+        long_series, long_ts = run(
+            slow,
+            duration,
+            "extended" + ("" if p == 1 else f"-{p}"),
+            f"jaxfish monte carlo ({duration:g} s)",
+        )
         sub = {k: v[slow] for k, v in s.items()}
         for k, v in measure_rates(sub, lam[slow], long_series, long_ts, **fit).items():
             m[k][slow] = v

@@ -9,13 +9,28 @@ from jaxtyping import Array, Float
 
 TWO_PI = 2.0 * np.pi
 # Measurements also kept as `<key>_base`: as fitted within the base t1, before longer runs.
-BASE_KEYS = ("rate_l", "nu", "l_clean", "nu_clean", "l_t0", "l_t1", "theta_error_in_window",
-             "t1_used")
+BASE_KEYS = (
+    "rate_l",
+    "nu",
+    "l_clean",
+    "nu_clean",
+    "l_t0",
+    "l_t1",
+    "theta_error_in_window",
+    "t1_used",
+)
 
 
-def fit_decay_rate(t, v, *, floor: float = 1e-10, start_fraction: float = 1e-2,
-                   min_window: float = 10.0, min_drop: float = 1e3,
-                   min_points: int = 20) -> tuple[float, float, float, bool]:
+def fit_decay_rate(
+    t,
+    v,
+    *,
+    floor: float = 1e-10,
+    start_fraction: float = 1e-2,
+    min_window: float = 10.0,
+    min_drop: float = 1e3,
+    min_points: int = 20,
+) -> tuple[float, float, float, bool]:
     """Exponential decay rate of `v(t) > 0` by log-linear least squares over a clean window.
 
     The fit is to the envelope `E(t) = max_{s >= t} v(s)` (the tightest non-increasing
@@ -46,8 +61,9 @@ def fit_decay_rate(t, v, *, floor: float = 1e-10, start_fraction: float = 1e-2,
         i0 = int(np.argmax(below))
         at_floor = (idx >= i0) & (v <= floor)
         i1 = int(np.argmax(at_floor)) if at_floor.any() else v.size
-        if i1 - i0 >= min_points and (t[i1 - 1] - t[i0] >= min_window
-                                      or future[i0] >= min_drop * future[i1 - 1]):
+        if i1 - i0 >= min_points and (
+            t[i1 - 1] - t[i0] >= min_window or future[i0] >= min_drop * future[i1 - 1]
+        ):
             sel = slice(i0, i1)
             slope = np.polyfit(t[sel], np.log(future[sel]), 1)[0]
             return float(-slope), float(t[i0]), float(t[i1 - 1]), True
@@ -67,8 +83,13 @@ def fit_decay_rate(t, v, *, floor: float = 1e-10, start_fraction: float = 1e-2,
 
 
 def _fits(ts, values, floors, start_fraction):
-    out = np.array([fit_decay_rate(ts, v, floor=f, start_fraction=start_fraction)
-                    for v, f in zip(values, floors)], dtype=float).reshape(-1, 4)
+    out = np.array(
+        [
+            fit_decay_rate(ts, v, floor=f, start_fraction=start_fraction)
+            for v, f in zip(values, floors)
+        ],
+        dtype=float,
+    ).reshape(-1, 4)
     return out[:, 0], out[:, 1], out[:, 2], out[:, 3].astype(bool)
 
 
@@ -77,12 +98,15 @@ def measure_rates(s, lam, series, ts, *, floor, start_fraction) -> dict[str, np.
     n = lam.shape[0]
     w0 = TWO_PI * s["freq_hz"]
     finite = series["success"].astype(bool) & np.all(
-        np.isfinite(series["id_err"]) & np.isfinite(series["l_norm"]), axis=1)
+        np.isfinite(series["id_err"]) & np.isfinite(series["l_norm"]), axis=1
+    )
     m = {"lam": lam, "finite": finite, "hurwitz": lam > 0}
     m["nu"], m["nu_t0"], m["nu_t1"], m["nu_clean"] = _fits(
-        ts, series["id_err"], floor * (1.0 + w0**2), start_fraction)
+        ts, series["id_err"], floor * (1.0 + w0**2), start_fraction
+    )
     m["rate_l"], m["l_t0"], m["l_t1"], m["l_clean"] = _fits(
-        ts, series["l_norm"], np.full(n, floor), start_fraction)
+        ts, series["l_norm"], np.full(n, floor), start_fraction
+    )
     # How far the identifier still is from theta where the |l| fit starts: Prop. 2's proof
     # linearises omega_hat - w0 ~ dtheta / (2 w0), valid only once this is small.
     start = np.clip(np.searchsorted(ts, np.nan_to_num(m["l_t0"])), 0, ts.size - 1)
@@ -90,8 +114,9 @@ def measure_rates(s, lam, series, ts, *, floor, start_fraction) -> dict[str, np.
     late = ts >= 0.5 * ts[-1]
     with np.errstate(divide="ignore", invalid="ignore"):
         logx = np.log(series["x_norm"][:, late])
-        m["x_growth"] = np.array([np.polyfit(ts[late], lx, 1)[0] if np.all(np.isfinite(lx))
-                                  else np.nan for lx in logx])
+        m["x_growth"] = np.array(
+            [np.polyfit(ts[late], lx, 1)[0] if np.all(np.isfinite(lx)) else np.nan for lx in logx]
+        )
     for k in ("convergence_time", "theta_hat_max", "num_steps"):
         m[k] = np.asarray(series[k])
     return m
@@ -127,19 +152,26 @@ def explain(row: dict, threshold: float) -> str:
             f"window |theta_hat - theta| / w0^2 is still {row['theta_error_in_window']:.2g}; "
             "|l| follows omega_hat - w0 nonlinearly there (the proof's A_p(t) ~ f(t) "
             "linearisation holds only once this is small), so its rate is still rising "
-            "towards min(lambda, nu)")
+            "towards min(lambda, nu)"
+        )
     if not (row["l_clean"] and row["nu_clean"]):
-        reasons.append(f"no clean decay window within t1 = {row['t1_used']:g} s: fitted over "
-                       "the second half of the run")
+        reasons.append(
+            f"no clean decay window within t1 = {row['t1_used']:g} s: fitted over "
+            "the second half of the run"
+        )
     model = two_mode_rate(lam, nu, row["l_t0"], row["l_t1"])
     if model < threshold * min(lam, nu) and rate >= 0.9 * model:
-        reasons.append(f"lambda ~ nu (|lambda - nu| = {abs(lam - nu):.3g}): a resonant "
-                       f"two-mode response over the same window has rate {model:.3g} "
-                       f"(measured {rate:.3g}), a finite-window deficit of order 1/t")
+        reasons.append(
+            f"lambda ~ nu (|lambda - nu| = {abs(lam - nu):.3g}): a resonant "
+            f"two-mode response over the same window has rate {model:.3g} "
+            f"(measured {rate:.3g}), a finite-window deficit of order 1/t"
+        )
     exact = row.get("nu_floquet", np.nan)
     if np.isfinite(exact) and abs(nu / exact - 1) > 0.05:
-        reasons.append(f"measured nu {nu:.3g} differs from the exact Floquet rate "
-                       f"{exact:.3g} (ratio with the exact nu: {row['ratio_exact']:.3g})")
+        reasons.append(
+            f"measured nu {nu:.3g} differs from the exact Floquet rate "
+            f"{exact:.3g} (ratio with the exact nu: {row['ratio_exact']:.3g})"
+        )
     if rate < 0:
         reasons.append("|l| still growing at the end of the run")
     return "; ".join(reasons) or "unexplained"
@@ -177,13 +209,17 @@ class MonteCarloResult(eqx.Module):
         m["meets"] = ok & (m["rate_l"] >= threshold * m["predicted"])
         m["counterexample"] = ok & ~m["meets"]
         if "rate_l_base" in m:  # the verdict before any extension of t1
-            m["counterexample_base"] = ok & ~(m["rate_l_base"] >= threshold * np.minimum(
-                m["lam"], m["nu_base"]))
+            m["counterexample_base"] = ok & ~(
+                m["rate_l_base"] >= threshold * np.minimum(m["lam"], m["nu_base"])
+            )
         m["omega0"] = TWO_PI * np.asarray(s["freq_hz"])
-        return cls(params={k: jnp.asarray(v) for k, v in s.items()},
-                   metrics={k: jnp.asarray(np.asarray(v)) for k, v in m.items()},
-                   series={k: jnp.asarray(series[k]) for k in ("id_err", "l_norm", "x_norm")},
-                   ts=jnp.asarray(ts), threshold=jnp.asarray(float(threshold)))
+        return cls(
+            params={k: jnp.asarray(v) for k, v in s.items()},
+            metrics={k: jnp.asarray(np.asarray(v)) for k, v in m.items()},
+            series={k: jnp.asarray(series[k]) for k in ("id_err", "l_norm", "x_norm")},
+            ts=jnp.asarray(ts),
+            threshold=jnp.asarray(float(threshold)),
+        )
 
     def _np(self, name):
         return np.asarray(self.metrics[name])
@@ -196,31 +232,44 @@ class MonteCarloResult(eqx.Module):
         n = int(fin.size)
         tc = self._np("convergence_time")[fin]
         return {
-            "n": n, "n_finite": int(fin.sum()), "failed": np.flatnonzero(~fin).tolist(),
+            "n": n,
+            "n_finite": int(fin.sum()),
+            "failed": np.flatnonzero(~fin).tolist(),
             "fraction_hurwitz": float(hur.mean()),
             "n_hurwitz_finite": int(ok.sum()),
             "fraction_meeting": float(meets[ok].mean()) if ok.any() else float("nan"),
             "fraction_meeting_of_all": float(meets.sum() / n),
             "threshold": float(self.threshold),
             "fraction_meeting_clean": float(meets[clean].mean()) if clean.any() else np.nan,
-            "fraction_meeting_exact_nu": float(np.mean(
-                self._np("ratio_exact")[ok] >= float(self.threshold))) if ok.any() else np.nan,
+            "fraction_meeting_exact_nu": float(
+                np.mean(self._np("ratio_exact")[ok] >= float(self.threshold))
+            )
+            if ok.any()
+            else np.nan,
             "n_counterexamples": int(self._np("counterexample").sum()),
             "n_counterexamples_before_extension": int(self._np("counterexample_base").sum())
-            if "counterexample_base" in self.metrics else None,
-            "fraction_meeting_before_extension": float(1 - self._np("counterexample_base")[
-                ok].mean()) if "counterexample_base" in self.metrics and ok.any() else None,
+            if "counterexample_base" in self.metrics
+            else None,
+            "fraction_meeting_before_extension": float(
+                1 - self._np("counterexample_base")[ok].mean()
+            )
+            if "counterexample_base" in self.metrics and ok.any()
+            else None,
             "n_extended": int((self._np("t1_used") > self._np("t1_used").min()).sum()),
-            "nu_vs_floquet_rel_error": _quantiles(np.abs(self._np("nu")[fin]
-                                                         / self._np("nu_floquet")[fin] - 1)),
-            "n_fallback_windows": {"nu": int((~self._np("nu_clean") & fin).sum()),
-                                   "l": int((~self._np("l_clean") & fin).sum())},
+            "nu_vs_floquet_rel_error": _quantiles(
+                np.abs(self._np("nu")[fin] / self._np("nu_floquet")[fin] - 1)
+            ),
+            "n_fallback_windows": {
+                "nu": int((~self._np("nu_clean") & fin).sum()),
+                "l": int((~self._np("l_clean") & fin).sum()),
+            },
             "ratio_rate_l_over_predicted": _quantiles(self._np("ratio")[ok]),
-            "non_hurwitz": {"n": int((fin & ~hur).sum()),
-                            "n_l_growing": int((fin & ~hur & (self._np("rate_l") < 0)).sum())},
+            "non_hurwitz": {
+                "n": int((fin & ~hur).sum()),
+                "n_l_growing": int((fin & ~hur & (self._np("rate_l") < 0)).sum()),
+            },
             "fraction_theta_hat_positive": float((self._np("theta_hat_max")[fin] > 0).mean()),
-            "convergence_time_s": {"n_converged": int(np.isfinite(tc).sum()),
-                                   **_quantiles(tc)},
+            "convergence_time_s": {"n_converged": int(np.isfinite(tc).sum()), **_quantiles(tc)},
         }
 
     def counterexamples(self, before_extension: bool = False) -> list[dict]:
@@ -249,10 +298,12 @@ class MonteCarloResult(eqx.Module):
         out["reason"] = explain(base, thr)
         if out["t1_used"] > base["t1_used"]:
             verdict = "meets" if out["meets"] else "still misses"
-            out["reason"] += (f"; over t1 = {out['t1_used']:g} s the fit window is "
-                              f"{'clean' if out['l_clean'] and out['nu_clean'] else 'not clean'}"
-                              f", |l| rate {out['rate_l']:.4g} = {out['ratio']:.3f} "
-                              f"min(lambda, nu): {verdict}")
+            out["reason"] += (
+                f"; over t1 = {out['t1_used']:g} s the fit window is "
+                f"{'clean' if out['l_clean'] and out['nu_clean'] else 'not clean'}"
+                f", |l| rate {out['rate_l']:.4g} = {out['ratio']:.3f} "
+                f"min(lambda, nu): {verdict}"
+            )
         return out
 
     def columns(self) -> dict[str, np.ndarray]:

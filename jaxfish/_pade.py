@@ -20,7 +20,8 @@ def pade_coefficients(order: int) -> tuple[list[float], list[float]]:
     """
     n = order
     c = [
-        math.factorial(2 * n - k) * math.factorial(n)
+        math.factorial(2 * n - k)
+        * math.factorial(n)
         / (math.factorial(2 * n) * math.factorial(k) * math.factorial(n - k))
         for k in range(n + 1)
     ]

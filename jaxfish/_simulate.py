@@ -55,9 +55,7 @@ class Trajectory(eqx.Module):
         idx = jnp.arange(self.ts.shape[0])
         last_out = jnp.max(jnp.where(outside, idx, -1))
         n = self.ts.shape[0]
-        return jnp.where(
-            last_out == n - 1, jnp.inf, self.ts[jnp.clip(last_out + 1, 0, n - 1)]
-        )
+        return jnp.where(last_out == n - 1, jnp.inf, self.ts[jnp.clip(last_out + 1, 0, n - 1)])
 
     def steady_state(self, fraction: float = 0.5) -> dict[str, Array]:
         """Gain and phase (deg) of `y` and `y_ideal` relative to `r1` at `omega_ref`,
@@ -210,8 +208,17 @@ def simulate(
     y0 = jnp.stack(initial_state(model, identifier, stimulus, theta0, *y0_parts))
     t1 = jnp.asarray(t1, dtype)
     sig, steps, ok = _solve(
-        model, identifier, stimulus, y0, t1, ts.astype(dtype), solver, controller, dt0,
-        max_steps, adjoint,
+        model,
+        identifier,
+        stimulus,
+        y0,
+        t1,
+        ts.astype(dtype),
+        solver,
+        controller,
+        dt0,
+        max_steps,
+        adjoint,
     )
     if is_concrete(ok) and not bool(ok):
         raise RuntimeError(

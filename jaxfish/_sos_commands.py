@@ -33,9 +33,13 @@ from ._sum_of_sines import (
 
 def add_sos_parser(sub) -> None:
     p = sub.add_parser("sumofsines", help="the model under the fish's sum-of-sines stimulus")
-    p.add_argument("--data", type=pathlib.Path, default=None,
-                   help="LIMBS data directory (default ../shared/data/limbs_illumination_2024"
-                   " or $JAXFISH_DATA; without data the embedded defaults are used)")
+    p.add_argument(
+        "--data",
+        type=pathlib.Path,
+        default=None,
+        help="LIMBS data directory (default ../shared/data/limbs_illumination_2024"
+        " or $JAXFISH_DATA; without data the embedded defaults are used)",
+    )
     p.add_argument("--fish", default="hope")
     p.add_argument("--lux", type=float, default=210.0, help="illumination (closest is used)")
     p.add_argument("--k4", type=float, default=2.0)
@@ -69,18 +73,25 @@ def _setup(args):
     if data is None or not (data / f"{args.fish}Original.mat").is_file():
         print("no LIMBS data found: embedded defaults, no fish comparison", file=sys.stderr)
         base = TrackingModel()
-        return (TrackingModel(base.k1, base.k2, base.k3, args.k4, args.zeta, base.tau),
-                limbs_stimulus(), None, {"source": "embedded defaults"})
+        return (
+            TrackingModel(base.k1, base.k2, base.k3, args.k4, args.zeta, base.tau),
+            limbs_stimulus(),
+            None,
+            {"source": "embedded defaults"},
+        )
     rec = min(load_limbs(data / f"{args.fish}Original.mat"), key=lambda r: abs(r.lux - args.lux))
     fit = fit_open_loop(rec.freq_hz, rec.cp)
     k1, k2, k3, tau = (float(v) for v in np.asarray(fit.params))
     # Positions in cm: the identifier's adaptation rate grows with gamma * amplitude^2.
     stim, resid = fit_sum_of_sines(*_cm(load_shuttle(data / "shuttle.mat")), LIMBS_STIMULUS_HZ)
     fish = {"freq_hz": rec.freq_hz, "response": rec.cp / (1 + rec.cp)}
-    info = {"source": str(data), "fish": rec.fish, "lux": float(rec.lux),
-            "open_loop_fit": {"k1": k1, "k2": k2, "k3": k3, "tau": tau,
-                              "cost": float(fit.cost)},
-            "shuttle_fit_residual_cm": resid}
+    info = {
+        "source": str(data),
+        "fish": rec.fish,
+        "lux": float(rec.lux),
+        "open_loop_fit": {"k1": k1, "k2": k2, "k3": k3, "tau": tau, "cost": float(fit.cost)},
+        "shuttle_fit_residual_cm": resid,
+    }
     return TrackingModel(k1, k2, k3, args.k4, args.zeta, tau), stim, fish, info
 
 
@@ -91,8 +102,15 @@ def _cm(ts_x):
 
 def _responses(model, stim, gammas, t1):
     def one(gamma):
-        out = sum_of_sines_response(model, AdaptiveIdentifier(gamma=gamma), stim, t1=t1,
-                                    rtol=1e-8, atol=1e-10, max_steps=400_000)
+        out = sum_of_sines_response(
+            model,
+            AdaptiveIdentifier(gamma=gamma),
+            stim,
+            t1=t1,
+            rtol=1e-8,
+            atol=1e-10,
+            max_steps=400_000,
+        )
         return out["response"], out["response_ideal"], out["traj"].omega_hat, out["traj"].ts
 
     return jax.vmap(one)(jnp.asarray(gammas))
@@ -105,28 +123,63 @@ def sos_command(args) -> dict:
     h_sos, h_ideal, omega, ts = (np.asarray(v) for v in _responses(model, stim, gammas, args.t1))
     pathway = TrackingModel(model.k1, model.k2, model.k3, 0.0, model.zeta, model.tau)
     f = np.geomspace(0.08, 2.5, 200)
-    curves = [("model, single sine (oscillator tuned)", f, frequency_response(model, f),
-               dict(color="0.3", lw=2)),
-              ("second-order pathway only", f, frequency_response(pathway, f),
-               dict(color="tab:blue", lw=1, ls="--"))]
-    points = [(f"model, sum of sines, gamma={g:g}", freqs, np.abs(h), np.degrees(np.angle(h)),
-               dict(marker=m, color=c, ms=5))
-              for g, h, m, c in zip(gammas, h_sos, "os^v", ("tab:orange", "tab:red",
-                                                            "tab:purple", "tab:brown"))]
+    curves = [
+        (
+            "model, single sine (oscillator tuned)",
+            f,
+            frequency_response(model, f),
+            dict(color="0.3", lw=2),
+        ),
+        (
+            "second-order pathway only",
+            f,
+            frequency_response(pathway, f),
+            dict(color="tab:blue", lw=1, ls="--"),
+        ),
+    ]
+    points = [
+        (
+            f"model, sum of sines, gamma={g:g}",
+            freqs,
+            np.abs(h),
+            np.degrees(np.angle(h)),
+            dict(marker=m, color=c, ms=5),
+        )
+        for g, h, m, c in zip(
+            gammas, h_sos, "os^v", ("tab:orange", "tab:red", "tab:purple", "tab:brown")
+        )
+    ]
     result = dict(info, k4=args.k4, zeta=args.zeta, gammas=gammas, freq_hz=freqs.tolist())
     if fish is not None:
-        points.append(("fish, sum of sines (cp/(1+cp))", fish["freq_hz"],
-                       np.abs(fish["response"]), np.degrees(np.angle(fish["response"])),
-                       dict(marker="D", color="k", ms=5)))
+        points.append(
+            (
+                "fish, sum of sines (cp/(1+cp))",
+                fish["freq_hz"],
+                np.abs(fish["response"]),
+                np.degrees(np.angle(fish["response"])),
+                dict(marker="D", color="k", ms=5),
+            )
+        )
         result["costs"] = _costs(model, pathway, freqs, h_sos, gammas, fish)
     result["omega_hat_hz_in_window"] = {
-        f"{g:g}": {"mean": float(w.mean() / (2 * np.pi)), "min": float(w.min() / (2 * np.pi)),
-                   "max": float(w.max() / (2 * np.pi))} for g, w in zip(gammas, omega)}
+        f"{g:g}": {
+            "mean": float(w.mean() / (2 * np.pi)),
+            "min": float(w.min() / (2 * np.pi)),
+            "max": float(w.max() / (2 * np.pi)),
+        }
+        for g, w in zip(gammas, omega)
+    }
     out_dir = pathlib.Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     result["figures"] = [
-        str(bode_figure(curves, points, out_dir / "sos_bode.png",
-                        title="Single sine vs sum of sines: adaptive-IMP model and fish")),
+        str(
+            bode_figure(
+                curves,
+                points,
+                out_dir / "sos_bode.png",
+                title="Single sine vs sum of sines: adaptive-IMP model and fish",
+            )
+        ),
         str(sos_identifier_figure(ts[0], omega, gammas, freqs, out_dir / "sos_identifier.png")),
     ]
     return result
@@ -135,10 +188,12 @@ def sos_command(args) -> dict:
 def _costs(model, pathway, freqs, h_sos, gammas, fish) -> dict:
     idx = np.array([int(np.argmin(np.abs(freqs - f))) for f in fish["freq_hz"]])
     data = fish["response"]
-    costs = {"single_sine_model": float(log_complex_cost(
-                 frequency_response(model, fish["freq_hz"]), data)),
-             "pathway_only": float(log_complex_cost(
-                 frequency_response(pathway, fish["freq_hz"]), data))}
+    costs = {
+        "single_sine_model": float(
+            log_complex_cost(frequency_response(model, fish["freq_hz"]), data)
+        ),
+        "pathway_only": float(log_complex_cost(frequency_response(pathway, fish["freq_hz"]), data)),
+    }
     for g, h in zip(gammas, h_sos):
         costs[f"sum_of_sines_model_gamma_{g:g}"] = float(log_complex_cost(h[idx], data))
     return costs

@@ -84,8 +84,9 @@ def polynomial_roots(
     # Start on a circle of the Fujiwara radius scale, rotated off the real axis so that
     # conjugate pairs separate at once.
     radius = jnp.max(jnp.abs(coeffs[..., :-1]) ** (1.0 / (n - np.arange(n))), axis=-1)
-    z0 = tuple(radius.astype(cdtype) * complex(np.exp(1j * (2 * np.pi * k / n + 0.4)))
-               for k in range(n))
+    z0 = tuple(
+        radius.astype(cdtype) * complex(np.exp(1j * (2 * np.pi * k / n + 0.4))) for k in range(n)
+    )
 
     def horner(x):
         p, dp = c[n] + 0 * x, 0 * x
@@ -134,14 +135,16 @@ def _abscissa_program(devices: tuple, chunk: int, max_iter: int):
         return jax.jit(per_device)
     spec = PartitionSpec("lanes")
     mesh = Mesh(np.array(devices), ("lanes",))
-    return jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=(spec, spec),
-                                 check_vma=False))
+    return jax.jit(
+        jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=(spec, spec), check_vma=False)
+    )
 
 
 def _flat_batch(model, omega):
     omega = jnp.asarray(omega, dtype=model.k1.dtype)
-    shape = jnp.broadcast_shapes(omega.shape, *(jnp.shape(getattr(model, f))
-                                                for f in _MODEL_FIELDS))
+    shape = jnp.broadcast_shapes(
+        omega.shape, *(jnp.shape(getattr(model, f)) for f in _MODEL_FIELDS)
+    )
     return shape, omega
 
 
@@ -190,22 +193,25 @@ def spectral_abscissa_batched(
     per_device = -(-n // d)
     chunk = min(chunk_size, -(-per_device // 8) * 8)
     total = -(-n // (d * chunk)) * d * chunk
-    padded = jnp.concatenate([coeffs, jnp.broadcast_to(coeffs[-1:], (total - n,) +
-                                                       coeffs.shape[1:])])
+    padded = jnp.concatenate(
+        [coeffs, jnp.broadcast_to(coeffs[-1:], (total - n,) + coeffs.shape[1:])]
+    )
     absc, ok = _abscissa_program(devices, chunk, max_iter)(padded)
     absc, ok = np.array(absc[:n]), np.asarray(ok[:n])
     if not ok.all():
         # Near-multiple roots converge only linearly: hand the few stragglers to LAPACK.
         bad = np.flatnonzero(~ok)
-        mats = np.asarray(closed_loop_matrix(_take_flat(model, shape, bad),
-                                             jnp.broadcast_to(omega, shape).reshape(-1)[bad]))
+        mats = np.asarray(
+            closed_loop_matrix(
+                _take_flat(model, shape, bad), jnp.broadcast_to(omega, shape).reshape(-1)[bad]
+            )
+        )
         absc[bad] = np.linalg.eigvals(mats).real.max(axis=-1)
     return jnp.asarray(absc.reshape(shape))
 
 
 def _take_flat(model, shape, idx):
-    fields = {f: jnp.broadcast_to(getattr(model, f), shape).reshape(-1)[idx]
-              for f in _MODEL_FIELDS}
+    fields = {f: jnp.broadcast_to(getattr(model, f), shape).reshape(-1)[idx] for f in _MODEL_FIELDS}
     return TrackingModel(**fields, pade_order=model.pade_order)
 
 
@@ -228,13 +234,23 @@ class StabilityMap(eqx.Module):
     def save(self, path) -> str:
         """Write `abscissa` and every axis to one `.npz` file (read with `numpy.load`)."""
         path = str(path)
-        np.savez(path, abscissa=np.asarray(self.abscissa), names=np.array(self.names),
-                 **{f"axis_{k}": np.asarray(v) for k, v in self.axes.items()})
+        np.savez(
+            path,
+            abscissa=np.asarray(self.abscissa),
+            names=np.array(self.names),
+            **{f"axis_{k}": np.asarray(v) for k, v in self.axes.items()},
+        )
         return path if path.endswith(".npz") else path + ".npz"
 
 
-def stability_map(model: TrackingModel | None = None, *, method: str = "roots",
-                  chunk_size: int = 2048, devices=None, **axes) -> StabilityMap:
+def stability_map(
+    model: TrackingModel | None = None,
+    *,
+    method: str = "roots",
+    chunk_size: int = 2048,
+    devices=None,
+    **axes,
+) -> StabilityMap:
     """The spectral abscissa over the cartesian product of 1-D `axes`.
 
     **Arguments:**
@@ -267,14 +283,19 @@ def stability_map(model: TrackingModel | None = None, *, method: str = "roots",
         values[name] = jnp.asarray(v.reshape(shape))
     freq = values.pop("freq_hz", None)
     if freq is None:
-        raise ValueError("stability_map needs the stimulus frequency: give freq_hz=[...]"
-                         " as an axis (one value for a single map)")
+        raise ValueError(
+            "stability_map needs the stimulus frequency: give freq_hz=[...]"
+            " as an axis (one value for a single map)"
+        )
     check_positive("freq_hz", freq)
     fields = {f: values.get(f, getattr(model, f)) for f in _MODEL_FIELDS}
     grid_model = TrackingModel(**fields, pade_order=model.pade_order)  # validates the values
-    absc = spectral_abscissa_batched(grid_model, 2.0 * np.pi * freq, method=method,
-                                     chunk_size=chunk_size, devices=devices)
+    absc = spectral_abscissa_batched(
+        grid_model, 2.0 * np.pi * freq, method=method, chunk_size=chunk_size, devices=devices
+    )
     full = tuple(np.asarray(v).size for v in axes.values())
-    return StabilityMap(jnp.broadcast_to(absc, full),
-                        {k: jnp.asarray(np.asarray(v, dtype=float)) for k, v in axes.items()},
-                        tuple(axes))
+    return StabilityMap(
+        jnp.broadcast_to(absc, full),
+        {k: jnp.asarray(np.asarray(v, dtype=float)) for k, v in axes.items()},
+        tuple(axes),
+    )

@@ -28,11 +28,19 @@ def stability_map_figure(smap, path, *, box=None, mark=None, title: str = "") ->
     x, y = np.asarray(smap.axes[xname]), np.asarray(smap.axes[yname])
     cols = min(4, len(panels))
     rows = -(-len(panels) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols + 1.0, 2.9 * rows),
-                             squeeze=False, sharex=True, sharey=True, layout="constrained")
+    fig, axes = plt.subplots(
+        rows,
+        cols,
+        figsize=(3.2 * cols + 1.0, 2.9 * rows),
+        squeeze=False,
+        sharex=True,
+        sharey=True,
+        layout="constrained",
+    )
     lim = float(np.nanmax(np.abs(a)))
-    norm = mcolors.TwoSlopeNorm(vmin=min(-1e-9, a.min()), vcenter=0.0,
-                                vmax=max(1e-9, a.max(), 0.05 * lim))
+    norm = mcolors.TwoSlopeNorm(
+        vmin=min(-1e-9, a.min()), vcenter=0.0, vmax=max(1e-9, a.max(), 0.05 * lim)
+    )
     for k, ax in enumerate(axes.ravel()):
         if k >= len(panels):
             ax.axis("off")
@@ -42,17 +50,23 @@ def stability_map_figure(smap, path, *, box=None, mark=None, title: str = "") ->
             ax.contour(x, y, panels[k].T, levels=[0.0], colors="k", linewidths=1.2)
         if box is not None:
             (x0, x1), (y0, y1) = box
-            ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--",
-                                       ec="gold", lw=1.3))
+            ax.add_patch(
+                plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", ec="gold", lw=1.3)
+            )
         if mark is not None:
             ax.plot(*mark, marker="*", color="gold", mec="k", ms=9)
         if lead[k] is not None:
-            ax.set_title(f"{names[0]} = {lead[k]:.3g}, Hurwitz {np.mean(panels[k] < 0):.0%}",
-                         fontsize=9)
+            ax.set_title(
+                f"{names[0]} = {lead[k]:.3g}, Hurwitz {np.mean(panels[k] < 0):.0%}", fontsize=9
+            )
         ax.set_xlabel(xname) if k // cols == rows - 1 else None
         ax.set_ylabel(yname) if k % cols == 0 else None
-    fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.85,
-                 label="spectral abscissa of $A_c + DF - BC$ (1/s)")
+    fig.colorbar(
+        mesh,
+        ax=axes.ravel().tolist(),
+        shrink=0.85,
+        label="spectral abscissa of $A_c + DF - BC$ (1/s)",
+    )
     if title:
         fig.suptitle(title, fontsize=10)
     fig.savefig(path, dpi=110)
@@ -65,14 +79,19 @@ def rate_scatter_figure(result, path, *, title: str = "") -> pathlib.Path:
     m = {k: np.asarray(v) for k, v in result.metrics.items()}
     thr = float(result.threshold)
     fig, ax = plt.subplots(figsize=(5.6, 5.0))
-    groups = [("meets", m["meets"], dict(color="tab:blue", s=9, alpha=0.6)),
-              ("counterexample", m["counterexample"], dict(color="tab:red", s=30, marker="x")),
-              ("not Hurwitz", m["finite"] & ~m["hurwitz"], dict(color="tab:orange", s=30,
-                                                                 marker="^"))]
+    groups = [
+        ("meets", m["meets"], dict(color="tab:blue", s=9, alpha=0.6)),
+        ("counterexample", m["counterexample"], dict(color="tab:red", s=30, marker="x")),
+        ("not Hurwitz", m["finite"] & ~m["hurwitz"], dict(color="tab:orange", s=30, marker="^")),
+    ]
     for label, sel, style in groups:
         if sel.any():
-            ax.scatter(np.abs(m["predicted"][sel]), np.abs(m["rate_l"][sel]),
-                       label=f"{label} ({int(sel.sum())})", **style)
+            ax.scatter(
+                np.abs(m["predicted"][sel]),
+                np.abs(m["rate_l"][sel]),
+                label=f"{label} ({int(sel.sum())})",
+                **style,
+            )
     finite = m["finite"] & np.isfinite(m["predicted"]) & (m["predicted"] != 0)
     lo = max(1e-3, np.nanmin(np.abs(m["predicted"][finite])) * 0.7)
     hi = np.nanmax(np.abs(np.r_[m["predicted"][finite], m["rate_l"][finite]])) * 1.4
@@ -103,13 +122,27 @@ def convergence_figure(result, path, *, title: str = "") -> pathlib.Path:
     tc = np.where(never, m["t1_used"], m["convergence_time"])
     excitation = p["gamma"] * p["amplitude"] ** 2
     fig, axes = plt.subplots(1, 3, figsize=(13.0, 4.0), sharey=True, layout="constrained")
-    for ax, x, label in ((axes[0], p["gamma"], "adaptive gain $\\gamma$"),
-                         (axes[1], p["amplitude"], "stimulus amplitude $A$"),
-                         (axes[2], excitation, "excitation $\\gamma A^2$")):
-        sc = ax.scatter(x[fin & ~never], tc[fin & ~never], c=excitation[fin & ~never], s=8,
-                        cmap="viridis", norm=mcolors.LogNorm(excitation.min(), excitation.max()))
-        ax.scatter(x[never], tc[never], marker="v", color="tab:red", s=14,
-                   label=f"not converged by the end ({int(never.sum())})")
+    for ax, x, label in (
+        (axes[0], p["gamma"], "adaptive gain $\\gamma$"),
+        (axes[1], p["amplitude"], "stimulus amplitude $A$"),
+        (axes[2], excitation, "excitation $\\gamma A^2$"),
+    ):
+        sc = ax.scatter(
+            x[fin & ~never],
+            tc[fin & ~never],
+            c=excitation[fin & ~never],
+            s=8,
+            cmap="viridis",
+            norm=mcolors.LogNorm(excitation.min(), excitation.max()),
+        )
+        ax.scatter(
+            x[never],
+            tc[never],
+            marker="v",
+            color="tab:red",
+            s=14,
+            label=f"not converged by the end ({int(never.sum())})",
+        )
         ax.set_xlabel(label)
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)

@@ -142,8 +142,11 @@ class SumOfSines(AbstractStimulus):
         if phases is None:
             phases = jnp.zeros_like(self.freqs_hz)
         self.phases = as_float_array("phases")(phases)
-        for name, v in (("freqs_hz", self.freqs_hz), ("amplitudes", self.amplitudes),
-                        ("phases", self.phases)):
+        for name, v in (
+            ("freqs_hz", self.freqs_hz),
+            ("amplitudes", self.amplitudes),
+            ("phases", self.phases),
+        ):
             if jnp.ndim(v) == 0:
                 raise ValueError(f"{name} must have shape (K,), got a scalar; use jf.Sine")
         if jnp.shape(self.amplitudes) != jnp.shape(self.freqs_hz) or jnp.shape(

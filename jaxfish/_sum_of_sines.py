@@ -32,14 +32,16 @@ def fit_sum_of_sines(ts, signal, freqs_hz) -> tuple[SumOfSines, float]:
     """
     ts, signal, freqs = (np.asarray(v, dtype=float) for v in (ts, signal, freqs_hz))
     if ts.ndim != 1 or signal.shape != ts.shape:
-        raise ValueError(f"ts and signal must be 1-D of equal length, got {ts.shape} and "
-                         f"{signal.shape}")
+        raise ValueError(
+            f"ts and signal must be 1-D of equal length, got {ts.shape} and {signal.shape}"
+        )
     check_finite("signal", signal)
     check_finite("ts", ts)
     check_positive("freqs_hz", freqs)
     w = 2 * np.pi * freqs
-    basis = np.concatenate([np.sin(np.outer(ts, w)), np.cos(np.outer(ts, w)),
-                            np.ones((ts.size, 1))], axis=1)
+    basis = np.concatenate(
+        [np.sin(np.outer(ts, w)), np.cos(np.outer(ts, w)), np.ones((ts.size, 1))], axis=1
+    )
     coef, *_ = np.linalg.lstsq(basis, signal, rcond=None)
     a, b = coef[: w.size], coef[w.size : 2 * w.size]
     # a sin + b cos = A sin(. + phi) with A = hypot(a, b), phi = atan2(b, a).
@@ -72,8 +74,9 @@ def limbs_stimulus(scale: float = 1.0) -> SumOfSines:
     times `scale`; phases are zero. `fit_sum_of_sines(*load_shuttle(path), ...)` gives
     the recorded amplitudes and phases instead.
     """
-    return SumOfSines(LIMBS_STIMULUS_HZ, scale * 0.15 / LIMBS_STIMULUS_HZ,
-                      np.zeros_like(LIMBS_STIMULUS_HZ))
+    return SumOfSines(
+        LIMBS_STIMULUS_HZ, scale * 0.15 / LIMBS_STIMULUS_HZ, np.zeros_like(LIMBS_STIMULUS_HZ)
+    )
 
 
 def spectral_response(ts, y, r, freqs_hz) -> Complex[Array, "... K"]:
@@ -89,9 +92,17 @@ def spectral_response(ts, y, r, freqs_hz) -> Complex[Array, "... K"]:
     return (ycast @ phase) / (rcast @ phase)
 
 
-def sum_of_sines_response(model, identifier, stimulus: SumOfSines, *, t1: float = 40.0,
-                          window: float = 20.0, sample_rate: float = 25.0,
-                          theta0=DEFAULT_THETA0, **simulate_kw) -> dict[str, Float[Array, ...]]:
+def sum_of_sines_response(
+    model,
+    identifier,
+    stimulus: SumOfSines,
+    *,
+    t1: float = 40.0,
+    window: float = 20.0,
+    sample_rate: float = 25.0,
+    theta0=DEFAULT_THETA0,
+    **simulate_kw,
+) -> dict[str, Float[Array, ...]]:
     """Per-frequency closed-loop response of the adaptive and the ideal loop to `stimulus`.
 
     Simulates `[0, t1]` and analyses the last `window` seconds sampled at `sample_rate`,
@@ -106,8 +117,14 @@ def sum_of_sines_response(model, identifier, stimulus: SumOfSines, *, t1: float 
     freqs = stimulus.freqs_hz
     h = spectral_response(traj.ts, traj.y, traj.r[:, 0], freqs)
     h_ideal = spectral_response(traj.ts, traj.y_ideal, traj.r[:, 0], freqs)
-    return dict(freq_hz=freqs, response=h, response_ideal=h_ideal, gain=jnp.abs(h),
-                phase_deg=jnp.degrees(jnp.angle(h)), traj=traj)
+    return dict(
+        freq_hz=freqs,
+        response=h,
+        response_ideal=h_ideal,
+        gain=jnp.abs(h),
+        phase_deg=jnp.degrees(jnp.angle(h)),
+        traj=traj,
+    )
 
 
 def log_complex_cost(model_response, data_response) -> Float[Array, ...]:

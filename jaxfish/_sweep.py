@@ -57,9 +57,13 @@ class SweepResult(eqx.Module):
         """Counts of failures and means over the finite trajectories only."""
         finite = np.asarray(self.finite)
         status = np.asarray(self.status)
-        out = {"n": int(finite.size), "n_finite": int(finite.sum()),
-               "failures": {name: int(np.sum(status == code))
-                            for code, name in _STATUS.items() if code != 0}}
+        out = {
+            "n": int(finite.size),
+            "n_finite": int(finite.sum()),
+            "failures": {
+                name: int(np.sum(status == code)) for code, name in _STATUS.items() if code != 0
+            },
+        }
         for key in ("l_final", "gain", "phase_deg", "rms_error", "convergence_time"):
             v = np.asarray(getattr(self, key))[finite]
             v = v[np.isfinite(v)]
@@ -73,8 +77,10 @@ def _batch_size(model, identifier, stimulus, theta0) -> int:
     names = ("model", "identifier", "stimulus", "theta0")
     for name, shape in zip(names, shapes):
         if len(shape) > 1:
-            raise ValueError(f"{name} must have at most one batch axis, got batch shape {shape}"
-                             " (flatten grids, e.g. with jf.grid)")
+            raise ValueError(
+                f"{name} must have at most one batch axis, got batch shape {shape}"
+                " (flatten grids, e.g. with jf.grid)"
+            )
     sizes = {s[0] for s in shapes if s}
     if len(sizes) > 1:
         raise ValueError(f"batch sizes differ: {dict(zip(names, shapes))}")
@@ -106,8 +112,10 @@ def _check_window(stimulus, t1, fraction):
         raise ValueError(f"window_fraction must be in (0, 1], got {fraction}")
     w = np.asarray(stimulus.ideal_omega)
     if is_concrete(stimulus.ideal_omega) and np.any(2 * np.pi / w > t1):
-        raise ValueError("t1 must exceed one period of every stimulus, got t1 = "
-                         f"{t1} s and a lowest frequency of {w.min() / (2 * np.pi):.4g} Hz")
+        raise ValueError(
+            "t1 must exceed one period of every stimulus, got t1 = "
+            f"{t1} s and a lowest frequency of {w.min() / (2 * np.pi):.4g} Hz"
+        )
 
 
 def sweep(
@@ -165,29 +173,41 @@ def sweep(
     check_finite("theta0", theta0)
     n = _batch_size(model, identifier, stimulus, theta0)
     dtype = np.dtype(dtype)
-    model, identifier, stimulus = (broadcast_module(m, (n,)) for m in _to_host(
-        (model, identifier, stimulus), dtype))
+    model, identifier, stimulus = (
+        broadcast_module(m, (n,)) for m in _to_host((model, identifier, stimulus), dtype)
+    )
     _check_window(stimulus, float(t1), window_fraction)
     if method == "rk4" and dt is None:
         raise ValueError("dt is required with method='rk4'")
     theta0 = np.broadcast_to(np.asarray(theta0, dtype), (n,))
     r_hat0 = np.broadcast_to(np.asarray(r_hat0, dtype), (n, 2))
     settings = SweepSettings(
-        *(jnp.asarray(v, dtype) for v in (t1, rtol, atol, 0.0 if dt is None else dt, band,
-                                           window_fraction)),
-        method=method, max_steps=int(max_steps),
+        *(
+            jnp.asarray(v, dtype)
+            for v in (t1, rtol, atol, 0.0 if dt is None else dt, band, window_fraction)
+        ),
+        method=method,
+        max_steps=int(max_steps),
     )
     order = np.argsort(_difficulty(stimulus), kind="stable") if sort else np.arange(n)
     runner = ShardedRunner(settings, devices)
     chunk = chunk_size or 256 * runner.num_devices
-    store = None if out is None else SweepStore(out, _fingerprint_inputs(
-        (model, identifier, stimulus, theta0, r_hat0, settings, chunk, sort)),
-        writer=jax.process_index() == 0)
+    store = (
+        None
+        if out is None
+        else SweepStore(
+            out,
+            _fingerprint_inputs(
+                (model, identifier, stimulus, theta0, r_hat0, settings, chunk, sort)
+            ),
+            writer=jax.process_index() == 0,
+        )
+    )
     results = [None] * ((n + chunk - 1) // chunk)
     finished = _finished_chunks(store, len(results), runner.multiprocess)
     bar = _progress(len(results), progress)
     for i in range(len(results)):
-        idx = order[i * chunk:(i + 1) * chunk]
+        idx = order[i * chunk : (i + 1) * chunk]
         results[i] = store.load(i) if finished[i] else None
         if results[i] is None:
             lanes = _take((model, identifier, stimulus, theta0, r_hat0), idx)

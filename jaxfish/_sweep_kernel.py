@@ -84,8 +84,14 @@ def _window_metrics(q: Float[Array, "6 N"], window, amplitude):
 
     gain, phase = gain_phase(yr, yc)
     gain_i, phase_i = gain_phase(ir, ic)
-    return dict(gain=gain, phase_deg=phase, gain_ideal=gain_i, phase_deg_ideal=phase_i,
-                rms_error=jnp.sqrt(ee / window), rms_error_ideal=jnp.sqrt(eei / window))
+    return dict(
+        gain=gain,
+        phase_deg=phase,
+        gain_ideal=gain_i,
+        phase_deg_ideal=phase_i,
+        rms_error=jnp.sqrt(ee / window),
+        rms_error_ideal=jnp.sqrt(eei / window),
+    )
 
 
 def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[str, Array]:
@@ -99,31 +105,60 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         t_w = steady_window(t1, stimulus.ideal_omega, settings.window_fraction)
     else:
         t_w = t1 * (1.0 - settings.window_fraction)
-    kw = dict(method=settings.method, rtol=settings.rtol, atol=settings.atol, dt=settings.dt,
-              max_steps=settings.max_steps)
+    kw = dict(
+        method=settings.method,
+        rtol=settings.rtol,
+        atol=settings.atol,
+        dt=settings.dt,
+        max_steps=settings.max_steps,
+    )
     observe_step = _convergence_observer(args, settings.band, n)
     lanes = as_lanes(y0)
     conv0 = jnp.where(_outside_band(lanes, args, settings.band), jnp.inf, 0.0).astype(y0.dtype)
-    first = integrate(vector_field, lanes, args, jnp.zeros_like(t1), t_w,
-                      observe=observe_step, observed0=conv0, **kw)
+    first = integrate(
+        vector_field,
+        lanes,
+        args,
+        jnp.zeros_like(t1),
+        t_w,
+        observe=observe_step,
+        observed0=conv0,
+        **kw,
+    )
     zeros = tuple(jnp.zeros((n_lanes,), y0.dtype) for _ in range(NUM_QUADRATURES))
-    second = integrate(_augmented_field, first.y + zeros, args, t_w, t1,
-                       observe=observe_step, observed0=first.observed, **kw)
+    second = integrate(
+        _augmented_field,
+        first.y + zeros,
+        args,
+        t_w,
+        t1,
+        observe=observe_step,
+        observed0=first.observed,
+        **kw,
+    )
     y_final = jnp.stack(second.y[:n], axis=1)
     q = jnp.stack(second.y[n:])
     status = jnp.where(first.status != DONE, first.status, second.status)
     out = _final_metrics(model, identifier, stimulus, y_final, q, t1 - t_w, single)
-    out.update(convergence_time=second.observed, status=status,
-               num_steps=first.num_steps + second.num_steps,
-               num_rejected=first.num_rejected + second.num_rejected)
+    out.update(
+        convergence_time=second.observed,
+        status=status,
+        num_steps=first.num_steps + second.num_steps,
+        num_rejected=first.num_rejected + second.num_rejected,
+    )
     return out
 
 
 def _final_metrics(model, identifier, stimulus, y_final, q, window, single):
     _, r_hat, theta_hat, x, x_ideal = layout_of(model, stimulus).split(as_lanes(y_final))
     r_hat, x, x_ideal = (jnp.stack(v, axis=1) for v in (r_hat, x, x_ideal))
-    out = dict(x_final=x, x_ideal_final=x_ideal, theta_hat_final=theta_hat, r_hat_final=r_hat,
-               l_final=jnp.linalg.norm(x - x_ideal, axis=1))
+    out = dict(
+        x_final=x,
+        x_ideal_final=x_ideal,
+        theta_hat_final=theta_hat,
+        r_hat_final=r_hat,
+        l_final=jnp.linalg.norm(x - x_ideal, axis=1),
+    )
     amplitude = stimulus.amplitude if single else jnp.ones_like(window)
     metrics = _window_metrics(q, window, amplitude)
     if not single:

@@ -40,8 +40,12 @@ class SweepStore:
         elif writer:
             from . import __version__
 
-            _atomic_write(manifest, json.dumps(
-                {"fingerprint": self.fingerprint, "jaxfish": __version__}, indent=1).encode())
+            _atomic_write(
+                manifest,
+                json.dumps(
+                    {"fingerprint": self.fingerprint, "jaxfish": __version__}, indent=1
+                ).encode(),
+            )
 
     def _file(self, i: int) -> pathlib.Path:
         return self.path / f"chunk-{i:05d}.parquet"
@@ -81,8 +85,9 @@ class SweepStore:
             base, _, j = name.rpartition("_")
             key = base if j.isdigit() and base else name
             out.setdefault(key, []).append(cols[name])
-        return {k: v[0] if len(v) == 1 and k in cols else np.stack(v, axis=1)
-                for k, v in out.items()}
+        return {
+            k: v[0] if len(v) == 1 and k in cols else np.stack(v, axis=1) for k, v in out.items()
+        }
 
 
 def _digest(parts: list) -> str:

@@ -34,8 +34,13 @@ class Layout(eqx.Module):
     def split(self, y: State):
         """`(s, r_hat, theta_hat, x, x_ideal)`, tuples except the scalar `theta_hat`."""
         i = 2 * self.k
-        return (tuple(y[:i]), tuple(y[i : i + 2]), y[i + 2], tuple(y[i + 3 : i + 3 + self.n]),
-                tuple(y[i + 3 + self.n :]))
+        return (
+            tuple(y[:i]),
+            tuple(y[i : i + 2]),
+            y[i + 2],
+            tuple(y[i + 3 : i + 3 + self.n]),
+            tuple(y[i + 3 + self.n :]),
+        )
 
     def join(self, s, r_hat, theta_hat, x, x_ideal) -> State:
         return tuple(s) + tuple(r_hat) + (theta_hat,) + tuple(x) + tuple(x_ideal)
@@ -49,8 +54,7 @@ def initial_state(model, identifier, stimulus, theta0, r_hat0, x0, x_ideal0) -> 
     """The initial state; `theta0` is projected onto the identifier's floor. `r_hat0`,
     `x0`, `x_ideal0` are sequences of entries."""
     theta0 = identifier.project(jnp.asarray(theta0))
-    return layout_of(model, stimulus).join(stimulus.initial_state(), r_hat0, theta0, x0,
-                                           x_ideal0)
+    return layout_of(model, stimulus).join(stimulus.initial_state(), r_hat0, theta0, x0, x_ideal0)
 
 
 def vector_field(y: State, args) -> State:

@@ -38,14 +38,17 @@ def _as_trials(name, x):
     if isinstance(x, (str, bytes)) or x is None:
         raise TypeError(f"{name} must be a real array of positions, got {x!r:.60}")
     if not is_concrete(x):
-        raise TypeError(f"{name} must be concrete data (not traced): the refuge spline and the "
-                        "masks are computed with numpy/scipy")
+        raise TypeError(
+            f"{name} must be concrete data (not traced): the refuge spline and the "
+            "masks are computed with numpy/scipy"
+        )
     try:
         v = np.asarray(x)
     except (TypeError, ValueError) as err:
         raise TypeError(f"{name} must be a real array of positions ({err})") from err
-    if v.dtype == np.bool_ or not (np.issubdtype(v.dtype, np.floating)
-                                    or np.issubdtype(v.dtype, np.integer)):
+    if v.dtype == np.bool_ or not (
+        np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)
+    ):
         raise TypeError(f"{name} must be real-valued, got dtype {v.dtype}")
     if v.ndim not in (2, 3) or v.size == 0:
         raise ValueError(f"{name} must have shape (trials, S) or (N, trials, S), got {v.shape}")
@@ -56,11 +59,14 @@ def prepare_trials(fish_x, refuge_x, sample_rate_hz: float) -> TrialData:
     """Check and prepare (trials, S) or (N, trials, S) fish and refuge positions."""
     fish, refuge = _as_trials("fish_x", fish_x), _as_trials("refuge_x", refuge_x)
     if fish.shape != refuge.shape:
-        raise ValueError(f"fish_x {fish.shape} and refuge_x {refuge.shape} must have the same "
-                         "shape (trials, samples)")
+        raise ValueError(
+            f"fish_x {fish.shape} and refuge_x {refuge.shape} must have the same "
+            "shape (trials, samples)"
+        )
     if fish.shape[-1] < _MIN_SAMPLES:
-        raise ValueError(f"fish_x needs at least {_MIN_SAMPLES} samples per trial, "
-                         f"got {fish.shape[-1]}")
+        raise ValueError(
+            f"fish_x needs at least {_MIN_SAMPLES} samples per trial, got {fish.shape[-1]}"
+        )
     check_positive("sample_rate_hz", sample_rate_hz)
     if np.ndim(sample_rate_hz) != 0:
         raise ValueError(f"sample_rate_hz must be a number, got {sample_rate_hz!r}")
@@ -73,8 +79,9 @@ def prepare_trials(fish_x, refuge_x, sample_rate_hz: float) -> TrialData:
     mask = np.isfinite(fish)
     counts = mask.sum(axis=(1, 2))
     if np.any(counts < _MIN_SAMPLES):
-        raise ValueError(f"fish_x: dataset {int(np.argmin(counts))} has only "
-                         f"{int(counts.min())} non-NaN samples")
+        raise ValueError(
+            f"fish_x: dataset {int(np.argmin(counts))} has only {int(counts.min())} non-NaN samples"
+        )
     # Per-trial means over the valid samples (all-NaN padding rows stay masked).
     valid = np.maximum(mask.sum(axis=-1, keepdims=True), 1)
     fish_mean = np.where(mask, fish, 0.0).sum(axis=-1, keepdims=True) / valid
@@ -85,8 +92,9 @@ def prepare_trials(fish_x, refuge_x, sample_rate_hz: float) -> TrialData:
         raise ValueError("fish_x is constant in some dataset: nothing to fit")
     ts, coeffs = periodic_spline(refuge, float(sample_rate_hz))
     coeffs = tuple(jnp.asarray(c) for c in coeffs)
-    return TrialData(jnp.asarray(ts), coeffs, jnp.asarray(fish), jnp.asarray(mask),
-                     jnp.asarray(scale), batched)
+    return TrialData(
+        jnp.asarray(ts), coeffs, jnp.asarray(fish), jnp.asarray(mask), jnp.asarray(scale), batched
+    )
 
 
 def record_trials(record: LimbsRecord, *, clean: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -105,7 +113,9 @@ def record_trials(record: LimbsRecord, *, clean: bool = True) -> tuple[np.ndarra
     for i, trial in enumerate(record.fish_x_clean):
         same = np.all((raw == trial) | (np.isnan(raw) & np.isnan(trial)), axis=1)
         if not np.any(same):
-            raise ValueError(f"record {record.fish} at {record.lux} lx: clean trial {i} is not "
-                             "one of the raw trials fish_x")
+            raise ValueError(
+                f"record {record.fish} at {record.lux} lx: clean trial {i} is not "
+                "one of the raw trials fish_x"
+            )
         rows.append(int(np.argmax(same)))
     return record.fish_x[rows], record.refuge_x[rows]

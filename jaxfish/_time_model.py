@@ -84,10 +84,17 @@ def _rest_solution(acl, b, ts, coeffs, substeps, solver, adjoint):
     spline = diffrax.CubicInterpolation(ts, coeffs)
     y0 = jnp.zeros(b.shape + coeffs[0].shape[-1:], b.dtype)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_vector_field), solver, t0=ts[0], t1=ts[-1],
-        dt0=(ts[-1] - ts[0]) / n_steps, y0=y0, args=(acl, b, spline),
-        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=diffrax.ConstantStepSize(),
-        adjoint=adjoint, max_steps=n_steps + 8,
+        diffrax.ODETerm(_vector_field),
+        solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=(ts[-1] - ts[0]) / n_steps,
+        y0=y0,
+        args=(acl, b, spline),
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.ConstantStepSize(),
+        adjoint=adjoint,
+        max_steps=n_steps + 8,
     )
     return sol.ys
 

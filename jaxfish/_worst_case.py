@@ -47,14 +47,30 @@ from ._stability import spectral_abscissa_batched
 
 SEARCH_NAMES = ("k1", "k2", "k3", "k4", "zeta", "tau", "gamma", "freq_hz", "amplitude", "theta0")
 # Coordinates not searched: the jaxfish defaults (Am = [[-4, 1], [-4, -4]], Q = I).
-FIXED = dict(k1=3.037, k2=1.395, k3=2.297, k4=2.0, zeta=0.1, tau=0.0918, gamma=200.0,
-             am_a=4.0, am_b=4.0, am_c=4.0, q_diag=float(np.sqrt(0.9)), q_offdiag=0.0,
-             q_eps=0.1, freq_hz=0.55, amplitude=1.0, phase=0.3, theta0=-((TWO_PI * 0.1) ** 2),
-             u1=1.0, u2=-1.0)
+FIXED = dict(
+    k1=3.037,
+    k2=1.395,
+    k3=2.297,
+    k4=2.0,
+    zeta=0.1,
+    tau=0.0918,
+    gamma=200.0,
+    am_a=4.0,
+    am_b=4.0,
+    am_c=4.0,
+    q_diag=float(np.sqrt(0.9)),
+    q_offdiag=0.0,
+    q_eps=0.1,
+    freq_hz=0.55,
+    amplitude=1.0,
+    phase=0.3,
+    theta0=-((TWO_PI * 0.1) ** 2),
+    u1=1.0,
+    u2=-1.0,
+)
 
 
-def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1e3,
-                min_points=20):
+def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1e3, min_points=20):
     """`fit_decay_rate`'s rate for a decaying `v`, in JAX: the window is chosen on
     stop-gradient values, the slope is differentiable in `v`."""
     env = jax.lax.cummax(v, reverse=True)
@@ -66,8 +82,11 @@ def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1
     at_floor = (idx >= i0) & (vs <= floor)
     i1 = jnp.where(jnp.any(at_floor), jnp.argmax(at_floor), v.shape[0])
     last = jnp.maximum(i1 - 1, 0)
-    clean = (jnp.any(below) & (i1 - i0 >= min_points)
-             & ((t[last] - t[i0] >= min_window) | (e0[i0] >= min_drop * e0[last])))
+    clean = (
+        jnp.any(below)
+        & (i1 - i0 >= min_points)
+        & ((t[last] - t[i0] >= min_window) | (e0[i0] >= min_drop * e0[last]))
+    )
     w = jnp.where(clean, (idx >= i0) & (idx < i1), (t >= 0.5 * t[-1]) & (vs > floor))
     w = w.astype(v.dtype)
     y = jnp.log(jnp.where(w > 0, env, 1.0))
@@ -81,13 +100,33 @@ def _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band):
     model, ident, stim = sample_modules(s)
     w0 = TWO_PI * s["freq_hz"]
     if objective == "convergence_time":
-        traj = simulate(model, ident, stim, t1=t1, ts=ts, theta0=s["theta0"],
-                        r_hat0=s["r_hat0"], rtol=rtol, atol=atol, max_steps=max_steps)
+        traj = simulate(
+            model,
+            ident,
+            stim,
+            t1=t1,
+            ts=ts,
+            theta0=s["theta0"],
+            r_hat0=s["r_hat0"],
+            rtol=rtol,
+            atol=atol,
+            max_steps=max_steps,
+        )
         rel = jnp.abs(traj.omega_hat - w0) / w0
         outside = jax.nn.sigmoid((rel - band) / (0.25 * band))
         return -jnp.sum(0.5 * (outside[1:] + outside[:-1]) * jnp.diff(ts))
-    sig = series_of(model, ident, stim, s["theta0"], s["r_hat0"], ts=ts, t1=t1, rtol=rtol,
-                    atol=atol, max_steps=max_steps)
+    sig = series_of(
+        model,
+        ident,
+        stim,
+        s["theta0"],
+        s["r_hat0"],
+        ts=ts,
+        t1=t1,
+        rtol=rtol,
+        atol=atol,
+        max_steps=max_steps,
+    )
     lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(model, w0)).real)
     rate = window_rate(ts, sig["l_norm"], floor)
     # Outside the Hurwitz region Prop. 2 says nothing (and |l| grows): keep lambda > 0.02.
@@ -116,10 +155,14 @@ def _grad_program(devices, names, objective, t1, num_ts, rtol, atol, max_steps, 
         # One call per device, dispatched asynchronously so the devices run in parallel
         # (shard_map does not compose with diffrax's checkpointed backward loop here).
         parts = np.split(np.asarray(u), len(devices))
-        fixed_parts = [{k: v[j] for k, v in fixed.items()}
-                       for j in np.array_split(np.arange(len(u)), len(devices))]
-        outs = [compiled(*jax.device_put((p, lo, hi, f), d))
-                for p, f, d in zip(parts, fixed_parts, devices)]
+        fixed_parts = [
+            {k: v[j] for k, v in fixed.items()}
+            for j in np.array_split(np.arange(len(u)), len(devices))
+        ]
+        outs = [
+            compiled(*jax.device_put((p, lo, hi, f), d))
+            for p, f, d in zip(parts, fixed_parts, devices)
+        ]
         return tuple(np.concatenate([np.asarray(o[i]) for o in outs]) for i in range(2))
 
     return run
@@ -169,13 +212,16 @@ def worst_case_search(
     (the best point simulated directly and measured as a Monte Carlo sample).
     """
     if objective not in ("rate", "ratio", "convergence_time"):
-        raise ValueError("objective must be 'rate', 'ratio' or 'convergence_time', got "
-                         f"{objective!r}")
+        raise ValueError(
+            f"objective must be 'rate', 'ratio' or 'convergence_time', got {objective!r}"
+        )
     box, names = check_ranges(ranges), tuple(names)
     for k in names:
         if k not in box or k == "r_hat0_offset":
-            raise ValueError(f"cannot search {k!r}: use keys of DEFAULT_RANGES (not "
-                             "r_hat0_offset, whose u1, u2 stay fixed)")
+            raise ValueError(
+                f"cannot search {k!r}: use keys of DEFAULT_RANGES (not "
+                "r_hat0_offset, whose u1, u2 stay fixed)"
+            )
     for name, v in (("starts", starts), ("steps", steps)):
         if not (isinstance(v, int) and v >= 1):
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -187,13 +233,31 @@ def worst_case_search(
     size = -(-n_starts // len(devices)) * len(devices)
     points += [points[-1]] * (size - n_starts)
     fixed = {k: jnp.asarray([p[k] for p in points]) for k in FIXED}
-    frac = np.array([[(p[k] - box[k][0]) / (box[k][1] - box[k][0]) for k in names]
-                     for p in points]).clip(0.02, 0.98)
+    frac = np.array(
+        [[(p[k] - box[k][0]) / (box[k][1] - box[k][0]) for k in names] for p in points]
+    ).clip(0.02, 0.98)
     u = jnp.asarray(np.log(frac) - np.log1p(-frac))
-    settings = dict(t1=t1, sample_hz=sample_hz, rtol=rtol, atol=atol, max_steps=max_steps,
-                    floor=floor, band=band)
-    program = _grad_program(devices, names, objective, float(t1), int(round(sample_hz * t1)) + 1,
-                            float(rtol), float(atol), int(max_steps), float(floor), float(band))
+    settings = dict(
+        t1=t1,
+        sample_hz=sample_hz,
+        rtol=rtol,
+        atol=atol,
+        max_steps=max_steps,
+        floor=floor,
+        band=band,
+    )
+    program = _grad_program(
+        devices,
+        names,
+        objective,
+        float(t1),
+        int(round(sample_hz * t1)) + 1,
+        float(rtol),
+        float(atol),
+        int(max_steps),
+        float(floor),
+        float(band),
+    )
     best = _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts)
     return _report(names, lo, hi, points[:n_starts], *best, objective, settings)
 
@@ -201,10 +265,13 @@ def worst_case_search(
 def _starting_points(key, names, box, starts, init) -> list[dict]:
     if init is not None:
         return [{k: float(np.asarray(p[k])) for k in FIXED} for p in init]
-    frac = np.asarray(jax.random.uniform(_check_key(key), (starts, len(names)), minval=0.05,
-                                         maxval=0.95))
-    return [{**FIXED, **{k: box[k][0] + (box[k][1] - box[k][0]) * f[i]
-                         for i, k in enumerate(names)}} for f in frac]
+    frac = np.asarray(
+        jax.random.uniform(_check_key(key), (starts, len(names)), minval=0.05, maxval=0.95)
+    )
+    return [
+        {**FIXED, **{k: box[k][0] + (box[k][1] - box[k][0]) * f[i] for i, k in enumerate(names)}}
+        for f in frac
+    ]
 
 
 def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts):
@@ -236,9 +303,19 @@ def _point(names, lo, hi, u, base) -> dict:
     return c
 
 
-def check_point(c: dict, *, t1=60.0, sample_hz=20.0, rtol=1e-10, atol=1e-12,
-                max_steps=400_000, floor=1e-10, band=0.02, extend=4.0,
-                extensions: int = 2) -> dict:
+def check_point(
+    c: dict,
+    *,
+    t1=60.0,
+    sample_hz=20.0,
+    rtol=1e-10,
+    atol=1e-12,
+    max_steps=400_000,
+    floor=1e-10,
+    band=0.02,
+    extend=4.0,
+    extensions: int = 2,
+) -> dict:
     """Simulate box point `c` directly and measure it as a Monte Carlo sample (again over
     `t1 extend^k`, k <= `extensions`, while a fit window is not clean, as the Monte Carlo
     does); `history` lists the measurement at every horizon tried."""
@@ -250,43 +327,90 @@ def check_point(c: dict, *, t1=60.0, sample_hz=20.0, rtol=1e-10, atol=1e-12,
     for k in range(extensions + 1):
         duration = t1 * extend**k
         ts = np.linspace(0.0, duration, int(round(sample_hz * duration)) + 1)
-        traj = simulate(model, ident, stim, t1=duration, ts=ts, theta0=s["theta0"],
-                        r_hat0=s["r_hat0"], rtol=rtol, atol=atol,
-                        max_steps=int(max_steps * extend**k))
-        sig = series_of(model, ident, stim, s["theta0"], s["r_hat0"], ts=ts, t1=duration,
-                        rtol=rtol, atol=atol, max_steps=max_steps)
-        nu, nu0, nu1, nu_clean = fit_decay_rate(ts, np.asarray(sig["id_err"]),
-                                                floor=floor * (1 + w0**2))
+        traj = simulate(
+            model,
+            ident,
+            stim,
+            t1=duration,
+            ts=ts,
+            theta0=s["theta0"],
+            r_hat0=s["r_hat0"],
+            rtol=rtol,
+            atol=atol,
+            max_steps=int(max_steps * extend**k),
+        )
+        sig = series_of(
+            model,
+            ident,
+            stim,
+            s["theta0"],
+            s["r_hat0"],
+            ts=ts,
+            t1=duration,
+            rtol=rtol,
+            atol=atol,
+            max_steps=max_steps,
+        )
+        nu, nu0, nu1, nu_clean = fit_decay_rate(
+            ts, np.asarray(sig["id_err"]), floor=floor * (1 + w0**2)
+        )
         rate, l0, l1, l_clean = fit_decay_rate(ts, np.asarray(sig["l_norm"]), floor=floor)
-        history.append(dict(t1=duration, nu=nu, rate_l=rate, ratio=rate / min(lam, nu),
-                            clean=bool(nu_clean and l_clean)))
+        history.append(
+            dict(
+                t1=duration,
+                nu=nu,
+                rate_l=rate,
+                ratio=rate / min(lam, nu),
+                clean=bool(nu_clean and l_clean),
+            )
+        )
         if (nu_clean and l_clean) or extend <= 1:
             break
-    return dict(lam=lam, nu=nu, rate_l=rate, predicted=min(lam, nu),
-                ratio=rate / min(lam, nu), meets=bool(rate >= 0.9 * min(lam, nu)),
-                nu_floquet=float(identifier_floquet_rate(ident, stim)),
-                nu_window=[nu0, nu1], l_window=[l0, l1], clean=bool(nu_clean and l_clean),
-                t1_used=duration, rtol=rtol, convergence_time=float(traj.convergence_time(band)),
-                theta_hat_max=float(jnp.max(traj.theta_hat)), num_steps=int(traj.num_steps),
-                history=history)
+    return dict(
+        lam=lam,
+        nu=nu,
+        rate_l=rate,
+        predicted=min(lam, nu),
+        ratio=rate / min(lam, nu),
+        meets=bool(rate >= 0.9 * min(lam, nu)),
+        nu_floquet=float(identifier_floquet_rate(ident, stim)),
+        nu_window=[nu0, nu1],
+        l_window=[l0, l1],
+        clean=bool(nu_clean and l_clean),
+        t1_used=duration,
+        rtol=rtol,
+        convergence_time=float(traj.convergence_time(band)),
+        theta_hat_max=float(jnp.max(traj.theta_hat)),
+        num_steps=int(traj.num_steps),
+        history=history,
+    )
 
 
-def _report(names, lo, hi, bases, best_u, best_loss, best_step, history, objective,
-            settings):
+def _report(names, lo, hi, bases, best_u, best_loss, best_step, history, objective, settings):
     i = int(np.argmin(best_loss))
     points = [_point(names, lo, hi, u, b) for u, b in zip(best_u, bases)]
     found = points[i]
     start_values = history[0]
     return {
-        "objective": objective, "names": list(names), "settings": settings,
-        "best": {"start": i, "step": int(best_step[i]), "surrogate": float(best_loss[i]),
-                 "params": {k: found[k] for k in names},
-                 "at_box_face": [k for j, k in enumerate(names)
-                                 if abs(float(best_u[i][j])) > 4.0]},
-        "starts": [{"initial_surrogate": float(v0), "best_surrogate": float(b),
-                    "initial_params": {k: b0[k] for k in names},
-                    "params": {k: p[k] for k in names}}
-                   for v0, b, p, b0 in zip(start_values, best_loss, points, bases)],
+        "objective": objective,
+        "names": list(names),
+        "settings": settings,
+        "best": {
+            "start": i,
+            "step": int(best_step[i]),
+            "surrogate": float(best_loss[i]),
+            "params": {k: found[k] for k in names},
+            "at_box_face": [k for j, k in enumerate(names) if abs(float(best_u[i][j])) > 4.0],
+        },
+        "starts": [
+            {
+                "initial_surrogate": float(v0),
+                "best_surrogate": float(b),
+                "initial_params": {k: b0[k] for k in names},
+                "params": {k: p[k] for k in names},
+            }
+            for v0, b, p, b0 in zip(start_values, best_loss, points, bases)
+        ],
         "history": history,
         "check": check_point(found, **settings),
         "params_all": found,

@@ -53,8 +53,9 @@ def bode_png(batch, fit, fish, path):
     ax_p.set_ylabel("phase (deg)")
     ax_p.set_xlabel("frequency (Hz)")
     ax_g.legend(fontsize=7, ncol=2, title="illumination", title_fontsize=7)
-    ax_g.set_title(f"{fish}: second-order open-loop fits (points: cp/(1+cp), lines: fit)",
-                   fontsize=10)
+    ax_g.set_title(
+        f"{fish}: second-order open-loop fits (points: cp/(1+cp), lines: fit)", fontsize=10
+    )
     for ax in (ax_g, ax_p):
         ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
@@ -71,17 +72,28 @@ def main(data_dir: pathlib.Path, out_dir: pathlib.Path) -> None:
         writer = csv.writer(f)
         writer.writerow(["fish", "lux", "k1", "k2", "k3", "tau", "cost", "converged"])
         for i in range(len(batch)):
-            writer.writerow([batch.fish[i], f"{batch.lux[i]:g}", *(f"{v:.6g}" for v in params[i]),
-                             f"{float(fit.cost[i]):.6g}", bool(fit.converged[i])])
+            writer.writerow(
+                [
+                    batch.fish[i],
+                    f"{batch.lux[i]:g}",
+                    *(f"{v:.6g}" for v in params[i]),
+                    f"{float(fit.cost[i]):.6g}",
+                    bool(fit.converged[i]),
+                ]
+            )
     print(f"{'fish':6} {'lux':>6} {'k1':>9} {'k2':>9} {'k3':>9} {'tau':>7} {'cost':>7}")
     for i in range(len(batch)):
         k1, k2, k3, tau = params[i]
-        print(f"{batch.fish[i]:6} {batch.lux[i]:6g} {k1:9.4g} {k2:9.4g} {k3:9.4g} {tau:7.4f} "
-              f"{float(fit.cost[i]):7.4f}" + ("" if fit.converged[i] else "  (not converged)"))
+        print(
+            f"{batch.fish[i]:6} {batch.lux[i]:6g} {k1:9.4g} {k2:9.4g} {k3:9.4g} {tau:7.4f} "
+            f"{float(fit.cost[i]):7.4f}" + ("" if fit.converged[i] else "  (not converged)")
+        )
     for name in FISH:
         bode_png(batch, fit, name, out_dir / f"bode_{name}.png")
-    print(f"{len(batch)} datasets, {int(np.sum(fit.converged))} converged; figures and "
-          f"open_loop_fits.csv in {out_dir}")
+    print(
+        f"{len(batch)} datasets, {int(np.sum(fit.converged))} converged; figures and "
+        f"open_loop_fits.csv in {out_dir}"
+    )
 
 
 if __name__ == "__main__":

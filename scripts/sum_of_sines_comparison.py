@@ -28,13 +28,14 @@ def compare(rec, stim):
     k1, k2, k3, tau = params
     model = jf.TrackingModel(k1, k2, k3, 2.0, 0.1, tau)
     pathway = jf.TrackingModel(k1, k2, k3, 0.0, 0.1, tau)
-    out = jf.sum_of_sines_response(model, jf.AdaptiveIdentifier(), stim, t1=60.0,
-                                   max_steps=400_000)
+    out = jf.sum_of_sines_response(model, jf.AdaptiveIdentifier(), stim, t1=60.0, max_steps=400_000)
     idx = np.searchsorted(np.round(np.asarray(stim.freqs_hz), 3), np.round(rec.freq_hz, 3))
     data = rec.cp / (1 + rec.cp)
-    curves = {"single sine (model)": np.asarray(jf.frequency_response(model, rec.freq_hz)),
-              "sum of sines (model)": np.asarray(out["response"])[idx],
-              "pathway only": np.asarray(jf.frequency_response(pathway, rec.freq_hz))}
+    curves = {
+        "single sine (model)": np.asarray(jf.frequency_response(model, rec.freq_hz)),
+        "sum of sines (model)": np.asarray(out["response"])[idx],
+        "pathway only": np.asarray(jf.frequency_response(pathway, rec.freq_hz)),
+    }
     costs = {k: float(jf.log_complex_cost(v, data)) for k, v in curves.items()}
     return curves, data, costs
 
@@ -45,9 +46,12 @@ def main(data_dir: pathlib.Path, out_dir: pathlib.Path) -> None:
     stim, resid = jf.fit_sum_of_sines(ts, 100 * x, jf.LIMBS_STIMULUS_HZ)  # cm
     print(f"shuttle: 13 sines, residual {resid:.3f} cm RMS")
     fig, axes = plt.subplots(2, len(FISH), figsize=(3.2 * len(FISH), 5.6), sharex=True)
-    print(f"{'fish':>6} {'lux':>6} " + " ".join(f"{k:>22}" for k in
-                                                ("single sine (model)", "sum of sines (model)",
-                                                 "pathway only")))
+    print(
+        f"{'fish':>6} {'lux':>6} "
+        + " ".join(
+            f"{k:>22}" for k in ("single sine (model)", "sum of sines (model)", "pathway only")
+        )
+    )
     for col, name in enumerate(FISH):
         rec = max(jf.load_limbs(data_dir / f"{name}Original.mat"), key=lambda r: r.lux)
         curves, data, costs = compare(rec, stim)

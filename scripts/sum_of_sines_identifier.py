@@ -28,8 +28,7 @@ T1, T_START = 60.0, 20.0
 
 
 def run(gamma, scale, stim):
-    ident = jf.AdaptiveIdentifier(scale * jnp.array([[-4.0, 1.0], [-4.0, -4.0]]), jnp.eye(2),
-                                  gamma)
+    ident = jf.AdaptiveIdentifier(scale * jnp.array([[-4.0, 1.0], [-4.0, -4.0]]), jnp.eye(2), gamma)
     ts = jnp.linspace(T_START, T1, 2001)
     traj = jf.simulate(jf.TrackingModel(), ident, stim, t1=T1, ts=ts, max_steps=400_000)
     return traj.omega_hat / (2 * jnp.pi), traj.theta_hat
@@ -40,12 +39,15 @@ def main(out_dir: pathlib.Path) -> None:
     stim = jf.limbs_stimulus()  # cm; equal-velocity amplitudes of the LIMBS refuge
     freqs = np.asarray(stim.freqs_hz)
     g, s = np.meshgrid(GAMMAS, AM_SCALES, indexing="ij")
-    f_hat, theta = jax.vmap(lambda a, b: run(a, b, stim))(jnp.asarray(g.ravel()),
-                                                          jnp.asarray(s.ravel()))
+    f_hat, theta = jax.vmap(lambda a, b: run(a, b, stim))(
+        jnp.asarray(g.ravel()), jnp.asarray(s.ravel())
+    )
     f_hat, theta = np.asarray(f_hat).reshape(g.shape + (-1,)), np.asarray(theta)
     theta = theta.reshape(g.shape + (-1,))
-    print(f"{'gamma':>7} {'Am x':>5} {'median f_hat':>12} {'IQR (Hz)':>14} {'theta>0':>8} "
-          f"{'nearest component (share of time)':>36}")
+    print(
+        f"{'gamma':>7} {'Am x':>5} {'median f_hat':>12} {'IQR (Hz)':>14} {'theta>0':>8} "
+        f"{'nearest component (share of time)':>36}"
+    )
     for i, gamma in enumerate(GAMMAS):
         for j, scale in enumerate(AM_SCALES):
             fh = f_hat[i, j]
@@ -54,8 +56,10 @@ def main(out_dir: pathlib.Path) -> None:
             top = vals[np.argmax(counts)] if vals.size else np.nan
             share = counts.max() / fh.size if vals.size else 0.0
             q1, q3 = np.percentile(fh, [25, 75])
-            print(f"{gamma:7.0f} {scale:5.2f} {np.median(fh):12.3f} {q1:6.3f}-{q3:6.3f} "
-                  f"{np.mean(theta[i, j] > 0):8.2f} {top:28.2f} ({share:.2f})")
+            print(
+                f"{gamma:7.0f} {scale:5.2f} {np.median(fh):12.3f} {q1:6.3f}-{q3:6.3f} "
+                f"{np.mean(theta[i, j] > 0):8.2f} {top:28.2f} ({share:.2f})"
+            )
     # Averaged over the stimulus, the update law drives theta_hat towards the least-squares
     # fit of dr2/dt = theta r1: theta* = -sum(A^2 w^2) / sum(A^2).
     amps = np.asarray(stim.amplitudes)
@@ -77,8 +81,11 @@ def _figures(f_hat, freqs, f_eff, out_dir):
         ax.set_xlabel(r"$\hat\omega/2\pi$ (Hz)")
     axes[0].set_ylabel("density (t = 20-60 s)")
     axes[-1].legend(title="gamma", fontsize=7)
-    fig.suptitle("omega_hat under the 13-sine refuge (grey: components; dashed: "
-                 f"sqrt(sum A^2 f^2 / sum A^2) = {f_eff:.2f} Hz)", fontsize=10)
+    fig.suptitle(
+        "omega_hat under the 13-sine refuge (grey: components; dashed: "
+        f"sqrt(sum A^2 f^2 / sum A^2) = {f_eff:.2f} Hz)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(out_dir / "sos_identifier_histograms.png", dpi=120)
     plt.close(fig)

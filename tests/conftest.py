@@ -17,8 +17,9 @@ DATA_DIR = (
 
 def assert_allclose(actual, desired, *, rtol, atol, err_msg=""):
     """`np.testing.assert_allclose` with tolerances always stated by the test."""
-    np.testing.assert_allclose(np.asarray(actual), np.asarray(desired), rtol=rtol, atol=atol,
-                               err_msg=err_msg)
+    np.testing.assert_allclose(
+        np.asarray(actual), np.asarray(desired), rtol=rtol, atol=atol, err_msg=err_msg
+    )
 
 
 @pytest.fixture

@@ -17,7 +17,9 @@ def modules(p):
         stimulus = jf.Sine(p["freqs_hz"][0], p["amplitudes"][0], p["phases"][0])
     else:
         stimulus = jf.SumOfSines(
-            np.asarray(p["freqs_hz"]), np.asarray(p["amplitudes"]), np.asarray(p["phases"]),
+            np.asarray(p["freqs_hz"]),
+            np.asarray(p["amplitudes"]),
+            np.asarray(p["phases"]),
             ideal_freq_hz=p.get("ideal_freq_hz"),
         )
     return model, identifier, stimulus
@@ -26,10 +28,21 @@ def modules(p):
 def default_params(**overrides):
     """The jaxfish defaults as a reference parameter dict."""
     p = dict(
-        k1=3.037, k2=1.395, k3=2.297, k4=2.0, zeta=0.1, tau=0.0918,
-        Am=np.array([[-4.0, 1.0], [-4.0, -4.0]]), Q=np.eye(2), gamma=200.0,
-        freqs_hz=[0.55], amplitudes=[1.0], phases=[0.0], theta0=DEFAULT_THETA0,
-        r_hat0=np.zeros(2), omega_min=None,
+        k1=3.037,
+        k2=1.395,
+        k3=2.297,
+        k4=2.0,
+        zeta=0.1,
+        tau=0.0918,
+        Am=np.array([[-4.0, 1.0], [-4.0, -4.0]]),
+        Q=np.eye(2),
+        gamma=200.0,
+        freqs_hz=[0.55],
+        amplitudes=[1.0],
+        phases=[0.0],
+        theta0=DEFAULT_THETA0,
+        r_hat0=np.zeros(2),
+        omega_min=None,
     )
     p.update(overrides)
     return p

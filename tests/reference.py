@@ -114,18 +114,21 @@ def _loop_rhs(x, ref1, omega, k1, k2, k3, k4, zeta, tau):
     u = k2 * z11 + k1 * z12 + k4 * z21
     y = -12.0 * tau * v2 + u
     e = ref1 - y
-    return np.array([
-        z12,
-        -k3 * z12 + e,
-        z22,
-        -omega * omega * z21 - 2.0 * zeta * omega * z22 + e,
-        v2,
-        -(12.0 / tau**2) * v1 - (6.0 / tau) * v2 + u / tau**2,
-    ])
+    return np.array(
+        [
+            z12,
+            -k3 * z12 + e,
+            z22,
+            -omega * omega * z21 - 2.0 * zeta * omega * z22 + e,
+            v2,
+            -(12.0 / tau**2) * v1 - (6.0 / tau) * v2 + u / tau**2,
+        ]
+    )
 
 
-def reference_trajectory(params: dict, t_eval, *, rtol: float = 1e-10, atol: float = 1e-12,
-                         method: str = "DOP853") -> dict:
+def reference_trajectory(
+    params: dict, t_eval, *, rtol: float = 1e-10, atol: float = 1e-12, method: str = "DOP853"
+) -> dict:
     """Integrate identifier + estimated loop + ideal loop (15 states) and sample at ``t_eval``.
 
     Integration runs from ``t = 0`` to ``t_eval[-1]``. The projection floor (``omega_min``) makes
@@ -144,7 +147,7 @@ def reference_trajectory(params: dict, t_eval, *, rtol: float = 1e-10, atol: flo
     w, A, phi = _stimulus_arrays(params)
     w_ideal = 2.0 * np.pi * float(params.get("ideal_freq_hz", params["freqs_hz"][0]))
     omega_min = params.get("omega_min")
-    theta_max = None if omega_min is None else -float(omega_min) ** 2
+    theta_max = None if omega_min is None else -(float(omega_min) ** 2)
 
     # (Am - M^T) with M^T = [[0, 1], [0, 0]].
     Am_minus_MT = Am - np.array([[0.0, 1.0], [0.0, 0.0]])
@@ -152,12 +155,14 @@ def reference_trajectory(params: dict, t_eval, *, rtol: float = 1e-10, atol: flo
     theta0 = float(params["theta0"])
     if theta_max is not None:
         theta0 = min(theta0, theta_max)
-    y0 = np.concatenate([
-        np.asarray(params["r_hat0"], dtype=float).reshape(2),
-        [theta0],
-        np.asarray(params.get("x0", np.zeros(6)), dtype=float).reshape(6),
-        np.asarray(params.get("x_ideal0", np.zeros(6)), dtype=float).reshape(6),
-    ])
+    y0 = np.concatenate(
+        [
+            np.asarray(params["r_hat0"], dtype=float).reshape(2),
+            [theta0],
+            np.asarray(params.get("x0", np.zeros(6)), dtype=float).reshape(6),
+            np.asarray(params.get("x_ideal0", np.zeros(6)), dtype=float).reshape(6),
+        ]
+    )
 
     def rhs(t, s):
         r1, r2 = _stimulus(t, w, A, phi)
@@ -175,8 +180,9 @@ def reference_trajectory(params: dict, t_eval, *, rtol: float = 1e-10, atol: flo
         dx_ideal = _loop_rhs(s[_X_IDEAL], r1, w_ideal, k1, k2, k3, k4, zeta, tau)
         return np.concatenate([dr_hat, [dtheta], dx, dx_ideal])
 
-    sol = solve_ivp(rhs, (0.0, float(t_eval[-1])), y0, method=method, t_eval=t_eval,
-                    rtol=rtol, atol=atol)
+    sol = solve_ivp(
+        rhs, (0.0, float(t_eval[-1])), y0, method=method, t_eval=t_eval, rtol=rtol, atol=atol
+    )
     if not sol.success:
         raise RuntimeError(f"solve_ivp failed: {sol.message}")
 
@@ -285,11 +291,14 @@ def pade_coefficients(tau: float, order: int) -> tuple[np.ndarray, np.ndarray]:
     n = int(order)
     if n < 1 or tau <= 0:
         raise ValueError("pade_coefficients needs order >= 1 and tau > 0")
-    c = np.array([
-        math.factorial(2 * n - k) * math.factorial(n)
-        / (math.factorial(2 * n) * math.factorial(k) * math.factorial(n - k))
-        for k in range(n + 1)
-    ])
+    c = np.array(
+        [
+            math.factorial(2 * n - k)
+            * math.factorial(n)
+            / (math.factorial(2 * n) * math.factorial(k) * math.factorial(n - k))
+            for k in range(n + 1)
+        ]
+    )
     k = np.arange(n + 1)
     den_asc = c * tau**k
     num_asc = (-1.0) ** k * den_asc
@@ -302,8 +311,9 @@ def pade_coefficients(tau: float, order: int) -> tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------------------------------
 
 
-def random_stable_params(rng: np.random.Generator, n: int,
-                         freq_range_hz: tuple[float, float] = (0.1, 2.05)) -> list[dict]:
+def random_stable_params(
+    rng: np.random.Generator, n: int, freq_range_hz: tuple[float, float] = (0.1, 2.05)
+) -> list[dict]:
     """Draw ``n`` single-sine parameter dicts whose ideal loop is stable with margin.
 
     Draws with spectral abscissa at the stimulus frequency ``>= -0.05`` are rejected and redrawn,

@@ -10,8 +10,13 @@ import pytest
 
 def _run(*args, tmp_path):
     env = dict(os.environ, JAXFISH_CACHE_DIR=str(tmp_path / "cache"))
-    proc = subprocess.run([sys.executable, "-m", "jaxfish", *args], capture_output=True,
-                          text=True, env=env, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxfish", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
 
@@ -45,8 +50,19 @@ def test_reproduce_writes_figures(tmp_path):
 
 
 def test_sweep_json_and_out(tmp_path):
-    proc = _run("sweep", "--grid", "freq_hz=0.2,1.0", "--grid", "k4=1:3:3", "--t1", "15",
-                "--out", str(tmp_path / "sw"), "--json", tmp_path=tmp_path)
+    proc = _run(
+        "sweep",
+        "--grid",
+        "freq_hz=0.2,1.0",
+        "--grid",
+        "k4=1:3:3",
+        "--t1",
+        "15",
+        "--out",
+        str(tmp_path / "sw"),
+        "--json",
+        tmp_path=tmp_path,
+    )
     result = json.loads(proc.stdout)
     assert result["n"] == 6 and result["n_finite"] == 6
     assert (tmp_path / "sw" / "_manifest.json").exists()

@@ -37,13 +37,21 @@ def _free_port() -> int:
 
 def test_two_processes_match_one_process(tmp_path):
     port = str(_free_port())
-    procs = [subprocess.Popen([sys.executable, "-c", _WORKER, str(i), port, str(tmp_path)])
-             for i in range(2)]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _WORKER, str(i), port, str(tmp_path)])
+        for i in range(2)
+    ]
     for p in procs:
         assert p.wait(timeout=600) == 0
     f = np.linspace(0.2, 2.0, 20)
-    ref = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(f), t1=15.0,
-                   chunk_size=16, progress=False)
+    ref = jf.sweep(
+        jf.TrackingModel(),
+        jf.AdaptiveIdentifier(),
+        jf.Sine(f),
+        t1=15.0,
+        chunk_size=16,
+        progress=False,
+    )
     for i in range(2):
         got = np.load(tmp_path / f"p{i}.npz")
         # Same mesh size and lane placement as one process with two devices: bitwise equal.

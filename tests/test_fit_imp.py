@@ -44,8 +44,13 @@ def batch_data(extra=None, with_sd=False):
     if not with_sd:
         return BodeData(FREQ, np.abs(rows), np.degrees(np.angle(rows)))
     # SDs matching the noise: the weighted residuals then have unit variance.
-    return BodeData(FREQ, np.abs(rows), np.degrees(np.angle(rows)), gain_sd=NOISE * np.abs(rows),
-                    phase_sd_deg=np.full(rows.shape, np.degrees(NOISE)))
+    return BodeData(
+        FREQ,
+        np.abs(rows),
+        np.degrees(np.angle(rows)),
+        gain_sd=NOISE * np.abs(rows),
+        phase_sd_deg=np.full(rows.shape, np.degrees(NOISE)),
+    )
 
 
 CASES = {  # (variant, zeta): expected rank, number of parameters
@@ -126,8 +131,7 @@ def test_noisy_recovery_within_reported_uncertainty(fits, case):
     fit = fits[case]
     rows = slice(1, 1 + N_NOISY)
     est = np.concatenate([fit.shared[rows], fit.k4[rows], fit.k4[rows] / fit.zeta[rows]], 1)
-    se = np.concatenate([fit.stderr_shared[rows], fit.stderr_k4[rows], fit.stderr_ratio[rows]],
-                        1)
+    se = np.concatenate([fit.stderr_shared[rows], fit.stderr_k4[rows], fit.stderr_ratio[rows]], 1)
     truth = np.concatenate([SHARED, np.full(12, K4), np.full(12, K4 / ZETA)])
     finite = np.isfinite(se).all(axis=0)
     expected_finite = {"free": [2, 3], "zeta_shared": [2, 3]}.get(case[0], None)
@@ -159,8 +163,13 @@ def test_real_data_ranks(fits, real):
 
 def test_bootstrap_matches_gauss_newton(fits):
     data = batch_data(with_sd=True)
-    one = BodeData(FREQ, data.gain[1], data.phase_deg[1], gain_sd=data.gain_sd[1],
-                   phase_sd_deg=data.phase_sd_deg[1])
+    one = BodeData(
+        FREQ,
+        data.gain[1],
+        data.phase_deg[1],
+        gain_sd=data.gain_sd[1],
+        phase_sd_deg=data.phase_sd_deg[1],
+    )
     fit = fits[("constant", 0.1)].dataset(1)
     assert fit.cost.shape == () and fit.freq_hz.shape == (12,)
     boot = bootstrap_imp(fit, one, key=jax.random.key(3), n_resamples=64, **QUICK)
@@ -207,19 +216,22 @@ def test_load_bode_csv_roundtrip(tmp_path):
 GOOD = "freq_hz,gain,phase_deg\n0.1,0.9,-10\n0.5,0.8,-40\n"
 
 
-@pytest.mark.parametrize("text, match", [
-    ("freq_hz,gain\n0.1,0.9\n", "missing column"),
-    ("freq_hz,gain,phase_deg\n", "no data rows"),
-    ("freq_hz,gain,phase_deg\n0.1,0.9\n", "has 2 fields"),
-    ("freq_hz,gain,phase_deg\n0.1,abc,-10\n", "not a number"),
-    ("freq_hz,gain,phase_deg\n0.1,nan,-10\n", "gain must be finite"),
-    ("freq_hz,gain,phase_deg\n0.0,0.9,-10\n", "freq_hz must be > 0"),
-    ("freq_hz,gain,phase_deg\n-0.2,0.9,-10\n", "freq_hz must be > 0"),
-    ("freq_hz,gain,phase_deg\n0.1,0.9,-10\n0.1,0.8,-20\n", "freq_hz must not repeat"),
-    ("freq_hz,gain,phase_deg\n0.1,-0.9,-10\n", "gain must be > 0"),
-    ("freq_hz,gain,phase_deg,gain_sd\n0.1,0.9,-10,0\n", "gain_sd must be > 0"),
-    ("", "empty"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("freq_hz,gain\n0.1,0.9\n", "missing column"),
+        ("freq_hz,gain,phase_deg\n", "no data rows"),
+        ("freq_hz,gain,phase_deg\n0.1,0.9\n", "has 2 fields"),
+        ("freq_hz,gain,phase_deg\n0.1,abc,-10\n", "not a number"),
+        ("freq_hz,gain,phase_deg\n0.1,nan,-10\n", "gain must be finite"),
+        ("freq_hz,gain,phase_deg\n0.0,0.9,-10\n", "freq_hz must be > 0"),
+        ("freq_hz,gain,phase_deg\n-0.2,0.9,-10\n", "freq_hz must be > 0"),
+        ("freq_hz,gain,phase_deg\n0.1,0.9,-10\n0.1,0.8,-20\n", "freq_hz must not repeat"),
+        ("freq_hz,gain,phase_deg\n0.1,-0.9,-10\n", "gain must be > 0"),
+        ("freq_hz,gain,phase_deg,gain_sd\n0.1,0.9,-10,0\n", "gain_sd must be > 0"),
+        ("", "empty"),
+    ],
+)
 def test_load_bode_csv_bad_files(tmp_path, text, match):
     with pytest.raises(ValueError, match=match):
         load_bode_csv(write(tmp_path, text))
@@ -234,15 +246,21 @@ def test_load_bode_csv_wrong_file(tmp_path, data_dir):
         load_limbs(write(tmp_path, GOOD * 10, "fake.mat"))  # a CSV where a .mat belongs
 
 
-@pytest.mark.parametrize("kwargs, error, match", [
-    (dict(freq_hz=[0.1, np.nan], gain=[1, 1], phase_deg=[0, 0]), ValueError, "freq_hz"),
-    (dict(freq_hz=[0.1, 0.2], gain=[1, 1, 1], phase_deg=[0, 0, 0]), ValueError, "gain"),
-    (dict(freq_hz=[0.1, 0.2], gain=[1, 1], phase_deg=[0]), ValueError, "phase_deg"),
-    (dict(freq_hz=[0.1, 0.2], gain=[1, 1], phase_deg=[0, np.inf]), ValueError, "phase_deg"),
-    (dict(freq_hz=[0.1, 0.2], gain=[1, 1], phase_deg=[0, 0], gain_sd=[1]), ValueError,
-     "gain_sd"),
-    (dict(freq_hz="0.1", gain=[1], phase_deg=[0]), TypeError, "freq_hz"),
-])
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(freq_hz=[0.1, np.nan], gain=[1, 1], phase_deg=[0, 0]), ValueError, "freq_hz"),
+        (dict(freq_hz=[0.1, 0.2], gain=[1, 1, 1], phase_deg=[0, 0, 0]), ValueError, "gain"),
+        (dict(freq_hz=[0.1, 0.2], gain=[1, 1], phase_deg=[0]), ValueError, "phase_deg"),
+        (dict(freq_hz=[0.1, 0.2], gain=[1, 1], phase_deg=[0, np.inf]), ValueError, "phase_deg"),
+        (
+            dict(freq_hz=[0.1, 0.2], gain=[1, 1], phase_deg=[0, 0], gain_sd=[1]),
+            ValueError,
+            "gain_sd",
+        ),
+        (dict(freq_hz="0.1", gain=[1], phase_deg=[0]), TypeError, "freq_hz"),
+    ],
+)
 def test_bode_data_bad_input(kwargs, error, match):
     with pytest.raises(error, match=match):
         BodeData(**kwargs)
@@ -264,4 +282,3 @@ def test_fit_imp_bad_options():
     half = BodeData(FREQ[:6], np.ones(6), np.zeros(6), gain_sd=np.ones(6))
     with pytest.raises(ValueError, match="both gain_sd and phase_sd_deg"):
         fit_imp(half)
-

@@ -15,13 +15,15 @@ from conftest import assert_allclose
 import jaxfish as jf
 
 FREQ_HZ = 0.05 * np.array([2, 3, 5, 7, 11, 13, 19, 23, 29, 31, 37, 41], dtype=np.float64)
-TRUE = np.array([
-    [3.037, 1.395, 2.297, 0.0918],  # hope, 210 lx (the lab's fit)
-    [3.124, 3.984, 2.579, 0.124],  # hope, 0.1 lx
-    [1.5, 0.6, 0.7, 0.15],
-    [2.0, 3.5, 3.0, 0.07],
-    [1.2, 2.1, 2.1, 0.135],
-])
+TRUE = np.array(
+    [
+        [3.037, 1.395, 2.297, 0.0918],  # hope, 210 lx (the lab's fit)
+        [3.124, 3.984, 2.579, 0.124],  # hope, 0.1 lx
+        [1.5, 0.6, 0.7, 0.15],
+        [2.0, 3.5, 3.0, 0.07],
+        [1.2, 2.1, 2.1, 0.135],
+    ]
+)
 
 
 def np_open_loop(params, freq_hz):
@@ -84,10 +86,12 @@ def test_noisy_fit_matches_scipy_from_the_truth(clean_and_noisy):
 def test_cost_matches_numpy_formula(clean_and_noisy):
     cp, fit = clean_and_noisy
     assert_allclose(fit.cost, np_cost(np.asarray(fit.params), cp), rtol=1e-10, atol=1e-28)
-    assert_allclose(jf.open_loop_response(TRUE, FREQ_HZ), np_open_loop(TRUE, FREQ_HZ),
-                    rtol=1e-14, atol=0)
-    assert_allclose(fit.response(FREQ_HZ), np_open_loop(np.asarray(fit.params), FREQ_HZ),
-                    rtol=1e-14, atol=0)
+    assert_allclose(
+        jf.open_loop_response(TRUE, FREQ_HZ), np_open_loop(TRUE, FREQ_HZ), rtol=1e-14, atol=0
+    )
+    assert_allclose(
+        fit.response(FREQ_HZ), np_open_loop(np.asarray(fit.params), FREQ_HZ), rtol=1e-14, atol=0
+    )
 
 
 def test_batch_equals_each_alone(clean_and_noisy):

@@ -43,8 +43,10 @@ def np_closed_loop(p, f, osc=None):
 
 
 def sines(t, gain=1.0, phase=0.0):
-    return np.sum((AMPS * gain)[:, None] * np.sin(2 * np.pi * FREQS[:, None] * t
-                                                  + (PHASES + phase)[:, None]), axis=0)
+    return np.sum(
+        (AMPS * gain)[:, None] * np.sin(2 * np.pi * FREQS[:, None] * t + (PHASES + phase)[:, None]),
+        axis=0,
+    )
 
 
 def synthetic(p, noise, seed, osc=None):
@@ -115,8 +117,9 @@ def test_gradient_matches_finite_differences():
         fd.append((value_and_grad(p0 + h)[0] - value_and_grad(p0 - h)[0]) / (2 * h[i]))
     assert_allclose(grad, np.array(fd), rtol=1e-6, atol=0)
     # The forward-mode adjoint used for the Levenberg-Marquardt Jacobian agrees.
-    forward = jax.jacfwd(lambda p: time_domain_cost(p, fish, refuge,
-                                                    adjoint=diffrax.ForwardMode()))(p0)
+    forward = jax.jacfwd(
+        lambda p: time_domain_cost(p, fish, refuge, adjoint=diffrax.ForwardMode())
+    )(p0)
     assert_allclose(forward, grad, rtol=1e-10, atol=0)
 
 
@@ -167,16 +170,19 @@ def test_bootstrap_time_domain():
     assert boot.params.shape == (4, 4) and bool(np.all(boot.converged))
 
 
-@pytest.mark.parametrize("change, error, match", [
-    (lambda f, r: (f[:, :-1], r), ValueError, "same shape"),
-    (lambda f, r: (f, np.where(np.arange(S) == 7, np.nan, r)), ValueError, "refuge_x"),
-    (lambda f, r: (np.where(np.arange(S) == 7, np.inf, f), r), ValueError, "fish_x"),
-    (lambda f, r: (np.full_like(f, np.nan), r), ValueError, "non-NaN"),
-    (lambda f, r: (f[0], r[0]), ValueError, "fish_x"),
-    (lambda f, r: (f[:, :4], r[:, :4]), ValueError, "samples"),
-    (lambda f, r: ("fish.csv", r), TypeError, "fish_x"),
-    (lambda f, r: (f.astype(complex), r), TypeError, "fish_x"),
-])
+@pytest.mark.parametrize(
+    "change, error, match",
+    [
+        (lambda f, r: (f[:, :-1], r), ValueError, "same shape"),
+        (lambda f, r: (f, np.where(np.arange(S) == 7, np.nan, r)), ValueError, "refuge_x"),
+        (lambda f, r: (np.where(np.arange(S) == 7, np.inf, f), r), ValueError, "fish_x"),
+        (lambda f, r: (np.full_like(f, np.nan), r), ValueError, "non-NaN"),
+        (lambda f, r: (f[0], r[0]), ValueError, "fish_x"),
+        (lambda f, r: (f[:, :4], r[:, :4]), ValueError, "samples"),
+        (lambda f, r: ("fish.csv", r), TypeError, "fish_x"),
+        (lambda f, r: (f.astype(complex), r), TypeError, "fish_x"),
+    ],
+)
 def test_bad_data(change, error, match):
     fish, refuge = change(*synthetic(TRUE, 0.0, 0))
     with pytest.raises(error, match=match):
@@ -201,4 +207,3 @@ def test_bad_options():
         time_domain_cost(-TRUE, fish, refuge)
     with pytest.raises(TypeError, match="concrete"):
         jax.jit(lambda f: time_domain_cost(TRUE, f, refuge))(fish)
-

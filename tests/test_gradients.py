@@ -22,8 +22,11 @@ def _loss(p, kw):
 # (solver settings, relative FD step, rtol): a fixed-step solve is a smooth map of the
 # parameters, so FD agrees to rounding; adaptive steps need tight tolerances.
 CASES = [
-    (dict(solver=diffrax.Tsit5(), stepsize_controller=diffrax.ConstantStepSize(), dt0=0.004),
-     1e-5, 1e-8),
+    (
+        dict(solver=diffrax.Tsit5(), stepsize_controller=diffrax.ConstantStepSize(), dt0=0.004),
+        1e-5,
+        1e-8,
+    ),
     (dict(rtol=1e-12, atol=1e-14), 1e-4, 1e-4),
 ]
 

@@ -27,9 +27,14 @@ def _struct(n_trials=3, n_samples=500, drop=()):
     for i in range(n_trials):
         trials[i] = rng.normal(size=n_samples) * 0.01
     entry = {
-        "luxTickActual": 7.5, "luxTick": 7.0, "fishX": trials, "shuttleX": trials.copy(),
-        "fishXClean": trials[:2].copy(), "cpClean": np.exp(1j * np.arange(12.0)),
-        "gainMeanClean": np.ones(12), "phaseMeanClean": -np.arange(12.0),
+        "luxTickActual": 7.5,
+        "luxTick": 7.0,
+        "fishX": trials,
+        "shuttleX": trials.copy(),
+        "fishXClean": trials[:2].copy(),
+        "cpClean": np.exp(1j * np.arange(12.0)),
+        "gainMeanClean": np.ones(12),
+        "phaseMeanClean": -np.arange(12.0),
     }
     return {k: v for k, v in entry.items() if k not in drop}
 
@@ -73,9 +78,9 @@ def test_closed_loop_phase_convention(records):
     """gain * exp(+j phase) = cp / (1 + cp); for hope only up to one fixed per-frequency
     factor (a different refuge reference), identical in all 14 illuminations."""
     for name, recs in records.items():
-        factors = np.array([
-            r.gain * np.exp(1j * np.deg2rad(r.phase_deg)) / (r.cp / (1 + r.cp)) for r in recs
-        ])
+        factors = np.array(
+            [r.gain * np.exp(1j * np.deg2rad(r.phase_deg)) / (r.cp / (1 + r.cp)) for r in recs]
+        )
         if name == "hope":
             assert_allclose(factors, np.broadcast_to(factors[0], factors.shape), rtol=1e-9, atol=0)
             assert np.all(np.abs(np.abs(factors) - 1) < 0.08)

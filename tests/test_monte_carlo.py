@@ -22,8 +22,15 @@ from jaxfish._monte_carlo_result import fit_decay_rate, two_mode_rate
 from jaxfish._stability_figures import convergence_figure, rate_scatter_figure
 from jaxfish._worst_case import window_rate, worst_case_search
 
-RUN = dict(n=8, t1=30.0, chunk_size=8, extend=2.0, extensions=1, progress=False,
-           ranges={"amplitude": (0.8, 2.0)})
+RUN = dict(
+    n=8,
+    t1=30.0,
+    chunk_size=8,
+    extend=2.0,
+    extensions=1,
+    progress=False,
+    ranges={"amplitude": (0.8, 2.0)},
+)
 
 
 @pytest.fixture(scope="module")
@@ -89,15 +96,18 @@ def test_sampling_is_reproducible_prefix_stable_and_in_range():
     assert np.median(np.abs(b["r_hat0"][:, 0] - r0) / b["amplitude"]) > 0.5
 
 
-@pytest.mark.parametrize("kwargs,err,match", [
-    (dict(ranges={"k9": (0, 1)}), ValueError, "unknown range"),
-    (dict(ranges={"tau": (-0.1, 0.2)}), ValueError, "tau"),
-    (dict(ranges={"k4": (3.0, 1.0)}), ValueError, "k4"),
-    (dict(ranges={"gamma": 5.0}), ValueError, "gamma"),
-    (dict(n=0), ValueError, "n must"),
-    (dict(t1=-1.0), ValueError, "t1"),
-    (dict(key=0), TypeError, "key"),
-])
+@pytest.mark.parametrize(
+    "kwargs,err,match",
+    [
+        (dict(ranges={"k9": (0, 1)}), ValueError, "unknown range"),
+        (dict(ranges={"tau": (-0.1, 0.2)}), ValueError, "tau"),
+        (dict(ranges={"k4": (3.0, 1.0)}), ValueError, "k4"),
+        (dict(ranges={"gamma": 5.0}), ValueError, "gamma"),
+        (dict(n=0), ValueError, "n must"),
+        (dict(t1=-1.0), ValueError, "t1"),
+        (dict(key=0), TypeError, "key"),
+    ],
+)
 def test_monte_carlo_rejects_bad_input(kwargs, err, match):
     args = dict(key=jax.random.key(0), n=4, progress=False)
     args.update(kwargs)
@@ -110,19 +120,29 @@ def test_floquet_rate_matches_scipy_monodromy():
     for _ in range(3):
         am = np.array([[-rng.uniform(1, 8), 1.0], [-rng.uniform(0, 16), -rng.uniform(1, 8)]])
         q = np.diag(rng.uniform(0.5, 2, 2))
-        gamma, f, amp, phi = rng.uniform(50, 400), rng.uniform(0.1, 2.05), rng.uniform(
-            0.3, 2), rng.uniform(0, 6)
+        gamma, f, amp, phi = (
+            rng.uniform(50, 400),
+            rng.uniform(0.1, 2.05),
+            rng.uniform(0.3, 2),
+            rng.uniform(0, 6),
+        )
         p, w = reference_P(am, q), 2 * np.pi * f
 
         def rhs(t, y):
             r1 = amp * np.sin(w * t + phi)
-            a = np.array([[am[0, 0], am[0, 1], 0], [am[1, 0], am[1, 1], r1],
-                          [-gamma * r1 * p[0, 1], -gamma * r1 * p[1, 1], 0]])
+            a = np.array(
+                [
+                    [am[0, 0], am[0, 1], 0],
+                    [am[1, 0], am[1, 1], r1],
+                    [-gamma * r1 * p[0, 1], -gamma * r1 * p[1, 1], 0],
+                ]
+            )
             return (a @ y.reshape(3, 3)).ravel()
 
         period = 2 * np.pi / w
-        sol = solve_ivp(rhs, (0, period), np.eye(3).ravel(), method="DOP853", rtol=1e-12,
-                        atol=1e-14)
+        sol = solve_ivp(
+            rhs, (0, period), np.eye(3).ravel(), method="DOP853", rtol=1e-12, atol=1e-14
+        )
         rho = np.abs(np.linalg.eigvals(sol.y[:, -1].reshape(3, 3))).max()
         nu = identifier_floquet_rate(jf.AdaptiveIdentifier(am, q, gamma), jf.Sine(f, amp, phi))
         assert_allclose(nu, -np.log(rho) / period, rtol=1e-6, atol=1e-8)
@@ -141,8 +161,15 @@ def test_monte_carlo_matches_direct_simulation_and_floquet(mc):
     one = jax.tree_util.tree_map(lambda x: x[0], (model, ident, stim))
     duration = float(m["t1_used"][i])
     ts = np.linspace(0, duration, int(20 * duration) + 1)
-    traj = jf.simulate(*one, t1=duration, ts=ts, theta0=float(s["theta0"]), r_hat0=s["r_hat0"],
-                       rtol=1e-11, atol=1e-13)
+    traj = jf.simulate(
+        *one,
+        t1=duration,
+        ts=ts,
+        theta0=float(s["theta0"]),
+        r_hat0=s["r_hat0"],
+        rtol=1e-11,
+        atol=1e-13,
+    )
     rate, *_ = fit_decay_rate(ts, np.linalg.norm(np.asarray(traj.l), axis=1))
     assert_allclose(m["rate_l"][i], rate, rtol=1e-3, atol=0)
     lam = -float(jf.spectral_abscissa(one[0], 2 * np.pi * float(s["freq_hz"])))
@@ -169,8 +196,10 @@ def test_monte_carlo_resumes_from_out(mc, mc_out, monkeypatch):
 
 def test_monte_carlo_figures_and_csv(mc, tmp_path):
     res = mc
-    for fig in (rate_scatter_figure(res, tmp_path / "a.png"),
-                convergence_figure(res, tmp_path / "b.png")):
+    for fig in (
+        rate_scatter_figure(res, tmp_path / "a.png"),
+        convergence_figure(res, tmp_path / "b.png"),
+    ):
         assert fig.read_bytes()[:4] == b"\x89PNG"
     path = res.to_csv(tmp_path / "samples.csv")
     rows = open(path).read().splitlines()
@@ -179,8 +208,14 @@ def test_monte_carlo_figures_and_csv(mc, tmp_path):
 
 @pytest.mark.slow
 def test_worst_case_search_improves_and_is_checked():
-    rep = worst_case_search(jax.random.key(2), objective="rate", starts=2, steps=4, t1=30.0,
-                            names=("k4", "zeta", "gamma", "amplitude"))
+    rep = worst_case_search(
+        jax.random.key(2),
+        objective="rate",
+        starts=2,
+        steps=4,
+        t1=30.0,
+        names=("k4", "zeta", "gamma", "amplitude"),
+    )
     best = rep["best"]
     assert best["surrogate"] <= min(s["initial_surrogate"] for s in rep["starts"])
     # The surrogate is the Monte Carlo measurement: the direct check reproduces it (unless

@@ -10,15 +10,22 @@ import jaxfish as jf
 
 T1 = 40.0
 # (frequency Hz, theta0): the default start, theta0 = 0, theta0 > 0 and far above/below w0^2.
-CASES = [(0.55, -((2 * np.pi * 0.1) ** 2)), (0.55, 0.0), (0.55, 5.0), (1.45, 20.0),
-         (0.25, -200.0)]
+CASES = [(0.55, -((2 * np.pi * 0.1) ** 2)), (0.55, 0.0), (0.55, 5.0), (1.45, 20.0), (0.25, -200.0)]
 
 
 @functools.cache
 def _run(freq_hz, theta0):
     model, ident = jf.TrackingModel(), jf.AdaptiveIdentifier()
-    traj = jf.simulate(model, ident, jf.Sine(freq_hz, 1.0, 0.3), t1=T1, theta0=theta0,
-                       r_hat0=(0.5, -1.0), rtol=1e-11, atol=1e-13)
+    traj = jf.simulate(
+        model,
+        ident,
+        jf.Sine(freq_hz, 1.0, 0.3),
+        t1=T1,
+        theta0=theta0,
+        r_hat0=(0.5, -1.0),
+        rtol=1e-11,
+        atol=1e-13,
+    )
     return model, ident, traj
 
 

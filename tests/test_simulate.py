@@ -70,14 +70,17 @@ def test_dtypes(random_sets, dtype, atol):
 
 def test_sum_of_sines_and_projection_floor():
     p = default_params(
-        freqs_hz=[0.15, 0.55, 1.15], amplitudes=[0.6, 1.0, 0.3], phases=[0.2, 1.0, -0.5],
-        ideal_freq_hz=0.55, omega_min=2 * np.pi * 0.3,
+        freqs_hz=[0.15, 0.55, 1.15],
+        amplitudes=[0.6, 1.0, 0.3],
+        phases=[0.2, 1.0, -0.5],
+        ideal_freq_hz=0.55,
+        omega_min=2 * np.pi * 0.3,
     )
     ts = np.linspace(0.0, 15.0, 301)
     ref = reference_trajectory(p, ts)
     traj = _simulate(p, ts, rtol=1e-10, atol=1e-12)
     # The switched update can overshoot the floor within one step; omega_hat cannot.
-    assert float(jnp.max(traj.theta_hat)) <= -p["omega_min"] ** 2 + 1e-6
+    assert float(jnp.max(traj.theta_hat)) <= -(p["omega_min"] ** 2) + 1e-6
     assert float(jnp.min(traj.omega_hat)) >= p["omega_min"] * (1 - 1e-15)
     for name in ("r", "theta_hat", "omega_hat", "y", "y_ideal"):
         assert_allclose(getattr(traj, name), ref[name], rtol=0, atol=1e-6, err_msg=name)

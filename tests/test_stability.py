@@ -40,9 +40,20 @@ def _reference_map(freqs, k4s, zetas):
 def test_characteristic_polynomial_is_det_of_closed_loop_matrix():
     rng = np.random.default_rng(0)
     for order in (2, 3):
-        model = jf.TrackingModel(*(rng.uniform(lo, hi, 20) for lo, hi in (
-            (2.5, 3.8), (0.4, 4.6), (1.5, 4.1), (0.0, 40.0), (0.0, 1.0), (0.078, 0.149))),
-            pade_order=order)
+        model = jf.TrackingModel(
+            *(
+                rng.uniform(lo, hi, 20)
+                for lo, hi in (
+                    (2.5, 3.8),
+                    (0.4, 4.6),
+                    (1.5, 4.1),
+                    (0.0, 40.0),
+                    (0.0, 1.0),
+                    (0.078, 0.149),
+                )
+            ),
+            pade_order=order,
+        )
         w = rng.uniform(0.0, 13.0, 20)
         coeffs = np.asarray(characteristic_polynomial(model, w))
         mats = np.asarray(jf.closed_loop_matrix(model, w))
@@ -102,13 +113,16 @@ def test_stability_map_any_axes_save_and_figure(tmp_path):
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(k4=[1.0, 2.0]), "freq_hz"),
-    (dict(freq_hz=[0.5], gamma=[1.0]), "unknown axis"),
-    (dict(freq_hz=[0.5], k4=[[1.0]]), "1-D"),
-    (dict(freq_hz=[-0.5], k4=[1.0]), "freq_hz"),
-    (dict(freq_hz=[0.5], tau=[0.0]), "tau"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(k4=[1.0, 2.0]), "freq_hz"),
+        (dict(freq_hz=[0.5], gamma=[1.0]), "unknown axis"),
+        (dict(freq_hz=[0.5], k4=[[1.0]]), "1-D"),
+        (dict(freq_hz=[-0.5], k4=[1.0]), "freq_hz"),
+        (dict(freq_hz=[0.5], tau=[0.0]), "tau"),
+    ],
+)
 def test_stability_map_rejects_bad_axes(kwargs, match):
     with pytest.raises(ValueError, match=match):
         stability_map(**kwargs)
@@ -131,9 +145,12 @@ def test_full_grid_takes_seconds():
     smap = stability_map(**axes)
     jax.block_until_ready(smap.abscissa)
     warm = time.perf_counter() - start
-    mats = np.asarray(jf.closed_loop_matrix(jf.TrackingModel(
-        k4=axes["k4"][None, :, None], zeta=axes["zeta"][None, None, :]),
-        2 * np.pi * FREQS[:, None, None]))
+    mats = np.asarray(
+        jf.closed_loop_matrix(
+            jf.TrackingModel(k4=axes["k4"][None, :, None], zeta=axes["zeta"][None, None, :]),
+            2 * np.pi * FREQS[:, None, None],
+        )
+    )
     assert_allclose(smap.abscissa, np.linalg.eigvals(mats).real.max(-1), rtol=0, atol=1e-8)
     assert warm < 10.0, warm
 
@@ -169,10 +186,20 @@ def test_identifier_rate_is_floquet_and_independent_of_theta0_sign():
     nu_exact = float(identifier_floquet_rate(ident, stim))
     w0 = 2 * np.pi * 0.95
     for theta0 in (20.0, -200.0):
-        traj = jf.simulate(jf.TrackingModel(), ident, stim, t1=30.0, theta0=theta0,
-                           r_hat0=(2.0, -3.0), rtol=1e-11, atol=1e-13)
-        err = np.sqrt(np.sum(np.asarray(traj.r_hat - traj.r) ** 2, 1)
-                      + (np.asarray(traj.theta_hat) + w0**2) ** 2)
+        traj = jf.simulate(
+            jf.TrackingModel(),
+            ident,
+            stim,
+            t1=30.0,
+            theta0=theta0,
+            r_hat0=(2.0, -3.0),
+            rtol=1e-11,
+            atol=1e-13,
+        )
+        err = np.sqrt(
+            np.sum(np.asarray(traj.r_hat - traj.r) ** 2, 1)
+            + (np.asarray(traj.theta_hat) + w0**2) ** 2
+        )
         t = np.asarray(traj.ts)
         keep = (t > 8) & (err > 1e-9 * (1 + w0**2))
         assert keep.sum() > 200
@@ -188,10 +215,19 @@ def test_identifier_rate_scales_with_amplitude_squared():
     ident, w0 = jf.AdaptiveIdentifier(), 2 * np.pi * 0.55
     measured = []
     for amp in (0.1, 0.2):
-        traj = jf.simulate(jf.TrackingModel(), ident, jf.Sine(0.55, amp), t1=200.0,
-                           ts=np.linspace(0, 200, 2001), rtol=1e-10, atol=1e-12)
-        err = np.sqrt(np.sum(np.asarray(traj.r_hat - traj.r) ** 2, 1)
-                      + (np.asarray(traj.theta_hat) + w0**2) ** 2)
+        traj = jf.simulate(
+            jf.TrackingModel(),
+            ident,
+            jf.Sine(0.55, amp),
+            t1=200.0,
+            ts=np.linspace(0, 200, 2001),
+            rtol=1e-10,
+            atol=1e-12,
+        )
+        err = np.sqrt(
+            np.sum(np.asarray(traj.r_hat - traj.r) ** 2, 1)
+            + (np.asarray(traj.theta_hat) + w0**2) ** 2
+        )
         t = np.asarray(traj.ts)
         measured.append(-log_linear_rate(t[t > 50], err[t > 50]))
     exact = identifier_floquet_rate(ident, jf.Sine(0.55, np.array([0.1, 0.2])))
@@ -219,10 +255,27 @@ def test_near_resonance_lambda_nu_is_where_the_rate_claim_is_thinnest():
     # exponent are both real and close, lambda = 1.310, nu = 1.224.
     from jaxfish._monte_carlo import complete_sample, sample_modules, series_of
 
-    c = dict(k1=2.72194, k2=4.255353, k3=1.8336, k4=1.749711, zeta=0.788956, tau=0.090644,
-             gamma=380.760391, am_a=2.685771, am_b=1.365831, am_c=3.201252, q_diag=1.105713,
-             q_offdiag=-0.399508, q_eps=0.1, freq_hz=0.768483, amplitude=1.228763,
-             phase=3.69134, theta0=3.251055, u1=2.937185, u2=2.226979)
+    c = dict(
+        k1=2.72194,
+        k2=4.255353,
+        k3=1.8336,
+        k4=1.749711,
+        zeta=0.788956,
+        tau=0.090644,
+        gamma=380.760391,
+        am_a=2.685771,
+        am_b=1.365831,
+        am_c=3.201252,
+        q_diag=1.105713,
+        q_offdiag=-0.399508,
+        q_eps=0.1,
+        freq_hz=0.768483,
+        amplitude=1.228763,
+        phase=3.69134,
+        theta0=3.251055,
+        u1=2.937185,
+        u2=2.226979,
+    )
     s = complete_sample({k: np.asarray(v) for k, v in c.items()})
     model, ident, stim = sample_modules(s)
     w0 = 2 * np.pi * c["freq_hz"]
@@ -230,8 +283,18 @@ def test_near_resonance_lambda_nu_is_where_the_rate_claim_is_thinnest():
     nu = float(identifier_floquet_rate(ident, stim))
     assert abs(lam - 1.310) < 2e-3 and abs(nu - 1.224) < 2e-3
     ts = np.linspace(0, 30, 601)
-    sig = series_of(model, ident, stim, s["theta0"], s["r_hat0"], ts=ts, t1=30.0, rtol=1e-10,
-                    atol=1e-12, max_steps=200_000)
+    sig = series_of(
+        model,
+        ident,
+        stim,
+        s["theta0"],
+        s["r_hat0"],
+        ts=ts,
+        t1=30.0,
+        rtol=1e-10,
+        atol=1e-12,
+        max_steps=200_000,
+    )
     l_norm = np.asarray(sig["l_norm"])
     rate, t0, t1, clean = fit_decay_rate(ts, l_norm, floor=1e-10)
     # Clean window (3 s to the 1e-10 floor at 20 s), yet below 0.9 min(lambda, nu): the
@@ -239,6 +302,8 @@ def test_near_resonance_lambda_nu_is_where_the_rate_claim_is_thinnest():
     # for |lam - nu| t << 1, so the local rate only rises to nu as the window moves on.
     assert clean and rate < 0.9 * min(lam, nu)
     env = np.maximum.accumulate(l_norm[::-1])[::-1]
-    local = [-np.polyfit(ts[(ts >= a) & (ts < a + 6)], np.log(env[(ts >= a) & (ts < a + 6)]),
-                         1)[0] for a in (6.0, 12.0)]
+    local = [
+        -np.polyfit(ts[(ts >= a) & (ts < a + 6)], np.log(env[(ts >= a) & (ts < a + 6)]), 1)[0]
+        for a in (6.0, 12.0)
+    ]
     assert local[0] < local[1] < nu and local[1] > 0.95 * nu, local

@@ -12,9 +12,13 @@ import jaxfish as jf
 def _limbs_params(**kw):
     stim = jf.limbs_stimulus()  # cm, equal-velocity amplitudes
     rng = np.random.default_rng(5)
-    return default_params(freqs_hz=list(np.asarray(stim.freqs_hz)),
-                          amplitudes=list(np.asarray(stim.amplitudes)),
-                          phases=list(rng.uniform(0, 2 * np.pi, 13)), ideal_freq_hz=0.55, **kw)
+    return default_params(
+        freqs_hz=list(np.asarray(stim.freqs_hz)),
+        amplitudes=list(np.asarray(stim.amplitudes)),
+        phases=list(rng.uniform(0, 2 * np.pi, 13)),
+        ideal_freq_hz=0.55,
+        **kw,
+    )
 
 
 def test_simulation_matches_reference_with_13_components():
@@ -44,15 +48,20 @@ def test_dft_response_of_linear_loop_is_analytic(k4):
 
 
 def test_fit_sum_of_sines_recovers_components():
-    stim = jf.SumOfSines(jf.LIMBS_STIMULUS_HZ, np.linspace(1.0, 0.1, 13),
-                         np.linspace(-3.0, 3.0, 13))
+    stim = jf.SumOfSines(
+        jf.LIMBS_STIMULUS_HZ, np.linspace(1.0, 0.1, 13), np.linspace(-3.0, 3.0, 13)
+    )
     ts = np.arange(500) / 25.0
     x = np.asarray(stim.signal(ts)[:, 0]) + 0.3
     fit, residual = jf.fit_sum_of_sines(ts, x, jf.LIMBS_STIMULUS_HZ)
     assert residual < 1e-12
     assert_allclose(fit.amplitudes, stim.amplitudes, rtol=1e-10, atol=0)
-    assert_allclose(np.angle(np.exp(1j * (np.asarray(fit.phases) - np.asarray(stim.phases)))),
-                    np.zeros(13), rtol=0, atol=1e-10)
+    assert_allclose(
+        np.angle(np.exp(1j * (np.asarray(fit.phases) - np.asarray(stim.phases)))),
+        np.zeros(13),
+        rtol=0,
+        atol=1e-10,
+    )
 
 
 def test_recorded_shuttle_is_13_sines(data_dir):
@@ -69,8 +78,9 @@ def test_recorded_shuttle_is_13_sines(data_dir):
 def test_log_complex_cost():
     a = np.array([1.0 + 1.0j, 0.5 - 0.2j, -0.3 + 0.1j])
     b = np.array([0.9 + 1.1j, 0.6 - 0.1j, -0.2 - 0.3j])
-    assert_allclose(jf.log_complex_cost(a, b), np.sum(np.abs(np.log(a / b)) ** 2), rtol=1e-14,
-                    atol=0)
+    assert_allclose(
+        jf.log_complex_cost(a, b), np.sum(np.abs(np.log(a / b)) ** 2), rtol=1e-14, atol=0
+    )
 
 
 def test_bad_inputs():
@@ -81,5 +91,6 @@ def test_bad_inputs():
     with pytest.raises(FileNotFoundError, match="no shuttle file"):
         jf.load_shuttle("/nonexistent/shuttle.mat")
     with pytest.raises(ValueError, match="window"):
-        jf.sum_of_sines_response(jf.TrackingModel(), jf.AdaptiveIdentifier(),
-                                 jf.limbs_stimulus(), t1=10.0, window=20.0)
+        jf.sum_of_sines_response(
+            jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.limbs_stimulus(), t1=10.0, window=20.0
+        )

@@ -23,12 +23,18 @@ T1 = 30.0
 def batch():
     rng = np.random.default_rng(3)
     n = 24
-    model = jf.TrackingModel(k1=rng.uniform(2.5, 3.8, n), k2=rng.uniform(0.4, 2.0, n),
-                             k3=rng.uniform(1.5, 4.0, n), k4=rng.uniform(0.5, 3.0, n),
-                             zeta=rng.uniform(0.05, 0.5, n), tau=rng.uniform(0.08, 0.15, n))
+    model = jf.TrackingModel(
+        k1=rng.uniform(2.5, 3.8, n),
+        k2=rng.uniform(0.4, 2.0, n),
+        k3=rng.uniform(1.5, 4.0, n),
+        k4=rng.uniform(0.5, 3.0, n),
+        zeta=rng.uniform(0.05, 0.5, n),
+        tau=rng.uniform(0.08, 0.15, n),
+    )
     am = np.broadcast_to([[-4.0, 1.0], [-4.0, -4.0]], (n, 2, 2))
-    ident = jf.AdaptiveIdentifier(am, np.broadcast_to(np.eye(2), (n, 2, 2)),
-                                  rng.uniform(100, 300, n))
+    ident = jf.AdaptiveIdentifier(
+        am, np.broadcast_to(np.eye(2), (n, 2, 2)), rng.uniform(100, 300, n)
+    )
     stim = jf.Sine(rng.uniform(0.1, 2.05, n), rng.uniform(0.5, 1.5, n), rng.uniform(0, 6, n))
     theta0 = rng.uniform(-20.0, 5.0, n)
     return model, ident, stim, theta0
@@ -42,15 +48,23 @@ def _one(tree, i):
 @pytest.fixture(scope="module")
 def result(batch):
     model, ident, stim, theta0 = batch
-    return jf.sweep(model, ident, stim, t1=T1, theta0=theta0, rtol=1e-10, atol=1e-10,
-                    progress=False)
+    return jf.sweep(
+        model, ident, stim, t1=T1, theta0=theta0, rtol=1e-10, atol=1e-10, progress=False
+    )
 
 
 def test_matches_loop_of_simulate(batch, result):
     model, ident, stim, theta0 = batch
     for i in range(0, 24, 5):
-        traj = jf.simulate(_one(model, i), _one(ident, i), _one(stim, i), t1=T1,
-                           theta0=theta0[i], rtol=1e-11, atol=1e-13)
+        traj = jf.simulate(
+            _one(model, i),
+            _one(ident, i),
+            _one(stim, i),
+            t1=T1,
+            theta0=theta0[i],
+            rtol=1e-11,
+            atol=1e-13,
+        )
         assert_allclose(result.x_final[i], traj.x[-1], rtol=0, atol=1e-7)
         assert_allclose(result.x_ideal_final[i], traj.x_ideal[-1], rtol=0, atol=1e-7)
         assert_allclose(result.theta_hat_final[i], traj.theta_hat[-1], rtol=1e-9, atol=1e-8)
@@ -70,8 +84,15 @@ def test_matches_loop_of_simulate(batch, result):
 
 def test_gain_matches_frequency_response_once_converged():
     freqs = np.array([0.25, 0.55, 0.95, 1.45])
-    res = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(freqs), t1=120.0,
-                   rtol=1e-10, atol=1e-10, progress=False)
+    res = jf.sweep(
+        jf.TrackingModel(),
+        jf.AdaptiveIdentifier(),
+        jf.Sine(freqs),
+        t1=120.0,
+        rtol=1e-10,
+        atol=1e-10,
+        progress=False,
+    )
     h = np.asarray(jf.frequency_response(jf.TrackingModel(), freqs))
     for name in ("", "_ideal"):
         g = np.asarray(getattr(res, "gain" + name))
@@ -90,8 +111,14 @@ def test_chunks_devices_and_order_do_not_change_results(batch, result):
     # Each lane runs the same vectorised arithmetic whatever its chunk, position or
     # device, so the results are bitwise identical.
     for other in variants:
-        for name in ("x_final", "theta_hat_final", "gain", "phase_deg", "convergence_time",
-                     "num_steps"):
+        for name in (
+            "x_final",
+            "theta_hat_final",
+            "gain",
+            "phase_deg",
+            "convergence_time",
+            "num_steps",
+        ):
             a, b = np.asarray(getattr(result, name)), np.asarray(getattr(other, name))
             np.testing.assert_array_equal(b, a, err_msg=name)
 
@@ -102,16 +129,23 @@ def test_grid_and_broadcasting():
     res = jf.sweep(g.model, g.identifier, g.stimulus, t1=20.0, theta0=g.theta0, progress=False)
     gain = g.reshape(res.gain)
     assert gain.shape == (2, 3)
-    single = jf.sweep(jf.TrackingModel(k4=2.0), jf.AdaptiveIdentifier(), jf.Sine(1.0),
-                      t1=20.0, progress=False)
+    single = jf.sweep(
+        jf.TrackingModel(k4=2.0), jf.AdaptiveIdentifier(), jf.Sine(1.0), t1=20.0, progress=False
+    )
     assert_allclose(gain[1, 1], single.gain[0], rtol=1e-12, atol=0)
     assert g.coords["k4"][4] == 2.0 and g.coords["freq_hz"][4] == 1.0
 
 
 def test_nonfinite_trajectories_are_flagged_not_averaged():
     gamma = np.array([200.0, 1e14, 200.0])
-    res = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(gamma=gamma), jf.Sine(0.55),
-                   t1=10.0, progress=False, max_steps=20_000)
+    res = jf.sweep(
+        jf.TrackingModel(),
+        jf.AdaptiveIdentifier(gamma=gamma),
+        jf.Sine(0.55),
+        t1=10.0,
+        progress=False,
+        max_steps=20_000,
+    )
     assert list(np.asarray(res.finite)) == [True, False, True]
     assert int(res.status[1]) in (2, 3)
     assert np.isnan(float(res.gain[1])) and np.isnan(float(res.l_final[1]))
@@ -122,11 +156,19 @@ def test_nonfinite_trajectories_are_flagged_not_averaged():
 
 def test_fixed_step_rk4_and_float32(batch, result):
     model, ident, stim, theta0 = batch
-    rk4 = jf.sweep(model, ident, stim, t1=T1, theta0=theta0, method="rk4", dt=0.002,
-                   progress=False)
+    rk4 = jf.sweep(model, ident, stim, t1=T1, theta0=theta0, method="rk4", dt=0.002, progress=False)
     assert_allclose(rk4.x_final, result.x_final, rtol=0, atol=1e-5)
-    f32 = jf.sweep(model, ident, stim, t1=T1, theta0=theta0, rtol=1e-5, atol=1e-5,
-                   dtype=jnp.float32, progress=False)
+    f32 = jf.sweep(
+        model,
+        ident,
+        stim,
+        t1=T1,
+        theta0=theta0,
+        rtol=1e-5,
+        atol=1e-5,
+        dtype=jnp.float32,
+        progress=False,
+    )
     assert f32.x_final.dtype == jnp.float32
     assert_allclose(f32.x_final, result.x_final, rtol=0, atol=5e-3)
 
@@ -175,8 +217,9 @@ def test_resume_after_sigkill_recomputes_nothing_finished(tmp_path):
     assert len(list(out.glob("chunk-*.parquet"))) == 6
     fresh = jf.sweep(*args, **kw)
     for name in ("x_final", "gain", "convergence_time", "num_steps"):
-        np.testing.assert_array_equal(np.asarray(getattr(resumed, name)),
-                                      np.asarray(getattr(fresh, name)), err_msg=name)
+        np.testing.assert_array_equal(
+            np.asarray(getattr(resumed, name)), np.asarray(getattr(fresh, name)), err_msg=name
+        )
     table = pd.read_parquet(out).sort_values("index")
     assert_allclose(table["gain"].to_numpy(), fresh.gain, rtol=0, atol=0)
     with pytest.raises(ValueError, match="different sweep"):

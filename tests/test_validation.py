@@ -133,5 +133,8 @@ def test_checks_do_not_break_transformations():
     assert_shape = jax.vmap(sa)(taus).shape
     assert assert_shape == (3,)
     assert np.isfinite(float(jax.jit(sa)(0.1)))
-    assert np.isfinite(float(jax.grad(lambda t: jnp.abs(jf.frequency_response(
-        jf.TrackingModel(tau=t), 0.55)))(0.1)))
+    assert np.isfinite(
+        float(
+            jax.grad(lambda t: jnp.abs(jf.frequency_response(jf.TrackingModel(tau=t), 0.55)))(0.1)
+        )
+    )
