@@ -1,66 +1,24 @@
 """jaxfish: differentiable, batched simulation and fitting of adaptive internal-model
 tracking in the weakly electric fish *Eigenmannia virescens*.
 
-Importing jaxfish turns on JAX's 64-bit mode (`jax_enable_x64`): the models are
-validated in float64, and float32 stays available through `dtype=` arguments. If JAX has
-not started yet, it also exposes one CPU device per core (`jax_num_cpu_devices`), which
-`jf.sweep` shards over, and turns on XLA's CPU multi-output fusion (`XLA_FLAGS`); set
-`JAXFISH_NUM_CPU_DEVICES=1` or `JAXFISH_XLA_TUNING=0` (or start JAX first) to opt out.
+Importing jaxfish changes no global setting: JAX's precision, its devices and
+`XLA_FLAGS` stay the user's. jaxfish computes in float64 by default, so call
+`jaxfish.configure()` (64-bit mode, one CPU device per core, XLA CPU tuning) right after
+import, or set `jax.config.update("jax_enable_x64", True)` yourself; float64 asked for with
+64-bit mode off is an error, never a silent float32 result.
 """
 
-__version__ = "0.1.0"
+from importlib.metadata import PackageNotFoundError as _NotFound, version as _version
 
-import os as _os
-
-import jax as _jax
-
-_jax.config.update("jax_enable_x64", True)
-
-
-def _jax_started() -> bool:
-    try:
-        from jax._src.xla_bridge import backends_are_initialized
-    except ImportError:  # pragma: no cover - private API moved: assume not started
-        return False
-    return backends_are_initialized()
-
-
-def _configure_jax() -> None:
-    """Before JAX starts: one CPU device per core (sweeps shard over them), and XLA CPU
-    options for batched Runge-Kutta steps: multi-output fusion, which computes the many
-    outputs of a step in shared loops instead of recomputing shared terms per output
-    (1.6x faster sweeps here), and 512-bit vectors. `JAXFISH_NUM_CPU_DEVICES` and
-    `JAXFISH_XLA_TUNING=0` opt out."""
-    if _jax_started():
-        return
-    if _jax.config.jax_num_cpu_devices == -1 and "device_count" not in _os.environ.get(
-        "XLA_FLAGS", ""
-    ):
-        count = int(_os.environ.get("JAXFISH_NUM_CPU_DEVICES", len(_os.sched_getaffinity(0))))
-        if count > 1:
-            _jax.config.update("jax_num_cpu_devices", count)
-    if _os.environ.get("JAXFISH_XLA_TUNING", "1") != "0":
-        _os.environ["XLA_FLAGS"] = _tuned_xla_flags(_os.environ.get("XLA_FLAGS", ""))
-
-
-def _tuned_xla_flags(flags: str) -> str:
-    option = "xla_cpu_use_multi_output_fusion"
-    key = "--xla_backend_extra_options="
-    if option not in flags:
-        flags = (
-            flags.replace(key, f"{key}{option},", 1) if key in flags else f"{flags} {key}{option}"
-        )
-    if "xla_cpu_prefer_vector_width" not in flags:
-        # Full-width AVX-512 vectors where the CPU has them (ignored elsewhere): 1.3x.
-        flags += " --xla_cpu_prefer_vector_width=512"
-    return flags.strip()
-
-
-_configure_jax()
+try:
+    __version__ = _version("jaxfish")
+except _NotFound:  # pragma: no cover - running from a source tree that is not installed
+    __version__ = "0+unknown"
 
 from ._assumptions import identifier_floquet_rate as identifier_floquet_rate
 from ._blocks import DampedOscillator as DampedOscillator, SecondOrderPathway as SecondOrderPathway
 from ._bode_data import BodeData as BodeData, load_bode_csv as load_bode_csv
+from ._config import configure as configure
 from ._fit_imp import (
     IMP_VARIANTS as IMP_VARIANTS,
     ImpFit as ImpFit,

@@ -73,6 +73,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    # The command line is a program of its own: it chooses JAX's settings for its process.
+    from ._config import configure
+
+    configure()
     if not args.no_cache:
         from ._cache import enable_compilation_cache
 

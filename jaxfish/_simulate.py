@@ -10,6 +10,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batching import require_single
+from ._config import require_dtype
 from ._identifier import AdaptiveIdentifier
 from ._model import TrackingModel
 from ._steady_state import phasor, steady_window
@@ -185,6 +186,7 @@ def simulate(
     A `Trajectory`. Under `jax.jit`/`jax.vmap` a failed solve is reported through
     `Trajectory.success` (and NaNs); called directly, it raises `RuntimeError`.
     """
+    dtype = require_dtype("dtype", dtype)
     _check_types(model, identifier, stimulus)
     for name, module in (("model", model), ("identifier", identifier), ("stimulus", stimulus)):
         require_single(name, module)

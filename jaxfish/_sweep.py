@@ -11,6 +11,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batching import batch_shape, broadcast_module
+from ._config import require_dtype
 from ._devices import ShardedRunner
 from ._lanes import DONE, MAX_STEPS, NONFINITE
 from ._simulate import DEFAULT_THETA0, _check_types
@@ -172,7 +173,7 @@ def sweep(
     check_positive("t1", t1)
     check_finite("theta0", theta0)
     n = _batch_size(model, identifier, stimulus, theta0)
-    dtype = np.dtype(dtype)
+    dtype = require_dtype("dtype", dtype)
     model, identifier, stimulus = (
         broadcast_module(m, (n,)) for m in _to_host((model, identifier, stimulus), dtype)
     )

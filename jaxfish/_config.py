@@ -1,0 +1,100 @@
+"""`configure`: the JAX settings jaxfish is built for, applied only when the user asks.
+
+Importing jaxfish changes nothing outside the package: JAX's precision, its device count
+and `XLA_FLAGS` stay as the user left them. `configure()` is the one explicit switch (the
+command line calls it for its own process); the same settings can be made by hand with
+`jax.config.update` and `XLA_FLAGS`, as its docstring lists.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+
+from ._validation import check_int
+
+_FUSION = "xla_cpu_use_multi_output_fusion"
+_EXTRA = "--xla_backend_extra_options="
+
+
+def configure(
+    *, x64: bool = True, num_cpu_devices: int | None = None, xla_cpu_tuning: bool = True
+) -> None:
+    """Set up JAX for jaxfish. Call it once, right after `import jax`/`import jaxfish` and
+    before any JAX computation.
+
+    **Arguments:**
+
+    - `x64`: turn on 64-bit mode (`jax.config.update("jax_enable_x64", True)`). jaxfish
+      computes in float64 by default and raises an error, rather than compute in float32,
+      when float64 is asked for while this mode is off.
+    - `num_cpu_devices`: expose this many CPU devices
+      (`jax.config.update("jax_num_cpu_devices", n)`); `jf.sweep` runs one share of each
+      chunk per device, so one device per core keeps every core busy. Default: one per
+      core available to this process. Pass `1` to leave JAX's device count alone.
+    - `xla_cpu_tuning`: add to `XLA_FLAGS` XLA's CPU multi-output fusion and 512-bit
+      vectors (`--xla_backend_extra_options=xla_cpu_use_multi_output_fusion
+      --xla_cpu_prefer_vector_width=512`), which make the sweep's fused Runge-Kutta steps
+      markedly faster on CPUs.
+
+    **Raises:**
+
+    `RuntimeError` if JAX has already run a computation (its devices and flags are then
+    fixed for this process), `TypeError`/`ValueError` for a bad `num_cpu_devices`.
+    """
+    if not isinstance(x64, bool):
+        raise TypeError(f"x64 must be a bool, got {x64!r}")
+    if not isinstance(xla_cpu_tuning, bool):
+        raise TypeError(f"xla_cpu_tuning must be a bool, got {xla_cpu_tuning!r}")
+    if num_cpu_devices is None:
+        num_cpu_devices = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    check_int("num_cpu_devices", num_cpu_devices, 1)
+    n = int(num_cpu_devices)
+    try:
+        # Public JAX raises on a *changed* device count once its backends have started, so
+        # probe with a different value first: a started JAX is then always detected.
+        jax.config.update("jax_num_cpu_devices", n + 1)
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError as err:
+        raise RuntimeError(
+            "jaxfish.configure() must be called before any JAX computation in this process "
+            "(JAX's devices and XLA flags are fixed once it has started)"
+        ) from err
+    jax.config.update("jax_enable_x64", x64)
+    if xla_cpu_tuning:
+        os.environ["XLA_FLAGS"] = tuned_xla_flags(os.environ.get("XLA_FLAGS", ""))
+
+
+def tuned_xla_flags(flags: str) -> str:
+    """`flags` with XLA's CPU multi-output fusion and 512-bit vectors added (kept if set)."""
+    if _FUSION not in flags:
+        if _EXTRA in flags:
+            flags = flags.replace(_EXTRA, f"{_EXTRA}{_FUSION},", 1)
+        else:
+            flags = f"{flags} {_EXTRA}{_FUSION}"
+    if "xla_cpu_prefer_vector_width" not in flags:
+        flags += " --xla_cpu_prefer_vector_width=512"
+    return flags.strip()
+
+
+def require_dtype(name: str, dtype) -> np.dtype:
+    """`dtype` as a numpy floating dtype that JAX will honour, or a clear error.
+
+    With 64-bit mode off JAX silently computes float64 requests in float32; jaxfish
+    refuses instead, naming the switch.
+    """
+    try:
+        dt = np.dtype(dtype)
+    except TypeError as err:
+        raise TypeError(f"{name} must be a floating dtype, got {dtype!r}") from err
+    if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
+        raise TypeError(f"{name} must be float32 or float64, got {dt}")
+    if dt == np.float64 and not jax.config.jax_enable_x64:
+        raise ValueError(
+            f"{name}=float64 needs JAX's 64-bit mode, which is off: call jaxfish.configure() "
+            "(or jax.config.update('jax_enable_x64', True)) before any computation, or pass "
+            f"{name}=jnp.float32"
+        )
+    return dt
