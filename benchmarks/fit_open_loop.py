@@ -196,6 +196,9 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5, help="warm jaxfish repeats")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     args = parser.parse_args(argv)
+    import jaxfish
+
+    jaxfish.configure()  # float64, one CPU device per core, XLA CPU tuning
     if not args.data.is_dir():
         parser.error(f"data directory not found: {args.data}")
     result = run(args.data, args.repeats)

@@ -257,6 +257,7 @@ p = bl.sample_problem(min(n, 8192), 1)
 reps = -(-n // p["k1"].shape[0])
 p = {{k: np.tile(v, reps)[:n] for k, v in p.items()}}
 import jaxfish as jf
+jf.configure()
 def run(q):
     model, ident, stim, theta0 = st.jaxfish_modules(q)
     res = jf.sweep(model, ident, stim, t1=bl.T_FINAL, theta0=theta0, rtol={tol}, atol={tol},
@@ -319,6 +320,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--scaling", default="", help="comma-separated N for the scaling study")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     args = ap.parse_args(argv)
+    import jaxfish
+
+    jaxfish.configure()  # float64, one CPU device per core, XLA CPU tuning
 
     def log(msg):
         print(msg, file=sys.stderr if args.json else sys.stdout, flush=True)

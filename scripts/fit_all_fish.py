@@ -22,6 +22,8 @@ import numpy as np  # noqa: E402
 
 import jaxfish as jf  # noqa: E402
 
+jf.configure()
+
 FISH = ("doris", "finn", "hope", "len", "ruby")
 DENSE_HZ = np.geomspace(0.05, 3.0, 200)
 

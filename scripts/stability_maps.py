@@ -15,6 +15,8 @@ import numpy as np
 
 import jaxfish as jf
 
+jf.configure()
+
 FREQS_HZ = [0.1, 0.25, 0.55, 0.95, 1.45, 1.85, 2.05]
 
 

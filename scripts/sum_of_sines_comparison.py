@@ -20,6 +20,8 @@ import numpy as np  # noqa: E402
 
 import jaxfish as jf  # noqa: E402
 
+jf.configure()
+
 FISH = ("hope", "doris", "finn", "len", "ruby")
 
 

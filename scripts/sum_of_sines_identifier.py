@@ -22,6 +22,8 @@ import numpy as np  # noqa: E402
 
 import jaxfish as jf  # noqa: E402
 
+jf.configure()
+
 GAMMAS = np.array([5.0, 20.0, 50.0, 200.0, 1000.0])
 AM_SCALES = np.array([0.25, 1.0, 4.0])
 T1, T_START = 60.0, 20.0

@@ -16,6 +16,7 @@ _WORKER = textwrap.dedent("""
     pid, port, out = int(sys.argv[1]), sys.argv[2], sys.argv[3]
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.config.update("jax_num_cpu_devices", 1)
+    jax.config.update("jax_enable_x64", True)
     jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2,
                                process_id=pid, initialization_timeout=120)
     import jaxfish as jf

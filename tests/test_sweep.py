@@ -190,6 +190,7 @@ def test_bad_sweep_arguments():
 _SCRIPT = textwrap.dedent("""
     import sys, numpy as np, jax
     jax.config.update("jax_num_cpu_devices", 2)
+    jax.config.update("jax_enable_x64", True)
     import jaxfish as jf
     f = np.linspace(0.2, 2.0, 12)
     jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(f), t1=20.0,
