@@ -52,6 +52,11 @@ from ._limbs import (
     load_limbs as load_limbs,
     stack_limbs as stack_limbs,
 )
+from ._loewner import (
+    LoewnerModel as LoewnerModel,
+    LoewnerStatus as LoewnerStatus,
+    loewner as loewner,
+)
 from ._model import TrackingModel as TrackingModel
 from ._monte_carlo import (
     MONTE_CARLO_RANGES as MONTE_CARLO_RANGES,
