@@ -21,6 +21,7 @@ import numpy as np
 import scipy.linalg
 from jaxtyping import Array, Bool, Complex, Float, Int
 
+from ._config import require_dtype
 from ._validation import as_float_array, check_finite, is_concrete
 
 __all__ = ["LoewnerModel", "LoewnerStatus", "loewner"]
@@ -98,7 +99,8 @@ class LoewnerModel(eqx.Module, strict=True):
                 )
         for name in ("feedthrough", "status"):
             if tuple(jnp.shape(getattr(self, name))) != batch:
-                raise ValueError(f"{name} must have shape {batch}, got {jnp.shape(self.status)}")
+                shape = tuple(jnp.shape(getattr(self, name)))
+                raise ValueError(f"{name} must have shape {batch}, got {shape}")
 
     @property
     def ok(self) -> Bool[Array, "*N"]:
@@ -157,6 +159,7 @@ def loewner(
     *,
     feedthrough: bool | None = None,
     rtol: float = DEFAULT_RTOL,
+    dtype=jnp.float64,
 ) -> LoewnerModel:
     """Identify a real rational model from frequency-response samples (Loewner framework).
 
@@ -192,11 +195,14 @@ def loewner(
     - `feedthrough`: whether to identify a constant term `D`: True, False, or None to decide
         per dataset (True when `L` has rank `k - 1` and, with `order` given, `order < k`).
     - `rtol`: threshold on the normalised singular values, in (0, 1).
+    - `dtype`: float dtype of the returned fields (float64 needs JAX's 64-bit mode); the
+        construction itself always runs in float64.
 
     **Returns:**
 
     A [`jaxfish.LoewnerModel`][] with the batch shape of `response`.
     """
+    dtype = require_dtype("dtype", dtype)
     f, h = _check_data(freq_hz, response)
     order, feedthrough, rtol = _check_options(order, feedthrough, rtol, f.shape[0], h.ndim == 2)
     batched = h.ndim == 2
@@ -205,6 +211,9 @@ def loewner(
     fields = {k: np.stack([r[k] for r in rows]) for k in rows[0] if k != "order"}
     if not batched:
         fields = {k: v[0] for k, v in fields.items()}
+    fields = {
+        k: v.astype(dtype) if np.issubdtype(v.dtype, np.floating) else v for k, v in fields.items()
+    }
     return LoewnerModel(**{k: jnp.asarray(v) for k, v in fields.items()}, order=order_out)
 
 

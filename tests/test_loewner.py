@@ -2,6 +2,8 @@
 systems (scipy.signal), a complex Loewner pencil built here from the defining formulas, and
 scipy's AAA on delay data."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.signal
@@ -193,3 +195,26 @@ def test_response_checks_its_frequencies():
         model.response(np.array([0.1, np.nan]))
     with pytest.raises(ValueError, match="freq_hz"):
         model.response(np.ones((2, 2)))
+
+
+def test_response_derivative_matches_finite_differences():
+    model = jf.loewner(F, H_OK, 5)
+    f0 = jnp.asarray([0.2, 0.7, 1.6])
+
+    def parts(f):
+        h = model.response(f)
+        return jnp.concatenate([jnp.real(h), jnp.imag(h)])
+
+    jac = jnp.diagonal(jax.jacfwd(parts)(f0).reshape(2, 3, 3), axis1=1, axis2=2)
+    step = 1e-6
+    fd = (np.asarray(parts(f0 + step)) - np.asarray(parts(f0 - step))) / (2 * step)
+    assert_allclose(jac.ravel(), fd, rtol=1e-6, atol=1e-8)
+
+
+def test_float32_fields_on_request():
+    model = jf.loewner(F, H_OK, 3, dtype=jnp.float32)
+    assert model.E.dtype == jnp.float32 and model.singular_values.dtype == jnp.float32
+    reference = jf.loewner(F, H_OK, 3)
+    assert_allclose(model.response(DENSE_HZ), reference.response(DENSE_HZ), rtol=1e-4, atol=0)
+    with pytest.raises(TypeError, match="dtype"):
+        jf.loewner(F, H_OK, 3, dtype=jnp.int32)
