@@ -2,6 +2,11 @@
 systems (scipy.signal), a complex Loewner pencil built here from the defining formulas, and
 scipy's AAA on delay data."""
 
+import json
+import pathlib
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -218,3 +223,41 @@ def test_float32_fields_on_request():
     assert_allclose(model.response(DENSE_HZ), reference.response(DENSE_HZ), rtol=1e-4, atol=0)
     with pytest.raises(TypeError, match="dtype"):
         jf.loewner(F, H_OK, 3, dtype=jnp.int32)
+
+
+SCRIPT = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "loewner_fish.py"
+
+
+def _script(*args):
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=1800
+    )
+
+
+def test_script_user_error_is_one_line(tmp_path):
+    env_free = _script("--data", str(tmp_path / "nowhere"))
+    assert env_free.returncode == 2
+    assert len(env_free.stderr.strip().splitlines()) == 1 and "nowhere" in env_free.stderr
+
+
+@pytest.mark.slow
+def test_script_on_the_fish(data_dir, tmp_path):
+    proc = _script("--data", str(data_dir), "--out", str(tmp_path), "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout)
+    assert (tmp_path / "loewner_fish.png").is_file()
+    datasets = result["datasets"]
+    assert len(datasets) == 52
+    batch = jf.stack_limbs(sorted(data_dir.glob("*Original.mat")))
+    # The script reads the five files in alphabetical order, as sorted() does here.
+    first = 0
+    assert (datasets[0]["fish"], datasets[0]["lux"]) == (batch.fish[0], batch.lux[0])
+    ours = jf.loewner(batch.freq_hz, batch.cp[first])
+    assert_allclose(datasets[0]["singular_values"], ours.singular_values, rtol=1e-9, atol=1e-15)
+    fit = jf.fit_open_loop(batch.freq_hz, batch.cp[first])
+    train = datasets[0]["train_cost"]
+    assert train["pathway_delay"] == pytest.approx(float(fit.cost), rel=1e-6)
+    assert train["aaa"] < 1e-10  # AAA interpolates the samples
+    counts = result["summary"]["order_cv_counts"]
+    assert sum(counts.values()) == 52
+    assert isinstance(result["summary"]["answer"], str)
