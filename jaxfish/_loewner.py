@@ -27,8 +27,8 @@ from ._validation import as_float_array, check_finite, is_concrete
 __all__ = ["LoewnerModel", "LoewnerStatus", "loewner"]
 
 #: Default relative threshold on the normalised singular values. Data sampled from a rational
-#: function of McMillan degree n have sigma_(n+1) / sigma_1 at rounding level (about 1e-16 to
-#: 1e-14 in float64), so 1e-10 separates the order of exact data with a wide margin; for
+#: function of McMillan degree n have sigma_(n+1) / sigma_1 at rounding level (a small multiple
+#: of float64 epsilon), so 1e-10 separates the order of exact data with a wide margin; for
 #: measured data pass their relative noise level instead.
 DEFAULT_RTOL = 1e-10
 
@@ -182,8 +182,9 @@ def loewner(
     When `order` is None it is chosen from the normalised singular values: `k` = the number of
     them above `rtol` for both `[L, Ls]` and `[L; Ls]`; with a feedthrough (detected when `L`
     alone has rank `k - 1` at the same threshold, or asked for) the order is `k - 1`, else `k`.
-    The model interpolates all samples when the order reaches the data's rank; below it, the
-    mismatch at the samples is of the size of the discarded singular values.
+    The model interpolates all samples when the order reaches the data's numerical rank; below
+    it the projection is a truncation: the samples are approximated, not interpolated, and the
+    model is not a least-squares fit (on noisy data a lower order can fit worse than expected).
 
     **Arguments:**
 

@@ -20,7 +20,8 @@ DIR (or $JAXFISH_DATA) holds the LIMBS `{doris,finn,hope,len,ruby}Original.mat` 
   second-order pathway + delay (`jf.fit_open_loop`, batched over all
   datasets): leave-one-out over the 12 frequencies (fit on 11, score the 12th; the two end
   frequencies are extrapolations, so the interior 10 are also reported), and split-half (fit
-  on the even trials' mean, score on the odd trials' mean).
+  on the even trials' mean, score on the odd trials' mean; its noise floor, half of
+  `sum |log(cp_even / cp_odd)|^2`, is reported).
 
 Prints a table and a plain answer (or, with --json, one JSON object); with --out writes
 `loewner_fish.png` (singular values per dataset; held-out costs per model). Public API only.
@@ -102,6 +103,9 @@ def analyse(data_dir: pathlib.Path) -> dict:
     cp_even = np.stack([h[0] for h in halves])
     cp_odd = np.stack([h[1] for h in halves])
     noise = np.median(np.abs(np.log(cp_even / cp_odd)), axis=1) / 2
+    # A model equal to the truth scores about half of sum |log(cp_even / cp_odd)|^2 on the odd
+    # half (independent halves of equal noise): the floor of the split-half cost.
+    floor = 0.5 * log_cost(cp_even, cp_odd)
 
     auto = [jf.loewner(f, cp[i]) for i in range(n)]
     at_noise = [jf.loewner(f, cp[i], rtol=float(noise[i])) for i in range(n)]
@@ -166,6 +170,7 @@ def analyse(data_dir: pathlib.Path) -> dict:
                 "singular_values": np.asarray(auto[i].singular_values).tolist(),
                 "order_default_rtol": auto[i].order,
                 "noise_rel": float(noise[i]),
+                "split_half_floor": float(floor[i]),
                 "order_noise_rtol": at_noise[i].order,
                 "order_cv": int(order_cv[i]),
                 "tau_s": float(tau_full[i]),
@@ -211,6 +216,7 @@ def summarise(datasets):
         "singular_values_max": sv.max(axis=0).tolist(),
         "singular_values_delay_removed_median": np.median(sv_nd, axis=0).tolist(),
         "noise_rel": stats([d["noise_rel"] for d in datasets]),
+        "split_half_floor": stats([d["split_half_floor"] for d in datasets]),
         "tau_s": stats([d["tau_s"] for d in datasets]),
     }
     for key in (
@@ -318,6 +324,11 @@ def print_table(result):
         train = s["train_cost"][m]["median"]
         print(f"{m:16} {cells[0]:>18} {cells[1]:>18} {cells[2]:>18} {train:9.3g}")
     print()
+    fl = s["split_half_floor"]
+    print(
+        f"split-half noise floor (half of sum |log(cp_even/cp_odd)|^2): median "
+        f"{fl['median']:.3g} [{fl['min']:.2g}, {fl['max']:.2g}]"
+    )
     print("best model per dataset, LOO:", s["loo_cost_best_model_counts"])
     print("best model per dataset, split-half:", s["split_half_cost_best_model_counts"])
     print("datasets with right-half-plane poles:", s["unstable_datasets"])
