@@ -261,3 +261,14 @@ def test_script_on_the_fish(data_dir, tmp_path):
     counts = result["summary"]["order_cv_counts"]
     assert sum(counts.values()) == 52
     assert isinstance(result["summary"]["answer"], str)
+
+
+def test_model_checks_its_field_shapes():
+    model = jf.loewner(F, H_OK, 3)
+    fields = {k: getattr(model, k) for k in model.__dataclass_fields__ if k != "order"}
+    with pytest.raises(ValueError, match="E must have shape"):
+        jf.LoewnerModel(**{**fields, "E": np.eye(2)}, order=3)
+    with pytest.raises(ValueError, match="order"):
+        jf.LoewnerModel(**fields, order=0)
+    with pytest.raises(ValueError, match="status"):
+        jf.LoewnerModel(**{**fields, "status": np.zeros(2, np.int32)}, order=3)
