@@ -12,7 +12,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Complex, Float
 
-from ._validation import as_float_array, check_finite, check_nonnegative
+from ._validation import as_float_array, check_broadcast, check_finite, check_nonnegative
 
 
 def as_complex(x, like: Array) -> Array:
@@ -34,6 +34,7 @@ class SecondOrderPathway(eqx.Module):
     def __check_init__(self):
         for name in ("k1", "k2", "k3"):
             check_finite(name, getattr(self, name))
+        check_broadcast("SecondOrderPathway", k1=self.k1, k2=self.k2, k3=self.k3)
 
     def derivative(self, z, e):
         """`z1'` for the state tuple `z = (z11, z12)` (elementwise)."""
@@ -67,6 +68,7 @@ class DampedOscillator(eqx.Module):
     def __check_init__(self):
         check_finite("k4", self.k4)
         check_nonnegative("zeta", self.zeta)
+        check_broadcast("DampedOscillator", k4=self.k4, zeta=self.zeta)
 
     def derivative(self, z, e, w):
         """`z2'` for the state tuple `z = (z21, z22)` at frequency `w` (elementwise)."""

@@ -7,7 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._validation import as_float_array, check_core_shape, check_finite, check_positive, is_concrete
+from ._validation import (
+    as_float_array,
+    check_broadcast,
+    check_core_shape,
+    check_finite,
+    check_positive,
+    is_concrete,
+)
 
 
 def solve_lyapunov(a: Float[Array, "n n"], q: Float[Array, "n n"]) -> Float[Array, "n n"]:
@@ -73,6 +80,10 @@ class AdaptiveIdentifier(eqx.Module):
         check_positive("gamma", self.gamma)
         if self.omega_min is not None:
             check_positive("omega_min", self.omega_min)
+        batch = dict(Am=self.Am[..., 0, 0], Q=self.Q[..., 0, 0], gamma=self.gamma)
+        if self.omega_min is not None:
+            batch["omega_min"] = self.omega_min
+        check_broadcast("AdaptiveIdentifier", **batch)
         if is_concrete(self.Am):
             re = np.linalg.eigvals(np.asarray(self.Am)).real
             if not np.all(re < 0):

@@ -8,7 +8,7 @@ from jaxtyping import Array, Complex, Float
 
 from ._blocks import DampedOscillator, SecondOrderPathway
 from ._pade import PadeDelay
-from ._validation import as_float_array
+from ._validation import as_float_array, check_broadcast, check_int
 
 
 class TrackingModel(eqx.Module):
@@ -47,9 +47,12 @@ class TrackingModel(eqx.Module):
     pade_order: int = eqx.field(default=2, static=True)
 
     def __check_init__(self):
+        check_int("pade_order", self.pade_order, 1)
         # Building the blocks runs their checks, which name the offending field.
         for block in (self.pathway, self.oscillator, self.delay):
             del block
+        names = ("k1", "k2", "k3", "k4", "zeta", "tau")
+        check_broadcast("TrackingModel", **{k: getattr(self, k) for k in names})
 
     @property
     def pathway(self) -> SecondOrderPathway:

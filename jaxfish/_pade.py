@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Complex, Float
 
 from ._blocks import as_complex
-from ._validation import as_float_array, check_positive
+from ._validation import as_float_array, check_int, check_positive
 
 
 def pade_coefficients(order: int) -> tuple[list[float], list[float]]:
@@ -50,8 +50,7 @@ class PadeDelay(eqx.Module):
     order: int = eqx.field(default=2, static=True)
 
     def __check_init__(self):
-        if not isinstance(self.order, int) or isinstance(self.order, bool) or self.order < 1:
-            raise ValueError(f"order must be an integer >= 1, got {self.order!r}")
+        check_int("order", self.order, 1)
         check_positive("tau", self.tau)
 
     def polynomials(self) -> tuple[list[Array], list[Array]]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import diffrax
 import equinox as eqx
 import jax.numpy as jnp
@@ -16,9 +18,33 @@ from ._model import TrackingModel
 from ._steady_state import phasor, steady_window
 from ._stimulus import AbstractStimulus
 from ._system import array_vector_field, initial_state, observe
-from ._validation import check_finite, check_positive, is_concrete
+from ._validation import (
+    check_finite,
+    check_int,
+    check_positive_scalar,
+    check_scalar,
+    is_concrete,
+)
 
 DEFAULT_THETA0 = -((2.0 * np.pi * 0.1) ** 2)
+# The default `ts` holds 100 samples per second up to this many samples, then spreads them
+# evenly: a long run with the default saving stays within tens of megabytes.
+DEFAULT_MAX_SAMPLES = 100_001
+# An explicit `ts` longer than this is refused: each sample stores about 40 floats, so this
+# bounds a trajectory near 0.3 GB in float64.
+MAX_SAMPLES = 1_000_000
+# A steady-state phasor needs at least this many samples per stimulus period.
+MIN_SAMPLES_PER_PERIOD = 8
+
+
+class SolverError(RuntimeError):
+    """The ODE solve did not finish (e.g. `max_steps` reached); raised by `simulate`."""
+
+
+def _unknown(what: str, why: str) -> None:
+    warnings.warn(
+        f"{what} cannot be known from this run ({why}): returning NaN", RuntimeWarning, stacklevel=4
+    )
 
 
 class Trajectory(eqx.Module):
@@ -51,23 +77,79 @@ class Trajectory(eqx.Module):
 
     def convergence_time(self, band: float = 0.02) -> Float[Array, ""]:
         """First sample time from which `|omega_hat - omega_ref| <= band * omega_ref` holds
-        to the end (`inf` if the last sample is outside the band)."""
+        to the end.
+
+        **Arguments:**
+
+        - `band`: relative half-width of the band, in `(0, 1)`.
+
+        **Returns:**
+
+        The time in seconds; `inf` if the last sample is outside the band (not converged by
+        the end of the run); NaN, with a warning, if the solve failed or the estimate has
+        been in the band for less than one stimulus period at the end of the run (the run
+        is too short to tell whether it stays).
+        """
+        check_scalar("band", band)
+        if is_concrete(band) and not 0 < float(band) < 1:
+            raise ValueError(f"band must be in (0, 1), got {band!r}")
         outside = jnp.abs(self.omega_hat - self.omega_ref) > band * self.omega_ref
         idx = jnp.arange(self.ts.shape[0])
         last_out = jnp.max(jnp.where(outside, idx, -1))
         n = self.ts.shape[0]
-        return jnp.where(last_out == n - 1, jnp.inf, self.ts[jnp.clip(last_out + 1, 0, n - 1)])
+        t_in = self.ts[jnp.clip(last_out + 1, 0, n - 1)]
+        too_short = (last_out < n - 1) & (self.ts[-1] - t_in < 2 * jnp.pi / self.omega_ref)
+        unknown = too_short | ~self.success
+        if is_concrete(unknown) and bool(unknown):
+            _unknown(
+                "convergence_time",
+                "the solve failed"
+                if not bool(self.success)
+                else "omega_hat is in the band for less than one stimulus period at the end",
+            )
+        t = jnp.where(last_out == n - 1, jnp.inf, t_in)
+        return jnp.where(unknown, jnp.nan, t)
 
     def steady_state(self, fraction: float = 0.5) -> dict[str, Array]:
         """Gain and phase (deg) of `y` and `y_ideal` relative to `r1` at `omega_ref`,
-        over the whole stimulus periods in the last `fraction` of the run."""
+        over the whole stimulus periods in the last `fraction` of the run.
+
+        **Arguments:**
+
+        - `fraction`: the share of the run, in `(0, 1]`, that may hold the window.
+
+        **Returns:**
+
+        A dict with `gain`, `phase_deg`, `gain_ideal`, `phase_deg_ideal`. All are NaN, with a
+        warning, if the solve failed, if not one whole stimulus period fits in the last
+        `fraction` of the run, or if the samples are coarser than
+        `MIN_SAMPLES_PER_PERIOD` per period: a transient or aliased fit is not a steady state.
+        """
+        check_scalar("fraction", fraction)
+        if is_concrete(fraction) and not 0 < float(fraction) <= 1:
+            raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
+        period = 2 * jnp.pi / self.omega_ref
+        span = self.ts[-1] - self.ts[0]
+        short = fraction * span < period
+        dt = jnp.max(jnp.diff(self.ts)) if self.ts.shape[0] > 1 else jnp.inf
+        coarse = dt * MIN_SAMPLES_PER_PERIOD > period
+        unknown = short | coarse | ~self.success
+        if is_concrete(unknown) and bool(unknown):
+            why = (
+                "the solve failed"
+                if not bool(self.success)
+                else "no whole stimulus period fits in the window"
+                if bool(short)
+                else f"fewer than {MIN_SAMPLES_PER_PERIOD} samples per stimulus period"
+            )
+            _unknown("steady_state", why)
         t_start = steady_window(self.ts[-1], self.omega_ref, fraction)
         ref = phasor(self.ts, self.r[:, 0], self.omega_ref, t_start)
         out = {}
         for name, sig in (("", self.y), ("_ideal", self.y_ideal)):
             h = phasor(self.ts, sig, self.omega_ref, t_start) / ref
-            out["gain" + name] = jnp.abs(h)
-            out["phase_deg" + name] = jnp.degrees(jnp.angle(h))
+            out["gain" + name] = jnp.where(unknown, jnp.nan, jnp.abs(h))
+            out["phase_deg" + name] = jnp.where(unknown, jnp.nan, jnp.degrees(jnp.angle(h)))
         return out
 
 
@@ -91,13 +173,19 @@ def _check_types(model, identifier, stimulus):
 
 
 def default_ts(t1) -> Array:
-    """100 samples per second over `[0, t1]`, both ends included."""
-    return jnp.linspace(0.0, t1, int(round(100 * float(t1))) + 1)
+    """100 samples per second over `[0, t1]`, both ends included, at most
+    `DEFAULT_MAX_SAMPLES` samples (spread evenly beyond that)."""
+    return jnp.linspace(0.0, t1, min(int(round(100 * float(t1))) + 1, DEFAULT_MAX_SAMPLES))
 
 
 def _check_ts(ts, t1):
     if jnp.ndim(ts) != 1 or jnp.shape(ts)[0] < 1:
         raise ValueError(f"ts must be a non-empty 1-D array, got shape {jnp.shape(ts)}")
+    if jnp.shape(ts)[0] > MAX_SAMPLES:
+        raise ValueError(
+            f"ts has {jnp.shape(ts)[0]} samples, more than MAX_SAMPLES = {MAX_SAMPLES}: "
+            "save fewer samples (a trajectory stores about 40 floats per sample)"
+        )
     check_finite("ts", ts)
     if is_concrete(ts) and is_concrete(t1):
         v = np.asarray(ts)
@@ -106,11 +194,29 @@ def _check_ts(ts, t1):
 
 
 def _vector(name, value, n, dtype):
-    value = jnp.zeros(n, dtype) if value is None else jnp.asarray(value, dtype)
-    if value.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},), got {value.shape}")
+    if value is None:
+        return jnp.zeros(n, dtype)
     check_finite(name, value)
-    return value
+    if np.shape(value) != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {np.shape(value)}")
+    return jnp.asarray(value, dtype)
+
+
+def _check_options(t1, rtol, atol, solver, stepsize_controller, dt0, max_steps, adjoint):
+    check_positive_scalar("rtol", rtol)
+    check_positive_scalar("atol", atol)
+    check_int("max_steps", max_steps, 1)
+    if dt0 is not None:
+        check_positive_scalar("dt0", dt0)
+        if is_concrete(dt0) and is_concrete(t1) and float(dt0) > float(t1):
+            raise ValueError(f"dt0 must be <= t1 = {float(t1)!r}, got {dt0!r}")
+    for name, value, cls in (
+        ("solver", solver, diffrax.AbstractSolver),
+        ("stepsize_controller", stepsize_controller, diffrax.AbstractStepSizeController),
+        ("adjoint", adjoint, diffrax.AbstractAdjoint),
+    ):
+        if value is not None and not isinstance(value, cls):
+            raise TypeError(f"{name} must be a diffrax.{cls.__name__}, got {value!r}")
 
 
 def make_controller(solver, stepsize_controller, rtol, atol, dt0):
@@ -172,30 +278,36 @@ def simulate(
     - `model`, `identifier`, `stimulus`: one system each (for a batch use `jf.sweep`,
       or `jax.vmap` over this function).
     - `t1`: end time in seconds.
-    - `ts`: sample times in `[0, t1]`; default 100 per second, both ends included.
+    - `ts`: sample times in `[0, t1]`, at most `MAX_SAMPLES`; default 100 per second,
+      both ends included, at most `DEFAULT_MAX_SAMPLES` (evenly spread beyond).
     - `theta0`: initial `theta_hat` (default `-(2 pi 0.1)^2`, i.e. 0.1 Hz).
     - `r_hat0`: initial state estimate; `x0`, `x_ideal0`: initial loop states (zeros).
-    - `rtol`, `atol`: tolerances of the default adaptive controller.
+    - `rtol`, `atol`: tolerances of the default adaptive controller (finite, > 0).
     - `solver`: a diffrax solver, default `diffrax.Tsit5()`; fixed-step solvers need `dt0`.
     - `stepsize_controller`, `dt0`, `max_steps`, `adjoint`: passed to `diffrax.diffeqsolve`
-      (default adjoint: `RecursiveCheckpointAdjoint`, i.e. reverse-mode through the solver).
+      (default adjoint: `RecursiveCheckpointAdjoint`, i.e. reverse-mode through the solver);
+      `dt0` in `(0, t1]`, `max_steps` an int >= 1.
     - `dtype`: floating dtype of the computation (float64 by default; float32 for speed).
 
     **Returns:**
 
     A `Trajectory`. Under `jax.jit`/`jax.vmap` a failed solve is reported through
-    `Trajectory.success` (and NaNs); called directly, it raises `RuntimeError`.
+    `Trajectory.success` (and NaNs); called directly, it raises `SolverError` (a
+    `RuntimeError`). Bad arguments raise `ValueError`/`TypeError` naming them.
     """
     dtype = require_dtype("dtype", dtype)
     _check_types(model, identifier, stimulus)
     for name, module in (("model", model), ("identifier", identifier), ("stimulus", stimulus)):
         require_single(name, module)
-    check_positive("t1", t1)
-    ts = default_ts(t1) if ts is None else jnp.asarray(ts)
+    check_positive_scalar("t1", t1)
+    _check_options(t1, rtol, atol, solver, stepsize_controller, dt0, max_steps, adjoint)
+    if ts is None:
+        ts = default_ts(t1)
+    else:
+        check_finite("ts", ts)
+        ts = jnp.asarray(ts)
     _check_ts(ts, t1)
-    check_finite("theta0", theta0)
-    if np.ndim(theta0) != 0:
-        raise ValueError(f"theta0 must be a scalar, got shape {np.shape(theta0)}")
+    check_scalar("theta0", theta0)
     n = model.num_states
     y0_parts = (
         _vector("r_hat0", r_hat0, 2, dtype),
@@ -223,7 +335,7 @@ def simulate(
         adjoint,
     )
     if is_concrete(ok) and not bool(ok):
-        raise RuntimeError(
+        raise SolverError(
             f"the ODE solve did not finish ({int(steps)} steps; max_steps={max_steps}): "
             "raise max_steps or loosen rtol/atol"
         )

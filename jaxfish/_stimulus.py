@@ -18,7 +18,13 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._validation import as_float_array, check_finite, check_positive, is_concrete
+from ._validation import (
+    as_float_array,
+    check_broadcast,
+    check_finite,
+    check_positive,
+    is_concrete,
+)
 
 _TWO_PI = 2.0 * jnp.pi
 
@@ -105,6 +111,7 @@ class Sine(AbstractStimulus):
         _check_components(
             self.freq_hz, self.amplitude, self.phase, ("freq_hz", "amplitude", "phase"), 0
         )
+        check_broadcast("Sine", freq_hz=self.freq_hz, amplitude=self.amplitude, phase=self.phase)
 
     def components(self):
         return (
@@ -149,6 +156,8 @@ class SumOfSines(AbstractStimulus):
         ):
             if jnp.ndim(v) == 0:
                 raise ValueError(f"{name} must have shape (K,), got a scalar; use jf.Sine")
+            if jnp.shape(v)[-1] == 0:
+                raise ValueError(f"{name} must hold at least one component, got shape (0,)")
         if jnp.shape(self.amplitudes) != jnp.shape(self.freqs_hz) or jnp.shape(
             self.phases
         ) != jnp.shape(self.freqs_hz):
@@ -167,6 +176,9 @@ class SumOfSines(AbstractStimulus):
             self.freqs_hz, self.amplitudes, self.phases, ("freqs_hz", "amplitudes", "phases"), 1
         )
         check_positive("ideal_freq_hz", self.ideal_freq_hz)
+        check_broadcast(
+            "SumOfSines", freqs_hz=self.freqs_hz[..., 0], ideal_freq_hz=self.ideal_freq_hz
+        )
 
     def components(self):
         return _TWO_PI * self.freqs_hz, self.amplitudes, self.phases

@@ -50,19 +50,33 @@ def as_float_array(name: str) -> Callable[[Any], jax.Array]:
     return convert
 
 
-def _values(x: Any) -> np.ndarray | None:
-    return np.asarray(x) if is_concrete(x) else None
+def _values(x: Any, name: str = "value") -> np.ndarray | None:
+    """Concrete values as a real numpy array (`None` for a tracer); `TypeError` naming
+    `name` for strings, `None`, booleans, complex numbers and other non-numbers."""
+    if not is_concrete(x):
+        return None
+    if isinstance(x, (str, bytes)) or x is None:
+        raise TypeError(f"{name} must be a real number or array, got {x!r}")
+    try:
+        v = np.asarray(x)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a real number or array, got {x!r}") from err
+    if v.dtype == np.bool_ or not (
+        np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)
+    ):
+        raise TypeError(f"{name} must be real-valued, got {x!r} (dtype {v.dtype})")
+    return v
 
 
 def check_finite(name: str, x: Any) -> None:
-    v = _values(x)
+    v = _values(x, name)
     if v is not None and not np.all(np.isfinite(v)):
         raise ValueError(f"{name} must be finite, got {_show(v)}")
 
 
 def check_positive(name: str, x: Any) -> None:
     check_finite(name, x)
-    v = _values(x)
+    v = _values(x, name)
     if v is not None and not np.all(v > 0):
         raise ValueError(f"{name} must be > 0, got {_show(v)}")
 
@@ -77,7 +91,7 @@ def check_int(name: str, value: Any, least: int) -> None:
 
 def check_nonnegative(name: str, x: Any) -> None:
     check_finite(name, x)
-    v = _values(x)
+    v = _values(x, name)
     if v is not None and not np.all(v >= 0):
         raise ValueError(f"{name} must be >= 0, got {_show(v)}")
 
@@ -92,6 +106,28 @@ def check_core_shape(name: str, x: Any, core_shape: tuple[int, ...]) -> None:
         raise ValueError(
             f"{name} must have shape {tuple(core_shape)} or {want} for a batch, got {shape}"
         )
+
+
+def check_scalar(name: str, x: Any) -> None:
+    """A real, finite number (0-d)."""
+    check_finite(name, x)
+    if np.ndim(x) != 0:
+        raise ValueError(f"{name} must be a scalar, got shape {np.shape(x)}")
+
+
+def check_positive_scalar(name: str, x: Any) -> None:
+    """A real, finite number > 0 (0-d)."""
+    check_scalar(name, x)
+    check_positive(name, x)
+
+
+def check_broadcast(owner: str, **fields: Any) -> None:
+    """The batch shapes of a module's fields broadcast together (`ValueError` naming them)."""
+    try:
+        np.broadcast_shapes(*(np.shape(v) for v in fields.values()))
+    except ValueError as err:
+        shapes = ", ".join(f"{k} {np.shape(v)}" for k, v in fields.items())
+        raise ValueError(f"{owner}: the shapes of its fields do not broadcast: {shapes}") from err
 
 
 def _show(v: np.ndarray) -> str:
