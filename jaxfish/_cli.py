@@ -1,41 +1,90 @@
-"""The `jaxfish` command line."""
+"""The `jaxfish` command line.
+
+A user error (a bad option, a missing file, a `ValueError`/`TypeError`/`OSError` from the
+library) prints one line `jaxfish <command>: error: ...` on stderr and exits with status 2;
+a solve that did not finish prints one such line and exits with 1; any other exception is a
+bug and shows its traceback (exit 1). `--debug` shows the traceback of every error.
+"""
 
 from __future__ import annotations
 
-import argparse
-import json
 import pathlib
 import sys
 import time
+import traceback
+import warnings
 
-from . import _commands
+from . import __version__, _commands
+from ._cliutil import Parser, number, one_line
 from ._fit_commands import add_fit_parser
+from ._jsonout import write as write_json
 from ._sos_commands import add_sos_parser
 from ._stability_commands import add_stability_parser
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+def _parser() -> Parser:
+    p = Parser(
         prog="jaxfish",
         description="Simulate, fit and stress-test adaptive internal-model tracking models "
         "of the weakly electric fish Eigenmannia virescens.",
     )
     p.add_argument(
+        "--version", action="version", version=f"jaxfish {__version__}", help="print the version"
+    )
+    p.add_argument(
         "--no-cache", action="store_true", help="do not use JAX's persistent compilation cache"
     )
+    p.add_argument("--debug", action="store_true", help="show the Python traceback of every error")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    s = sub.add_parser("simulate", help="one trajectory: convergence, |l|, steady-state gain")
-    s.add_argument("--freq-hz", type=float, default=0.55, help="stimulus frequency (Hz)")
-    s.add_argument("--t1", type=float, default=30.0, help="duration (s)")
-    s.add_argument("--amplitude", type=float, default=1.0)
-    s.add_argument("--phase", type=float, default=0.0, help="stimulus phase (rad)")
-    s.add_argument("--theta0", type=float, default=None, help="initial theta_hat")
-    s.add_argument("--gamma", type=float, default=None, help="adaptive gain")
+    s = sub.add_parser(
+        "simulate",
+        help="one trajectory: convergence, |l|, steady-state gain",
+        description="Simulate one trajectory of the default model under a sine refuge.",
+    )
+    s.add_argument(
+        "--freq-hz",
+        type=number("freq_hz", kind="positive"),
+        default=0.55,
+        help="stimulus frequency (Hz)",
+    )
+    s.add_argument("--t1", type=number("t1", kind="positive"), default=30.0, help="duration (s)")
+    s.add_argument(
+        "--amplitude", type=number("amplitude"), default=1.0, help="stimulus amplitude (nonzero)"
+    )
+    s.add_argument("--phase", type=number("phase"), default=0.0, help="stimulus phase (rad)")
+    s.add_argument(
+        "--theta0",
+        type=number("theta0"),
+        default=None,
+        help="initial theta_hat (default -(2 pi 0.1)^2, i.e. 0.1 Hz)",
+    )
+    s.add_argument(
+        "--gamma",
+        type=number("gamma", kind="positive"),
+        default=None,
+        help="adaptive gain (default the identifier's, 200)",
+    )
+    s.add_argument(
+        "--rtol", type=number("rtol", kind="positive"), default=1e-8, help="relative tolerance"
+    )
+    s.add_argument(
+        "--atol", type=number("atol", kind="positive"), default=1e-10, help="absolute tolerance"
+    )
+    s.add_argument(
+        "--max-steps",
+        type=number("max_steps", kind="positive", integer=True),
+        default=200_000,
+        help="solver step limit",
+    )
     s.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     s.set_defaults(run=_commands.simulate_command)
 
-    w = sub.add_parser("sweep", help="a cartesian grid of trajectories, summarised")
+    w = sub.add_parser(
+        "sweep",
+        help="a cartesian grid of trajectories, summarised",
+        description="Simulate a cartesian grid of trajectories in one batch and summarise it.",
+    )
     w.add_argument(
         "--grid",
         action="append",
@@ -45,12 +94,24 @@ def _parser() -> argparse.ArgumentParser:
         "field of TrackingModel, AdaptiveIdentifier or Sine, or theta0 "
         "(repeatable; default freq_hz=0.1:2.05:64)",
     )
-    w.add_argument("--t1", type=float, default=30.0, help="duration (s)")
-    w.add_argument("--rtol", type=float, default=1e-8)
-    w.add_argument("--atol", type=float, default=1e-8)
-    w.add_argument("--chunk-size", type=int, default=None)
+    w.add_argument("--t1", type=number("t1", kind="positive"), default=30.0, help="duration (s)")
     w.add_argument(
-        "--out", type=pathlib.Path, default=None, help="directory for resumable Parquet results"
+        "--rtol", type=number("rtol", kind="positive"), default=1e-8, help="relative tolerance"
+    )
+    w.add_argument(
+        "--atol", type=number("atol", kind="positive"), default=1e-8, help="absolute tolerance"
+    )
+    w.add_argument(
+        "--chunk-size",
+        type=number("chunk_size", kind="positive", integer=True),
+        default=None,
+        help="trajectories per compiled call (default chosen by the sweep)",
+    )
+    w.add_argument(
+        "--out",
+        type=pathlib.Path,
+        default=None,
+        help="directory for resumable Parquet results (default: none, results in memory)",
     )
     w.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     w.set_defaults(run=_commands.sweep_command)
@@ -59,44 +120,89 @@ def _parser() -> argparse.ArgumentParser:
     add_fit_parser(sub)
     add_stability_parser(sub)
 
-    r = sub.add_parser("reproduce", help="the paper's Fig. 3 on the default parameter set")
+    r = sub.add_parser(
+        "reproduce",
+        help="the paper's Fig. 3 on the default parameter set",
+        description="Reproduce the paper's Fig. 3 (identifier and Bode plot) as PNG figures.",
+    )
     r.add_argument(
         "--out",
         type=pathlib.Path,
         default=pathlib.Path("jaxfish-out"),
-        help="output directory for the PNG figures (default ./jaxfish-out)",
+        help="output directory for the PNG figures",
     )
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.set_defaults(run=_commands.reproduce_command)
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    # The command line is a program of its own: it chooses JAX's settings for its process.
-    from ._config import configure
+def main(argv: list[str] | None = None, *, configure_jax: bool = True) -> int:
+    """Run the command line on `argv` (default `sys.argv[1:]`); returns the exit status.
 
-    configure()
-    if not args.no_cache:
-        from ._cache import enable_compilation_cache
+    `configure_jax=False` leaves JAX's settings alone (for a caller that set them up).
+    """
+    args = _parser().parse_args(argv)  # usage errors exit 2 here, with one line
+    prefix = f"jaxfish {args.command}: error:"
+    try:
+        if configure_jax:
+            # The command line is a program of its own: it chooses JAX's settings.
+            from ._config import configure
 
-        enable_compilation_cache()
-    start = time.perf_counter()
-    result = args.run(args)
-    result["wall_time_s"] = round(time.perf_counter() - start, 3)
+            configure()
+        if not args.no_cache:
+            from ._cache import enable_compilation_cache
+
+            enable_compilation_cache()
+        start = time.perf_counter()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            warnings.filterwarnings("ignore", category=DeprecationWarning)
+            try:
+                result = args.run(args)
+            finally:
+                notes = _notes(caught)
+                for note in notes:
+                    print(f"jaxfish {args.command}: warning: {note}", file=sys.stderr)
+        if notes:
+            result["warnings"] = notes
+        result["wall_time_s"] = round(time.perf_counter() - start, 3)
+    except (ValueError, TypeError, OSError) as err:
+        return _fail(args, prefix, err, 2)
+    except SystemExit as err:
+        if isinstance(err.code, str):  # a command's own refusal
+            return _fail(args, prefix, err.code, 2)
+        raise
+    except RuntimeError as err:
+        from ._simulate import SolverError
+
+        if isinstance(err, SolverError):
+            return _fail(args, prefix, err, 1)
+        raise
     if args.json:
-        json.dump(result, sys.stdout, indent=2, default=_jsonable)
-        sys.stdout.write("\n")
+        write_json(result)
     else:
         _print_human(result)
     return 0
 
 
-def _jsonable(value):
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        return str(value)
+def _notes(caught) -> list[str]:
+    """The distinct warning messages raised by a command, in order, one line each."""
+    notes = []
+    for w in caught:
+        text = one_line(w.message)
+        if text not in notes:
+            notes.append(text)
+    return notes
+
+
+def _fail(args, prefix: str, err, status: int) -> int:
+    if args.debug and isinstance(err, BaseException):
+        traceback.print_exc()
+    message = one_line(err)
+    if message.startswith(prefix.removesuffix(" error:")):  # already prefixed by the command
+        message = message.split(":", 1)[1].strip()
+    print(f"{prefix} {message}", file=sys.stderr)
+    return status
 
 
 def _print_human(result: dict, indent: str = "") -> None:

@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-import pathlib
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._cliutil import log, output_dir
 from ._figures import bode_figure, identifier_figure
 from ._frequency import frequency_response, spectral_abscissa
 from ._identifier import AdaptiveIdentifier
 from ._model import TrackingModel
 from ._simulate import DEFAULT_THETA0, simulate
 from ._stimulus import Sine
+from ._validation import check_finite, check_int
 
 BODE_FREQS_HZ = (0.1, 0.25, 0.55, 0.95, 1.45, 2.05)
 
@@ -38,7 +37,14 @@ def simulate_command(args) -> dict:
     model = TrackingModel()
     theta0 = DEFAULT_THETA0 if args.theta0 is None else args.theta0
     traj = simulate(
-        model, ident, Sine(args.freq_hz, args.amplitude, args.phase), t1=args.t1, theta0=theta0
+        model,
+        ident,
+        Sine(args.freq_hz, args.amplitude, args.phase),
+        t1=args.t1,
+        theta0=theta0,
+        rtol=args.rtol,
+        atol=args.atol,
+        max_steps=args.max_steps,
     )
     out = {"freq_hz": args.freq_hz, "t1": args.t1, "theta0": theta0}
     out.update(_summary(model, traj))
@@ -46,17 +52,26 @@ def simulate_command(args) -> dict:
 
 
 def parse_axis(spec: str) -> tuple[str, np.ndarray]:
-    """`NAME=start:stop:num` or `NAME=v1,v2,...` -> (name, values)."""
+    """`NAME=start:stop:num` or `NAME=v1,v2,...` -> (name, values); `ValueError` naming
+    `--grid` and the spec otherwise."""
     name, sep, values = spec.partition("=")
-    if not sep or not name:
-        raise SystemExit(f"--grid {spec!r}: expected NAME=start:stop:num or NAME=v1,v2")
+    name = name.strip()
+    if not sep or not name or not values:
+        raise ValueError(f"--grid {spec!r}: expected NAME=start:stop:num or NAME=v1,v2,...")
     try:
         if ":" in values:
-            start, stop, num = values.split(":")
-            return name, np.linspace(float(start), float(stop), int(num))
-        return name, np.array([float(v) for v in values.split(",")])
-    except ValueError as err:
-        raise SystemExit(f"--grid {spec!r}: {err}") from err
+            parts = values.split(":")
+            if len(parts) != 3:
+                raise ValueError("expected start:stop:num")
+            start, stop, num = float(parts[0]), float(parts[1]), int(parts[2])
+            check_int("num", num, 1)
+            out = np.linspace(start, stop, num)
+        else:
+            out = np.array([float(v) for v in values.split(",")])
+        check_finite(name, out)
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"--grid {spec!r}: {err}") from None
+    return name, out
 
 
 def sweep_command(args) -> dict:
@@ -65,8 +80,19 @@ def sweep_command(args) -> dict:
     from ._grid import grid
     from ._sweep import sweep
 
-    axes = dict(parse_axis(s) for s in args.grid) or {"freq_hz": np.linspace(0.1, 2.05, 64)}
-    g = grid(**axes)
+    axes = {}
+    for spec in args.grid:
+        name, values = parse_axis(spec)
+        if name in axes:
+            raise ValueError(f"--grid {spec!r}: axis {name!r} given twice")
+        axes[name] = values
+    axes = axes or {"freq_hz": np.linspace(0.1, 2.05, 64)}
+    try:
+        g = grid(**axes)
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"--grid: {err}") from None
+    if args.out is not None:
+        output_dir(args.out, create=False)
     start = time.perf_counter()
     res = sweep(
         g.model,
@@ -106,17 +132,16 @@ def _bode_points(model, ident, freqs_hz, t1):
 
 
 def reproduce_command(args) -> dict:
-    out_dir = pathlib.Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = output_dir(args.out)
     model, ident = TrackingModel(), AdaptiveIdentifier()
-    print("Fig. 3A: identifier at 0.55 Hz ...", file=sys.stderr)
+    log("Fig. 3A: identifier at 0.55 Hz ...")
     traj = simulate(model, ident, Sine(0.55), t1=10.0, ts=jnp.linspace(0.0, 10.0, 2001))
     fig_a = identifier_figure(
         traj,
         out_dir / "fig3a_identifier.png",
         title="Adaptive identifier, 0.55 Hz refuge (jaxfish defaults)",
     )
-    print("Fig. 3B: adaptive loop at six frequencies ...", file=sys.stderr)
+    log("Fig. 3B: adaptive loop at six frequencies ...")
     gain, phase, tconv = _bode_points(model, ident, BODE_FREQS_HZ, t1=150.0)
     f = np.geomspace(0.05, 3.0, 200)
     pathway_only = TrackingModel(model.k1, model.k2, model.k3, 0.0, model.zeta, model.tau)

@@ -1,18 +1,25 @@
-"""Matplotlib figures (saved as PNG)."""
+"""Matplotlib figures (saved as PNG); matplotlib is imported only when a figure is drawn."""
 
 from __future__ import annotations
 
 import pathlib
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+
+def _pyplot():
+    """`matplotlib.pyplot` on the non-interactive Agg canvas (figures go to files)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def identifier_figure(traj, path: pathlib.Path, *, title: str = "") -> pathlib.Path:
     """The paper's Fig. 3A: r1 vs r_hat1, r2 vs r_hat2, omega_hat vs w0 (in Hz)."""
+    plt = _pyplot()
     t = np.asarray(traj.ts)
     fig, axes = plt.subplots(3, 1, figsize=(6.4, 6.4), sharex=True)
     for ax, i, label in ((axes[0], 0, "position $r_1$"), (axes[1], 1, "velocity $r_2$")):
@@ -59,6 +66,7 @@ def bode_figure(curves, points, path: pathlib.Path, *, title: str = "") -> pathl
     `curves`: list of `(label, freq_hz, complex response, style dict)` drawn as lines;
     `points`: list of `(label, freq_hz, gain, phase_deg, style dict)` drawn as markers.
     """
+    plt = _pyplot()
     fig, (ax_g, ax_p) = plt.subplots(2, 1, figsize=(6.4, 6.0), sharex=True)
     for label, f, h, style in curves:
         h = np.asarray(h)
@@ -92,6 +100,7 @@ def bode_figure(curves, points, path: pathlib.Path, *, title: str = "") -> pathl
 def sos_identifier_figure(ts, omegas, gammas, freqs_hz, path: pathlib.Path) -> pathlib.Path:
     """`omega_hat(t)` under a sum of sines, one line per adaptive gain, with the stimulus
     component frequencies as horizontal lines."""
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     for f in np.asarray(freqs_hz):
         ax.axhline(f, color="0.85", lw=0.8, zorder=0)

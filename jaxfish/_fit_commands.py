@@ -3,20 +3,21 @@
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
-import sys
 
 import numpy as np
 
 from ._bode_data import BodeData, load_bode_csv
+from ._cliutil import DATA_ENV, data_path, log, number, output_dir
 from ._figures import bode_figure
 from ._fit_imp import IMP_VARIANTS, fit_imp
 from ._fit_open_loop import fit_open_loop, open_loop_response
 from ._fit_time import fit_time_domain, record_trials, time_domain_cost
 from ._gauss_newton import open_loop_uncertainty
+from ._jsonout import clean
 from ._limbs import load_limbs
 from ._model import TrackingModel
+from ._validation import check_nonnegative
 
 _DENSE_HZ = np.geomspace(0.05, 3.0, 200)
 _SHARED = ("k1", "k2", "k3", "tau")
@@ -32,13 +33,13 @@ def add_fit_parser(subparsers) -> argparse.ArgumentParser:
         type=pathlib.Path,
         default=None,
         help="a LIMBS *Original.mat file, a directory of them (default "
-        "$JAXFISH_DATA), or for --kind imp a Bode CSV (freq_hz,gain,phase_deg"
+        f"${DATA_ENV}), or for --kind imp a Bode CSV (freq_hz,gain,phase_deg"
         "[,gain_sd,phase_sd_deg])",
     )
     f.add_argument("--fish", default="hope", help="fish name, when --data is a directory")
     f.add_argument(
         "--lux",
-        type=float,
+        type=number("lux", kind="positive"),
         default=None,
         help="illumination: the nearest level is used (default the brightest)",
     )
@@ -55,7 +56,12 @@ def add_fit_parser(subparsers) -> argparse.ArgumentParser:
         default="smooth",
         help="--kind imp: how k4, zeta vary with frequency",
     )
-    f.add_argument("--degree", type=int, default=1, help="--variant smooth: polynomial degree")
+    f.add_argument(
+        "--degree",
+        type=number("degree", kind="nonnegative", integer=True),
+        default=1,
+        help="--variant smooth: polynomial degree",
+    )
     f.add_argument(
         "--zeta",
         default="0.1",
@@ -63,7 +69,7 @@ def add_fit_parser(subparsers) -> argparse.ArgumentParser:
     )
     f.add_argument(
         "--oscillator-hz",
-        type=float,
+        type=number("oscillator_hz", kind="positive"),
         default=None,
         help="--kind time: freeze the oscillator here (default: pathway + delay)",
     )
@@ -71,7 +77,7 @@ def add_fit_parser(subparsers) -> argparse.ArgumentParser:
         "--out",
         type=pathlib.Path,
         default=pathlib.Path("jaxfish-out"),
-        help="output directory for the PNG (default ./jaxfish-out)",
+        help="output directory for the PNG",
     )
     f.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     f.set_defaults(run=fit_command)
@@ -79,27 +85,21 @@ def add_fit_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def fit_command(args) -> dict:
-    """Run `jaxfish fit`; returns a JSON-able dict (non-finite numbers become null)."""
-    try:
-        source, record, bode = _load(args)
-        out_dir = pathlib.Path(args.out)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        kinds = {"open": _fit_open, "imp": _fit_imp, "time": _fit_time}
-        result = kinds[args.kind](args, record, bode, out_dir)
-    except (ValueError, TypeError, FileNotFoundError) as err:
-        raise SystemExit(f"jaxfish fit: {err}") from err
+    """Run `jaxfish fit`; returns a JSON-able dict (non-finite numbers become null).
+
+    Bad options or data raise `ValueError` naming the option or the file."""
+    zeta = _zeta(args.zeta)
+    output_dir(args.out, create=False)
+    source, record, bode = _load(args)
+    out_dir = output_dir(args.out)
+    kinds = {"open": _fit_open, "imp": _fit_imp, "time": _fit_time}
+    result = kinds[args.kind](args, record, bode, out_dir, zeta)
     return {"kind": args.kind, "data": source} | result
 
 
 def _load(args):
     """`(description, LimbsRecord or None, BodeData or None)` for the arguments."""
-    path = args.data or (
-        pathlib.Path(os.environ["JAXFISH_DATA"]) if "JAXFISH_DATA" in os.environ else None
-    )
-    if path is None:
-        raise ValueError(
-            "give --data (a LIMBS .mat file or directory, or a Bode CSV) or set $JAXFISH_DATA"
-        )
+    path = data_path(args.data)
     if path.suffix.lower() == ".csv":
         if args.kind != "imp":
             raise ValueError(f"a Bode CSV holds gain/phase only: use --kind imp, not {args.kind}")
@@ -107,15 +107,16 @@ def _load(args):
         return {"file": str(path), "note": "Bode CSV"}, None, bode
     if path.is_dir():
         path = path / f"{args.fish}Original.mat"
+        if not path.is_file():
+            raise ValueError(f"--data {path.parent}: no file {path.name} (see --fish)")
     records = load_limbs(path)
     lux = np.array([r.lux for r in records])
     i = int(np.argmax(lux) if args.lux is None else np.argmin(np.abs(np.log(lux / args.lux))))
     record = records[i]
     if args.lux is not None and not np.isclose(record.lux, args.lux, rtol=0.1):
-        print(
+        log(
             f"jaxfish fit: no {args.lux:g} lx level, using {record.lux:g} lx "
-            f"(levels: {sorted(set(lux.tolist()))})",
-            file=sys.stderr,
+            f"(levels: {sorted(set(lux.tolist()))})"
         )
     source = {
         "file": str(path),
@@ -145,13 +146,22 @@ def _data_points(label, freq, response, model):
 
 def _numbers(x):
     """Floats or nested lists, with non-finite values as None (strict JSON)."""
-    a = np.asarray(x, dtype=np.float64)
-    if a.ndim == 0:
-        return float(a) if np.isfinite(a) else None
-    return [_numbers(v) for v in a]
+    return clean(np.asarray(x, dtype=np.float64))
 
 
-def _fit_open(args, record, bode, out_dir):
+def _zeta(text: str) -> float | None:
+    """`--zeta`: a damping ratio >= 0, or `fit` (None)."""
+    if str(text).lower() == "fit":
+        return None
+    try:
+        zeta = float(text)
+        check_nonnegative("zeta", zeta)
+    except ValueError as err:
+        raise ValueError(f"--zeta {text!r}: expected a number >= 0 or 'fit' ({err})") from None
+    return zeta
+
+
+def _fit_open(args, record, bode, out_dir, zeta):
     fit = fit_open_loop(record.freq_hz, record.cp)
     stderr, _ = open_loop_uncertainty(fit, record.freq_hz, record.cp)
     cp = open_loop_response(fit.params, _DENSE_HZ)
@@ -181,8 +191,7 @@ def _fit_open(args, record, bode, out_dir):
     }
 
 
-def _fit_imp(args, record, bode, out_dir):
-    zeta = None if str(args.zeta).lower() == "fit" else float(args.zeta)
+def _fit_imp(args, record, bode, out_dir, zeta):
     fit = fit_imp(bode, variant=args.variant, degree=args.degree, zeta=zeta)
     what = "Bode CSV" if record is None else f"{record.fish}, {record.lux:g} lx (sum-of-sines)"
     fig = _figure(
@@ -230,7 +239,7 @@ def _closed_loop(params, freq_hz, oscillator_hz):
     return loop / (1 + loop)
 
 
-def _fit_time(args, record, bode, out_dir):
+def _fit_time(args, record, bode, out_dir, zeta):
     fish, refuge = record_trials(record)
     fit = fit_time_domain(fish, refuge, oscillator_hz=args.oscillator_hz)
     freq = fit_open_loop(record.freq_hz, record.cp)

@@ -12,6 +12,7 @@ from ._identifier import AdaptiveIdentifier
 from ._model import TrackingModel
 from ._simulate import DEFAULT_THETA0
 from ._stimulus import Sine
+from ._validation import check_finite
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,14 +72,25 @@ def grid(model=None, identifier=None, stimulus=None, *, theta0=DEFAULT_THETA0, *
         "identifier": AdaptiveIdentifier() if identifier is None else identifier,
         "stimulus": Sine(0.55) if stimulus is None else stimulus,
     }
+    for key, cls in (("model", TrackingModel), ("identifier", AdaptiveIdentifier)):
+        if not isinstance(modules[key], cls):
+            raise TypeError(f"{key} must be a jf.{cls.__name__}, got {modules[key]!r}")
     if not isinstance(modules["stimulus"], Sine):
         raise TypeError("grid builds single-sine sweeps: stimulus must be a jf.Sine")
     if not axes:
         raise ValueError("grid needs at least one axis, e.g. grid(freq_hz=[0.1, 0.55])")
-    axes = {k: np.asarray(v, dtype=float).ravel() for k, v in axes.items()}
     for k, v in axes.items():
-        if v.size == 0:
+        if k != "theta0":
+            _owner(k, modules)
+        check_finite(f"grid axis {k!r}", v)
+        if np.ndim(v) > 1:
+            raise ValueError(f"grid axis {k!r} must be 1-D, got shape {np.shape(v)}")
+        if np.size(v) == 0:
             raise ValueError(f"grid axis {k!r} is empty")
+    check_finite("theta0", theta0)
+    if np.ndim(theta0) != 0:
+        raise ValueError(f"theta0 must be a scalar (or a grid axis), got shape {np.shape(theta0)}")
+    axes = {k: np.asarray(v, dtype=float).ravel() for k, v in axes.items()}
     mesh = np.meshgrid(*axes.values(), indexing="ij")
     coords = {k: m.ravel() for k, m in zip(axes, mesh)}
     n = mesh[0].size

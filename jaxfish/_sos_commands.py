@@ -9,12 +9,12 @@ and the fish's measured sum-of-sines closed loop.
 from __future__ import annotations
 
 import pathlib
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._cliutil import DATA_ENV, data_path, log, number, output_dir
 from ._figures import bode_figure, sos_identifier_figure
 from ._fit_open_loop import fit_open_loop
 from ._frequency import frequency_response
@@ -29,49 +29,72 @@ from ._sum_of_sines import (
     log_complex_cost,
     sum_of_sines_response,
 )
+from ._validation import check_positive
 
 
 def add_sos_parser(sub) -> None:
-    p = sub.add_parser("sumofsines", help="the model under the fish's sum-of-sines stimulus")
+    p = sub.add_parser(
+        "sumofsines",
+        help="the model under the fish's sum-of-sines stimulus",
+        description="The adaptive-IMP model under the LIMBS 13-sine refuge, against the fish.",
+    )
     p.add_argument(
         "--data",
         type=pathlib.Path,
         default=None,
-        help="LIMBS data directory (default ../shared/data/limbs_illumination_2024"
-        " or $JAXFISH_DATA; without data the embedded defaults are used)",
+        help=f"LIMBS data directory holding FISHOriginal.mat and shuttle.mat (default ${DATA_ENV})",
     )
-    p.add_argument("--fish", default="hope")
-    p.add_argument("--lux", type=float, default=210.0, help="illumination (closest is used)")
-    p.add_argument("--k4", type=float, default=2.0)
-    p.add_argument("--zeta", type=float, default=0.1)
+    p.add_argument(
+        "--no-data",
+        action="store_true",
+        help="use the embedded defaults instead of data (no fish comparison)",
+    )
+    p.add_argument("--fish", default="hope", help="fish name (its FISHOriginal.mat is read)")
+    p.add_argument(
+        "--lux",
+        type=number("lux", kind="positive"),
+        default=210.0,
+        help="illumination (the closest level is used)",
+    )
+    p.add_argument("--k4", type=number("k4"), default=2.0, help="oscillator gain")
+    p.add_argument(
+        "--zeta",
+        type=number("zeta", kind="nonnegative"),
+        default=0.1,
+        help="oscillator damping ratio",
+    )
     p.add_argument("--gammas", default="20,200,2000", help="adaptive gains, comma-separated")
-    p.add_argument("--t1", type=float, default=60.0, help="simulated seconds (last 20 s used)")
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("jaxfish-out"))
+    p.add_argument(
+        "--t1",
+        type=number("t1", kind="positive"),
+        default=60.0,
+        help="simulated seconds (last 20 s used)",
+    )
+    p.add_argument(
+        "--out",
+        type=pathlib.Path,
+        default=pathlib.Path("jaxfish-out"),
+        help="output directory for the PNG figures",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(run=sos_command)
 
 
-def _data_dir(arg):
-    import os
-
-    if arg is not None:
-        return pathlib.Path(arg)
-    env = os.environ.get("JAXFISH_DATA")
-    if env:
-        return pathlib.Path(env)
-    here = pathlib.Path.cwd().resolve()
-    for base in (here, *here.parents):
-        cand = base / "shared" / "data" / "limbs_illumination_2024"
-        if cand.is_dir():
-            return cand
-    return None
+def _gammas(text: str) -> list[float]:
+    try:
+        gammas = [float(g) for g in text.split(",")]
+        check_positive("gammas", np.asarray(gammas))
+    except ValueError as err:
+        raise ValueError(f"--gammas {text!r}: {err}") from None
+    return gammas
 
 
 def _setup(args):
     """Model, stimulus (cm) and fish data (or None) for the chosen dataset."""
-    data = _data_dir(args.data)
-    if data is None or not (data / f"{args.fish}Original.mat").is_file():
-        print("no LIMBS data found: embedded defaults, no fish comparison", file=sys.stderr)
+    if args.no_data:
+        if args.data is not None:
+            raise ValueError("--data and --no-data exclude each other")
+        log("--no-data: embedded defaults, no fish comparison")
         base = TrackingModel()
         return (
             TrackingModel(base.k1, base.k2, base.k3, args.k4, args.zeta, base.tau),
@@ -79,6 +102,10 @@ def _setup(args):
             None,
             {"source": "embedded defaults"},
         )
+    data = data_path(args.data, directory=True)
+    for name in (f"{args.fish}Original.mat", "shuttle.mat"):
+        if not (data / name).is_file():
+            raise ValueError(f"--data {data}: no file {name} (see --fish)")
     rec = min(load_limbs(data / f"{args.fish}Original.mat"), key=lambda r: abs(r.lux - args.lux))
     fit = fit_open_loop(rec.freq_hz, rec.cp)
     k1, k2, k3, tau = (float(v) for v in np.asarray(fit.params))
@@ -117,7 +144,8 @@ def _responses(model, stim, gammas, t1):
 
 
 def sos_command(args) -> dict:
-    gammas = [float(g) for g in args.gammas.split(",")]
+    gammas = _gammas(args.gammas)
+    output_dir(args.out, create=False)
     model, stim, fish, info = _setup(args)
     freqs = np.asarray(stim.freqs_hz)
     h_sos, h_ideal, omega, ts = (np.asarray(v) for v in _responses(model, stim, gammas, args.t1))
@@ -169,8 +197,7 @@ def sos_command(args) -> dict:
         }
         for g, w in zip(gammas, omega)
     }
-    out_dir = pathlib.Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = output_dir(args.out)
     result["figures"] = [
         str(
             bode_figure(

@@ -134,4 +134,4 @@ def _show(v: np.ndarray) -> str:
     if v.ndim == 0:
         return repr(v.item())
     bad = v[~np.isfinite(v)] if not np.all(np.isfinite(v)) else v
-    return f"array of shape {v.shape} (e.g. {bad.ravel()[0]!r})"
+    return f"array of shape {v.shape} (e.g. {bad.ravel()[0].item()!r})"
