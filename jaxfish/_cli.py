@@ -133,6 +133,7 @@ def _parser() -> Parser:
     )
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.set_defaults(run=_commands.reproduce_command)
+    p.commands = sub.choices  # name -> sub-parser, to report errors under the command's name
     return p
 
 
@@ -141,7 +142,10 @@ def main(argv: list[str] | None = None, *, configure_jax: bool = True) -> int:
 
     `configure_jax=False` leaves JAX's settings alone (for a caller that set them up).
     """
-    args = _parser().parse_args(argv)  # usage errors exit 2 here, with one line
+    parser = _parser()
+    args, extra = parser.parse_known_args(argv)  # usage errors exit 2 here, with one line
+    if extra:
+        parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     prefix = f"jaxfish {args.command}: error:"
     try:
         if configure_jax:

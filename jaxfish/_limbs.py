@@ -120,9 +120,11 @@ def load_limbs(path: str | os.PathLike) -> list[LimbsRecord]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"LIMBS file not found: {path}")
+    if path.is_dir():
+        raise ValueError(f"{path} is a directory, not a LIMBS .mat file")
     try:
         contents = scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False)
-    except (ValueError, TypeError, IndexError, MatReadError, NotImplementedError) as err:
+    except (ValueError, TypeError, IndexError, MatReadError, NotImplementedError, OSError) as err:
         raise ValueError(f"{path} is not a readable MATLAB v5 .mat file ({err})") from err
     if "fish" not in contents:
         found = sorted(k for k in contents if not k.startswith("__"))

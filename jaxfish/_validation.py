@@ -78,7 +78,7 @@ def check_positive(name: str, x: Any) -> None:
     check_finite(name, x)
     v = _values(x, name)
     if v is not None and not np.all(v > 0):
-        raise ValueError(f"{name} must be > 0, got {_show(v)}")
+        raise ValueError(f"{name} must be > 0, got {_show(v, ~(v > 0))}")
 
 
 def check_int(name: str, value: Any, least: int) -> None:
@@ -93,7 +93,7 @@ def check_nonnegative(name: str, x: Any) -> None:
     check_finite(name, x)
     v = _values(x, name)
     if v is not None and not np.all(v >= 0):
-        raise ValueError(f"{name} must be >= 0, got {_show(v)}")
+        raise ValueError(f"{name} must be >= 0, got {_show(v, ~(v >= 0))}")
 
 
 def check_core_shape(name: str, x: Any, core_shape: tuple[int, ...]) -> None:
@@ -130,8 +130,9 @@ def check_broadcast(owner: str, **fields: Any) -> None:
         raise ValueError(f"{owner}: the shapes of its fields do not broadcast: {shapes}") from err
 
 
-def _show(v: np.ndarray) -> str:
+def _show(v: np.ndarray, bad_mask: np.ndarray | None = None) -> str:
+    """`v` for a message: the value, or for an array its shape and an offending entry."""
     if v.ndim == 0:
         return repr(v.item())
-    bad = v[~np.isfinite(v)] if not np.all(np.isfinite(v)) else v
+    bad = v[~np.isfinite(v) if bad_mask is None else bad_mask]
     return f"array of shape {v.shape} (e.g. {bad.ravel()[0].item()!r})"

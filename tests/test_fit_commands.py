@@ -1,11 +1,11 @@
 """`jaxfish fit` (`_fit_commands`): JSON-able results, PNGs, clear errors for bad data."""
 
-import argparse
 import json
 import pathlib
 
 import pytest
 
+from jaxfish._cliutil import Parser
 from jaxfish._fit_commands import add_fit_parser
 
 GOOD = "freq_hz,gain,phase_deg\n0.1,0.9,-10\n0.5,0.8,-40\n"
@@ -18,7 +18,7 @@ def write(tmp_path, text, name="bode.csv"):
 
 
 def run_fit_command(*argv):
-    parser = argparse.ArgumentParser(prog="jaxfish")
+    parser = Parser(prog="jaxfish")
     add_fit_parser(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["fit", *map(str, argv)])
     result = args.run(args)
@@ -67,11 +67,11 @@ def test_fit_command(tmp_path, data_dir):
         "--data", csv_path, "--kind", "imp", "--variant", "constant", "--out", tmp_path
     )
     assert from_csv["n_params"] == 5 and from_csv["figure"].endswith("fit_imp_csv.png")
-    with pytest.raises(SystemExit, match="use --kind imp"):
+    with pytest.raises(ValueError, match="use --kind imp"):
         run_fit_command("--data", csv_path, "--kind", "open", "--out", tmp_path)
-    with pytest.raises(SystemExit, match="not found"):
+    with pytest.raises(ValueError, match="--data .*nobody: no such file"):
         run_fit_command("--data", tmp_path / "nobody", "--out", tmp_path)
-    with pytest.raises(SystemExit, match="not a readable MATLAB"):
+    with pytest.raises(ValueError, match="not a readable MATLAB"):
         run_fit_command("--data", write(tmp_path, GOOD * 10, "fake.mat"), "--out", tmp_path)
 
 
