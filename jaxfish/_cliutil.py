@@ -8,7 +8,7 @@ import os
 import pathlib
 import sys
 
-from ._validation import check_finite, check_int, check_nonnegative, check_positive
+from ._validation import check_int, check_nonnegative, check_positive, check_real
 
 DATA_ENV = "JAXFISH_DATA"
 
@@ -50,9 +50,7 @@ def number(name: str, *, kind: str = "real", integer: bool = False):
 
     `kind` is `"real"` (finite), `"positive"` (> 0) or `"nonnegative"` (>= 0).
     """
-    check = {"real": check_finite, "positive": check_positive, "nonnegative": check_nonnegative}[
-        kind
-    ]
+    check = {"real": check_real, "positive": check_positive, "nonnegative": check_nonnegative}[kind]
 
     def parse(text: str):
         try:

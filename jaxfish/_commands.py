@@ -13,7 +13,7 @@ from ._identifier import AdaptiveIdentifier
 from ._model import TrackingModel
 from ._simulate import DEFAULT_THETA0, simulate
 from ._stimulus import Sine
-from ._validation import check_finite, check_int
+from ._validation import check_int, check_real
 
 BODE_FREQS_HZ = (0.1, 0.25, 0.55, 0.95, 1.45, 2.05)
 
@@ -68,7 +68,7 @@ def parse_axis(spec: str) -> tuple[str, np.ndarray]:
             out = np.linspace(start, stop, num)
         else:
             out = np.array([float(v) for v in values.split(",")])
-        check_finite(name, out)
+        check_real(name, out)
     except (ValueError, TypeError) as err:
         raise ValueError(f"--grid {spec!r}: {err}") from None
     return name, out

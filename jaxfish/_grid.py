@@ -12,7 +12,7 @@ from ._identifier import AdaptiveIdentifier
 from ._model import TrackingModel
 from ._simulate import DEFAULT_THETA0
 from ._stimulus import Sine
-from ._validation import check_finite
+from ._validation import check_real
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,12 +82,12 @@ def grid(model=None, identifier=None, stimulus=None, *, theta0=DEFAULT_THETA0, *
     for k, v in axes.items():
         if k != "theta0":
             _owner(k, modules)
-        check_finite(f"grid axis {k!r}", v)
+        check_real(f"grid axis {k!r}", v)
         if np.ndim(v) > 1:
             raise ValueError(f"grid axis {k!r} must be 1-D, got shape {np.shape(v)}")
         if np.size(v) == 0:
             raise ValueError(f"grid axis {k!r} is empty")
-    check_finite("theta0", theta0)
+    check_real("theta0", theta0)
     if np.ndim(theta0) != 0:
         raise ValueError(f"theta0 must be a scalar (or a grid axis), got shape {np.shape(theta0)}")
     axes = {k: np.asarray(v, dtype=float).ravel() for k, v in axes.items()}

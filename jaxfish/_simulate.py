@@ -19,9 +19,9 @@ from ._steady_state import phasor, steady_window
 from ._stimulus import AbstractStimulus
 from ._system import array_vector_field, initial_state, observe
 from ._validation import (
-    check_finite,
     check_int,
     check_positive_scalar,
+    check_real,
     check_scalar,
     is_concrete,
 )
@@ -186,7 +186,7 @@ def _check_ts(ts, t1):
             f"ts has {jnp.shape(ts)[0]} samples, more than MAX_SAMPLES = {MAX_SAMPLES}: "
             "save fewer samples (a trajectory stores about 40 floats per sample)"
         )
-    check_finite("ts", ts)
+    check_real("ts", ts)
     if is_concrete(ts) and is_concrete(t1):
         v = np.asarray(ts)
         if np.any(np.diff(v) <= 0) or v[0] < 0 or v[-1] > float(t1) * (1 + 1e-12):
@@ -196,7 +196,7 @@ def _check_ts(ts, t1):
 def _vector(name, value, n, dtype):
     if value is None:
         return jnp.zeros(n, dtype)
-    check_finite(name, value)
+    check_real(name, value)
     if np.shape(value) != (n,):
         raise ValueError(f"{name} must have shape ({n},), got {np.shape(value)}")
     return jnp.asarray(value, dtype)
@@ -304,7 +304,7 @@ def simulate(
     if ts is None:
         ts = default_ts(t1)
     else:
-        check_finite("ts", ts)
+        check_real("ts", ts)
         ts = jnp.asarray(ts)
     _check_ts(ts, t1)
     check_scalar("theta0", theta0)

@@ -50,9 +50,9 @@ def as_float_array(name: str) -> Callable[[Any], jax.Array]:
     return convert
 
 
-def _values(x: Any, name: str = "value") -> np.ndarray | None:
-    """Concrete values as a real numpy array (`None` for a tracer); `TypeError` naming
-    `name` for strings, `None`, booleans, complex numbers and other non-numbers."""
+def _values(x: Any, name: str = "value", complex_ok: bool = False) -> np.ndarray | None:
+    """Concrete values as a numpy array (`None` for a tracer); `TypeError` naming `name`
+    for strings, `None`, booleans, complex numbers (unless `complex_ok`) and non-numbers."""
     if not is_concrete(x):
         return None
     if isinstance(x, (str, bytes)) or x is None:
@@ -61,21 +61,27 @@ def _values(x: Any, name: str = "value") -> np.ndarray | None:
         v = np.asarray(x)
     except (TypeError, ValueError) as err:
         raise TypeError(f"{name} must be a real number or array, got {x!r}") from err
-    if v.dtype == np.bool_ or not (
-        np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)
-    ):
+    kinds = (np.floating, np.integer) + ((np.complexfloating,) if complex_ok else ())
+    if v.dtype == np.bool_ or not any(np.issubdtype(v.dtype, k) for k in kinds):
         raise TypeError(f"{name} must be real-valued, got {x!r} (dtype {v.dtype})")
     return v
 
 
 def check_finite(name: str, x: Any) -> None:
-    v = _values(x, name)
+    """Finite numbers (complex allowed); `TypeError` for strings, `None`, booleans."""
+    v = _values(x, name, complex_ok=True)
     if v is not None and not np.all(np.isfinite(v)):
         raise ValueError(f"{name} must be finite, got {_show(v)}")
 
 
-def check_positive(name: str, x: Any) -> None:
+def check_real(name: str, x: Any) -> None:
+    """Finite real numbers; `TypeError` for complex numbers, strings, `None`, booleans."""
+    _values(x, name)
     check_finite(name, x)
+
+
+def check_positive(name: str, x: Any) -> None:
+    check_real(name, x)
     v = _values(x, name)
     if v is not None and not np.all(v > 0):
         raise ValueError(f"{name} must be > 0, got {_show(v, ~(v > 0))}")
@@ -90,7 +96,7 @@ def check_int(name: str, value: Any, least: int) -> None:
 
 
 def check_nonnegative(name: str, x: Any) -> None:
-    check_finite(name, x)
+    check_real(name, x)
     v = _values(x, name)
     if v is not None and not np.all(v >= 0):
         raise ValueError(f"{name} must be >= 0, got {_show(v, ~(v >= 0))}")
@@ -110,7 +116,7 @@ def check_core_shape(name: str, x: Any, core_shape: tuple[int, ...]) -> None:
 
 def check_scalar(name: str, x: Any) -> None:
     """A real, finite number (0-d)."""
-    check_finite(name, x)
+    check_real(name, x)
     if np.ndim(x) != 0:
         raise ValueError(f"{name} must be a scalar, got shape {np.shape(x)}")
 
