@@ -143,7 +143,9 @@ class Trajectory(eqx.Module):
                 else f"fewer than {MIN_SAMPLES_PER_PERIOD} samples per stimulus period"
             )
             _unknown("steady_state", why)
-        t_start = steady_window(self.ts[-1], self.omega_ref, fraction)
+        # The window counts from the first sample, so a `ts` that starts late still holds
+        # whole periods only.
+        t_start = self.ts[0] + steady_window(span, self.omega_ref, fraction)
         ref = phasor(self.ts, self.r[:, 0], self.omega_ref, t_start)
         out = {}
         for name, sig in (("", self.y), ("_ideal", self.y_ideal)):

@@ -119,3 +119,20 @@ def test_failure_is_reported():
     model, ident, stim = modules(default_params())
     with pytest.raises(RuntimeError, match="max_steps"):
         jf.simulate(model, ident, stim, t1=30.0, max_steps=10)
+
+
+def test_steady_state_window_from_first_sample_and_nan_on_failure():
+    """A `ts` starting at 25 s: the window holds whole periods of the sampled span (it used
+    to reach back before the first sample and fit 8.25 periods); a failed solve gives NaN."""
+    model, ident, stim = jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(0.55)
+    traj = jf.simulate(model, ident, stim, t1=40.0, ts=jnp.linspace(25.0, 40.0, 1501))
+    h = complex(jf.frequency_response(model, 0.55))
+    ss = traj.steady_state()
+    assert float(ss["gain_ideal"]) == pytest.approx(abs(h), rel=1e-4)
+    assert float(ss["phase_deg_ideal"]) == pytest.approx(np.degrees(np.angle(h)), abs=0.02)
+    failed = jax.jit(lambda m: jf.simulate(m, ident, stim, t1=30.0, max_steps=10))(model)
+    assert not bool(failed.success)
+    with pytest.warns(RuntimeWarning, match="solve failed"):
+        assert np.isnan(float(failed.steady_state()["gain"]))
+    with pytest.warns(RuntimeWarning, match="solve failed"):
+        assert np.isnan(float(failed.convergence_time()))
