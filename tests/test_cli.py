@@ -66,3 +66,31 @@ def test_sweep_json_and_out(tmp_path):
     result = json.loads(proc.stdout)
     assert result["n"] == 6 and result["n_finite"] == 6
     assert (tmp_path / "sw" / "_manifest.json").exists()
+
+
+def test_every_option_says_what_it_means_and_its_default():
+    import argparse
+
+    from jaxfish._cli import _parser
+    from jaxfish._cliutil import Parser
+
+    parser = _parser()
+    assert set(parser.commands) == {
+        "simulate",
+        "sweep",
+        "sumofsines",
+        "fit",
+        "stability",
+        "reproduce",
+    }
+    for name, sub in parser.commands.items():
+        text = " ".join(sub.format_help().split())
+        for action in sub._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help, f"{name} {action.option_strings} has no help"
+            if not any(action.default is v for v in (None, False, True)):
+                shown = "default" in action.help.lower() or f"(default: {action.default})" in text
+                assert shown, f"{name} {action.option_strings}: default not shown"
+    with pytest.raises(TypeError, match="--speed"):
+        Parser(prog="jaxfish test").add_argument("--speed", type=float)
