@@ -94,3 +94,31 @@ def test_every_option_says_what_it_means_and_its_default():
                 assert shown, f"{name} {action.option_strings}: default not shown"
     with pytest.raises(TypeError, match="--speed"):
         Parser(prog="jaxfish test").add_argument("--speed", type=float)
+
+
+@pytest.mark.slow
+def test_sumofsines_with_data(tmp_path, data_dir):
+    """The data come from --data (no silent fallback); the JSON is strict and the fish's
+    comparison is present."""
+    proc = _run(
+        "sumofsines",
+        "--data",
+        str(data_dir),
+        "--gammas",
+        "200",
+        "--t1",
+        "30",
+        "--out",
+        str(tmp_path / "sos"),
+        "--json",
+        tmp_path=tmp_path,
+    )
+
+    def refuse(name):
+        raise AssertionError(f"non-standard JSON constant {name}")
+
+    result = json.loads(proc.stdout, parse_constant=refuse)
+    assert result["source"] == str(data_dir) and result["fish"] == "hope"
+    assert set(result["costs"]) >= {"single_sine_model", "pathway_only"}
+    for fig in result["figures"]:
+        assert open(fig, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
