@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -203,7 +204,8 @@ def test_too_short_run_gives_nan_with_warning_not_a_number():
     h = complex(jf.frequency_response(model, 0.1))
     assert float(long.steady_state()["gain_ideal"]) == pytest.approx(abs(h), rel=1e-3)
     # Samples coarser than a few per period alias the phasor: NaN, not a number.
-    coarse = jf.simulate(model, ident, jf.Sine(0.55), t1=60.0, ts=jnp.linspace(0, 60, 61))
+    n = long.ts.shape[0]
+    coarse = jax.tree_util.tree_map(lambda x: x[::1000] if x.shape[:1] == (n,) else x, long)
     with pytest.warns(RuntimeWarning, match="samples per stimulus period"):
         assert math.isnan(float(coarse.steady_state()["gain"]))
     for bad, exc in ((0.0, ValueError), (1.5, ValueError), ("half", TypeError)):
