@@ -17,9 +17,14 @@ def cache_dir() -> pathlib.Path:
 
 
 def enable_compilation_cache(path: pathlib.Path | None = None) -> pathlib.Path:
-    """Store compiled programs on disk, so that a repeated command skips XLA compilation."""
+    """Store compiled programs on disk, so that a repeated command skips XLA compilation.
+
+    Raises `OSError` naming the directory if it cannot be created."""
     path = cache_dir() if path is None else pathlib.Path(path)
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OSError(f"cannot create the cache directory {path}: {err.strerror}") from err
     jax.config.update("jax_compilation_cache_dir", str(path))
     # Cache everything: our solves compile in seconds but are re-run in fresh processes.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

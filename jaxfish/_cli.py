@@ -156,7 +156,13 @@ def main(argv: list[str] | None = None, *, configure_jax: bool = True) -> int:
         if not args.no_cache:
             from ._cache import enable_compilation_cache
 
-            enable_compilation_cache()
+            try:
+                enable_compilation_cache()
+            except OSError as err:  # a cache is a speed-up: run without it
+                print(
+                    f"jaxfish {args.command}: warning: no compilation cache ({one_line(err)})",
+                    file=sys.stderr,
+                )
         start = time.perf_counter()
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")

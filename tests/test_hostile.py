@@ -387,6 +387,16 @@ def test_cli_data_from_environment(tmp_path, capsys, monkeypatch):
     assert "$JAXFISH_DATA" in capsys.readouterr().err
 
 
+def test_cli_unusable_cache_is_a_warning(tmp_path, capsys, monkeypatch, no_data_env):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv("JAXFISH_CACHE_DIR", str(blocker / "cache"))
+    assert main(["fit"], configure_jax=False) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[0].startswith("jaxfish fit: warning: no compilation cache") and "cache" in lines[0]
+    assert str(blocker) in lines[0] and lines[1].startswith("jaxfish fit: error: no data")
+
+
 def test_cli_a_bug_keeps_its_traceback(monkeypatch):
     """An exception that is not a user error propagates (Python prints it, exit 1)."""
     from jaxfish import _commands
