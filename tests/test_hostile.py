@@ -230,6 +230,8 @@ LINEAR_CASES = [
     (jf.spectral_abscissa, (jf.TrackingModel(), NAN), ValueError, "omega"),
     (jf.spectral_abscissa, (jf.TrackingModel(), True), TypeError, "omega"),
     (jf.spectral_abscissa, (None, 3.0), TypeError, "model"),
+    (jf.frequency_response, (jf.TrackingModel(k1=np.ones(2)), np.ones(3)), ValueError, "freq_hz"),
+    (jf.spectral_abscissa, (jf.TrackingModel(k1=np.ones(2)), np.ones(3)), ValueError, "omega"),
 ]
 
 
