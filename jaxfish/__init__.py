@@ -62,7 +62,7 @@ from ._monte_carlo_result import (
     fit_decay_rate as fit_decay_rate,
 )
 from ._pade import PadeDelay as PadeDelay
-from ._simulate import Trajectory as Trajectory, simulate as simulate
+from ._simulate import SolverError as SolverError, Trajectory as Trajectory, simulate as simulate
 from ._stability import (
     StabilityMap as StabilityMap,
     spectral_abscissa_batched as spectral_abscissa_batched,

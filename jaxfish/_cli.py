@@ -180,8 +180,11 @@ def main(argv: list[str] | None = None, *, configure_jax: bool = True) -> int:
         return _fail(args, prefix, err, 2)
     except SystemExit as err:
         if isinstance(err.code, str):  # a command's own refusal
-            return _fail(args, prefix, err.code, 2)
+            return _fail(args, prefix, err, 2, err.code)
         raise
+    except KeyboardInterrupt:
+        print(f"jaxfish {args.command}: interrupted", file=sys.stderr)
+        return 130
     except RuntimeError as err:
         from ._simulate import SolverError
 
@@ -205,10 +208,10 @@ def _notes(caught) -> list[str]:
     return notes
 
 
-def _fail(args, prefix: str, err, status: int) -> int:
-    if args.debug and isinstance(err, BaseException):
+def _fail(args, prefix: str, err: BaseException, status: int, message=None) -> int:
+    if args.debug:
         traceback.print_exc()
-    message = one_line(err)
+    message = one_line(err if message is None else message)
     if message.startswith(prefix.removesuffix(" error:")):  # already prefixed by the command
         message = message.split(":", 1)[1].strip()
     print(f"{prefix} {message}", file=sys.stderr)

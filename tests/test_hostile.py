@@ -399,6 +399,21 @@ def test_cli_unusable_cache_is_a_warning(tmp_path, capsys, monkeypatch, no_data_
     assert str(blocker) in lines[0] and lines[1].startswith("jaxfish fit: error: no data")
 
 
+def test_cli_debug_shows_the_traceback_and_interrupt_is_130(capsys, monkeypatch):
+    assert main(["--no-cache", "--debug", "stability", "--n", "0"], configure_jax=False) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.strip().splitlines()[-1].startswith(
+        "jaxfish stability: error:"
+    )
+    from jaxfish import _commands
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(_commands, "simulate_command", interrupted)
+    assert main(["--no-cache", "simulate"], configure_jax=False) == 130
+
+
 def test_cli_a_bug_keeps_its_traceback(monkeypatch):
     """An exception that is not a user error propagates (Python prints it, exit 1)."""
     from jaxfish import _commands
