@@ -50,21 +50,41 @@ def as_float_array(name: str) -> Callable[[Any], jax.Array]:
     return convert
 
 
-def _values(x: Any) -> np.ndarray | None:
-    return np.asarray(x) if is_concrete(x) else None
+def _values(x: Any, name: str = "value", complex_ok: bool = False) -> np.ndarray | None:
+    """Concrete values as a numpy array (`None` for a tracer); `TypeError` naming `name`
+    for strings, `None`, booleans, complex numbers (unless `complex_ok`) and non-numbers."""
+    if not is_concrete(x):
+        return None
+    if isinstance(x, (str, bytes)) or x is None:
+        raise TypeError(f"{name} must be a real number or array, got {x!r}")
+    try:
+        v = np.asarray(x)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a real number or array, got {x!r}") from err
+    kinds = (np.floating, np.integer) + ((np.complexfloating,) if complex_ok else ())
+    if v.dtype == np.bool_ or not any(np.issubdtype(v.dtype, k) for k in kinds):
+        raise TypeError(f"{name} must be real-valued, got {x!r} (dtype {v.dtype})")
+    return v
 
 
 def check_finite(name: str, x: Any) -> None:
-    v = _values(x)
+    """Finite numbers (complex allowed); `TypeError` for strings, `None`, booleans."""
+    v = _values(x, name, complex_ok=True)
     if v is not None and not np.all(np.isfinite(v)):
         raise ValueError(f"{name} must be finite, got {_show(v)}")
 
 
-def check_positive(name: str, x: Any) -> None:
+def check_real(name: str, x: Any) -> None:
+    """Finite real numbers; `TypeError` for complex numbers, strings, `None`, booleans."""
+    _values(x, name)
     check_finite(name, x)
-    v = _values(x)
+
+
+def check_positive(name: str, x: Any) -> None:
+    check_real(name, x)
+    v = _values(x, name)
     if v is not None and not np.all(v > 0):
-        raise ValueError(f"{name} must be > 0, got {_show(v)}")
+        raise ValueError(f"{name} must be > 0, got {_show(v, ~(v > 0))}")
 
 
 def check_int(name: str, value: Any, least: int) -> None:
@@ -76,10 +96,10 @@ def check_int(name: str, value: Any, least: int) -> None:
 
 
 def check_nonnegative(name: str, x: Any) -> None:
-    check_finite(name, x)
-    v = _values(x)
+    check_real(name, x)
+    v = _values(x, name)
     if v is not None and not np.all(v >= 0):
-        raise ValueError(f"{name} must be >= 0, got {_show(v)}")
+        raise ValueError(f"{name} must be >= 0, got {_show(v, ~(v >= 0))}")
 
 
 def check_core_shape(name: str, x: Any, core_shape: tuple[int, ...]) -> None:
@@ -94,8 +114,31 @@ def check_core_shape(name: str, x: Any, core_shape: tuple[int, ...]) -> None:
         )
 
 
-def _show(v: np.ndarray) -> str:
+def check_scalar(name: str, x: Any) -> None:
+    """A real, finite number (0-d)."""
+    check_real(name, x)
+    if np.ndim(x) != 0:
+        raise ValueError(f"{name} must be a scalar, got shape {np.shape(x)}")
+
+
+def check_positive_scalar(name: str, x: Any) -> None:
+    """A real, finite number > 0 (0-d)."""
+    check_scalar(name, x)
+    check_positive(name, x)
+
+
+def check_broadcast(owner: str, **fields: Any) -> None:
+    """The batch shapes of a module's fields broadcast together (`ValueError` naming them)."""
+    try:
+        np.broadcast_shapes(*(np.shape(v) for v in fields.values()))
+    except ValueError as err:
+        shapes = ", ".join(f"{k} {np.shape(v)}" for k, v in fields.items())
+        raise ValueError(f"{owner}: the shapes of its fields do not broadcast: {shapes}") from err
+
+
+def _show(v: np.ndarray, bad_mask: np.ndarray | None = None) -> str:
+    """`v` for a message: the value, or for an array its shape and an offending entry."""
     if v.ndim == 0:
         return repr(v.item())
-    bad = v[~np.isfinite(v)] if not np.all(np.isfinite(v)) else v
-    return f"array of shape {v.shape} (e.g. {bad.ravel()[0]!r})"
+    bad = v[~np.isfinite(v) if bad_mask is None else bad_mask]
+    return f"array of shape {v.shape} (e.g. {bad.ravel()[0].item()!r})"

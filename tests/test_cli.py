@@ -66,3 +66,59 @@ def test_sweep_json_and_out(tmp_path):
     result = json.loads(proc.stdout)
     assert result["n"] == 6 and result["n_finite"] == 6
     assert (tmp_path / "sw" / "_manifest.json").exists()
+
+
+def test_every_option_says_what_it_means_and_its_default():
+    import argparse
+
+    from jaxfish._cli import _parser
+    from jaxfish._cliutil import Parser
+
+    parser = _parser()
+    assert set(parser.commands) == {
+        "simulate",
+        "sweep",
+        "sumofsines",
+        "fit",
+        "stability",
+        "reproduce",
+    }
+    for name, sub in parser.commands.items():
+        text = " ".join(sub.format_help().split())
+        for action in sub._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help, f"{name} {action.option_strings} has no help"
+            if not any(action.default is v for v in (None, False, True)):
+                shown = "default" in action.help.lower() or f"(default: {action.default})" in text
+                assert shown, f"{name} {action.option_strings}: default not shown"
+    with pytest.raises(TypeError, match="--speed"):
+        Parser(prog="jaxfish test").add_argument("--speed", type=float)
+
+
+@pytest.mark.slow
+def test_sumofsines_with_data(tmp_path, data_dir):
+    """The data come from --data (no silent fallback); the JSON is strict and the fish's
+    comparison is present."""
+    proc = _run(
+        "sumofsines",
+        "--data",
+        str(data_dir),
+        "--gammas",
+        "200",
+        "--t1",
+        "30",
+        "--out",
+        str(tmp_path / "sos"),
+        "--json",
+        tmp_path=tmp_path,
+    )
+
+    def refuse(name):
+        raise AssertionError(f"non-standard JSON constant {name}")
+
+    result = json.loads(proc.stdout, parse_constant=refuse)
+    assert result["source"] == str(data_dir) and result["fish"] == "hope"
+    assert set(result["costs"]) >= {"single_sine_model", "pathway_only"}
+    for fig in result["figures"]:
+        assert open(fig, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
