@@ -1,0 +1,87 @@
+site_name: jaxfish
+site_description: Differentiable, batched simulation and fitting of adaptive internal-model tracking in weakly electric fish.
+site_author: the jaxfish authors
+
+strict: true  # every warning (broken link, unresolved API reference) fails the build
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - toc.integrate
+    - header.autohide
+  palette:
+    - scheme: default
+      primary: white
+      accent: amber
+      toggle:
+        icon: material/weather-night
+        name: Switch to dark mode
+    - scheme: slate
+      primary: black
+      accent: amber
+      toggle:
+        icon: material/weather-sunny
+        name: Switch to light mode
+  icon:
+    logo: material/fish
+
+markdown_extensions:
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.superfences
+  - pymdownx.details
+  - admonition
+  - pymdownx.snippets:  # docs/changelog.md includes CHANGELOG.md
+      base_path: [.]
+      check_paths: true
+  - toc:
+      permalink: "¤"
+      toc_depth: 4
+
+extra_javascript:
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]  # document the checkout, not whatever jaxfish is installed
+          options:
+            heading_level: 4
+            inherited_members: false
+            members_order: source
+            show_bases: false
+            show_if_no_docstring: true
+            show_root_heading: true
+            show_root_full_path: true
+            show_signature_annotations: true
+            separate_signature: true
+            show_source: false
+            show_symbol_type_heading: true
+            show_symbol_type_toc: true
+            docstring_style: null
+
+nav:
+  - index.md
+  - getting-started.md
+  - conventions.md
+  - Examples:
+      - examples/fig3.md
+      - examples/sweep.md
+      - examples/fitting.md
+      - examples/stability.md
+      - examples/sum-of-sines.md
+  - cli.md
+  - API:
+      - api/model.md
+      - api/simulate.md
+      - api/frequency.md
+      - api/sweep.md
+      - api/fitting.md
+      - api/data.md
+      - api/stability.md
+      - api/sum-of-sines.md
+      - api/configure.md
+  - changelog.md
