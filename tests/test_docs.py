@@ -95,7 +95,8 @@ def _run(
             continue
         if "slow" in flags and not slow:
             continue
-        blocks.append((str(path.relative_to(ROOT)), line, code))
+        name = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path.name
+        blocks.append((str(name), line, code))
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     env["MPLBACKEND"] = "Agg"
@@ -118,7 +119,12 @@ def _run(
 
 
 @pytest.fixture(scope="module")
-def snippet_runs(tmp_path_factory):
+def jax_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("jax-cache")
+
+
+@pytest.fixture(scope="module")
+def snippet_runs(tmp_path_factory, jax_cache):
     """All documents' snippets, run up to two interpreters at a time (compilation dominates
     and is single-threaded), keyed by document."""
     # The README first and the pages that repeat its sweep and fits last, so that those
@@ -127,10 +133,11 @@ def snippet_runs(tmp_path_factory):
         (p for p in _documents() if _blocks(p)),
         key=lambda p: (p.name != "README.md", p.name in ("sweep.md", "fitting.md")),
     )
-    cache = tmp_path_factory.mktemp("jax-cache")
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
         futures = {
-            p: pool.submit(_run, p, tmp_path_factory.mktemp(p.stem.replace(".", "_")), cache=cache)
+            p: pool.submit(
+                _run, p, tmp_path_factory.mktemp(p.stem.replace(".", "_")), cache=jax_cache
+            )
             for p in docs
         }
         return {p: f.result() for p, f in futures.items()}
@@ -158,11 +165,28 @@ def _has_slow_blocks(path: pathlib.Path) -> bool:
     [p for p in _documents() if _has_slow_blocks(p)],
     ids=lambda p: str(p.relative_to(ROOT)),
 )
-def test_snippets_run_with_slow_blocks(path, tmp_path):
-    proc, n = _run(path, tmp_path, slow=True)
+def test_snippets_run_with_slow_blocks(path, tmp_path, jax_cache):
+    proc, n = _run(path, tmp_path, slow=True, cache=jax_cache)
     assert proc.returncode == 0, f"a snippet of {path.name} failed:\n{proc.stderr[-4000:]}"
     if n == 0:
         pytest.skip(f"every snippet of {path.name} needs the LIMBS data (set JAXFISH_DATA)")
+
+
+def test_runner_is_fresh_ordered_and_reports_the_failing_line(tmp_path):
+    # The runner itself: a fresh interpreter (JAX unconfigured), one namespace in order,
+    # not-run blocks skipped, and a failure located by document and line.
+    doc = tmp_path / "doc.md"
+    doc.write_text(
+        "```python\nimport jax\n\nassert not jax.config.jax_enable_x64\na = 1\n```\n\n"
+        "<!-- not-run: would fail -->\n```python\nraise SystemExit(3)\n```\n\n"
+        "```python\nassert a == 1\nb = a + 1\n```\n\n"
+        "```python\n\nassert b == 3\n```\n"
+    )
+    proc, n = _run(doc, tmp_path)
+    assert n == 3
+    assert proc.returncode == 1
+    assert 'File "doc.md", line 20' in proc.stderr  # the line of `assert b == 3`
+    assert "AssertionError" in proc.stderr
 
 
 def test_readme_and_docs_have_snippets():
