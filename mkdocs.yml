@@ -84,4 +84,5 @@ nav:
       - api/stability.md
       - api/sum-of-sines.md
       - api/configure.md
+  - development.md
   - changelog.md
