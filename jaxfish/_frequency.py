@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Complex, Float
 
 from ._batching import batch_shape, broadcast_module
+from ._blocks import as_complex
 from ._model import TrackingModel
 from ._validation import check_finite, check_nonnegative, check_positive
 
@@ -22,12 +25,35 @@ def frequency_response(model: TrackingModel, freq_hz: ArrayLike) -> Complex[Arra
     At each frequency the oscillator is tuned to that frequency (as after the
     identifier has converged) and the delay is the model's Pade approximation. The
     model's fields broadcast against `freq_hz`.
+
+    **Arguments:**
+
+    - `model`: a `jf.TrackingModel` (fields of any broadcastable batch shape).
+    - `freq_hz`: stimulus frequencies in Hz, > 0.
+
+    **Returns:**
+
+    The complex response, shape the broadcast of the model's batch and `freq_hz`. An
+    undamped oscillator (`zeta = 0`) has an infinite loop gain at its own frequency, so
+    the response there is exactly 1 (the internal-model principle), not `inf / inf`.
     """
     _check_model(model)
     check_positive("freq_hz", freq_hz)
-    w = 2.0 * jnp.pi * jnp.asarray(freq_hz)
-    loop = model.open_loop(jax.lax.complex(jnp.zeros_like(w), w), w)
-    return loop / (1.0 + loop)
+    w = 2.0 * jnp.pi * jnp.asarray(freq_hz, dtype=model.k1.dtype)
+    s = jax.lax.complex(jnp.zeros_like(w), w)
+    # L / (1 + L) as one ratio of polynomials, N / (D + N): with zeta = 0 the oscillator's
+    # denominator vanishes at s = j w, where L itself is inf and L / (1 + L) would be NaN.
+    cast = functools.partial(as_complex, like=s)
+    k1, k2, k3, k4, zeta = (cast(getattr(model, f)) for f in ("k1", "k2", "k3", "k4", "zeta"))
+    wc = cast(w)
+    n1, d1 = k1 * s + k2, s * (s + k3)
+    # Without an oscillator (k4 = 0) its vanishing denominator is no pole of L: drop it.
+    d2 = jnp.where(k4 == 0, jnp.ones_like(s), s * s + 2.0 * zeta * wc * s + wc * wc)
+    n_pade, d_pade = model.delay.polynomials()
+    np_s = sum(cast(c) * s**k for k, c in enumerate(n_pade))
+    dp_s = sum(cast(c) * s**k for k, c in enumerate(d_pade))
+    num = (n1 * d2 + k4 * d1) * np_s
+    return num / (d1 * d2 * dp_s + num)
 
 
 def _over_batch(fn, model: TrackingModel, omega):

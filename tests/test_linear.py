@@ -148,3 +148,69 @@ def test_steady_state_of_long_simulation_matches_frequency_response(freq_hz):
             1j * np.radians(float(ss["phase_deg" + suffix]))
         )
         assert abs(measured - h) / abs(h) < 1e-4, (suffix, measured, h)
+
+
+# Valid inputs at the edges of the parameter space (zeta = 0, k4 = 0, omega = 0, long delays,
+# batches) give numbers, checked against the analytic transfer function and the reference.
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 5])
+def test_undamped_oscillator_tracks_perfectly(order):
+    # zeta = 0: the loop gain is infinite at the tuned frequency, so T = L / (1 + L) -> 1.
+    freqs = np.array([0.05, 0.1, 0.55, 2.05, 7.0])
+    h = np.asarray(jf.frequency_response(jf.TrackingModel(zeta=0.0, pade_order=order), freqs))
+    assert np.all(np.isfinite(h))
+    assert_allclose(h, np.ones_like(h), rtol=0, atol=1e-14)
+    # and it is the limit of a vanishing damping (independent formula, Pade order 2).
+    if order == 2:
+        near = reference_closed_loop_tf(default_params(zeta=1e-13), freqs)
+        assert_allclose(h, near, rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("zeta", [0.0, 0.3])
+def test_no_oscillator_is_the_pathway_loop(zeta):
+    # k4 = 0 removes the oscillator, even undamped (whose 0 denominator is then no pole).
+    freqs = np.array([0.1, 0.55, 2.05])
+    h = jf.frequency_response(jf.TrackingModel(k4=0.0, zeta=zeta), freqs)
+    assert_allclose(h, reference_closed_loop_tf(default_params(k4=0.0), freqs), rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize(
+    "overrides", [dict(tau=20.0), dict(tau=1e-4), dict(k3=0.0), dict(k1=0.0, k2=0.0)]
+)
+def test_frequency_response_edges_match_reference(overrides):
+    freqs = np.array([0.02, 0.1, 0.55, 2.05])
+    p = default_params(**overrides)
+    h = jf.frequency_response(modules(p)[0], freqs)
+    assert_allclose(h, reference_closed_loop_tf(p, freqs), rtol=1e-9, atol=1e-12)
+
+
+def test_frequency_response_broadcasts_batches():
+    k4 = np.array([[0.0], [2.0], [9.0]])
+    zeta = np.array([0.0, 0.1, 0.5, 1.0])
+    freqs = np.array([0.1, 0.55, 1.45, 2.05])
+    h = np.asarray(jf.frequency_response(jf.TrackingModel(k4=k4, zeta=zeta), freqs))
+    assert h.shape == (3, 4)
+    for i in range(3):
+        for j in range(4):
+            # Without an oscillator its damping is irrelevant (the reference's 0/0 is not).
+            p = default_params(k4=float(k4[i, 0]), zeta=float(zeta[j]) if k4[i, 0] else 0.1)
+            want = (
+                1.0 if (zeta[j] == 0 and k4[i, 0] != 0) else reference_closed_loop_tf(p, freqs[j])
+            )
+            assert_allclose(h[i, j], want, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize(
+    "overrides", [dict(zeta=0.0), dict(k4=0.0), dict(zeta=0.0, k4=0.0), dict(tau=20.0)]
+)
+@pytest.mark.parametrize("omega", [0.0, 2 * np.pi * 0.1, 2 * np.pi * 1.45])
+def test_abscissa_edges_match_reference(overrides, omega):
+    p = default_params(**overrides)
+    model = modules(p)[0]
+    want = reference_spectral_abscissa(p, omega)
+    mat = jf.closed_loop_matrix(model, omega)
+    assert_allclose(mat, reference_closed_loop_matrix(p, omega), rtol=1e-13, atol=1e-12)
+    assert_allclose(jf.spectral_abscissa(model, omega), want, rtol=1e-8, atol=1e-8)
+    fast = jf.spectral_abscissa_batched(model, jnp.array([omega, omega]))
+    assert_allclose(fast, [want, want], rtol=1e-8, atol=1e-8)
