@@ -164,6 +164,11 @@ def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_ste
         atol=atol,
         max_steps=max_steps,
     )
+    return series_of_trajectory(traj, stim)
+
+
+def series_of_trajectory(traj, stim) -> dict:
+    """The signals the rates need, from a simulated `traj` of the stimulus `stim`."""
     w0 = stim.ideal_omega
     d_r = traj.r_hat - traj.r
     # safe_sqrt: l(0) = 0, and the norm's gradient there must be finite for the search.

@@ -71,8 +71,10 @@ def _map_section(out: pathlib.Path, size: int) -> dict:
         zeta=np.linspace(0.0, 1.0, size),
     )
     t = time.perf_counter()
+    _log("  stability maps: first call (compiles) ...")
     smap = jax.block_until_ready(stability_map(**axes).abscissa)
     first = time.perf_counter() - t
+    _log(f"  stability maps: compiled and ran in {first:.1f} s; 3 timed runs ...")
     warm = []
     for _ in range(3):
         t = time.perf_counter()
@@ -80,6 +82,7 @@ def _map_section(out: pathlib.Path, size: int) -> dict:
         jax.block_until_ready(smap.abscissa)
         warm.append(time.perf_counter() - t)
     # The reference: LAPACK on every matrix of the same grid.
+    _log("  stability maps: the LAPACK reference on every matrix ...")
     t = time.perf_counter()
     ref = stability_map(method="eigvals", **axes)
     jax.block_until_ready(ref.abscissa)
@@ -122,7 +125,7 @@ def _mc_section(args, out: pathlib.Path):
         t1=args.t1,
         chunk_size=args.chunk_size,
         out=out / "monte_carlo",
-        progress=not args.json,
+        progress=True,  # on stderr, so it never mixes with --json on stdout
     )
     elapsed = time.perf_counter() - t
     data = res.to_csv(out / "monte_carlo_samples.csv")
@@ -144,58 +147,156 @@ def _mc_section(args, out: pathlib.Path):
 
 def _search_section(args, res) -> dict:
     """Two searches: the slowest |l| decay in the box from random starts, and the thinnest
-    Prop. 2 margin (ratio) refined from the Monte Carlo's lowest-ratio samples."""
+    Prop. 2 margin (ratio) refined from the Monte Carlo's lowest-ratio samples. Each search
+    is its own sub-phase: a failure in one is reported and the other still runs."""
     from ._worst_case import worst_case_search
 
-    m = {k: np.asarray(v) for k, v in res.metrics.items()}
-    usable = m["finite"] & m["hurwitz"] & np.isfinite(m["ratio"])
-    ratio = m["ratio"][usable]
-    seeds = np.flatnonzero(usable)[np.argsort(ratio)[: args.search_starts]]
     out = {}
-    for name, kwargs in (
-        ("slowest_rate", dict(objective="rate", starts=args.search_starts)),
-        ("thinnest_margin", dict(objective="ratio", init=[res.row(int(i)) for i in seeds])),
-    ):
-        rep = worst_case_search(
-            jax.random.key(args.seed + 1), steps=args.search_steps, t1=args.t1, **kwargs
+    if res is None:
+        m, usable, seeds = None, None, np.zeros(0, int)
+    else:
+        m = {k: np.asarray(v) for k, v in res.metrics.items()}
+        usable = m["finite"] & m["hurwitz"] & np.isfinite(m["ratio"])
+        seeds = np.flatnonzero(usable)[np.argsort(m["ratio"][usable])[: args.search_starts]]
+    searches = [("slowest_rate", dict(objective="rate", starts=args.search_starts))]
+    if seeds.size:
+        searches.append(
+            ("thinnest_margin", dict(objective="ratio", init=[res.row(int(i)) for i in seeds]))
         )
-        check = rep["check"]
-        check["mc_fraction_with_lower_ratio"] = float(np.mean(ratio < check["ratio"]))
-        check["mc_fraction_with_lower_rate"] = float(np.mean(m["rate_l"][usable] < check["rate_l"]))
-        rep["history_best_per_step"] = [float(np.nanmin(h)) for h in rep.pop("history")]
-        if name == "thinnest_margin":
-            rep["seeds"] = seeds.tolist()
-        out[name] = rep
+    else:
+        why = "the Monte Carlo failed" if res is None else "no usable Monte Carlo sample"
+        out["thinnest_margin"] = {"skipped": f"{why}: nothing to start from"}
+    for name, kwargs in searches:
+        _log(f"  worst case ({name}): {args.search_steps} Adam steps ...")
+
+        def progress(step, steps, best, name=name):
+            _log(f"  worst case ({name}): step {step}/{steps}, best surrogate {best:.4g}")
+
+        def run(kwargs=kwargs):
+            rep = worst_case_search(
+                jax.random.key(args.seed + 1),
+                steps=args.search_steps,
+                t1=args.t1,
+                callback=progress,
+                **kwargs,
+            )
+            check = rep["check"]
+            if m is not None:
+                ratio, rate = m["ratio"][usable], m["rate_l"][usable]
+                check["mc_fraction_with_lower_ratio"] = _fraction(ratio < check["ratio"])
+                check["mc_fraction_with_lower_rate"] = _fraction(rate < check["rate_l"])
+            rep["history_best_per_step"] = [_nanmin(h) for h in rep.pop("history")]
+            if kwargs.get("init") is not None:
+                rep["seeds"] = seeds.tolist()
+            return rep
+
+        out[name] = _guarded(f"worst case ({name})", run)
     return out
+
+
+def _fraction(mask) -> float | None:
+    return float(np.mean(mask)) if np.size(mask) else None
+
+
+def _nanmin(values) -> float | None:
+    v = np.asarray(values, dtype=float)
+    return float(np.nanmin(v)) if np.any(np.isfinite(v)) else None
 
 
 def _assumption_section() -> dict:
     from ._assumptions import amplitude_scaling, non_hurwitz_study, theta_positive_study
 
-    return {
-        "theta_hat_positive": theta_positive_study(),
-        "amplitude_scaling": amplitude_scaling([0.01, 0.02, 0.04, 0.08]),
-        "non_hurwitz": non_hurwitz_study(),
-    }
+    studies = (
+        ("theta_hat_positive", theta_positive_study),
+        ("amplitude_scaling", lambda: amplitude_scaling([0.01, 0.02, 0.04, 0.08])),
+        ("non_hurwitz", non_hurwitz_study),
+    )
+    out = {}
+    for name, study in studies:
+        _log(f"  assumptions: {name} ...")
+        out[name] = _guarded(f"assumptions ({name})", study)
+    return out
+
+
+def _guarded(phase: str, fn, *args):
+    """`fn(*args)`, or `{"error": ...}` if it raises: one failed phase must not lose the
+    others' results (the error is also logged on stderr)."""
+    t = time.perf_counter()
+    try:
+        value = fn(*args)
+    except Exception as err:  # noqa: BLE001 -- any failure of a phase is reported, not fatal
+        msg = f"{type(err).__name__}: {err}"
+        _log(f"{phase} failed after {time.perf_counter() - t:.1f} s: {msg}")
+        return {"error": msg}
+    _log(f"{phase} done in {time.perf_counter() - t:.1f} s")
+    return value
+
+
+def _check_args(args) -> None:
+    for name, least in (("n", 1), ("chunk_size", 1), ("map_size", 2), ("search_starts", 0)):
+        value = getattr(args, name)
+        if not isinstance(value, int) or value < least:
+            raise ValueError(
+                f"--{name.replace('_', '-')} must be an integer >= {least}, got {value}"
+            )
+    if not isinstance(args.search_steps, int) or args.search_steps < 1:
+        raise ValueError(f"--search-steps must be an integer >= 1, got {args.search_steps}")
+    if not (math.isfinite(args.t1) and args.t1 > 0):
+        raise ValueError(f"--t1 must be finite and > 0, got {args.t1}")
 
 
 def stability_command(args) -> dict:
-    """Run every part of the study; figures (PNG) and data go to `args.out`."""
-    if args.n < 1:
-        raise SystemExit("--n must be >= 1")
+    """Run every part of the study; figures (PNG) and data go to `args.out`.
+
+    Each phase (maps, Monte Carlo, worst case, assumptions) logs its progress on stderr and
+    runs guarded: a failure is reported inside the result as `{"error": "..."}` and the
+    later phases still run. `stability.json` in `args.out` is rewritten after every phase,
+    so an interrupted run keeps what it computed."""
+    _check_args(args)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    _log(f"stability maps: {len(MAP_FREQS_HZ)} x {args.map_size} x {args.map_size} ...")
-    result = {"stability_map": _map_section(out, args.map_size)}
-    _log(f"Monte Carlo: {args.n} samples (seed {args.seed}) ...")
-    res, result["monte_carlo"] = _mc_section(args, out)
+    result: dict = {}
+
+    def save():
+        (out / "stability.json").write_text(json.dumps(_clean(result), indent=1))
+
+    phases = 2 + (args.search_starts > 0) + (not args.no_assumptions)
+    size = args.map_size
+    _log(f"[1/{phases}] stability maps: {len(MAP_FREQS_HZ)} x {size} x {size} ...")
+    result["stability_map"] = _guarded("stability maps", _map_section, out, size)
+    save()
+    _log(f"[2/{phases}] Monte Carlo: {args.n} samples (seed {args.seed}) ...")
+    mc = _guarded("Monte Carlo", _mc_section, args, out)
+    res, result["monte_carlo"] = (None, mc) if isinstance(mc, dict) else mc
+    save()
+    phase = 2
     if args.search_starts > 0:
-        _log("worst-case search ...")
-        result["worst_case"] = _search_section(args, res)
+        phase += 1
+        _log(f"[{phase}/{phases}] worst-case search ({args.search_starts} starts) ...")
+        result["worst_case"] = _guarded("worst-case search", _search_section, args, res)
+        save()
     if not args.no_assumptions:
-        _log("assumption failures ...")
-        result["assumptions"] = _assumption_section()
-    result["figures"] = [result["stability_map"]["figure"]] + result["monte_carlo"]["figures"]
+        phase += 1
+        _log(f"[{phase}/{phases}] assumption failures ...")
+        result["assumptions"] = _guarded("assumptions", _assumption_section)
+        save()
+    figures = [result["stability_map"].get("figure")]
+    figures += result["monte_carlo"].get("figures", [])
+    result["figures"] = [f for f in figures if f]
+    result["errors"] = _errors(result)
     result = _clean(result)
-    (out / "stability.json").write_text(json.dumps(result, indent=1))
+    save()
     return result
+
+
+def _errors(result: dict, prefix: str = "") -> list[str]:
+    """Paths of every phase that failed, e.g. `worst_case.slowest_rate`."""
+    found = []
+    for key, value in result.items():
+        if isinstance(value, dict):
+            failed_check = value.get("success") is False  # a solve flagged, not raised
+            if ("error" in value and len(value) == 1) or failed_check:
+                found.append(prefix + key)
+            else:
+                found += _errors(value, prefix + key + ".")
+    return found

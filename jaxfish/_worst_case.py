@@ -40,10 +40,12 @@ from ._monte_carlo import (
     complete_sample,
     sample_modules,
     series_of,
+    series_of_trajectory,
 )
 from ._monte_carlo_result import fit_decay_rate
 from ._simulate import simulate
 from ._stability import spectral_abscissa_batched
+from ._validation import check_int, check_positive
 
 SEARCH_NAMES = ("k1", "k2", "k3", "k4", "zeta", "tau", "gamma", "freq_hz", "amplitude", "theta0")
 # Coordinates not searched: the jaxfish defaults (Am = [[-4, 1], [-4, -4]], Q = I).
@@ -186,6 +188,7 @@ def worst_case_search(
     floor: float = 1e-10,
     band: float = 0.02,
     devices=None,
+    callback=None,
 ) -> dict:
     """Adam through the simulation from seeded points of the box; returns a JSON-able
     report with the best point and its direct-simulation check.
@@ -204,6 +207,9 @@ def worst_case_search(
     - `steps`, `learning_rate`: Adam steps and step size (unconstrained coordinates).
     - `t1`, `sample_hz`, `rtol`, `atol`, `max_steps`, `floor`, `band`: the simulation
       and measurement settings, as in `monte_carlo_stability`.
+    - `devices`: devices to spread the starts over (default: all local devices).
+    - `callback`: called as `callback(step, steps, best)` after every Adam step with the
+      best surrogate value so far (e.g. to show progress); `None` for none.
 
     **Returns:**
 
@@ -225,6 +231,21 @@ def worst_case_search(
     for name, v in (("starts", starts), ("steps", steps)):
         if not (isinstance(v, int) and v >= 1):
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    for name, v in (
+        ("learning_rate", learning_rate),
+        ("t1", t1),
+        ("sample_hz", sample_hz),
+        ("rtol", rtol),
+        ("atol", atol),
+        ("floor", floor),
+        ("band", band),
+    ):
+        check_positive(name, v)
+    check_int("max_steps", max_steps, 1)
+    if init is not None and (isinstance(init, (str, dict)) or len(init) == 0):
+        raise ValueError("init must be a non-empty list of coordinate dicts (or None)")
+    if callback is not None and not callable(callback):
+        raise TypeError(f"callback must be callable or None, got {type(callback).__name__}")
     lo = jnp.array([box[k][0] for k in names])
     hi = jnp.array([box[k][1] for k in names])
     points = _starting_points(key, names, box, starts, init)
@@ -258,7 +279,7 @@ def worst_case_search(
         float(floor),
         float(band),
     )
-    best = _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts)
+    best = _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, callback)
     return _report(names, lo, hi, points[:n_starts], *best, objective, settings)
 
 
@@ -274,7 +295,7 @@ def _starting_points(key, names, box, starts, init) -> list[dict]:
     ]
 
 
-def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts):
+def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, callback=None):
     """Adam on all starts at once (elementwise, so each start has its own optimiser)."""
     opt = optax.adam(learning_rate)
     state = opt.init(u)
@@ -288,6 +309,8 @@ def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts):
         best_loss = np.where(better, loss, best_loss)
         best_u = np.where(better[:, None], np.asarray(u), best_u)
         best_step = np.where(better, step, best_step)
+        if callback is not None:
+            callback(step, steps, float(np.min(best_loss[:n_starts])))
         if step < steps:
             # optax mixes its int32 step count with floats, which strict promotion rejects.
             with jax.numpy_dtype_promotion("standard"):
@@ -318,46 +341,52 @@ def check_point(
 ) -> dict:
     """Simulate box point `c` directly and measure it as a Monte Carlo sample (again over
     `t1 extend^k`, k <= `extensions`, while a fit window is not clean, as the Monte Carlo
-    does); `history` lists the measurement at every horizon tried."""
+    does); `history` lists the measurement at every horizon tried.
+
+    `max_steps` is the solver's step budget for `t1` and grows with the horizon, as in
+    the Monte Carlo. A solve that still runs out of steps (or a candidate whose loop
+    diverges) is flagged, not raised: `success` is False, `error` says why and the rates
+    measured from it are NaN; the last clean horizon's values are kept if there is one.
+    """
     s = complete_sample({k: jnp.asarray(v) for k, v in c.items()})
     model, ident, stim = sample_modules(s)
     w0 = TWO_PI * c["freq_hz"]
     lam = -float(spectral_abscissa_batched(model, w0))
-    history = []
+    history, error, traj, measured = [], None, None, None
     for k in range(extensions + 1):
         duration = t1 * extend**k
         ts = np.linspace(0.0, duration, int(round(sample_hz * duration)) + 1)
-        traj = simulate(
-            model,
-            ident,
-            stim,
-            t1=duration,
-            ts=ts,
-            theta0=s["theta0"],
-            r_hat0=s["r_hat0"],
-            rtol=rtol,
-            atol=atol,
-            max_steps=int(max_steps * extend**k),
-        )
-        sig = series_of(
-            model,
-            ident,
-            stim,
-            s["theta0"],
-            s["r_hat0"],
-            ts=ts,
-            t1=duration,
-            rtol=rtol,
-            atol=atol,
-            max_steps=max_steps,
-        )
-        nu, nu0, nu1, nu_clean = fit_decay_rate(
-            ts, np.asarray(sig["id_err"]), floor=floor * (1 + w0**2)
-        )
-        rate, l0, l1, l_clean = fit_decay_rate(ts, np.asarray(sig["l_norm"]), floor=floor)
+        steps = int(max_steps * extend**k)  # the step count grows with the duration
+        try:
+            traj_k = simulate(
+                model,
+                ident,
+                stim,
+                t1=duration,
+                ts=ts,
+                theta0=s["theta0"],
+                r_hat0=s["r_hat0"],
+                rtol=rtol,
+                atol=atol,
+                max_steps=steps,
+            )
+        except RuntimeError as err:  # out of steps: flag it, keep the shorter horizons
+            error = f"t1={duration:g} s: {err}"
+            history.append(dict(t1=duration, success=False, error=str(err)))
+            break
+        sig = {k2: np.asarray(v) for k2, v in series_of_trajectory(traj_k, stim).items()}
+        if not (np.all(np.isfinite(sig["l_norm"])) and np.all(np.isfinite(sig["id_err"]))):
+            error = f"t1={duration:g} s: the simulated signals are not finite (diverged)"
+            history.append(dict(t1=duration, success=False, error=error))
+            break
+        traj = traj_k
+        nu, nu0, nu1, nu_clean = fit_decay_rate(ts, sig["id_err"], floor=floor * (1 + w0**2))
+        rate, l0, l1, l_clean = fit_decay_rate(ts, sig["l_norm"], floor=floor)
+        measured = (duration, nu, nu0, nu1, nu_clean, rate, l0, l1, l_clean)
         history.append(
             dict(
                 t1=duration,
+                success=True,
                 nu=nu,
                 rate_l=rate,
                 ratio=rate / min(lam, nu),
@@ -366,24 +395,46 @@ def check_point(
         )
         if (nu_clean and l_clean) or extend <= 1:
             break
+    nan = float("nan")
+    duration, nu, nu0, nu1, nu_clean, rate, l0, l1, l_clean = measured or (
+        nan,
+        nan,
+        nan,
+        nan,
+        False,
+        nan,
+        nan,
+        nan,
+        False,
+    )
+    predicted = min(lam, nu) if measured else nan
     return dict(
         lam=lam,
         nu=nu,
         rate_l=rate,
-        predicted=min(lam, nu),
-        ratio=rate / min(lam, nu),
-        meets=bool(rate >= 0.9 * min(lam, nu)),
-        nu_floquet=float(identifier_floquet_rate(ident, stim)),
+        predicted=predicted,
+        ratio=rate / predicted if measured else nan,
+        meets=bool(measured and rate >= 0.9 * predicted),
+        nu_floquet=_floquet_or_nan(ident, stim),
         nu_window=[nu0, nu1],
         l_window=[l0, l1],
         clean=bool(nu_clean and l_clean),
         t1_used=duration,
         rtol=rtol,
-        convergence_time=float(traj.convergence_time(band)),
-        theta_hat_max=float(jnp.max(traj.theta_hat)),
-        num_steps=int(traj.num_steps),
+        success=error is None,
+        error=error,
+        convergence_time=nan if traj is None else float(traj.convergence_time(band)),
+        theta_hat_max=nan if traj is None else float(jnp.max(traj.theta_hat)),
+        num_steps=-1 if traj is None else int(traj.num_steps),
         history=history,
     )
+
+
+def _floquet_or_nan(ident, stim) -> float:
+    try:
+        return float(identifier_floquet_rate(ident, stim))
+    except RuntimeError:  # its solve ran out of steps: no rate, flagged by the NaN
+        return float("nan")
 
 
 def _report(names, lo, hi, bases, best_u, best_loss, best_step, history, objective, settings):

@@ -1,0 +1,185 @@
+"""`jaxfish stability`: every phase guarded (a failure is reported inside the JSON and the
+later phases still run), progress on stderr, strict JSON; and the worst-case check flags a
+solve that runs out of steps instead of raising."""
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxfish import _stability_commands as sc
+from jaxfish._worst_case import FIXED, check_point
+
+
+def _args(tmp_path, **kw):
+    base = dict(
+        n=2,
+        seed=0,
+        t1=5.0,
+        chunk_size=2,
+        map_size=4,
+        search_starts=1,
+        search_steps=1,
+        no_assumptions=True,
+        out=tmp_path / "out",
+        json=True,
+    )
+    return argparse.Namespace(**{**base, **kw})
+
+
+def _strict(text):
+    """Parse JSON, refusing NaN and Infinity (which strict JSON does not have)."""
+
+    def refuse(constant):
+        raise ValueError(f"not strict JSON: {constant}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+class _FakeResult:
+    """Stands in for a MonteCarloResult in the orchestration tests (no simulation)."""
+
+    metrics = {
+        "finite": np.array([True, True]),
+        "hurwitz": np.array([True, True]),
+        "ratio": np.array([1.2, 0.95]),
+        "rate_l": np.array([0.3, 0.4]),
+    }
+
+    def row(self, i):
+        return dict(FIXED)
+
+
+def _fake_phases(monkeypatch, calls):
+    def fake_map(out, size):
+        calls.append("map")
+        return {"shape": [7, size, size], "figure": str(out / "map.png"), "worst": math.nan}
+
+    def fake_mc(args, out):
+        calls.append("mc")
+        return _FakeResult(), {"seed": args.seed, "summary": {"n": args.n}, "figures": []}
+
+    def fake_search(**kwargs):
+        calls.append(kwargs["objective"])
+        kwargs["callback"](0, 1, 0.5)
+        return {"check": {"ratio": 1.0, "rate_l": 0.35, "success": True}, "history": [[0.5]]}
+
+    monkeypatch.setattr(sc, "_map_section", fake_map)
+    monkeypatch.setattr(sc, "_mc_section", fake_mc)
+    monkeypatch.setattr(
+        "jaxfish._worst_case.worst_case_search", lambda key, **kw: fake_search(**kw)
+    )
+
+
+def test_all_phases_run_and_json_is_strict(tmp_path, monkeypatch, capsys):
+    calls = []
+    _fake_phases(monkeypatch, calls)
+    result = sc.stability_command(_args(tmp_path))
+    assert calls == ["map", "mc", "rate", "ratio"]
+    assert result["errors"] == [] and result["stability_map"]["worst"] is None  # NaN -> null
+    assert result["worst_case"]["thinnest_margin"]["seeds"] == [1]  # the lowest ratio
+    assert result["worst_case"]["slowest_rate"]["check"]["mc_fraction_with_lower_rate"] == 0.5
+    on_disk = _strict((tmp_path / "out" / "stability.json").read_text())
+    assert on_disk == _strict(json.dumps(result, allow_nan=False))
+    err = capsys.readouterr().err
+    for phase in ("[1/3] stability maps", "[2/3] Monte Carlo", "[3/3] worst-case", "step 0/1"):
+        assert phase in err
+
+
+@pytest.mark.parametrize("failing", ["map", "mc", "search", "check"])
+def test_a_failed_phase_is_reported_and_the_rest_still_runs(tmp_path, monkeypatch, failing):
+    calls = []
+    _fake_phases(monkeypatch, calls)
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("the ODE solve did not finish (injected)")
+
+    if failing == "map":
+        monkeypatch.setattr(sc, "_map_section", boom)
+    elif failing == "mc":
+        monkeypatch.setattr(sc, "_mc_section", boom)
+    elif failing == "search":
+        monkeypatch.setattr("jaxfish._worst_case.worst_case_search", boom)
+    else:  # the search returns, but its check is flagged as failed
+        monkeypatch.setattr(
+            "jaxfish._worst_case.worst_case_search",
+            lambda key, **kw: {
+                "check": {"ratio": math.nan, "rate_l": math.nan, "success": False},
+                "history": [[math.nan]],
+            },
+        )
+    result = sc.stability_command(_args(tmp_path))
+    text = json.dumps(result, allow_nan=False)  # strict: raises on NaN/inf
+    assert _strict(text) == _strict((tmp_path / "out" / "stability.json").read_text())
+    if failing == "map":
+        assert result["stability_map"] == {
+            "error": "RuntimeError: the ODE solve did not finish (injected)"
+        }
+        assert "mc" in calls and "rate" in calls and result["errors"] == ["stability_map"]
+    elif failing == "mc":
+        assert "error" in result["monte_carlo"] and "rate" in calls
+        assert "skipped" in result["worst_case"]["thinnest_margin"]
+        assert result["errors"] == ["monte_carlo"]
+    elif failing == "search":
+        assert result["worst_case"]["slowest_rate"]["error"].startswith("RuntimeError")
+        assert result["errors"] == ["worst_case.slowest_rate", "worst_case.thinnest_margin"]
+        assert result["monte_carlo"]["summary"] == {"n": 2}  # the earlier phase is kept
+    else:
+        assert result["errors"] == [
+            "worst_case.slowest_rate.check",
+            "worst_case.thinnest_margin.check",
+        ]
+        assert result["worst_case"]["slowest_rate"]["history_best_per_step"] == [None]
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(n=0), "--n"),
+        (dict(map_size=1), "--map-size"),
+        (dict(search_starts=-1), "--search-starts"),
+        (dict(search_steps=0), "--search-steps"),
+        (dict(chunk_size=0), "--chunk-size"),
+        (dict(t1=-1.0), "--t1"),
+        (dict(t1=math.inf), "--t1"),
+    ],
+)
+def test_bad_options_name_the_option(tmp_path, change, match):
+    with pytest.raises(ValueError, match=match):
+        sc.stability_command(_args(tmp_path, **change))
+
+
+def test_check_point_flags_a_solve_out_of_steps():
+    """The failure of `jaxfish stability --n 64`: the check's solve ran out of steps and
+    raised. Now it is flagged, with NaN rates, and the shorter horizons are kept."""
+    point = dict(FIXED, freq_hz=0.3)
+    rep = check_point(point, t1=2.0, max_steps=20, extensions=1)
+    assert rep["success"] is False and "max_steps" in rep["error"]
+    assert math.isnan(rep["rate_l"]) and math.isnan(rep["ratio"]) and rep["meets"] is False
+    assert rep["history"][0]["success"] is False
+    # the same point with enough steps is measured (and lambda is the spectral abscissa).
+    ok = check_point(point, t1=2.0, max_steps=100_000, extensions=0)
+    assert ok["success"] is True and ok["error"] is None and math.isfinite(ok["rate_l"])
+    assert ok["lam"] == pytest.approx(rep["lam"], rel=1e-12)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n, seed", [(2, 0), (3, 1), (4, 7)])
+def test_command_completes_and_prints_strict_json(tmp_path, n, seed):
+    """The real command, small sizes, as a user runs it."""
+    env = dict(os.environ, JAXFISH_CACHE_DIR=str(tmp_path / "cache"))
+    cmd = [sys.executable, "-m", "jaxfish", "stability", "--n", str(n), "--seed", str(seed)]
+    cmd += ["--t1", "10", "--chunk-size", "2", "--map-size", "4", "--search-starts", "1"]
+    cmd += ["--search-steps", "1", "--no-assumptions", "--json", "--out", str(tmp_path / "o")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = _strict(proc.stdout)
+    assert {"stability_map", "monte_carlo", "worst_case", "errors"} <= set(result)
+    assert result["monte_carlo"]["seed"] == seed and result["errors"] == []
+    for phase in ("[1/3]", "[2/3]", "[3/3]", "worst case (slowest_rate): step 1/1"):
+        assert phase in proc.stderr
