@@ -42,7 +42,7 @@ from ._frequency import (
     frequency_response as frequency_response,
     spectral_abscissa as spectral_abscissa,
 )
-from ._gauss_newton import open_loop_uncertainty as open_loop_uncertainty
+from ._gauss_newton import FitStatus as FitStatus, open_loop_uncertainty as open_loop_uncertainty
 from ._grid import Grid as Grid, grid as grid
 from ._identifier import AdaptiveIdentifier as AdaptiveIdentifier
 from ._limbs import (

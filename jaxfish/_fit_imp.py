@@ -34,9 +34,13 @@ from ._bode_data import BodeData, load_bode_csv
 from ._fit_open_loop import _halton
 from ._frequency import frequency_response
 from ._gauss_newton import (
+    FitStatus,
     adam_then_levenberg_marquardt,
+    at_bound,
     covariance,
     derived_stderr,
+    fit_status,
+    require_x64,
     residual_variance,
     summarise,
 )
@@ -59,7 +63,11 @@ class ImpFit(eqx.Module):
     - `shared`: (N, 4) k1, k2, k3, tau; `k4`, `zeta`: (N, F) at each frequency.
     - `z`: (N, P) internal parameters: log k1..tau, then the log-k4 and log-zeta coefficients.
     - `cost`: (N,) weighted `sum |log(T_model / T_data)|^2` (unweighted without SDs).
-    - `grad_norm`, `converged`, `start_index`: as for [`jaxfish.fit_open_loop`][].
+    - `grad_norm`, `start_index`: as for [`jaxfish.fit_open_loop`][].
+    - `converged`: (N,) `status == FitStatus.CONVERGED`: finite cost, gradient test passed,
+        full rank (`identifiable`) and no internal parameter at the edge of its range; the
+        per-frequency variants, rank-deficient by design, are therefore never converged.
+    - `status`: (N,) the [`jaxfish.FitStatus`][] code.
     - `jacobian`: (N, 2F, P) weighted residual Jacobian in `z` (jax.jacfwd), real parts first.
     - `singular_values` (N, P), `rank` (N,), `condition_number` (N,): of `jacobian`.
     - `sigma2`: (N,) residual variance used: `cost / (2F - rank)`, or 1 with `absolute_sigma`.
@@ -79,6 +87,7 @@ class ImpFit(eqx.Module):
     grad_norm: Float[Array, "*N"]
     converged: Bool[Array, "*N"]
     start_index: Int[Array, "*N"]
+    status: Int[Array, "*N"]
     jacobian: Float[Array, "*N M P"]
     singular_values: Float[Array, "*N P"]
     rank: Int[Array, "*N"]
@@ -211,6 +220,7 @@ def fit_imp(
             f"data must be a jf.BodeData (see jf.load_bode_csv), got {type(data).__name__}"
         )
     _check_options(variant, degree, zeta, n_starts, steps, polish_steps, learning_rate, gtol)
+    require_x64("fit_imp")
     weights = _weights(data, absolute_sigma)
     freq = np.asarray(data.freq_hz, dtype=np.float64)
     gk, gz, off = _designs(variant, freq, degree, zeta)
@@ -230,7 +240,11 @@ def fit_imp(
         polish_steps=polish_steps,
         absolute_sigma=absolute_sigma,
     )
-    out["converged"] = jnp.isfinite(out["cost"]) & (out["grad_norm"] <= gtol * (1 + out["cost"]))
+    grad_ok = out["grad_norm"] <= gtol * (1 + out["cost"])
+    identifiable = out["rank"] == out["z"].shape[-1]
+    bound = jnp.any(jax.vmap(at_bound)(out["z"], out["jacobian"]), axis=-1)
+    out["status"] = fit_status(out["cost"], grad_ok, identifiable, bound)
+    out["converged"] = out["status"] == FitStatus.CONVERGED
     if not batched:
         out = {k: v[0] for k, v in out.items()}
     return ImpFit(

@@ -17,6 +17,16 @@ import optax
 from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Bool, Complex, Float, Int
 
+from ._gauss_newton import (
+    FitStatus,
+    at_bound,
+    covariance,
+    derived_stderr,
+    fit_status,
+    require_precision,
+    residual_variance,
+    summarise,
+)
 from ._validation import as_float_array, check_finite, check_int, check_positive, is_concrete
 
 __all__ = ["OpenLoopFit", "fit_open_loop", "open_loop_response"]
@@ -33,7 +43,20 @@ class OpenLoopFit(eqx.Module):
     - `cost`: (N,) `sum_f |log(CP_model(j w_f) / cp_f)|^2` at `params` (principal log).
     - `grad_norm`: (N,) norm of the cost's gradient with respect to the unconstrained (internal)
         parameters at `params`.
-    - `converged`: (N,) `grad_norm <= gtol * (1 + cost)` and the cost is finite.
+    - `converged`: (N,) `status == FitStatus.CONVERGED`: the cost is finite,
+        `grad_norm <= gtol * (1 + cost)`, no parameter is at a bound and every parameter is
+        identified. A fit that is not converged found no (unique) model.
+    - `status`: (N,) a [`jaxfish.FitStatus`][] code saying which test failed.
+    - `stderr`: (N, 4) Gauss-Newton standard errors of `params`, `sigma^2 (J^T J)^+` with
+        `sigma^2 = cost / (2F - rank)`; `inf` for parameters at a bound or moving along an
+        unidentified direction.
+    - `identifiable`: (N,) the residual Jacobian (in the internal parameters) has full rank.
+    - `jacobian_rank`, `condition_number`: (N,) of that Jacobian (rank rule: singular
+        values above `RANK_RTOL` times the largest).
+    - `at_bound`: (N, 4) which parameters sit on a bound (including a lower bound of 0):
+        within reach of the reparametrisation's end, or so close that the residuals cannot
+        tell the value from the bound (Jacobian column below `RANK_RTOL` of the largest
+        singular value).
     - `start_index`: (N,) which start gave `params`.
     - `steps`, `polish_steps`, `n_starts`: the Adam steps, Levenberg-Marquardt steps and starts
         used (static).
@@ -44,6 +67,12 @@ class OpenLoopFit(eqx.Module):
     grad_norm: Float[Array, "*N"]
     converged: Bool[Array, "*N"]
     start_index: Int[Array, "*N"]
+    status: Int[Array, "*N"]
+    stderr: Float[Array, "*N 4"]
+    identifiable: Bool[Array, "*N"]
+    jacobian_rank: Int[Array, "*N"]
+    condition_number: Float[Array, "*N"]
+    at_bound: Bool[Array, "*N 4"]
     steps: int = eqx.field(static=True)
     polish_steps: int = eqx.field(static=True)
     n_starts: int = eqx.field(static=True)
@@ -102,8 +131,10 @@ def fit_open_loop(
 
     A parameter whose optimum is a lower bound of 0 comes out as about 4e-18 (the floor of the
     reparametrisation). Some data prefer the limit k3 -> inf with k1 / k3 and k2 / k3 fixed (a
-    PI-like open loop; 3 of the 52 LIMBS datasets): the cost converges, k1, k2, k3 grow to
-    1e5-1e7 and are not identifiable. Finite upper `bounds` keep them in range.
+    PI-like open loop): the cost converges, k1, k2, k3 grow to 1e5-1e7 and are not
+    identifiable. Such fits, and fits with a parameter at a bound, are reported with
+    `converged=False`, their `status`, `identifiable`, `at_bound` and infinite `stderr`;
+    finite upper `bounds` keep the gains in range.
 
     **Arguments:**
 
@@ -127,17 +158,37 @@ def fit_open_loop(
     batched = cp.ndim == 2
     cp2 = cp if batched else cp[None]
     lr = jnp.asarray(learning_rate, dtype=freq_hz.dtype)
-    params, cost, gnorm, index = _fit(
+    params, cost, gnorm, index, z, jac = _fit(
         freq_hz, cp2, lower, upper, lr, n_starts=n_starts, steps=steps, polish_steps=polish_steps
     )
-    converged = jnp.isfinite(cost) & (gnorm <= gtol * (1 + cost))
-    out = (params, cost, gnorm, converged, index)
+    stderr, rank, cond, at_bound = jax.vmap(functools.partial(_diagnose, lower=lower, upper=upper))(
+        z, jac, cost
+    )
+    identifiable = rank == 4
+    status = fit_status(cost, gnorm <= gtol * (1 + cost), identifiable, jnp.any(at_bound, -1))
+    converged = status == FitStatus.CONVERGED
+    out = (params, cost, gnorm, converged, index, status, stderr, identifiable, rank, cond)
+    out = out + (at_bound,)
     if not batched:
         out = tuple(x[0] for x in out)
     return OpenLoopFit(*out, steps=steps, polish_steps=polish_steps, n_starts=n_starts)
 
 
+def _diagnose(z, jac, cost, *, lower, upper):
+    """Standard errors, rank, condition number and bound flags of one fit from the residual
+    Jacobian in the internal parameters `z` (where a parameter at a bound has a vanishing
+    column, so it is rank-deficient too)."""
+    summary = summarise(jac)
+    cov, null = covariance(jac, residual_variance(cost, jac.shape[0], summary.rank))
+    _, slope = _to_params(z, lower, upper)
+    bound = at_bound(z, jac)
+    stderr = derived_stderr(jnp.diag(slope), cov, null)
+    return jnp.where(bound, jnp.inf, stderr), summary.rank, summary.condition_number, bound
+
+
 def _check_inputs(freq_hz, cp, bounds):
+    require_precision("freq_hz", freq_hz)
+    require_precision("cp", cp)
     freq_hz = as_float_array("freq_hz")(freq_hz)
     if freq_hz.ndim != 1 or freq_hz.shape[0] == 0:
         raise ValueError(f"freq_hz must be a non-empty 1-D array, got shape {freq_hz.shape}")
@@ -187,7 +238,7 @@ def _fit(freq_hz, cp, lower, upper, lr, *, n_starts, steps, polish_steps):
     solve = functools.partial(_solve, steps=steps, polish_steps=polish_steps)
     over_starts = jax.vmap(solve, in_axes=(0, None, None, None, None, None))
     over_data = jax.vmap(over_starts, in_axes=(0, None, 0, None, None, None))
-    z, _, gnorm = over_data(z0, w, data, lower, upper, lr)
+    z, _, gnorm, jac = over_data(z0, w, data, lower, upper, lr)
     params, _ = _to_params(z, lower, upper)
     # Report the contract's cost (complex principal log) rather than the internal residuals.
     model = _response(params, w)
@@ -196,7 +247,9 @@ def _fit(freq_hz, cp, lower, upper, lr, *, n_starts, steps, polish_steps):
     best = jnp.argmin(cost, axis=1)
     pick = functools.partial(jnp.take_along_axis, indices=best[:, None], axis=1)
     params = jnp.take_along_axis(params, best[:, None, None], axis=1)[:, 0]
-    return params, pick(cost)[:, 0], pick(gnorm)[:, 0], best
+    z = jnp.take_along_axis(z, best[:, None, None], axis=1)[:, 0]
+    jac = jnp.take_along_axis(jac, best[:, None, None, None], axis=1)[:, 0]
+    return params, pick(cost)[:, 0], pick(gnorm)[:, 0], best, z, jac
 
 
 def _response(params, w):
@@ -293,7 +346,7 @@ def _solve(z0, w, data, lower, upper, lr, *, steps, polish_steps):
     r, _ = res(z)
     z = jnp.where(r @ r < c_best, z, z_best)
     z, r, jac = _levenberg_marquardt(res, z, polish_steps)
-    return z, r @ r, jnp.linalg.norm(2 * jac.T @ r)
+    return z, r @ r, jnp.linalg.norm(2 * jac.T @ r), jac
 
 
 def _levenberg_marquardt(res, z, n_steps):

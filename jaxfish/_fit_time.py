@@ -20,7 +20,16 @@ import optax
 from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Bool, Float, Int
 
-from ._gauss_newton import covariance, residual_variance
+from ._gauss_newton import (
+    FitStatus,
+    at_bound,
+    covariance,
+    derived_stderr,
+    fit_status,
+    require_x64,
+    residual_variance,
+    summarise,
+)
 from ._time_data import TrialData, prepare_trials, record_trials
 from ._time_model import OSCILLATOR_NAMES, PATHWAY_NAMES, loop_system, periodic_response
 from ._validation import check_int, check_positive
@@ -44,15 +53,23 @@ class TimeDomainFit(eqx.Module):
     **Fields:**
 
     - `params`: (N, P) fitted parameters, named by `names` (k1, k2, k3, tau[, k4, zeta]).
-    - `stderr`: (N, P) Gauss-Newton standard errors `sqrt(diag(s^2 (J^T J)^-1))`, `s^2 = cost /
-        (M - P)`. Valid for independent sample noise; the residuals of real trials are
-        correlated in time, which makes these optimistic (use `bootstrap_time_domain`).
+    - `stderr`: (N, P) Gauss-Newton standard errors `sqrt(diag(s^2 (J^T J)^+))`, `s^2 = cost /
+        (M - rank)`; `inf` for a parameter that moves along a direction the data do not
+        determine, or that sits at a bound. Valid for independent sample noise; the
+        residuals of real trials are correlated in time, which makes these optimistic (use
+        `bootstrap_time_domain`).
     - `cov`: (N, P, P) the corresponding covariance.
     - `cost`: (N,) `sum (y - fish_x)^2 / sum fish_x^2` over the valid samples (the fraction of
         the fish's variance the model leaves unexplained).
     - `grad_norm`: (N,) norm of the cost's gradient in the internal (log) parameters.
     - `spectral_abscissa`: (N,) largest real part of the closed-loop eigenvalues (< 0: stable).
-    - `converged`: (N,) finite cost, `grad_norm <= gtol * (1 + cost)` and a stable loop.
+    - `converged`: (N,) `status == FitStatus.CONVERGED`: finite cost, `grad_norm <= gtol *
+        (1 + cost)`, a stable loop, every parameter identified and none at a bound.
+    - `status`: (N,) the [`jaxfish.FitStatus`][] code.
+    - `identifiable`, `jacobian_rank`, `condition_number`: (N,) of the residual Jacobian in
+        the log parameters (see [`jaxfish.OpenLoopFit`][]).
+    - `at_bound`: (N, P) parameters at the edge of the log parametrisation (0 or infinity
+        for the data: the rule of `jaxfish._gauss_newton.at_bound`); their `stderr` is inf.
     - `n_samples`: (N,) valid (non-NaN) samples used.
     - `names`, `oscillator_hz`, `steps`, `polish_steps`, `substeps`: static configuration.
     """
@@ -65,6 +82,11 @@ class TimeDomainFit(eqx.Module):
     spectral_abscissa: Float[Array, "*N"]
     converged: Bool[Array, "*N"]
     n_samples: Int[Array, "*N"]
+    status: Int[Array, "*N"]
+    identifiable: Bool[Array, "*N"]
+    jacobian_rank: Int[Array, "*N"]
+    condition_number: Float[Array, "*N"]
+    at_bound: Bool[Array, "*N P"]
     names: tuple[str, ...] = eqx.field(static=True)
     oscillator_hz: float | None = eqx.field(static=True)
     steps: int = eqx.field(static=True)
@@ -117,6 +139,7 @@ def fit_time_domain(
     A [`jaxfish.TimeDomainFit`][] with the batch shape of the inputs (none for 2-D inputs).
     """
     data = prepare_trials(fish_x, refuge_x, sample_rate_hz)
+    require_x64("fit_time_domain")
     names = PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES
     z0 = _initial(init, len(names))
     _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz)
@@ -130,9 +153,14 @@ def fit_time_domain(
         polish_steps=polish_steps,
         substeps=substeps,
     )
-    params, stderr, cov, cost, gnorm, abscissa, n = out
-    converged = jnp.isfinite(cost) & (gnorm <= gtol * (1 + cost)) & (abscissa < 0)
-    out = (params, stderr, cov, cost, gnorm, abscissa, converged, n)
+    params, stderr, cov, cost, gnorm, abscissa, n, rank, cond, bound = out
+    identifiable = rank == len(names)
+    status = fit_status(
+        cost, gnorm <= gtol * (1 + cost), identifiable, jnp.any(bound, -1), abscissa < 0
+    )
+    converged = status == FitStatus.CONVERGED
+    out = (params, stderr, cov, cost, gnorm, abscissa, converged, n, status, identifiable, rank)
+    out = out + (cond, bound)
     if not data.batched:
         out = tuple(x[0] for x in out)
     return TimeDomainFit(
@@ -308,12 +336,27 @@ def _report(z, r, jac, mask, *, omega):
     """Parameters, Gauss-Newton uncertainty and stability of one dataset."""
     cost, p = r @ r, jnp.exp(jnp.clip(z, -_Z_CLIP, _Z_CLIP))
     n = jnp.sum(mask)
-    cov_z, _ = covariance(jac, residual_variance(cost, n, z.shape[0]))
+    summary = summarise(jac)
+    cov_z, null = covariance(jac, residual_variance(cost, n, summary.rank))
     cov = cov_z * jnp.outer(p, p)  # z = log p
     acl, _, _ = loop_system(p, omega)
     abscissa = jnp.max(jnp.linalg.eigvals(acl).real)
-    stderr = jnp.sqrt(jnp.diag(cov))
-    return p, stderr, cov, cost, jnp.linalg.norm(2 * jac.T @ r), abscissa, n
+    # The pseudo-inverse alone would give 0 along the null space: report those as inf.
+    bound = at_bound(z, jac)
+    stderr = jnp.where(bound, jnp.inf, derived_stderr(jnp.diag(p), cov_z, null))
+    gnorm = jnp.linalg.norm(2 * jac.T @ r)
+    return (
+        p,
+        stderr,
+        cov,
+        cost,
+        gnorm,
+        abscissa,
+        n,
+        summary.rank,
+        summary.condition_number,
+        bound,
+    )
 
 
 def bootstrap_time_domain(fish_x, refuge_x, *, key, n_resamples: int = 20, **options):

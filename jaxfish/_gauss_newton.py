@@ -10,14 +10,103 @@ then not identified by the data).
 
 from __future__ import annotations
 
+import enum
 import functools
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax.scipy.linalg import cho_factor, cho_solve
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
+
+#: Singular values below `RANK_RTOL * s_max` count as zero (the fits' Jacobians are taken in
+#: logarithmic or similarly scaled parameters, so this compares relative sensitivities): a
+#: combination of parameters the residuals see a million times more weakly than the best
+#: determined one is, at any realistic noise, not determined by the data. Well-posed fits
+#: of these models have condition numbers of 1-1e3; gains running off along a flat valley
+#: grow theirs without bound.
+RANK_RTOL = 1e-6
+#: An internal (unconstrained) parameter this far out has its natural parameter within
+#: `exp(-28)` (7e-13) of a bound, relative to the span (or absolutely, for a `lower +
+#: exp(z)` map): the optimum is on the bound, not inside the domain.
+AT_BOUND_Z = 28.0
+
+
+def at_bound(z: Float[Array, " P"], jac: Float[Array, "M P"]) -> Bool[Array, " P"]:
+    """Which parameters sit on a bound of their domain: their internal value `z` is within
+    `AT_BOUND_Z` of the map's end, or their Jacobian column (in `z`, whose slope vanishes
+    at the bound) is below `RANK_RTOL` of the largest singular value, so the data cannot
+    tell the fitted value from the bound itself."""
+    s_max = jnp.linalg.norm(jac, ord=2)
+    column = jnp.linalg.norm(jac, axis=0)
+    return (jnp.abs(z) >= AT_BOUND_Z) | (column <= RANK_RTOL * s_max)
+
+
+def require_precision(name: str, x) -> None:
+    """Refuse float64 (or complex128) data while JAX's 64-bit mode is off, where JAX would
+    silently fit them in float32. Data already in float32 (or JAX arrays) pass."""
+    if isinstance(x, jax.Array) or jax.config.jax_enable_x64:
+        return
+    try:
+        dtype = np.asarray(x).dtype
+    except (TypeError, ValueError):
+        return  # not array-like: the argument's own check reports it
+    if dtype in (np.dtype(np.float64), np.dtype(np.complex128)):
+        raise ValueError(
+            f"{name} is {dtype} but JAX's 64-bit mode is off, so it would be fitted in "
+            "float32: call jaxfish.configure() (or jax.config.update('jax_enable_x64', True)) "
+            f"before any computation, or pass {name} as float32/complex64"
+        )
+
+
+def require_x64(function: str) -> None:
+    """`function` computes in float64 throughout: refuse to run it in float32."""
+    if not jax.config.jax_enable_x64:
+        raise ValueError(
+            f"{function} computes in float64, which needs JAX's 64-bit mode (off): call "
+            "jaxfish.configure() (or jax.config.update('jax_enable_x64', True)) before any "
+            "computation"
+        )
+
+
+class FitStatus(enum.IntEnum):
+    """Outcome of a least-squares fit, one per dataset (the fits' `status` field).
+
+    - `CONVERGED`: finite cost, gradient test passed, every parameter identified.
+    - `NOT_CONVERGED`: the gradient test failed (more steps or starts may help).
+    - `UNIDENTIFIABLE`: the residual Jacobian is rank-deficient (condition number above
+      `1 / RANK_RTOL`): some combination of parameters is not determined by the data
+      (e.g. gains running to 1e5-1e6 along a flat valley); their standard errors are inf.
+    - `AT_BOUND`: some parameter sits on a bound of its domain (`at_bound`).
+    - `NOT_FINITE`: the cost is NaN or inf.
+    - `UNSTABLE`: the fitted closed loop is not Hurwitz (time-domain fits).
+    """
+
+    CONVERGED = 0
+    NOT_CONVERGED = 1
+    UNIDENTIFIABLE = 2
+    AT_BOUND = 3
+    NOT_FINITE = 4
+    UNSTABLE = 5
+
+
+def fit_status(
+    cost: Float[Array, "*N"],
+    grad_ok: Bool[Array, "*N"],
+    identifiable: Bool[Array, "*N"],
+    at_bound: Bool[Array, "*N"],
+    stable: Bool[Array, "*N"] | bool = True,
+) -> Int[Array, "*N"]:
+    """The [`jaxfish.FitStatus`][] code per dataset; the first failing test wins, in the
+    order not finite, unstable, at a bound, unidentifiable, not converged."""
+    code = {s: jnp.asarray(int(s), jnp.int32) for s in FitStatus}
+    status = jnp.where(grad_ok, code[FitStatus.CONVERGED], code[FitStatus.NOT_CONVERGED])
+    status = jnp.where(identifiable, status, code[FitStatus.UNIDENTIFIABLE])
+    status = jnp.where(at_bound, code[FitStatus.AT_BOUND], status)
+    status = jnp.where(stable, status, code[FitStatus.UNSTABLE])
+    return jnp.where(jnp.isfinite(cost), status, code[FitStatus.NOT_FINITE])
 
 
 class JacobianSummary(eqx.Module):
@@ -27,7 +116,8 @@ class JacobianSummary(eqx.Module):
     **Fields:**
 
     - `singular_values`: (P,) in decreasing order; zeros pad them when P > M.
-    - `rank`: number of singular values above `max(M, P) * eps * s_max` (numpy's rule).
+    - `rank`: number of singular values above `RANK_RTOL * s_max` (and numpy's
+        `max(M, P) * eps * s_max`).
     - `condition_number`: `s_max / s_min` over all P (`inf` if some `s` is exactly 0).
     """
 
@@ -40,14 +130,16 @@ def _svd(jac):
     m, p = jac.shape
     _, s, vt = jnp.linalg.svd(jac, full_matrices=True)
     s = jnp.concatenate([s, jnp.zeros(max(p - m, 0), s.dtype)])
-    tol = max(m, p) * jnp.finfo(jac.dtype).eps * s[0]
-    return s, vt, s > tol
+    tol = max(max(m, p) * float(jnp.finfo(jac.dtype).eps), RANK_RTOL) * s[0]
+    # An all-zero or non-finite Jacobian has rank 0: nothing is determined.
+    return s, vt, (s > tol) & jnp.isfinite(s[0]) & (s[0] > 0)
 
 
 def summarise(jac: Float[Array, "M P"]) -> JacobianSummary:
     """Singular values, numerical rank and condition number of `jac`."""
     s, _, keep = _svd(jac)
     cond = jnp.where(s[-1] > 0, s[0] / jnp.where(s[-1] > 0, s[-1], 1.0), jnp.inf)
+    cond = jnp.where(jnp.isfinite(s[0]), cond, jnp.nan)
     return JacobianSummary(s, jnp.sum(keep), cond)
 
 

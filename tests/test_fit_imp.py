@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 from conftest import assert_allclose
 
+import jaxfish as jf
 from jaxfish._bode_data import BodeData, load_bode_csv
 from jaxfish._fit_imp import bootstrap_imp, fit_imp
 from jaxfish._fit_open_loop import fit_open_loop
-from jaxfish._gauss_newton import open_loop_uncertainty
+from jaxfish._gauss_newton import RANK_RTOL, open_loop_uncertainty
 from jaxfish._limbs import LIMBS_FREQ_HZ, load_limbs
 
 FREQ = LIMBS_FREQ_HZ
@@ -63,6 +64,11 @@ CASES = {  # (variant, zeta): expected rank, number of parameters
 }
 
 
+def expected_status(case):
+    rank, n_params = CASES[case]
+    return jf.FitStatus.CONVERGED if rank == n_params else jf.FitStatus.UNIDENTIFIABLE
+
+
 @pytest.fixture(scope="module")
 def real():
     from conftest import DATA_DIR
@@ -88,8 +94,10 @@ def test_rank_and_condition_match_numpy(fits, case):
     assert int(fit.rank[0]) == rank  # noise-free, at the truth: the derived rank
     for i in range(fit.cost.shape[0]):
         jac = np.asarray(fit.jacobian[i])
-        assert int(fit.rank[i]) == np.linalg.matrix_rank(jac)
         s = np.linalg.svd(jac, compute_uv=False)
+        # The documented rule: singular values above RANK_RTOL (or numpy's eps rule) * s_max.
+        tol = max(RANK_RTOL, max(jac.shape) * np.finfo(jac.dtype).eps) * s[0]
+        assert int(fit.rank[i]) == np.linalg.matrix_rank(jac, tol=tol)
         assert_allclose(fit.singular_values[i][: s.size], s, rtol=1e-9, atol=1e-14 * s[0])
         if fit.rank[i] == n_params:
             assert_allclose(fit.condition_number[i], s[0] / s[-1], rtol=1e-6, atol=0)
@@ -117,7 +125,10 @@ def test_null_vectors_derived_by_hand(fits):
 @pytest.mark.parametrize("case", list(CASES))
 def test_noise_free_recovery(fits, case):
     fit = fits[case]
-    assert float(fit.cost[0]) < 1e-20 and bool(fit.converged[0])
+    assert float(fit.cost[0]) < 1e-20
+    assert int(fit.status[0]) == expected_status(case) and bool(fit.converged[0]) == (
+        expected_status(case) == jf.FitStatus.CONVERGED
+    )
     se = np.asarray(fit.stderr_shared[0])
     identified = np.isfinite(se)
     assert_allclose(np.asarray(fit.shared[0])[identified], SHARED[identified], rtol=1e-6, atol=0)
@@ -144,7 +155,11 @@ def test_noisy_recovery_within_reported_uncertainty(fits, case):
     z = (est[:, finite] - truth[finite]) / se[:, finite]
     assert np.max(np.abs(z)) < 4.0
     assert 0.5 < np.sqrt(np.mean(z**2)) < 1.6
-    assert bool(np.all(fit.converged[rows]))
+    status = np.asarray(fit.status[rows])
+    if expected_status(case) == jf.FitStatus.CONVERGED:
+        assert np.all(status == jf.FitStatus.CONVERGED)
+    else:  # rank-deficient by design; a noisy copy may also push a k4 to its floor
+        assert np.all((status == jf.FitStatus.UNIDENTIFIABLE) | (status == jf.FitStatus.AT_BOUND))
     assert_allclose(np.sqrt(fit.sigma2[rows]), 1.0, rtol=0.6, atol=0)  # weighted by 1 / NOISE
 
 
@@ -155,7 +170,14 @@ def test_real_data_ranks(fits, real):
         pytest.skip("LIMBS data not found")
     for case, (rank, n_params) in CASES.items():
         fit = fits[case]
-        assert int(fit.rank[-1]) <= rank and bool(fit.converged[-1]), case
+        assert int(fit.rank[-1]) <= rank, case
+        # A rank-deficient variant finds no unique model: never "converged".
+        assert bool(fit.converged[-1]) == bool(fit.identifiable[-1]), case
+        assert int(fit.status[-1]) in (
+            jf.FitStatus.CONVERGED,
+            jf.FitStatus.UNIDENTIFIABLE,
+            jf.FitStatus.AT_BOUND,
+        )
     assert int(fits[("smooth", 0.1)].rank[-1]) == 6
     tau = np.asarray(fits[("smooth", 0.1)].shared[-1, 3])
     assert 0.05 < tau < 0.15

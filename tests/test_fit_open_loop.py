@@ -13,6 +13,7 @@ import scipy.optimize
 from conftest import assert_allclose
 
 import jaxfish as jf
+from jaxfish._gauss_newton import RANK_RTOL
 
 FREQ_HZ = 0.05 * np.array([2, 3, 5, 7, 11, 13, 19, 23, 29, 31, 37, 41], dtype=np.float64)
 TRUE = np.array(
@@ -112,7 +113,10 @@ def test_phase_wrapping_needs_the_spread_of_starts():
     fit = jf.fit_open_loop(FREQ_HZ, cp)
     assert_allclose(fit.params, p, rtol=1e-6, atol=0)
     single = jf.fit_open_loop(FREQ_HZ, cp, n_starts=1)
-    assert float(single.cost) > 1.0 and bool(single.converged)  # a genuine local minimum
+    # A stationary point of the cost (small gradient), but on the bound k1 = 0 with the
+    # other gains running off: no model, and the fit says so.
+    assert float(single.cost) > 1.0 and float(single.grad_norm) < 1e-6 * (1 + float(single.cost))
+    assert not bool(single.converged) and int(single.status) == jf.FitStatus.AT_BOUND
 
 
 @pytest.mark.parametrize("upper", [np.inf, 5.0])
@@ -197,3 +201,74 @@ def test_open_loop_response_bad_input():
         jf.open_loop_response(np.ones(3), FREQ_HZ)
     with pytest.raises(ValueError, match="freq_hz"):
         jf.open_loop_response(TRUE[0], -FREQ_HZ)
+
+
+# Fits that find no model say so (issue 10 item 6): status, identifiability, inf stderr.
+
+
+def test_well_posed_fit_is_identified_with_independent_stderr(clean_and_noisy):
+    cp, fit = clean_and_noisy
+    assert bool(np.all(fit.identifiable)) and bool(np.all(fit.jacobian_rank == 4))
+    assert bool(np.all(fit.status == jf.FitStatus.CONVERGED)) and not bool(np.any(fit.at_bound))
+    # The Jacobian in natural parameters, by central finite differences of the numpy model.
+    for i in range(5, 10):
+        p = np.asarray(fit.params[i], dtype=np.float64)
+
+        def res(q):
+            d = np.log(np_open_loop(q, FREQ_HZ) / cp[i])
+            return np.concatenate([d.real, d.imag])
+
+        jac = np.stack(
+            [(res(p + h * e) - res(p - h * e)) / (2 * h) for e, h in zip(np.eye(4), 1e-6 * p)], 1
+        )
+        r = res(p)
+        cov = r @ r / (r.size - 4) * np.linalg.inv(jac.T @ jac)
+        assert_allclose(fit.stderr[i], np.sqrt(np.diag(cov)), rtol=1e-4, atol=0)
+        s = np.linalg.svd(jac @ np.diag(p), compute_uv=False)  # log-parameter Jacobian
+        assert_allclose(fit.condition_number[i], s[0] / s[-1], rtol=1e-3, atol=0)
+
+
+def test_unidentifiable_limit_is_not_converged():
+    """Data of the limit k3 -> inf with k1 / k3, k2 / k3 fixed, `(a s + b) / s e^{-tau s}`:
+    the gains run off along a flat valley, which the fit must flag."""
+    a, b, tau = 0.6, 0.9, 0.12
+    s = 2j * np.pi * FREQ_HZ
+    cp = (a * s + b) / s * np.exp(-tau * s)
+    fit = jf.fit_open_loop(FREQ_HZ, np.stack([cp, np_open_loop(TRUE[0], FREQ_HZ)]))
+    assert float(fit.cost[0]) < 1e-6  # the data are fitted...
+    assert float(fit.params[0, 2]) > 1e3  # ...by running gains
+    assert not bool(fit.converged[0]) and not bool(fit.identifiable[0])
+    assert int(fit.status[0]) in (jf.FitStatus.UNIDENTIFIABLE, jf.FitStatus.AT_BOUND)
+    assert int(fit.jacobian_rank[0]) < 4 and float(fit.condition_number[0]) > 1 / RANK_RTOL
+    assert bool(np.all(np.isinf(fit.stderr[0, :3])))
+    assert bool(fit.converged[1]) and bool(np.all(np.isfinite(fit.stderr[1])))
+
+
+def test_parameter_at_bound_is_flagged():
+    p = np.array([0.0, 1.4, 2.3, 0.09])  # no proportional term: k1's optimum is its bound 0
+    cp = np_open_loop(p, FREQ_HZ)
+    fit = jf.fit_open_loop(FREQ_HZ, cp)
+    assert_allclose(fit.params[1:], p[1:], rtol=1e-5, atol=0)  # k1 -> 0 only as exp(z) -> 0
+    assert np.asarray(fit.at_bound).tolist() == [True, False, False, False]
+    assert int(fit.status) == jf.FitStatus.AT_BOUND and not bool(fit.converged)
+    assert np.isinf(float(fit.stderr[0]))
+
+
+def test_real_data_fits_that_find_no_model_are_flagged(data_dir):
+    """Across the 52 LIMBS datasets: a fit says converged only if its parameters are
+    inside the domain and identified; gains that ran above 1e4 are never converged."""
+    fish = ("hope", "doris", "finn", "len", "ruby")
+    batch = jf.stack_limbs([data_dir / f"{f}Original.mat" for f in fish])
+    fit = jf.fit_open_loop(batch.freq_hz, batch.cp)
+    params = np.asarray(fit.params)
+    ran_off = np.any(params[:, :3] > 1e4, axis=1)
+    finn = (batch.fish == "finn") & (batch.lux == 4.1)
+    assert bool(ran_off[finn][0]) and ran_off.sum() >= 3
+    conv = np.asarray(fit.converged)
+    assert not np.any(conv & ran_off) and not np.any(conv & np.any(np.asarray(fit.at_bound), 1))
+    assert np.all(conv == (np.asarray(fit.status) == jf.FitStatus.CONVERGED))
+    assert np.all(np.isinf(np.asarray(fit.stderr)[ran_off][:, :3]))
+    assert np.all(np.isfinite(np.asarray(fit.stderr)[conv]))
+    # Natural-parameter stderr agree with the independent forward-mode computation.
+    se, _ = jf.open_loop_uncertainty(fit, batch.freq_hz, batch.cp)
+    assert_allclose(np.asarray(fit.stderr)[conv], np.asarray(se)[conv], rtol=1e-6, atol=0)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from conftest import assert_allclose
 
+import jaxfish as jf
 from jaxfish._fit_open_loop import fit_open_loop
 from jaxfish._fit_time import (
     bootstrap_time_domain,
@@ -57,6 +58,15 @@ def synthetic(p, noise, seed, osc=None):
     return fish + noise * np.random.default_rng(seed).normal(size=fish.shape), refuge
 
 
+def single_sine(p, noise, seed, f=0.55):
+    """One frequency gives two numbers (gain, phase) for four parameters: rank <= 2."""
+    t = np.arange(S) / FS
+    h = complex(np_closed_loop(p, np.array([f]))[0])
+    refuge = np.tile(0.01 * np.sin(2 * np.pi * f * t), (TRIALS, 1))
+    fish = np.tile(0.01 * abs(h) * np.sin(2 * np.pi * f * t + np.angle(h)), (TRIALS, 1))
+    return fish + noise * np.random.default_rng(seed).normal(size=fish.shape), refuge
+
+
 @pytest.fixture(scope="module")
 def real():
     from conftest import DATA_DIR
@@ -71,8 +81,10 @@ def real():
 
 @pytest.fixture(scope="module")
 def batch_fit(real):
-    """One batched fit: noise-free, two noisy synthetic datasets and (if present) hope 210 lx."""
+    """One batched fit: noise-free, two noisy synthetic datasets, one single-sine dataset and
+    (if present, last) hope 210 lx."""
     sets = [synthetic(TRUE, 0.0, 0)] + [synthetic(TRUE, NOISE, seed) for seed in (1, 2)]
+    sets.append(single_sine(TRUE, NOISE, 8))  # index 3: rank-deficient by design
     if real is not None:
         sets.append(real[1:])
     fish, refuge = (np.stack(x) for x in zip(*sets))
@@ -145,12 +157,50 @@ def test_real_dataset_converges_and_compares(batch_fit, real):
     if real is None:
         pytest.skip("LIMBS data not found")
     record, fish, refuge = real
-    assert bool(batch_fit.converged[3]) and float(batch_fit.spectral_abscissa[3]) < 0
+    assert bool(batch_fit.converged[-1]) and float(batch_fit.spectral_abscissa[-1]) < 0
+    assert int(batch_fit.status[-1]) == jf.FitStatus.CONVERGED
     freq = fit_open_loop(record.freq_hz, record.cp)
-    time_p, freq_p = np.asarray(batch_fit.params[3]), np.asarray(freq.params)
+    time_p, freq_p = np.asarray(batch_fit.params[-1]), np.asarray(freq.params)
     assert_allclose(time_p[[0, 3]], freq_p[[0, 3]], rtol=0.3, atol=0)  # k1, tau
-    assert float(batch_fit.cost[3]) <= float(time_domain_cost(freq_p, fish, refuge))
-    assert 0.05 < float(batch_fit.cost[3]) < 0.5
+    assert float(batch_fit.cost[-1]) <= float(time_domain_cost(freq_p, fish, refuge))
+    assert 0.05 < float(batch_fit.cost[-1]) < 0.5
+
+
+def test_identifiability_is_reported(batch_fit):
+    """The single-sine dataset determines two combinations of four parameters: reported
+    rank-deficient, not converged, with infinite standard errors (the pseudo-inverse would
+    give 0 along the null space); the multisine datasets are identified."""
+    fish, refuge = single_sine(TRUE, NOISE, 8)
+    # Exactly 2 for the analytic loop (checked below); the fixed-step solve's 1e-5 error
+    # can lift one more direction just above the rank threshold.
+    assert int(batch_fit.jacobian_rank[3]) <= 3 and not bool(batch_fit.identifiable[3])
+    assert not bool(batch_fit.converged[3]) and int(batch_fit.status[3]) in (
+        jf.FitStatus.UNIDENTIFIABLE,
+        jf.FitStatus.AT_BOUND,
+    )
+    assert bool(np.all(np.isinf(np.asarray(batch_fit.stderr[3]))))
+    # The rank against numpy's SVD of a finite-difference Jacobian of the cost's residuals:
+    # the data's gain and phase at 0.55 Hz are all the loop shows.
+    assert bool(np.all(batch_fit.identifiable[:3])) and bool(
+        np.all(batch_fit.jacobian_rank[:3] == 4)
+    )
+    assert_allclose(np.isfinite(np.asarray(batch_fit.stderr[:3])), True, rtol=0, atol=0)
+    p = np.asarray(batch_fit.params[3])
+    h = np_closed_loop(p, np.array([0.55]))[0]
+    jac = np.stack(
+        [
+            np.concatenate(
+                [
+                    [np.log(abs(np_closed_loop(p + d * e, np.array([0.55]))[0] / h))],
+                    [np.angle(np_closed_loop(p + d * e, np.array([0.55]))[0] / h)],
+                ]
+            )
+            / d
+            for e, d in zip(np.eye(4), 1e-7 * p)
+        ],
+        1,
+    )
+    assert np.linalg.matrix_rank(jac) == 2
 
 
 @pytest.mark.slow
