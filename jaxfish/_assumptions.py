@@ -25,6 +25,7 @@ from ._monte_carlo_result import fit_decay_rate
 from ._simulate import DEFAULT_THETA0, simulate
 from ._stability import spectral_abscissa_batched
 from ._stimulus import Sine
+from ._validation import as_float_array, check_int, check_positive
 
 
 def _error_matrix(t, ident, stim, P):
@@ -100,6 +101,9 @@ def identifier_floquet_rate(
         raise TypeError("identifier must be a jf.AdaptiveIdentifier without omega_min")
     if not isinstance(stimulus, Sine):
         raise TypeError(f"stimulus must be a jf.Sine, got {type(stimulus).__name__}")
+    check_int("pieces", pieces, 1)
+    for name, v in (("rtol", rtol), ("atol", atol)):
+        check_positive(name, as_float_array(name)(v))
     shape = tuple(np.broadcast_shapes(batch_shape(identifier), batch_shape(stimulus)))
     flat = [
         jax.tree_util.tree_map(

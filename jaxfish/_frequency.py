@@ -11,7 +11,7 @@ from jaxtyping import Array, ArrayLike, Complex, Float
 from ._batching import batch_shape, broadcast_module
 from ._blocks import as_complex
 from ._model import TrackingModel
-from ._validation import check_finite, check_nonnegative, check_positive
+from ._validation import as_float_array, check_finite, check_nonnegative, check_positive
 
 
 def _check_model(model):
@@ -38,6 +38,9 @@ def frequency_response(model: TrackingModel, freq_hz: ArrayLike) -> Complex[Arra
     the response there is exactly 1 (the internal-model principle), not `inf / inf`.
     """
     _check_model(model)
+    freq_hz = as_float_array("freq_hz")(freq_hz)
+    if freq_hz.size == 0:
+        raise ValueError("freq_hz must not be empty")
     check_positive("freq_hz", freq_hz)
     w = 2.0 * jnp.pi * jnp.asarray(freq_hz, dtype=model.k1.dtype)
     s = jax.lax.complex(jnp.zeros_like(w), w)
@@ -72,6 +75,7 @@ def _over_batch(fn, model: TrackingModel, omega):
 def closed_loop_matrix(model: TrackingModel, omega: ArrayLike) -> Float[Array, "... n n"]:
     """`A_c + D F - B C` with the oscillator at `omega` (rad/s); batched over broadcast axes."""
     _check_model(model)
+    omega = as_float_array("omega")(omega)
     check_nonnegative("omega", omega)
     return _over_batch(lambda m, w: m.closed_loop_matrix(w), model, omega)
 

@@ -25,9 +25,10 @@ from ._identifier import AdaptiveIdentifier, safe_sqrt
 from ._model import TrackingModel
 from ._monte_carlo_result import BASE_KEYS, MonteCarloResult, measure_rates
 from ._simulate import simulate
-from ._stability import spectral_abscissa_batched
+from ._stability import check_devices, spectral_abscissa_batched
 from ._stimulus import Sine
 from ._sweep_store import SweepStore
+from ._validation import as_float_array, check_int
 
 TWO_PI = 2.0 * np.pi
 
@@ -284,11 +285,15 @@ def monte_carlo_stability(
         atol=atol,
         floor=floor,
         start_fraction=start_fraction,
+        threshold=threshold,
     )
-    s = sample_parameters(key, n, ranges)
+    check_int("max_steps", max_steps, 1)
+    if not isinstance(progress, bool):
+        raise TypeError(f"progress must be a bool, got {progress!r}")
+    devices = check_devices(devices)
+    s = sample_parameters(_check_key(key), n, ranges)
     model, ident, stim = sample_modules(s)
     lam = -np.asarray(spectral_abscissa_batched(model, TWO_PI * s["freq_hz"]))
-    devices = tuple(jax.local_devices() if devices is None else devices)
     size = -(-chunk_size // len(devices)) * len(devices)
     fingerprint = [
         "monte_carlo_stability",
@@ -349,8 +354,12 @@ def _check_settings(n, chunk_size, extend, extensions, **positive):
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
     for name, v in positive.items():
+        v = as_float_array(name)(v)  # TypeError naming it for a string or a bool
+        if v.ndim != 0:
+            raise ValueError(f"{name} must be a number, got shape {v.shape}")
         if not (np.isfinite(v) and v > 0):
-            raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+            raise ValueError(f"{name} must be finite and > 0, got {float(v)!r}")
+    extend = float(as_float_array("extend")(extend))
     if not (np.isfinite(extend) and extend >= 1):
         raise ValueError(f"extend must be >= 1, got {extend!r}")
     if not (isinstance(extensions, int) and extensions >= 0):

@@ -29,7 +29,13 @@ from jaxtyping import Array, Bool, Complex, Float
 
 from ._frequency import closed_loop_matrix
 from ._model import TrackingModel
-from ._validation import check_finite, check_nonnegative, check_positive
+from ._validation import (
+    as_float_array,
+    check_finite,
+    check_int,
+    check_nonnegative,
+    check_positive,
+)
 
 _MODEL_FIELDS = ("k1", "k2", "k3", "k4", "zeta", "tau")
 
@@ -176,11 +182,13 @@ def spectral_abscissa_batched(
     """
     if not isinstance(model, TrackingModel):
         raise TypeError(f"model must be a jf.TrackingModel, got {type(model).__name__}")
+    omega = as_float_array("omega")(omega)
     check_nonnegative("omega", omega)
     if method not in ("roots", "eigvals"):
         raise ValueError(f"method must be 'roots' or 'eigvals', got {method!r}")
-    if not (isinstance(chunk_size, int) and chunk_size >= 8):
-        raise ValueError(f"chunk_size must be an integer >= 8, got {chunk_size!r}")
+    check_int("chunk_size", chunk_size, 8)
+    check_int("max_iter", max_iter, 1)
+    devices = check_devices(devices)
     shape, omega = _flat_batch(model, omega)
     if method == "eigvals":
         mats = closed_loop_matrix(model, omega)
@@ -188,7 +196,6 @@ def spectral_abscissa_batched(
     coeffs = jax.jit(characteristic_polynomial)(model, omega)
     coeffs = jnp.broadcast_to(coeffs, shape + coeffs.shape[-1:]).reshape(-1, coeffs.shape[-1])
     check_finite("model", coeffs)
-    devices = tuple(jax.local_devices() if devices is None else devices)
     n, d = coeffs.shape[0], len(devices)
     per_device = -(-n // d)
     chunk = min(chunk_size, -(-per_device // 8) * 8)
@@ -208,6 +215,21 @@ def spectral_abscissa_batched(
         )
         absc[bad] = np.linalg.eigvals(mats).real.max(axis=-1)
     return jnp.asarray(absc.reshape(shape))
+
+
+def check_devices(devices) -> tuple:
+    """`devices` as a non-empty tuple of JAX devices (default: all local devices)."""
+    if devices is None:
+        return tuple(jax.local_devices())
+    if isinstance(devices, (str, bytes)) or not hasattr(devices, "__iter__"):
+        raise TypeError(f"devices must be a sequence of JAX devices, got {devices!r}")
+    devices = tuple(devices)
+    if not devices:
+        raise ValueError("devices must not be empty")
+    for d in devices:
+        if not isinstance(d, jax.Device):
+            raise TypeError(f"devices must hold JAX devices (jax.devices()), got {d!r}")
+    return devices
 
 
 def _take_flat(model, shape, idx):

@@ -44,7 +44,7 @@ from ._monte_carlo import (
 )
 from ._monte_carlo_result import fit_decay_rate
 from ._simulate import simulate
-from ._stability import spectral_abscissa_batched
+from ._stability import check_devices, spectral_abscissa_batched
 from ._validation import check_int, check_positive
 
 SEARCH_NAMES = ("k1", "k2", "k3", "k4", "zeta", "tau", "gamma", "freq_hz", "amplitude", "theta0")
@@ -250,7 +250,7 @@ def worst_case_search(
     hi = jnp.array([box[k][1] for k in names])
     points = _starting_points(key, names, box, starts, init)
     n_starts = len(points)
-    devices = tuple(jax.local_devices() if devices is None else devices)
+    devices = check_devices(devices)
     size = -(-n_starts // len(devices)) * len(devices)
     points += [points[-1]] * (size - n_starts)
     fixed = {k: jnp.asarray([p[k] for p in points]) for k in FIXED}

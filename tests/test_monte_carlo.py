@@ -106,6 +106,16 @@ def test_sampling_is_reproducible_prefix_stable_and_in_range():
         (dict(n=0), ValueError, "n must"),
         (dict(t1=-1.0), ValueError, "t1"),
         (dict(key=0), TypeError, "key"),
+        (dict(t1="60"), TypeError, "t1"),
+        (dict(rtol=np.nan), ValueError, "rtol"),
+        (dict(max_steps=0), ValueError, "max_steps"),
+        (dict(max_steps=1.5), TypeError, "max_steps"),
+        (dict(chunk_size=0), ValueError, "chunk_size"),
+        (dict(threshold=np.inf), ValueError, "threshold"),
+        (dict(extend=0.5), ValueError, "extend"),
+        (dict(devices=[]), ValueError, "devices"),
+        (dict(devices=["cpu"]), TypeError, "devices"),
+        (dict(progress="yes"), TypeError, "progress"),
     ],
 )
 def test_monte_carlo_rejects_bad_input(kwargs, err, match):

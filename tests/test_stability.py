@@ -307,3 +307,51 @@ def test_near_resonance_lambda_nu_is_where_the_rate_claim_is_thinnest():
         for a in (6.0, 12.0)
     ]
     assert local[0] < local[1] < nu and local[1] > 0.95 * nu, local
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(chunk_size=4), ValueError, "chunk_size"),
+        (dict(chunk_size="64"), TypeError, "chunk_size"),
+        (dict(max_iter=0), ValueError, "max_iter"),
+        (dict(max_iter=2.5), TypeError, "max_iter"),
+        (dict(devices=[]), ValueError, "devices"),
+        (dict(devices="cpu"), TypeError, "devices"),
+    ],
+)
+def test_spectral_abscissa_batched_checks_options(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        spectral_abscissa_batched(jf.TrackingModel(), 1.0, **kwargs)
+    if "max_iter" not in kwargs:  # stability_map passes the others on
+        with pytest.raises(error, match=match):
+            stability_map(freq_hz=[0.5], k4=[1.0, 2.0], **kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(pieces=0), ValueError, "pieces"),
+        (dict(pieces=1.5), TypeError, "pieces"),
+        (dict(rtol=-1.0), ValueError, "rtol"),
+        (dict(atol="1e-12"), TypeError, "atol"),
+    ],
+)
+def test_floquet_rate_checks_options(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        jf.identifier_floquet_rate(jf.AdaptiveIdentifier(), jf.Sine(0.5), **kwargs)
+
+
+@pytest.mark.parametrize(
+    "call, error, match",
+    [
+        (lambda m: jf.frequency_response(m, "1.0"), TypeError, "freq_hz"),
+        (lambda m: jf.frequency_response(m, []), ValueError, "freq_hz"),
+        (lambda m: jf.closed_loop_matrix(m, "1.0"), TypeError, "omega"),
+        (lambda m: jf.spectral_abscissa(m, np.inf), ValueError, "omega"),
+        (lambda m: jf.spectral_abscissa_batched(m, [True]), TypeError, "omega"),
+    ],
+)
+def test_linear_analysis_checks_inputs(call, error, match):
+    with pytest.raises(error, match=match):
+        call(jf.TrackingModel())
