@@ -29,8 +29,22 @@ def fit_sum_of_sines(ts, signal, freqs_hz) -> tuple[SumOfSines, float]:
 
     Fits `signal ~ c + sum_k A_k sin(2 pi f_k t + phi_k)` and returns the `SumOfSines`
     (without the offset `c`) and the RMS of the residual, in the signal's unit.
+
+    **Raises:**
+
+    `ValueError` when the samples do not determine every amplitude (a duplicated frequency,
+    frequencies closer than the record resolves, or fewer samples than unknowns): the
+    least-squares problem is then rank-deficient and its minimum-norm answer is no fit.
     """
-    ts, signal, freqs = (np.asarray(v, dtype=float) for v in (ts, signal, freqs_hz))
+    values = []
+    for name, v in (("ts", ts), ("signal", signal), ("freqs_hz", freqs_hz)):
+        try:
+            values.append(np.asarray(v, dtype=float))
+        except (TypeError, ValueError) as err:
+            raise TypeError(f"{name} must be a real array, got {v!r:.60}") from err
+    ts, signal, freqs = values
+    if freqs.ndim != 1 or freqs.size == 0:
+        raise ValueError(f"freqs_hz must be a non-empty 1-D array, got shape {freqs.shape}")
     if ts.ndim != 1 or signal.shape != ts.shape:
         raise ValueError(
             f"ts and signal must be 1-D of equal length, got {ts.shape} and {signal.shape}"
@@ -42,7 +56,15 @@ def fit_sum_of_sines(ts, signal, freqs_hz) -> tuple[SumOfSines, float]:
     basis = np.concatenate(
         [np.sin(np.outer(ts, w)), np.cos(np.outer(ts, w)), np.ones((ts.size, 1))], axis=1
     )
-    coef, *_ = np.linalg.lstsq(basis, signal, rcond=None)
+    # Singular values below 1e-8 of the largest: amplitudes along such a direction would be
+    # amplified 1e8 times from the noise, so the frequencies count as unresolved.
+    coef, _, rank, _ = np.linalg.lstsq(basis, signal, rcond=1e-8)
+    if rank < basis.shape[1]:
+        raise ValueError(
+            f"freqs_hz are not all resolved by these {ts.size} samples (least-squares rank "
+            f"{rank} < {basis.shape[1]} unknowns): remove duplicated or too-close "
+            "frequencies, or give a longer record"
+        )
     a, b = coef[: w.size], coef[w.size : 2 * w.size]
     # a sin + b cos = A sin(. + phi) with A = hypot(a, b), phi = atan2(b, a).
     stim = SumOfSines(freqs, np.hypot(a, b), np.arctan2(b, a))

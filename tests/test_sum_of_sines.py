@@ -83,6 +83,24 @@ def test_log_complex_cost():
     )
 
 
+def test_unresolvable_frequencies_are_an_error_not_a_fit():
+    """A duplicated frequency, or two the record cannot separate, leave the least-squares
+    problem rank-deficient: numpy's minimum-norm answer splits the amplitude arbitrarily."""
+    ts = np.arange(0.0, 20.0, 0.04)
+    x = np.sin(2 * np.pi * 0.5 * ts)
+    for freqs in ([0.5, 0.5], [0.5, 0.5 + 1e-12], [0.1, 0.2, 0.3] * 200):
+        wt = np.outer(ts, 2 * np.pi * np.asarray(freqs))
+        basis = np.concatenate([np.sin(wt), np.cos(wt), np.ones((ts.size, 1))], 1)
+        s = np.linalg.svd(basis, compute_uv=False)
+        assert s[-1] < 1e-8 * s[0]  # the reference: an independent SVD sees the deficiency
+        with pytest.raises(ValueError, match="freqs_hz"):
+            jf.fit_sum_of_sines(ts, x, freqs)
+    with pytest.raises(TypeError, match="signal"):
+        jf.fit_sum_of_sines(ts, "abc", [0.5])
+    with pytest.raises(ValueError, match="freqs_hz"):
+        jf.fit_sum_of_sines(ts, x, [])
+
+
 def test_bad_inputs():
     with pytest.raises(ValueError, match="equal length"):
         jf.fit_sum_of_sines(np.arange(5.0), np.arange(4.0), [0.1])
