@@ -14,7 +14,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Bool, Complex, Float, Int
 
 from ._gauss_newton import (
@@ -27,6 +26,7 @@ from ._gauss_newton import (
     residual_variance,
     summarise,
 )
+from ._lsq import INITIAL_DAMPING, damped_step, next_damping
 from ._validation import as_float_array, check_finite, check_int, check_positive, is_concrete
 
 __all__ = ["OpenLoopFit", "fit_open_loop", "open_loop_response"]
@@ -352,23 +352,15 @@ def _solve(z0, w, data, lower, upper, lr, *, steps, polish_steps):
 def _levenberg_marquardt(res, z, n_steps):
     def step(carry, _):
         z, r, jac, lam = carry
-        hess, grad = jac.T @ jac, jac.T @ r
-        d = jnp.diag(hess)
-        # Marquardt's diagonal scaling, floored so a vanishing column (a parameter at its
-        # bound) still gives a solvable system.
-        damping = lam * (d + 1e-12 * jnp.max(d) + jnp.finfo(d.dtype).tiny)
-        # The damped matrix is symmetric positive definite; Cholesky also compiles much faster
-        # than a pivoted LU on CPU. A failed factorisation gives NaN, and the step is rejected.
-        factor = cho_factor(hess + jnp.diag(damping), lower=True)
-        z_new = z - cho_solve(factor, grad)
+        z_new = z - damped_step(jac, r, lam)
         r_new, jac_new = res(z_new)
         ok = r_new @ r_new < r @ r  # False for NaN
         keep = functools.partial(jnp.where, ok)
-        lam = jnp.clip(jnp.where(ok, lam / 3, lam * 4), 1e-12, 1e12)
+        lam = next_damping(lam, ok)
         return (keep(z_new, z), keep(r_new, r), keep(jac_new, jac), lam), None
 
     r, jac = res(z)
-    init = (z, r, jac, jnp.asarray(1e-3, z.dtype))
+    init = (z, r, jac, jnp.asarray(INITIAL_DAMPING, z.dtype))
     (z, r, jac, _), _ = jax.lax.scan(step, init, length=n_steps)
     return z, r, jac
 

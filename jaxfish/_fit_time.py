@@ -17,7 +17,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Bool, Float, Int
 
 from ._gauss_newton import (
@@ -30,6 +29,7 @@ from ._gauss_newton import (
     residual_variance,
     summarise,
 )
+from ._lsq import INITIAL_DAMPING, damped_step, next_damping
 from ._time_data import TrialData, prepare_trials, record_trials
 from ._time_model import OSCILLATOR_NAMES, PATHWAY_NAMES, loop_system, periodic_response
 from ._validation import check_int, check_positive
@@ -298,25 +298,19 @@ def _levenberg_marquardt_batch(res_jac, z0, n_steps):
     if it lowers the cost, and proposes the next one from the accepted point, so the residual
     Jacobian is traced once, inside the scan; returns the accepted point."""
 
-    def solve(jac, r, lam):
-        hess, grad = jac.T @ jac, jac.T @ r
-        d = jnp.diag(hess)
-        damping = lam * (d + 1e-12 * jnp.max(d) + jnp.finfo(d.dtype).tiny)
-        return cho_solve(cho_factor(hess + jnp.diag(damping), lower=True), grad)
-
     def step(carry, _):
         candidate, z, r, jac, cost, lam = carry
         r_new, jac_new = res_jac(candidate)
         c_new = jnp.sum(r_new**2, axis=1)
         ok = c_new < cost  # False for NaN
-        lam = jnp.where(jnp.isfinite(cost), jnp.where(ok, lam / 3, lam * 4), lam)
-        lam = jnp.clip(lam, 1e-12, 1e12)
+        # The first evaluation (against the infinite placeholder cost) leaves lam alone.
+        lam = jnp.where(jnp.isfinite(cost), next_damping(lam, ok), lam)
 
         def keep(new, old):
             return jnp.where(ok.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
 
         z, r, jac, cost = keep(candidate, z), keep(r_new, r), keep(jac_new, jac), keep(c_new, cost)
-        return (z - jax.vmap(solve)(jac, r, lam), z, r, jac, cost, lam), None
+        return (z - jax.vmap(damped_step)(jac, r, lam), z, r, jac, cost, lam), None
 
     n = z0.shape[0]
     shapes = jax.eval_shape(res_jac, z0)
@@ -326,7 +320,7 @@ def _levenberg_marquardt_batch(res_jac, z0, n_steps):
         jnp.zeros(shapes[0].shape, z0.dtype),
         jnp.zeros(shapes[1].shape, z0.dtype),
         jnp.full(n, jnp.inf, z0.dtype),
-        jnp.full(n, 1e-3, z0.dtype),
+        jnp.full(n, INITIAL_DAMPING, z0.dtype),
     )
     (_, z, r, jac, _, _), _ = jax.lax.scan(step, init, length=n_steps + 1)
     return z, r, jac

@@ -18,8 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Bool, Float, Int
+
+from ._lsq import INITIAL_DAMPING, damped_step, next_damping
 
 #: Singular values below `RANK_RTOL * s_max` count as zero (the fits' Jacobians are taken in
 #: logarithmic or similarly scaled parameters, so this compares relative sensitivities): a
@@ -253,17 +254,15 @@ def adam_then_levenberg_marquardt(res, z0: Float[Array, " P"], lr, steps: int, p
         ok = c_new < r @ r
         accept = adam | ok
         z, r, jac = (jnp.where(accept, n, o) for n, o in ((cand, z), (r_new, r), (jac_new, jac)))
-        lam = jnp.where(adam, lam, jnp.clip(jnp.where(ok, lam / 3, lam * 4), 1e-12, 1e12))
+        lam = jnp.where(adam, lam, next_damping(lam, ok))
         # The polish continues from the best point Adam reached.
         z, r, jac = (jnp.where(i == steps - 1, b, x) for b, x in zip(best, (z, r, jac)))
-        hess, grad = jac.T @ jac, jac.T @ r
+        grad = jac.T @ r
         with jax.numpy_dtype_promotion("standard"):  # optax's int32 step count
             updates, new_state = optimiser.update(
                 jnp.where(jnp.isfinite(grad), 2 * grad, 0.0), state
             )
-        d = jnp.diag(hess)
-        damping = lam * (d + 1e-12 * jnp.max(d) + jnp.finfo(d.dtype).tiny)
-        lm = z - cho_solve(cho_factor(hess + jnp.diag(damping), lower=True), grad)
+        lm = z - damped_step(jac, r, lam)
         next_adam = i + 1 < steps
         cand = jnp.where(next_adam, optax.apply_updates(z, updates), lm)
         state = jax.tree_util.tree_map(functools.partial(jnp.where, next_adam), new_state, state)
@@ -272,6 +271,7 @@ def adam_then_levenberg_marquardt(res, z0: Float[Array, " P"], lr, steps: int, p
     # Placeholders with infinite cost: the first evaluation (of z0) is always accepted.
     r0 = jnp.full(shapes[0].shape, jnp.inf, z0.dtype)
     jac0 = jnp.zeros(shapes[1].shape, z0.dtype)
-    init = (z0, z0, r0, jac0, jnp.asarray(1e-3, z0.dtype), optimiser.init(z0), (z0, r0, jac0))
+    init = (z0, z0, r0, jac0, jnp.asarray(INITIAL_DAMPING, z0.dtype), optimiser.init(z0))
+    init = init + ((z0, r0, jac0),)
     (*_, best), _ = jax.lax.scan(step, init, jnp.arange(steps + polish_steps + 1))
     return best
