@@ -19,6 +19,17 @@ def _check_model(model):
         raise TypeError(f"model must be a jf.TrackingModel, got {type(model).__name__}")
 
 
+def _check_batch(model, name, x):
+    """The model's batch shape and the shape of `x` must broadcast (`ValueError` naming `x`)."""
+    try:
+        jnp.broadcast_shapes(batch_shape(model), jnp.shape(x))
+    except ValueError:
+        raise ValueError(
+            f"{name} of shape {jnp.shape(x)} does not broadcast against the model's batch "
+            f"shape {batch_shape(model)}"
+        ) from None
+
+
 def frequency_response(model: TrackingModel, freq_hz: ArrayLike) -> Complex[Array, ...]:
     """Closed-loop response `r1 -> y` of the ideal loop, `L / (1 + L)` at `s = j 2 pi f`.
 
@@ -42,6 +53,7 @@ def frequency_response(model: TrackingModel, freq_hz: ArrayLike) -> Complex[Arra
     if freq_hz.size == 0:
         raise ValueError("freq_hz must not be empty")
     check_positive("freq_hz", freq_hz)
+    _check_batch(model, "freq_hz", freq_hz)
     w = 2.0 * jnp.pi * jnp.asarray(freq_hz, dtype=model.k1.dtype)
     s = jax.lax.complex(jnp.zeros_like(w), w)
     # L / (1 + L) as one ratio of polynomials, N / (D + N): with zeta = 0 the oscillator's
@@ -77,6 +89,7 @@ def closed_loop_matrix(model: TrackingModel, omega: ArrayLike) -> Float[Array, "
     _check_model(model)
     omega = as_float_array("omega")(omega)
     check_nonnegative("omega", omega)
+    _check_batch(model, "omega", omega)
     return _over_batch(lambda m, w: m.closed_loop_matrix(w), model, omega)
 
 

@@ -214,3 +214,11 @@ def test_abscissa_edges_match_reference(overrides, omega):
     assert_allclose(jf.spectral_abscissa(model, omega), want, rtol=1e-8, atol=1e-8)
     fast = jf.spectral_abscissa_batched(model, jnp.array([omega, omega]))
     assert_allclose(fast, [want, want], rtol=1e-8, atol=1e-8)
+
+
+def test_mismatched_batch_is_an_error_naming_the_argument():
+    model = jf.TrackingModel(k4=np.array([1.0, 2.0, 3.0]))
+    with pytest.raises(ValueError, match="freq_hz"):
+        jf.frequency_response(model, np.array([0.1, 0.2]))
+    with pytest.raises(ValueError, match="omega"):
+        jf.closed_loop_matrix(model, np.array([1.0, 2.0]))
