@@ -45,6 +45,10 @@ from ._frequency import (
 from ._gauss_newton import open_loop_uncertainty as open_loop_uncertainty
 from ._grid import Grid as Grid, grid as grid
 from ._identifier import AdaptiveIdentifier as AdaptiveIdentifier
+from ._identifier_only import (
+    IdentifierTrajectory as IdentifierTrajectory,
+    simulate_identifier as simulate_identifier,
+)
 from ._limbs import (
     LIMBS_FREQ_HZ as LIMBS_FREQ_HZ,
     LimbsBatch as LimbsBatch,
@@ -66,6 +70,11 @@ from ._monte_carlo_result import (
     MonteCarloResult as MonteCarloResult,
     fit_decay_rate as fit_decay_rate,
 )
+from ._multisine import (
+    MultiOscillator as MultiOscillator,
+    MultiSineIdentifier as MultiSineIdentifier,
+)
+from ._normalized import NormalizedIdentifier as NormalizedIdentifier
 from ._pade import PadeDelay as PadeDelay
 from ._simulate import Trajectory as Trajectory, simulate as simulate
 from ._stability import (

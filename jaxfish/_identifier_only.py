@@ -1,0 +1,151 @@
+"""`simulate_identifier`: an identifier driven by the refuge alone (no tracking loop)."""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._multisine import MultiSineIdentifier
+from ._normalized import NormalizedIdentifier
+from ._stimulus import AbstractStimulus
+from ._validation import check_finite, check_positive, is_concrete
+
+IDENTIFIERS = (NormalizedIdentifier, MultiSineIdentifier)
+
+
+class IdentifierTrajectory(eqx.Module):
+    """Samples of an identifier driven by the refuge, time axis first.
+
+    **Fields:**
+
+    - `ts`: sample times, shape `(T,)`.
+    - `r`: the refuge `(r1, r2)`, shape `(T, 2)`.
+    - `states`: the identifier's flat state, shape `(T, S)` (the order of the
+      identifier's `initial_state`).
+    - `omega_hat`: frequency estimates (rad/s), shape `(T,)` or `(T, n)`.
+    - `num_steps`: the solver's step count; `success`: whether the solve finished
+      (on failure the samples are NaN).
+    """
+
+    ts: Float[Array, " T"]
+    r: Float[Array, "T 2"]
+    states: Float[Array, "T S"]
+    omega_hat: Float[Array, " T *n"]
+    num_steps: Int[Array, ""]
+    success: Bool[Array, ""]
+
+    def lock_time(self, omega_ref, band: float) -> Float[Array, ""]:
+        """First sample time from which every estimate stays within `band` (relative) of
+        `omega_ref` (rad/s, broadcast against one sample of `omega_hat`) to the end;
+        `inf` if the last sample is outside."""
+        err = jnp.abs(self.omega_hat - omega_ref) / omega_ref
+        outside = err > band if err.ndim == 1 else jnp.any(err > band, axis=-1)
+        idx = jnp.arange(self.ts.shape[0])
+        last_out = jnp.max(jnp.where(outside, idx, -1))
+        n = self.ts.shape[0]
+        return jnp.where(last_out == n - 1, jnp.inf, self.ts[jnp.clip(last_out + 1, 0, n - 1)])
+
+
+@eqx.filter_jit
+def _solve(identifier, stimulus, y0, t1, ts, rtol, atol, max_steps):
+    k = stimulus.num_states
+    P = identifier.P if isinstance(identifier, NormalizedIdentifier) else None
+
+    def field(t, y, args):
+        del t, args  # autonomous: the refuge comes from its exosystem states
+        parts = tuple(y[i] for i in range(y.shape[0]))
+        s, w = parts[:k], parts[k:]
+        r = stimulus.output(s)
+        return jnp.stack(stimulus.derivative(s) + identifier.state_derivative(w, r, P))
+
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        diffrax.Dopri8(),
+        t0=0.0,
+        t1=t1,
+        dt0=None,
+        y0=y0,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        max_steps=max_steps,
+        throw=False,
+    )
+    ok = sol.result == diffrax.RESULTS.successful
+    ys = jnp.where(ok, sol.ys, jnp.nan)
+    s = tuple(ys[:, i] for i in range(k))
+    w = tuple(ys[:, i] for i in range(k, ys.shape[1]))
+    r = jnp.stack(stimulus.output(s), -1)
+    return r, ys[:, k:], identifier.state_omega(w), sol.stats["num_steps"], ok
+
+
+def simulate_identifier(
+    identifier,
+    stimulus: AbstractStimulus,
+    t1,
+    *,
+    ts=None,
+    initial=None,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    max_steps: int = 1_000_000,
+) -> IdentifierTrajectory:
+    """Integrate the stimulus' exosystem and an identifier driven by its `r` (Dopri8).
+
+    **Arguments:**
+
+    - `identifier`: a `jf.NormalizedIdentifier` or `jf.MultiSineIdentifier`.
+    - `stimulus`: a `jf.Sine` or `jf.SumOfSines` (unbatched).
+    - `t1`: final time (s, > 0).
+    - `ts`: sample times (increasing, within `[0, t1]`); default 20 per second.
+    - `initial`: the identifier's initial state tuple; default
+      `identifier.initial_state(r(0))`.
+    - `rtol`, `atol`: step-size controller tolerances.
+    - `max_steps`: solver step limit.
+
+    **Returns:**
+
+    An `IdentifierTrajectory`. A failed solve raises `RuntimeError` when called
+    directly; under a transformation it is flagged by `success` and NaN samples.
+    """
+    if not isinstance(identifier, IDENTIFIERS):
+        raise TypeError(
+            "identifier must be a jf.NormalizedIdentifier or jf.MultiSineIdentifier, "
+            f"got {type(identifier).__name__}"
+        )
+    if not isinstance(stimulus, AbstractStimulus):
+        raise TypeError(f"stimulus must be a jf.AbstractStimulus, got {type(stimulus).__name__}")
+    check_positive("t1", t1)
+    check_positive("rtol", rtol)
+    check_positive("atol", atol)
+    t1 = jnp.asarray(t1, float)
+    if ts is None:
+        ts = jnp.linspace(0.0, t1, int(round(20 * float(t1))) + 1)
+    ts = jnp.asarray(ts, float)
+    if ts.ndim != 1 or ts.shape[0] < 1:
+        raise ValueError(f"ts must be a non-empty 1-D array, got shape {ts.shape}")
+    check_finite("ts", ts)
+    if is_concrete(ts) and (
+        bool(jnp.any(jnp.diff(ts) <= 0)) or float(ts[0]) < 0 or float(ts[-1]) > float(t1)
+    ):
+        raise ValueError("ts must be strictly increasing within [0, t1]")
+    s0 = stimulus.initial_state()
+    if initial is None:
+        initial = identifier.initial_state(stimulus.output(s0))
+    initial = tuple(jnp.asarray(v, float) for v in initial)
+    if len(initial) != identifier.num_states or any(v.shape != () for v in initial):
+        raise ValueError(
+            f"initial must be {identifier.num_states} scalars, got {len(initial)} entries"
+        )
+    check_finite("initial", jnp.stack(initial))
+    y0 = jnp.stack(tuple(s0) + initial)
+    r, states, omega_hat, steps, ok = _solve(
+        identifier, stimulus, y0, t1, ts, rtol, atol, max_steps
+    )
+    if is_concrete(ok) and not bool(ok):
+        raise RuntimeError(
+            f"the identifier's ODE solve did not finish ({int(steps)} steps; "
+            f"max_steps={max_steps}): raise max_steps or loosen rtol/atol"
+        )
+    return IdentifierTrajectory(ts, r, states, omega_hat, steps, ok)
