@@ -31,7 +31,7 @@ def polynomial_roots(a: Float[Array, "*b n"]) -> Complex[Array, "*b n"]:
     last axis): closed forms for `n <= 2` (differentiable on every backend), the
     companion matrix's eigenvalues for `n >= 3`."""
     n = a.shape[-1]
-    cdt = jnp.result_type(a.dtype, jnp.complex64)
+    cdt = jnp.complex128 if a.dtype == jnp.float64 else jnp.complex64
     if n == 1:
         return (-a).astype(cdt)
     if n == 2:
@@ -64,13 +64,15 @@ class MultiSineIdentifier(eqx.Module):
     least-squares law with forgetting of P. Ioannou and J. Sun, "Robust Adaptive
     Control", Prentice Hall 1996, Chapter 4:
 
-    `eps = (z - a_hat^T phi) / m^2`, `m^2 = floor + phi^T phi`,
+    `eps = (z - a_hat^T phi) / m^2`, `m^2 = floor + phi^T phi + z^2`,
     `da_hat/dt = P phi eps`, `dP/dt = forgetting P - P phi phi^T P / m^2`.
 
-    Normalising by `phi^T phi` makes the law homogeneous of degree zero in the refuge's
-    unit (as `jf.NormalizedIdentifier`). For `n` distinct frequencies with nonzero
-    amplitudes `phi` is persistently exciting, `P` stays bounded and `a_hat` converges
-    exponentially to `a`. The frequency estimates are `sqrt(-Re p_i)` over the roots
+    Normalising by `phi^T phi + z^2` makes the law homogeneous of degree zero in the
+    refuge's unit (as `jf.NormalizedIdentifier`) and keeps `eps phi` bounded while the
+    filter starts from rest (`phi = 0`, `z = r1 != 0`); `floor` only guards `r = 0`.
+    For `n` distinct frequencies with nonzero amplitudes `phi / m` is persistently
+    exciting, `P` stays bounded and `a_hat` converges exponentially to `a` (at a rate
+    set by `forgetting`). The frequency estimates are `sqrt(-Re p_i)` over the roots
     `p_i` of `p^n + a_hat_{n-1} p^{n-1} + ... + a_hat_0` (the roots in `s^2`), clipped at
     0 (a root with `Re p > 0` has no real frequency), sorted ascending.
 
@@ -85,14 +87,16 @@ class MultiSineIdentifier(eqx.Module):
     - `filter_rate`: pole (rad/s, > 0) of the state-variable filter; default 2.
     - `forgetting`: forgetting rate (1/s, > 0); default 0.2.
     - `p0`: initial covariance scale (> 0); default 100.
-    - `floor`: small positive floor of `m^2`; default `1e-12`.
+    - `floor`: small positive floor of `m^2` (squared refuge unit); default `1e-24`, far
+      below `z^2` at any amplitude of interest, since the early transient of `a_hat`
+      (before `P` has shrunk) amplifies any departure from homogeneity.
     """
 
     n: int = eqx.field(static=True)
     filter_rate: Float[Array, ""] = eqx.field(default=2.0, converter=as_float_array("filter_rate"))
     forgetting: Float[Array, ""] = eqx.field(default=0.2, converter=as_float_array("forgetting"))
     p0: Float[Array, ""] = eqx.field(default=100.0, converter=as_float_array("p0"))
-    floor: Float[Array, ""] = eqx.field(default=1e-12, converter=as_float_array("floor"))
+    floor: Float[Array, ""] = eqx.field(default=1e-24, converter=as_float_array("floor"))
 
     def __check_init__(self):
         check_int("n", self.n, 1)
@@ -136,7 +140,7 @@ class MultiSineIdentifier(eqx.Module):
         c = self.filter_coefficients
         z = r[0] - sum(cj * x for cj, x in zip(c, xi))
         phi = tuple(-xi[2 * k] for k in range(n))
-        m2 = self.floor + sum(p * p for p in phi)
+        m2 = self.floor + sum(p * p for p in phi) + z * z
         eps = (z - sum(a * p for a, p in zip(a_hat, phi))) / m2
         full = _unpack(cov, n)
         p_phi = tuple(sum(full[i][j] * phi[j] for j in range(n)) for i in range(n))

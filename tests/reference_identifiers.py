@@ -103,13 +103,13 @@ def multisine_trajectory(
     filter_rate=2.0,
     forgetting=0.2,
     p0=100.0,
-    floor=1e-12,
+    floor=1e-24,
     rtol=1e-10,
     atol=1e-12,
 ):
     """The n-frequency identifier: ``xi = r1 / (s + filter_rate)^{2n}`` in controllable
     form, ``z = xi^{(2n)}``, ``phi = -(xi_0, xi_2, ..)``, normalised least squares with
-    forgetting on ``z = a^T phi``.
+    forgetting on ``z = a^T phi``, normalised by ``m^2 = floor + phi^T phi + z^2``.
 
     Returns a dict of ``t``, ``xi`` (T, 2n), ``a_hat`` (T, n), ``cov`` (T, n, n) and
     ``omega_hat`` (T, n, rad/s, ascending).
@@ -126,7 +126,7 @@ def multisine_trajectory(
         r1 = refuge(t, freqs_hz, amplitudes, phases)[0]
         z = r1 - c @ xi
         phi = -xi[0::2]
-        m2 = floor + phi @ phi
+        m2 = floor + phi @ phi + z * z
         eps = (z - a @ phi) / m2
         da = cov @ phi * eps
         dcov = forgetting * cov - np.outer(cov @ phi, cov @ phi) / m2
