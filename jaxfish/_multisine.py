@@ -130,6 +130,7 @@ class MultiSineIdentifier(eqx.Module):
         """Frequency estimates (rad/s, ascending, last axis `n`) from the coefficient
         estimates `a_hat` (a tuple of `n` arrays or an array with last axis `n`)."""
         a = jnp.stack(a_hat, -1) if isinstance(a_hat, (tuple, list)) else jnp.asarray(a_hat)
+        check_core_shape("a_hat", a, (self.n,))
         roots = polynomial_roots(a)
         return jnp.sort(_safe_sqrt(jnp.maximum(-roots.real, 0.0)), axis=-1)
 

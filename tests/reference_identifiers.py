@@ -123,6 +123,9 @@ def multisine_trajectory(
 
     def rhs(t, y):
         xi, a, cov = y[: 2 * n], y[2 * n : 3 * n], y[3 * n :].reshape(n, n)
+        # Symmetrise: the covariance ODE amplifies a round-off antisymmetric part at the
+        # forgetting rate (only its symmetric part is damped by the data term).
+        cov = 0.5 * (cov + cov.T)
         r1 = refuge(t, freqs_hz, amplitudes, phases)[0]
         z = r1 - c @ xi
         phi = -xi[0::2]

@@ -151,6 +151,8 @@ def test_bad_initial_guesses_and_oscillator_inputs():
         ident.initial_state((0.0, 1.0), freqs0_hz=(0.1, -0.2))
     with pytest.raises(ValueError, match="omegas"):
         ident.coefficients([1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="a_hat"):
+        ident.omega([1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="k4"):
         jf.MultiOscillator(2, k4=(1.0, 2.0, 3.0), zeta=0.1)
     with pytest.raises(ValueError, match="zeta"):
@@ -159,3 +161,29 @@ def test_bad_initial_guesses_and_oscillator_inputs():
         jf.MultiOscillator(2, k4="a", zeta=0.1)
     with pytest.raises(ValueError, match="n"):
         jf.MultiOscillator(0, k4=1.0, zeta=0.1)
+
+
+@pytest.mark.slow
+def test_identifiers_script_json():
+    import json
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root))
+    out = subprocess.run(
+        [sys.executable, str(root / "scripts" / "identifiers.py"), "--json"],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=True,
+    )
+    got = json.loads(out.stdout)
+    assert got["normalized"]["max_relative_spread_t_ge_t0"] < 0.05
+    assert got["normalized"]["lock_time_2pct_s"]["1.0"] <= 2.5
+    assert got["n2"]["lock_time_s"] < 120 and got["n2"]["final_relative_error"] < 0.01
+    assert got["n3"]["lock_time_s"] < 300 and got["n3"]["final_relative_error"] < 0.02
+    for case in ("n2", "n3"):
+        assert got[case]["max_abs_diff_vs_scipy_omega_hat"] < 1e-6
