@@ -2,6 +2,8 @@
 
 import functools
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference_identifiers as ref
@@ -187,3 +189,17 @@ def test_identifiers_script_json():
     assert got["n3"]["lock_time_s"] < 300 and got["n3"]["final_relative_error"] < 0.02
     for case in ("n2", "n3"):
         assert got[case]["max_abs_diff_vs_scipy_omega_hat"] < 1e-6
+
+
+def test_omega_gradients_match_finite_differences():
+    for n, a in (
+        (2, np.array([9.0, 7.0])),
+        (2, np.array([9.0, 1.0])),
+        (3, np.array([5.0, 9.0, 6.0])),
+    ):
+        ident = jf.MultiSineIdentifier(n)
+        f = lambda v: jnp.sum(ident.omega(v) * jnp.arange(1.0, n + 1.0))  # noqa: E731
+        g = np.asarray(jax.grad(f)(jnp.asarray(a)))
+        h = 1e-6
+        fd = [(f(a + h * np.eye(n)[i]) - f(a - h * np.eye(n)[i])) / (2 * h) for i in range(n)]
+        assert_allclose(g, fd, rtol=1e-6, atol=1e-8)

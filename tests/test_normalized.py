@@ -164,3 +164,68 @@ def test_bad_simulator_inputs_name_the_argument():
         jf.simulate_identifier(ident, stim, 1.0, initial=(0.0, 0.0, -1.0, np.nan))
     with pytest.raises(RuntimeError, match="max_steps"):
         jf.simulate_identifier(ident, stim, 5.0, max_steps=3)
+
+
+def _loop_field(t, y, args):
+    model, ident, stim, P = args
+    n = model.num_states
+    y = tuple(y[i] for i in range(y.shape[0]))
+    s, w, x, xi = y[:2], y[2:6], y[6 : 6 + n], y[6 + n :]
+    r = stim.output(s)
+    dw = ident.state_derivative(w, r, P)
+    dx = model.derivative(x, w[0], ident.omega(w[2]))
+    dxi = model.derivative(xi, r[0], stim.ideal_omega)
+    return jnp.stack(stim.derivative(s) + dw + dx + dxi)
+
+
+def _loop_with_normalized_identifier(amplitude, t1=40.0):
+    """The paper's loop driven by the normalised identifier (r_hat1, omega_hat) beside the
+    ideal loop, integrated here from the public blocks: the check of Proposition 2."""
+    import diffrax
+
+    model, ident = jf.TrackingModel(), jf.NormalizedIdentifier()
+    stim = jf.Sine(F0, amplitude, 0.3)
+    s0 = stim.initial_state()
+    n = model.num_states
+    y0 = jnp.stack(
+        tuple(s0)
+        + ident.initial_state(stim.output(s0), 5.0, (0.5 * amplitude, -amplitude))
+        + (jnp.zeros(()),) * (2 * n)
+    )
+    args = (model, ident, stim, ident.P)
+    ts = jnp.linspace(0.0, t1, 801)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_loop_field),
+        diffrax.Dopri8(),
+        0.0,
+        t1,
+        None,
+        y0,
+        args=args,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.PIDController(rtol=1e-11, atol=1e-13),
+        max_steps=200_000,
+    )
+    ys = np.asarray(sol.ys)
+    return model, np.asarray(ts), ys[:, 6 : 6 + n] - ys[:, 6 + n :]
+
+
+def test_proposition_2_loop_converges_to_ideal_loop():
+    lam = -float(jf.spectral_abscissa(jf.TrackingModel(), W0))
+    assert lam > 0
+    rates = []
+    for amplitude in (0.01, 100.0):
+        model, t, dev = _loop_with_normalized_identifier(amplitude)
+        norm = np.linalg.norm(dev, axis=1) / amplitude
+        rates.append(-log_linear_rate(t[t > 5], norm[t > 5], floor=1e-10))
+        assert norm[-1] < 1e-3 * norm.max()
+    # The identifier's rate nu at this start, as in Proposition 1's test.
+    traj = _run(1.0, theta0=5.0, r_hat0=(0.5, -1.0), t1=30.0, phase=0.3)
+    states, ts = np.asarray(traj.states), np.asarray(traj.ts)
+    e = states[:, :2] - np.asarray(traj.r)
+    inorm = np.sqrt(np.sum(e**2, axis=1) / states[:, 3] + (states[:, 2] + W0**2) ** 2)
+    keep = (ts > 3) & (inorm > 1e-9)
+    nu = -log_linear_rate(ts[keep], inorm[keep], floor=0.0)
+    assert min(rates) >= 0.9 * min(lam, nu), (rates, lam, nu)
+    # Linear in the refuge's unit: the deviation scaled by the amplitude is the same.
+    assert abs(rates[0] - rates[1]) < 1e-2 * rates[0], rates
