@@ -47,8 +47,9 @@ class NormalizedIdentifier(eqx.Module):
     **Arguments:**
 
     - `Am`, `Q`, `omega_min`: as in `jf.AdaptiveIdentifier`.
-    - `gamma`: normalised adaptive gain (> 0, dimensionless in the refuge unit). The
-      default 1000 locks onto a unit 0.55 Hz sine within 2% in about 2.5 s.
+    - `gamma`: normalised adaptive gain (> 0, dimensionless in the refuge unit); the
+      default 1000 is chosen for the paper's lock-on within 2% of 0.55 Hz by about 2.5 s
+      (Fig. 3A), now at any amplitude.
     - `lambda_m`: rate (1/s, > 0) of the power filter; default 1.
     - `floor`: the small positive floor of `m` (squared refuge unit); default `1e-12`.
 

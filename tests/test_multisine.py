@@ -203,3 +203,22 @@ def test_omega_gradients_match_finite_differences():
         h = 1e-6
         fd = [(f(a + h * np.eye(n)[i]) - f(a - h * np.eye(n)[i])) / (2 * h) for i in range(n)]
         assert_allclose(g, fd, rtol=1e-6, atol=1e-8)
+
+
+def test_derivative_is_elementwise_over_lanes():
+    ident = jf.MultiSineIdentifier(3)
+    rng = np.random.default_rng(3)
+    xi, a, cov, r = (rng.normal(size=(k, 4)) for k in (6, 3, 6, 2))
+    batch = np.stack(sum(ident.derivative(tuple(xi), tuple(a), tuple(cov), tuple(r)), ()))
+    for i in range(4):
+        parts = (tuple(v[:, i]) for v in (xi, a, cov, r))
+        one = np.stack(sum(ident.derivative(*parts), ()))
+        assert_allclose(batch[:, i], one, rtol=1e-14, atol=1e-14)
+    osc = jf.MultiOscillator(3, k4=jnp.ones((4, 3)), zeta=rng.uniform(0, 1, (4, 3)))
+    w = rng.uniform(1, 5, (4, 3))
+    z = rng.normal(size=(6, 4))
+    got = np.stack(osc.derivative(tuple(z), r[0], w))
+    for i in range(4):
+        single = jf.MultiOscillator(3, k4=osc.k4[i], zeta=osc.zeta[i])
+        want = np.stack(single.derivative(tuple(z[:, i]), r[0, i], w[i]))
+        assert_allclose(got[:, i], want, rtol=1e-14, atol=1e-14)
