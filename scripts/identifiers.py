@@ -57,6 +57,7 @@ def normalized_checks():
         "t0": 0.0,
         "max_relative_spread_t_ge_t0": float(spread.max()),
         "paper_law_max_relative_spread_amplitudes_0.1_to_10": float(paper_spread.max()),
+        "paper_law_max_relative_spread_t_ge_5s": float(paper_spread[ts >= 5.0].max()),
         "lock_time_2pct_s": lock,
         "paper_law_lock_time_2pct_s": paper_lock,
         "final_omega_hat_hz": float(runs[1.0].omega_hat[-1] / (2 * np.pi)),
@@ -123,7 +124,8 @@ def main():
         f"{nz['max_relative_spread_t_ge_t0']:.3g}"
     )
     paper = nz["paper_law_max_relative_spread_amplitudes_0.1_to_10"]
-    print(f"  the paper's law, amplitudes 0.1-10: {paper:.3g}")
+    late = nz["paper_law_max_relative_spread_t_ge_5s"]
+    print(f"  the paper's law, amplitudes 0.1-10: {paper:.3g} (t >= 5 s: {late:.3g})")
     for name, key in (
         ("normalised", "lock_time_2pct_s"),
         ("paper's", "paper_law_lock_time_2pct_s"),
