@@ -83,6 +83,7 @@ nav:
       - api/data.md
       - api/stability.md
       - api/sum-of-sines.md
+      - api/identifiers.md
       - api/loewner.md
       - api/configure.md
   - development.md
