@@ -3,14 +3,15 @@ search and the assumption-failure measurements, with figures and data in `--out`
 
 from __future__ import annotations
 
-import json
 import math
 import pathlib
-import sys
 import time
 
 import jax
 import numpy as np
+
+from ._cliutil import log
+from ._jsonout import clean, dumps
 
 MAP_FREQS_HZ = (0.1, 0.25, 0.55, 0.95, 1.45, 1.85, 2.05)
 
@@ -43,23 +44,6 @@ def add_stability_parser(subparsers) -> None:
     s.set_defaults(run=stability_command)
 
 
-def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
-def _clean(value):
-    """JSON-able: numpy scalars to Python, non-finite floats to None."""
-    if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, (np.generic, np.ndarray)):
-        return _clean(value.tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def _map_section(out: pathlib.Path, size: int) -> dict:
     from ._model import TrackingModel
     from ._stability import stability_map
@@ -71,10 +55,10 @@ def _map_section(out: pathlib.Path, size: int) -> dict:
         zeta=np.linspace(0.0, 1.0, size),
     )
     t = time.perf_counter()
-    _log("  stability maps: first call (compiles) ...")
+    log("  stability maps: first call (compiles) ...")
     smap = jax.block_until_ready(stability_map(**axes).abscissa)
     first = time.perf_counter() - t
-    _log(f"  stability maps: compiled and ran in {first:.1f} s; 3 timed runs ...")
+    log(f"  stability maps: compiled and ran in {first:.1f} s; 3 timed runs ...")
     warm = []
     for _ in range(3):
         t = time.perf_counter()
@@ -82,7 +66,7 @@ def _map_section(out: pathlib.Path, size: int) -> dict:
         jax.block_until_ready(smap.abscissa)
         warm.append(time.perf_counter() - t)
     # The reference: LAPACK on every matrix of the same grid.
-    _log("  stability maps: the LAPACK reference on every matrix ...")
+    log("  stability maps: the LAPACK reference on every matrix ...")
     t = time.perf_counter()
     ref = stability_map(method="eigvals", **axes)
     jax.block_until_ready(ref.abscissa)
@@ -167,10 +151,10 @@ def _search_section(args, res) -> dict:
         why = "the Monte Carlo failed" if res is None else "no usable Monte Carlo sample"
         out["thinnest_margin"] = {"skipped": f"{why}: nothing to start from"}
     for name, kwargs in searches:
-        _log(f"  worst case ({name}): {args.search_steps} Adam steps ...")
+        log(f"  worst case ({name}): {args.search_steps} Adam steps ...")
 
         def progress(step, steps, best, name=name):
-            _log(f"  worst case ({name}): step {step}/{steps}, best surrogate {best:.4g}")
+            log(f"  worst case ({name}): step {step}/{steps}, best surrogate {best:.4g}")
 
         def run(kwargs=kwargs):
             rep = worst_case_search(
@@ -213,7 +197,7 @@ def _assumption_section() -> dict:
     )
     out = {}
     for name, study in studies:
-        _log(f"  assumptions: {name} ...")
+        log(f"  assumptions: {name} ...")
         out[name] = _guarded(f"assumptions ({name})", study)
     return out
 
@@ -226,9 +210,9 @@ def _guarded(phase: str, fn, *args):
         value = fn(*args)
     except Exception as err:  # noqa: BLE001 -- any failure of a phase is reported, not fatal
         msg = f"{type(err).__name__}: {err}"
-        _log(f"{phase} failed after {time.perf_counter() - t:.1f} s: {msg}")
+        log(f"{phase} failed after {time.perf_counter() - t:.1f} s: {msg}")
         return {"error": msg}
-    _log(f"{phase} done in {time.perf_counter() - t:.1f} s")
+    log(f"{phase} done in {time.perf_counter() - t:.1f} s")
     return value
 
 
@@ -258,33 +242,33 @@ def stability_command(args) -> dict:
     result: dict = {}
 
     def save():
-        (out / "stability.json").write_text(json.dumps(_clean(result), indent=1))
+        (out / "stability.json").write_text(dumps(result, indent=1))
 
     phases = 2 + (args.search_starts > 0) + (not args.no_assumptions)
     size = args.map_size
-    _log(f"[1/{phases}] stability maps: {len(MAP_FREQS_HZ)} x {size} x {size} ...")
+    log(f"[1/{phases}] stability maps: {len(MAP_FREQS_HZ)} x {size} x {size} ...")
     result["stability_map"] = _guarded("stability maps", _map_section, out, size)
     save()
-    _log(f"[2/{phases}] Monte Carlo: {args.n} samples (seed {args.seed}) ...")
+    log(f"[2/{phases}] Monte Carlo: {args.n} samples (seed {args.seed}) ...")
     mc = _guarded("Monte Carlo", _mc_section, args, out)
     res, result["monte_carlo"] = (None, mc) if isinstance(mc, dict) else mc
     save()
     phase = 2
     if args.search_starts > 0:
         phase += 1
-        _log(f"[{phase}/{phases}] worst-case search ({args.search_starts} starts) ...")
+        log(f"[{phase}/{phases}] worst-case search ({args.search_starts} starts) ...")
         result["worst_case"] = _guarded("worst-case search", _search_section, args, res)
         save()
     if not args.no_assumptions:
         phase += 1
-        _log(f"[{phase}/{phases}] assumption failures ...")
+        log(f"[{phase}/{phases}] assumption failures ...")
         result["assumptions"] = _guarded("assumptions", _assumption_section)
         save()
     figures = [result["stability_map"].get("figure")]
     figures += result["monte_carlo"].get("figures", [])
     result["figures"] = [f for f in figures if f]
     result["errors"] = _errors(result)
-    result = _clean(result)
+    result = clean(result)
     save()
     return result
 
