@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import pathlib
+import warnings
 
 import numpy as np
 
@@ -13,7 +14,7 @@ from ._figures import bode_figure
 from ._fit_imp import IMP_VARIANTS, fit_imp
 from ._fit_open_loop import fit_open_loop, open_loop_response
 from ._fit_time import fit_time_domain, record_trials, time_domain_cost
-from ._gauss_newton import open_loop_uncertainty
+from ._gauss_newton import FitStatus, open_loop_uncertainty
 from ._jsonout import clean
 from ._limbs import load_limbs
 from ._model import TrackingModel
@@ -161,6 +162,23 @@ def _zeta(text: str) -> float | None:
     return zeta
 
 
+def _outcome(fit, names=None) -> dict:
+    """The fit's status in words and a warning when it found no model (one dataset)."""
+    status = FitStatus(int(np.asarray(fit.status).reshape(-1)[0]))
+    out = {"converged": bool(np.all(fit.converged)), "status": status.name.lower()}
+    if hasattr(fit, "identifiable"):
+        out["identifiable"] = bool(np.all(fit.identifiable))
+    if names is not None and hasattr(fit, "at_bound"):
+        out["at_bound"] = [n for n, b in zip(names, np.asarray(fit.at_bound).reshape(-1)) if b]
+    if status != FitStatus.CONVERGED:
+        warnings.warn(
+            f"the fit found no reliable model (status {status.name.lower()})",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return out
+
+
 def _fit_open(args, record, bode, out_dir, zeta):
     fit = fit_open_loop(record.freq_hz, record.cp)
     stderr, _ = open_loop_uncertainty(fit, record.freq_hz, record.cp)
@@ -186,7 +204,7 @@ def _fit_open(args, record, bode, out_dir, zeta):
         "params": dict(zip(_SHARED, _numbers(fit.params))),
         "stderr": dict(zip(_SHARED, _numbers(stderr))),
         "cost": _numbers(fit.cost),
-        "converged": bool(fit.converged),
+        **_outcome(fit, _SHARED),
         "figure": fig,
     }
 
@@ -222,9 +240,8 @@ def _fit_imp(args, record, bode, out_dir, zeta):
         "n_params": int(fit.z.shape[-1]),
         "jacobian_rank": int(fit.rank),
         "condition_number": _numbers(fit.condition_number),
-        "identifiable": bool(fit.identifiable),
         "cost": _numbers(fit.cost),
-        "converged": bool(fit.converged),
+        **_outcome(fit),
         "figure": fig,
     }
 
@@ -276,7 +293,7 @@ def _fit_time(args, record, bode, out_dir, zeta):
         "stderr": dict(zip(fit.names, _numbers(fit.stderr))),
         "stderr_note": "Gauss-Newton, assumes independent samples: optimistic for real trials",
         "cost_fvu": _numbers(fit.cost),
-        "converged": bool(fit.converged),
+        **_outcome(fit, fit.names),
         "spectral_abscissa": _numbers(fit.spectral_abscissa),
         "frequency_domain": {
             "params": dict(zip(_SHARED, _numbers(freq.params))),
