@@ -45,6 +45,7 @@ from ._frequency import (
 from ._gauss_newton import open_loop_uncertainty as open_loop_uncertainty
 from ._grid import Grid as Grid, grid as grid
 from ._identifier import AdaptiveIdentifier as AdaptiveIdentifier
+from ._lanes import SweepStatus as SweepStatus
 from ._limbs import (
     LIMBS_FREQ_HZ as LIMBS_FREQ_HZ,
     LimbsBatch as LimbsBatch,

@@ -68,6 +68,11 @@ class ShardedRunner:
     def num_devices(self) -> int:
         return len(self.devices)
 
+    def output_spec(self, lanes) -> dict[str, jax.ShapeDtypeStruct]:
+        """Shapes and dtypes of `run`'s results for `lanes` (traced, not run)."""
+        dynamic, static = eqx.partition(self.settings, eqx.is_array)
+        return jax.eval_shape(lambda *a: _chunk_program(*a, dynamic, static), *lanes)
+
     def run(self, lanes, size: int | None = None) -> dict[str, np.ndarray]:
         """Results for `lanes = (model, identifier, stimulus, theta0, r_hat0)` (leading
         lane axis), in order.

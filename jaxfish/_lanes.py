@@ -16,6 +16,8 @@ large sweeps jaxfish is used for (see `benchmarks/sweep_throughput.py`).
 
 from __future__ import annotations
 
+import enum
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -27,8 +29,29 @@ from jaxtyping import Array, Bool, Float, Int
 
 Lanes = tuple[Array, ...]  # one (N,) array per state component
 
-# Lane status codes.
-RUNNING, DONE, NONFINITE, MAX_STEPS = 0, 1, 2, 3
+
+class SweepStatus(enum.IntEnum):
+    """Outcome of one trajectory: the same codes in the integrator's lanes, in
+    `SweepResult.status` and in the `status` column of a sweep's Parquet files.
+
+    - `OK` (0): solved to `t1`; the metrics are results.
+    - `NONFINITE` (1): the state or the solver's error estimate became inf or NaN.
+    - `MAX_STEPS` (2): `max_steps` step attempts did not reach `t1`.
+    - `DIVERGED` (3): the state left the divergence bound (see `jf.sweep`'s
+      `divergence_bound`); the lane was stopped there.
+    - `UNSTABLE` (4): the ideal loop is not Hurwitz at the stimulus frequency (spectral
+      abscissa >= 0), so the model has no steady state there, whatever the solve did.
+    """
+
+    OK = 0
+    NONFINITE = 1
+    MAX_STEPS = 2
+    DIVERGED = 3
+    UNSTABLE = 4
+
+
+# A lane still integrating; never in a result (every lane ends with a `SweepStatus`).
+_RUNNING = -1
 
 
 class Tableau(eqx.Module):
@@ -125,7 +148,7 @@ class LaneResult(eqx.Module):
 
     @property
     def success(self) -> Bool[Array, " N"]:
-        return self.status == DONE
+        return self.status == SweepStatus.OK
 
 
 def _select(mask, new, old):
@@ -146,6 +169,11 @@ def integrate(
     max_steps: int = 100_000,
     observe: Callable[[Array, Lanes, Any], Any] | None = None,
     observed0: Any = None,
+    bound: Float[Array, " N"] | None = None,
+    bound_states: int | None = None,
+    status0: Int[Array, " N"] | None = None,
+    num_steps0: Int[Array, " N"] | None = None,
+    num_rejected0: Int[Array, " N"] | None = None,
 ) -> LaneResult:
     """Integrate the autonomous lane-wise ODE `dy/dt = f(y, args)` from `t0` to `t1`.
 
@@ -158,11 +186,19 @@ def integrate(
       factors in [0.2, 10]) or `"rk4"` (fixed step `dt`, shortened to land on `t1`).
     - `observe`: optional `observe(t, y, observed) -> observed`, called for every lane
       after each accepted step (its result is kept only for lanes that stepped).
+    - `bound`, `bound_states`: a lane whose first `bound_states` components (default
+      all) reach `max_i |y_i| > bound` after an accepted step stops there with status
+      `DIVERGED` (one max over the state per step: cheap next to the stages).
+    - `status0`, `num_steps0`, `num_rejected0`: the outcome of an earlier phase of the
+      same lanes: lanes not `OK` there keep their status and do not step; the step
+      counters continue from these, and `max_steps` bounds their total.
 
     **Returns:**
 
-    A `LaneResult`. Lanes whose state or error estimate becomes non-finite stop with
-    status `NONFINITE`; lanes still running after `max_steps` attempts get `MAX_STEPS`.
+    A `LaneResult` whose `status` is a `SweepStatus` per lane: `OK` on reaching `t1`,
+    `NONFINITE` when the state or error estimate becomes non-finite, `DIVERGED` (see
+    `bound`), `MAX_STEPS` when `max_steps` attempts (counted from `num_steps0`) did not
+    reach `t1`; `num_steps <= max_steps` always.
     """
     tab = tableau_of(method)
     adaptive = tab.b_error is not None
@@ -178,14 +214,22 @@ def integrate(
         else jnp.full_like(span, dt)
     )
     zero = jnp.zeros(span.shape, jnp.int32)
-    status0 = jnp.where(span > 0, RUNNING, DONE).astype(jnp.int32)
+    nsteps0 = zero if num_steps0 is None else num_steps0.astype(jnp.int32)
+    nrej0 = zero if num_rejected0 is None else num_rejected0.astype(jnp.int32)
+    start = jnp.where(span > 0, _RUNNING, int(SweepStatus.OK)).astype(jnp.int32)
+    if status0 is not None:
+        start = jnp.where(status0 == int(SweepStatus.OK), start, status0).astype(jnp.int32)
+    start = jnp.where(
+        (start == _RUNNING) & (nsteps0 >= max_steps), int(SweepStatus.MAX_STEPS), start
+    ).astype(jnp.int32)
+    n_bound = len(y0) if bound_states is None else bound_states
 
     def cond(c):
-        return jnp.any(c[4] == RUNNING)
+        return jnp.any(c[4] == _RUNNING)
 
     def body(c):
         t, h, y, k, status, nsteps, nrej, obs = c
-        active = status == RUNNING
+        active = status == _RUNNING
         last = h >= t1 - t
         h_use = jnp.where(last, t1 - t, h)
         y1, k_last, err = rk_step(f, tab, y, k, h_use, args)
@@ -209,13 +253,18 @@ def integrate(
             obs = _select(step, observe(t_new, y, obs), obs)
         t = jnp.where(step, t_new, t)
         nsteps = nsteps + active.astype(jnp.int32)
-        status = jnp.where(active & ~finite, NONFINITE, status)
-        status = jnp.where(step & last, DONE, status)
-        status = jnp.where((status == RUNNING) & (nsteps >= max_steps), MAX_STEPS, status)
+        status = jnp.where(active & ~finite, int(SweepStatus.NONFINITE), status)
+        status = jnp.where(step & last, int(SweepStatus.OK), status)
+        if bound is not None:
+            size = functools.reduce(jnp.maximum, [jnp.abs(v) for v in y[:n_bound]])
+            status = jnp.where(step & (size > bound), int(SweepStatus.DIVERGED), status)
+        status = jnp.where(
+            (status == _RUNNING) & (nsteps >= max_steps), int(SweepStatus.MAX_STEPS), status
+        )
         h = jnp.where(active, h_next, h)
         return t, h, y, k, status, nsteps, nrej + (active & ~accept).astype(jnp.int32), obs
 
-    init = (t0, h0, y0, k0, status0, zero, zero, observed0)
+    init = (t0, h0, y0, k0, start, nsteps0, nrej0, observed0)
     t, _, y, _, status, nsteps, nrej, obs = jax.lax.while_loop(cond, body, init)
     return LaneResult(y, obs, t, status, nsteps, nrej)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import sys
 
 import equinox as eqx
@@ -13,28 +15,43 @@ from jaxtyping import Array, Bool, Float, Int
 from ._batching import batch_shape, broadcast_module
 from ._config import require_dtype
 from ._devices import ShardedRunner
-from ._lanes import DONE, MAX_STEPS, NONFINITE
+from ._lanes import SweepStatus
 from ._simulate import DEFAULT_THETA0, _check_types
 from ._sweep_kernel import SweepSettings
-from ._sweep_store import SweepStore
-from ._validation import check_finite, check_positive, is_concrete
+from ._sweep_store import SweepStore, flat_columns
+from ._validation import as_real_array, check_bool, check_int, check_real, is_concrete
 
-# Status codes reported in SweepResult.status.
-_STATUS = {0: "ok", NONFINITE: "non-finite", MAX_STEPS: "max_steps"}
+_METHODS = ("tsit5", "dopri5", "rk4")
+# Means in `summary()`, over the OK trajectories only.
+_MEANS = ("l_final", "gain", "phase_deg", "rms_error", "convergence_time", "num_steps")
 
 
 class SweepResult(eqx.Module):
     """Per-trajectory results of `jf.sweep`, in input order (leading axis N).
 
-    `x_final`, `x_ideal_final` (N, 6) and `theta_hat_final`, `r_hat_final` are the states
-    at `t1`; `l_final = |x - x_ideal|` at `t1`. `gain`, `phase_deg` (and `*_ideal`) are
-    the steady-state response of `y` (`y_ideal`) to `r1`, fitted by least squares over
-    the last whole stimulus periods (single-sine stimuli; NaN otherwise); `rms_error`
-    (`rms_error_ideal`) is the RMS of `e` (`e_ideal`) over the same window.
-    `convergence_time` is the end of the first solver step from which `omega_hat`
-    stays within `band` of the stimulus frequency (inf if it is outside at `t1`).
-    `finite` is False for every trajectory whose solve failed (`status` says why:
-    0 ok, 2 non-finite, 3 max_steps); its metrics are NaN, never silently averaged.
+    **Fields:**
+
+    - `x_final`, `x_ideal_final` (N, 6), `theta_hat_final` (N,), `r_hat_final` (N, 2):
+      the states at `t1`; `l_final = |x - x_ideal|` at `t1`.
+    - `gain`, `phase_deg` (and `*_ideal`): the steady-state response of `y` (`y_ideal`)
+      to `r1`, from exact quadratures over the last whole stimulus periods (single-sine
+      stimuli; NaN otherwise); `rms_error` (`rms_error_ideal`): the RMS of `e`
+      (`e_ideal`) over the same window.
+    - `convergence_time`: the end of the first solver step from which `omega_hat` stays
+      within `band` of the stimulus frequency (inf if it is outside at `t1`).
+    - `ideal_abscissa`: the spectral abscissa of the ideal loop at the stimulus frequency
+      (`jf.spectral_abscissa(model, w0)`); >= 0 means the model itself is unstable there.
+    - `status`: a `jf.SweepStatus` code per trajectory (0 `OK`, 1 `NONFINITE`,
+      2 `MAX_STEPS`, 3 `DIVERGED`, 4 `UNSTABLE`); `finite` is `status == OK`.
+      A trajectory that is not OK has NaN in every floating field above (not in
+      `ideal_abscissa`): a failed solve, or an ideal loop with no steady state, is never
+      a number and never enters `summary()`'s means.
+    - `num_steps`, `num_rejected`: step attempts (<= `max_steps`) and rejected steps.
+    - `inputs`: each trajectory's inputs, one entry per batched field of the model,
+      identifier and stimulus (by field name, e.g. `k4`, `Am`, `freq_hz`), plus `theta0`
+      and `r_hat0`.
+
+    `to_dataframe()` is this as one table, the same as the sweep's Parquet files.
     """
 
     x_final: Float[Array, "N n"]
@@ -49,28 +66,49 @@ class SweepResult(eqx.Module):
     rms_error: Float[Array, " N"]
     rms_error_ideal: Float[Array, " N"]
     convergence_time: Float[Array, " N"]
+    ideal_abscissa: Float[Array, " N"]
     finite: Bool[Array, " N"]
     status: Int[Array, " N"]
     num_steps: Int[Array, " N"]
     num_rejected: Int[Array, " N"]
+    inputs: dict
 
     def summary(self) -> dict:
-        """Counts of failures and means over the finite trajectories only."""
-        finite = np.asarray(self.finite)
+        """`n`, `n_finite`, `counts` (trajectories per status name), `failures` (the
+        counts of the statuses other than ok) and `mean_*` over the OK trajectories
+        only (NaN if there is none)."""
         status = np.asarray(self.status)
+        ok = status == SweepStatus.OK
+        counts = {s.name.lower(): int(np.sum(status == s)) for s in SweepStatus}
         out = {
-            "n": int(finite.size),
-            "n_finite": int(finite.sum()),
-            "failures": {
-                name: int(np.sum(status == code)) for code, name in _STATUS.items() if code != 0
-            },
+            "n": int(status.size),
+            "n_finite": int(ok.sum()),
+            "counts": counts,
+            "failures": {k: v for k, v in counts.items() if k != "ok"},
         }
-        for key in ("l_final", "gain", "phase_deg", "rms_error", "convergence_time"):
-            v = np.asarray(getattr(self, key))[finite]
+        for key in _MEANS:
+            v = np.asarray(getattr(self, key))[ok].astype(np.float64)
             v = v[np.isfinite(v)]
             out[f"mean_{key}"] = float(v.mean()) if v.size else float("nan")
-        out["mean_num_steps"] = float(np.asarray(self.num_steps).mean())
         return out
+
+    def to_dataframe(self):
+        """A `pandas.DataFrame`, one row per trajectory in input order, with the columns
+        of the sweep's Parquet files: `index`, every field (vectors split into `x_final_0`
+        ...) and every input."""
+        import pandas as pd
+
+        fields = {k: np.asarray(getattr(self, k)) for k in result_fields()}
+        n = fields["status"].shape[0]
+        columns = {"index": np.arange(n, dtype=np.int64)}
+        columns.update(flat_columns(fields))
+        columns.update(flat_columns({k: np.asarray(v) for k, v in self.inputs.items()}))
+        return pd.DataFrame(columns)
+
+
+def result_fields() -> tuple[str, ...]:
+    """The per-trajectory fields of `SweepResult`, in order (all but `inputs`)."""
+    return tuple(f.name for f in dataclasses.fields(SweepResult) if f.name != "inputs")
 
 
 def _batch_size(model, identifier, stimulus, theta0) -> int:
@@ -85,7 +123,14 @@ def _batch_size(model, identifier, stimulus, theta0) -> int:
     sizes = {s[0] for s in shapes if s}
     if len(sizes) > 1:
         raise ValueError(f"batch sizes differ: {dict(zip(names, shapes))}")
-    return sizes.pop() if sizes else 1
+    n = sizes.pop() if sizes else 1
+    if n == 0:
+        empty = [name for name, shape in zip(names, shapes) if shape == (0,)]
+        raise ValueError(
+            f"the batch is empty: {', '.join(empty)} with a batch axis of length 0; "
+            "a sweep needs at least one trajectory"
+        )
+    return n
 
 
 def _difficulty(stimulus) -> np.ndarray:
@@ -108,15 +153,102 @@ def _to_host(tree, dtype):
     return jax.tree_util.tree_map(host, tree)
 
 
+def _input_columns(modules, theta0, r_hat0, n) -> dict[str, np.ndarray]:
+    """Every array field of the (broadcast) modules by its name, leading axis N, plus
+    `theta0` and `r_hat0`."""
+    out = {}
+    for module in modules:
+        for f in dataclasses.fields(module):
+            value = getattr(module, f.name)
+            if f.metadata.get("static", False) or not eqx.is_array(value):
+                continue
+            value = np.asarray(value)
+            if value.shape[:1] != (n,):
+                value = np.broadcast_to(value, (n, *value.shape))
+            name = f.name if f.name not in out else f"{type(module).__name__}.{f.name}"
+            out[name] = value
+    out["theta0"], out["r_hat0"] = theta0, r_hat0
+    return out
+
+
 def _check_window(stimulus, t1, fraction):
-    if not (0.0 < fraction <= 1.0):
-        raise ValueError(f"window_fraction must be in (0, 1], got {fraction}")
     w = np.asarray(stimulus.ideal_omega)
-    if is_concrete(stimulus.ideal_omega) and np.any(2 * np.pi / w > t1):
+    if is_concrete(stimulus.ideal_omega) and np.any(2 * np.pi / w > fraction * t1):
         raise ValueError(
-            "t1 must exceed one period of every stimulus, got t1 = "
-            f"{t1} s and a lowest frequency of {w.min() / (2 * np.pi):.4g} Hz"
+            f"t1 = {t1} s is too short: the steady-state window, the last window_fraction = "
+            f"{fraction} of [0, t1], must hold at least one period of every stimulus, and "
+            f"the lowest frequency is {w.min() / (2 * np.pi):.4g} Hz (period "
+            f"{2 * np.pi / w.min():.4g} s)"
         )
+
+
+def _check_devices(devices):
+    if devices is None:
+        return None
+    if isinstance(devices, (str, bytes)) or not hasattr(devices, "__iter__"):
+        raise TypeError(f"devices must be a sequence of jax devices, got {devices!r}")
+    devices = tuple(devices)
+    if not devices:
+        raise ValueError("devices must be a non-empty sequence of jax devices, got none")
+    for d in devices:
+        if not isinstance(d, jax.Device):
+            raise TypeError(f"devices must hold jax devices (jax.devices()), got {d!r}")
+    if len(set(devices)) != len(devices):
+        raise ValueError(f"devices must not repeat a device, got {devices}")
+    return devices
+
+
+def _check_out(out):
+    if out is None:
+        return None
+    if not isinstance(out, (str, os.PathLike)) or isinstance(out, bytes):
+        raise TypeError(f"out must be a directory path (str or os.PathLike), got {out!r}")
+    path = os.fspath(out)
+    if isinstance(path, bytes) or not path:
+        raise ValueError(f"out must be a non-empty directory path, got {out!r}")
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"out={path!r} exists and is not a directory")
+    return path
+
+
+def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, fraction, bound):
+    """The sweep's scalar options, checked and normalised (floats, ints)."""
+    t1 = check_real("t1", t1)
+    if t1 <= 0:
+        raise ValueError(f"t1 must be > 0, got {t1}")
+    if not isinstance(method, str):
+        raise TypeError(f"method must be a string, got {method!r}")
+    if method not in _METHODS:
+        raise ValueError(f"method must be 'tsit5', 'dopri5' or 'rk4', got {method!r}")
+    tol = {}
+    for name, value in (("rtol", rtol), ("atol", atol)):
+        tol[name] = check_real(name, value)
+        if tol[name] <= 0:
+            raise ValueError(f"{name} must be > 0, got {tol[name]}")
+    if method == "rk4":
+        if dt is None:
+            raise ValueError("dt is required with method='rk4' (the fixed step, in s)")
+        dt = check_real("dt", dt)
+        if not 0 < dt < t1:
+            raise ValueError(f"dt must be in (0, t1) = (0, {t1}), got {dt}")
+    elif dt is not None:
+        raise ValueError(
+            f"dt is only used by method='rk4'; the adaptive {method!r} chooses its own steps "
+            "(leave dt=None)"
+        )
+    check_int("max_steps", max_steps, 1)
+    if chunk_size is not None:
+        check_int("chunk_size", chunk_size, 1)
+    band = check_real("band", band)
+    if not 0 < band < 1:
+        raise ValueError(f"band must be in (0, 1) (relative to the frequency), got {band}")
+    fraction = check_real("window_fraction", fraction)
+    if not 0 < fraction <= 1:
+        raise ValueError(f"window_fraction must be in (0, 1], got {fraction}")
+    bound = check_real("divergence_bound", bound)
+    if bound <= 0:
+        raise ValueError(f"divergence_bound must be > 0, got {bound}")
+    return t1, tol["rtol"], tol["atol"], dt, int(max_steps), band, fraction, bound
 
 
 def sweep(
@@ -137,6 +269,7 @@ def sweep(
     max_steps: int = 200_000,
     band: float = 0.02,
     window_fraction: float = 0.5,
+    divergence_bound: float = 1e6,
     sort: bool = True,
     devices=None,
     dtype=jnp.float64,
@@ -146,91 +279,138 @@ def sweep(
     **Arguments:**
 
     - `model`, `identifier`, `stimulus`: modules whose fields carry a leading batch axis
-      N (unbatched ones are broadcast); `theta0` may be a scalar or shape (N,).
-    - `t1`: duration (s) of every trajectory.
-    - `out`: directory; each finished chunk is written there atomically as a Parquet file
-      (load all with `pandas.read_parquet(out)`), and a rerun with the same arguments
-      resumes, recomputing nothing finished.
-    - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device
-      (the fastest here).
+      N (unbatched ones are broadcast); N = 0 is an error.
+    - `t1`: duration (s) of every trajectory; `window_fraction * t1` must hold at least
+      one period of every stimulus.
+    - `theta0`: initial `theta_hat`, shape () or (N,); `r_hat0`: shape (2,) or (N, 2).
+    - `out`: a directory (str or path); each finished chunk is written there atomically
+      as a Parquet file, and a rerun with the same inputs and numerical settings resumes,
+      recomputing only the rows not on disk, whatever `chunk_size`, `devices` or `sort`
+      it uses. `pandas.read_parquet(out).sort_values("index", ignore_index=True)` equals
+      `result.to_dataframe()`: one row per trajectory with column `index` (its input
+      position), every field of `SweepResult` (same status codes, NaN for failed
+      trajectories; vectors as `x_final_0` ...) and every input field. Every chunk is
+      verified on resume (a foreign, edited, truncated or duplicated one is moved to
+      `out/_rejected/` with a warning and recomputed); the run holds a lock on `out`,
+      and a second sweep into the same directory is refused (`RuntimeError` while the
+      first runs, `ValueError` if its inputs differ from the finished one's).
+    - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device.
+    - `progress`: a progress bar on stderr.
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
-      (default) or `"dopri5"`, or fixed-step `"rk4"` with step `dt`. Measured on the
-      benchmark problem (30 s, random gains): the default rtol = atol = 1e-7 leaves errors
-      up to about 1e-5 on `x_final` for the hardest trajectories; 1e-8 keeps all below 1e-6.
-    - `band`: relative band of the `omega_hat` convergence time; `window_fraction`: the
-      steady-state window is the whole stimulus periods within this last fraction of
-      `[0, t1]`.
+      (default) or `"dopri5"` with tolerances `rtol`, `atol` (> 0), or fixed-step
+      `"rk4"` with step `dt` (required there, in (0, t1); an error with the adaptive
+      methods); `max_steps` bounds each trajectory's step attempts. With the default
+      tolerances the error of `x_final` is larger than with 1e-8 (see
+      `benchmarks/sweep_throughput.py` for measurements).
+    - `band`: relative band (in (0, 1)) of the `omega_hat` convergence time;
+      `window_fraction` (in (0, 1]): the steady-state window is the whole stimulus periods
+      within this last fraction of `[0, t1]`.
+    - `divergence_bound`: a trajectory whose state (any entry of the stimulus, identifier,
+      loop or ideal-loop state) exceeds `divergence_bound` times its scale after an
+      accepted step is stopped there with status `DIVERGED`. The scale is the largest of
+      1, `sum_k |A_k| (1 + w_k)` over the stimulus components (amplitude `A_k`,
+      frequency `w_k` in rad/s), `w0^2` and the largest initial state entry.
     - `sort`: group trajectories of similar step counts (by stimulus frequency) into the
       same chunk, so no chunk waits for one hard trajectory; results keep input order.
-    - `devices`: devices to shard each chunk over (default `jax.devices()`: all local
-      CPU devices, or every process's under `jax.distributed`, where each process runs
-      the same call and all receive the full result).
-    - `dtype`: float64 (default) or float32: twice the lanes per vector instruction, about
-      2x faster at equal tolerance, but a rounding floor (measured on the benchmark
-      problem at rtol = atol = 1e-6: median error of `x_final` 2e-6, max 4e-4).
+    - `devices`: a non-empty sequence of devices to shard each chunk over (default
+      `jax.devices()`: all local CPU devices, or every process's under
+      `jax.distributed`, where each process runs the same call, all receive the full
+      result and only process 0 writes to `out`).
+    - `dtype`: float64 (default) or float32 (about twice as fast at equal tolerance, with
+      a rounding floor on the results).
+
+    **Returns:**
+
+    A `SweepResult`, bitwise the same for any `chunk_size`, `devices` or `sort`.
     """
     _check_types(model, identifier, stimulus)
-    check_positive("t1", t1)
-    check_finite("theta0", theta0)
-    n = _batch_size(model, identifier, stimulus, theta0)
+    t1, rtol, atol, dt, max_steps, band, window_fraction, divergence_bound = _check_options(
+        t1, rtol, atol, dt, method, max_steps, chunk_size, band, window_fraction, divergence_bound
+    )
+    check_bool("progress", progress)
+    check_bool("sort", sort)
+    devices = _check_devices(devices)
+    out = _check_out(out)
     dtype = require_dtype("dtype", dtype)
+    theta0 = as_real_array("theta0", theta0)
+    r_hat0 = as_real_array("r_hat0", r_hat0)
+    n = _batch_size(model, identifier, stimulus, theta0)
+    if r_hat0.shape not in ((2,), (n, 2)):
+        raise ValueError(f"r_hat0 must have shape (2,) or (N, 2) = ({n}, 2), got {r_hat0.shape}")
     model, identifier, stimulus = (
         broadcast_module(m, (n,)) for m in _to_host((model, identifier, stimulus), dtype)
     )
-    _check_window(stimulus, float(t1), window_fraction)
-    if method == "rk4" and dt is None:
-        raise ValueError("dt is required with method='rk4'")
-    theta0 = np.broadcast_to(np.asarray(theta0, dtype), (n,))
-    r_hat0 = np.broadcast_to(np.asarray(r_hat0, dtype), (n, 2))
+    _check_window(stimulus, t1, window_fraction)
+    theta0 = np.broadcast_to(theta0.astype(dtype), (n,))
+    r_hat0 = np.broadcast_to(r_hat0.astype(dtype), (n, 2))
     settings = SweepSettings(
         *(
             jnp.asarray(v, dtype)
             for v in (t1, rtol, atol, 0.0 if dt is None else dt, band, window_fraction)
         ),
+        divergence_bound=jnp.asarray(divergence_bound, dtype),
         method=method,
-        max_steps=int(max_steps),
+        max_steps=max_steps,
     )
+    lanes = (model, identifier, stimulus, theta0, r_hat0)
+    inputs = _input_columns((model, identifier, stimulus), theta0, r_hat0, n)
     order = np.argsort(_difficulty(stimulus), kind="stable") if sort else np.arange(n)
     runner = ShardedRunner(settings, devices)
     chunk = chunk_size or 256 * runner.num_devices
-    store = (
-        None
-        if out is None
-        else SweepStore(
-            out,
-            _fingerprint_inputs(
-                (model, identifier, stimulus, theta0, r_hat0, settings, chunk, sort)
-            ),
-            writer=jax.process_index() == 0,
-        )
-    )
-    results = [None] * ((n + chunk - 1) // chunk)
-    finished = _finished_chunks(store, len(results), runner.multiprocess)
-    bar = _progress(len(results), progress)
-    for i in range(len(results)):
-        idx = order[i * chunk : (i + 1) * chunk]
-        results[i] = store.load(i) if finished[i] else None
-        if results[i] is None:
-            lanes = _take((model, identifier, stimulus, theta0, r_hat0), idx)
-            results[i] = runner.run(lanes, size=chunk if len(results) > 1 else None)
+    store = None
+    if out is not None:
+        # Inputs and numerical settings only: chunking, devices and order change nothing.
+        fingerprint = _fingerprint_inputs((lanes, settings, str(dtype)))
+        writer = jax.process_index() == 0
+        store = SweepStore(out, fingerprint, writer=writer, num_rows=n, lock=writer)
+    try:
+        fields = _finished_rows(store, runner, lanes, n)
+        todo = order[~fields.pop(".done")[order]] if fields else order
+        chunks = [todo[i : i + chunk] for i in range(0, todo.size, chunk)]
+        number = store.next_number() if store is not None and store.writer else 0
+        bar = _progress(len(chunks), progress)
+        for k, idx in enumerate(chunks):
+            part = runner.run(_take(lanes, idx), size=chunk if len(chunks) > 1 else None)
+            part = {key: part[key] for key in result_fields()}
             if store is not None:
-                store.save(i, idx, results[i])
-        bar.update(1)
-    bar.close()
-    return _assemble(results, order, n)
+                store.save(number + k, idx, part, {key: v[idx] for key, v in inputs.items()})
+            for key, v in part.items():
+                if key not in fields:
+                    fields[key] = np.zeros((n, *v.shape[1:]), v.dtype)
+                fields[key][idx] = v
+            bar.update(1)
+        bar.close()
+    finally:
+        if store is not None:
+            store.close()
+    return SweepResult(
+        **{k: jax.device_put(fields[k]) for k in result_fields()},
+        inputs={k: jax.device_put(np.ascontiguousarray(v)) for k, v in inputs.items()},
+    )
 
 
-def _finished_chunks(store, count: int, multiprocess: bool) -> np.ndarray:
-    """Which chunks are on disk; under jax.distributed process 0 decides for everyone, so
-    all processes enter the same sharded computations (`out` must be a shared path)."""
+def _finished_rows(store, runner, lanes, n) -> dict[str, np.ndarray]:
+    """The rows already on disk, as full `(n, ...)` arrays plus the mask `".done"`; {}
+    without a store. Under jax.distributed process 0 reads and verifies them and sends
+    them to every process, so all enter the same sharded computations."""
     if store is None:
-        return np.zeros(count, bool)
-    done = np.array([store.has(i) for i in range(count)], bool)
-    if multiprocess:
+        return {}
+    spec = runner.output_spec(_take(lanes, np.arange(1)))
+    spec = {k: spec[k] for k in result_fields()}
+    fields = {k: np.zeros((n, *s.shape[1:]), s.dtype) for k, s in spec.items()}
+    done = np.zeros(n, bool)
+    if store.writer:
+        expect = {k: (tuple(s.shape[1:]), str(np.dtype(s.dtype))) for k, s in spec.items()}
+        index, rows = store.finished(expect)
+        done[index] = True
+        for k, v in rows.items():
+            fields[k][index] = v
+    fields[".done"] = done
+    if runner.multiprocess:
         from jax.experimental import multihost_utils
 
-        done = np.asarray(multihost_utils.broadcast_one_to_all(done))
-    return done
+        fields = {k: np.asarray(v) for k, v in multihost_utils.broadcast_one_to_all(fields).items()}
+    return fields
 
 
 def _take(tree, idx):
@@ -240,22 +420,6 @@ def _take(tree, idx):
 def _fingerprint_inputs(tree) -> list:
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     return [str(treedef)] + [np.asarray(x) if eqx.is_array(x) else repr(x) for x in leaves]
-
-
-def _assemble(results, order, n) -> SweepResult:
-    merged = {k: np.concatenate([np.asarray(r[k]) for r in results]) for k in results[0]}
-    inverse = np.empty(n, dtype=np.int64)
-    inverse[order] = np.arange(n)
-    merged = {k: v[inverse] for k, v in merged.items()}
-    status = np.where(merged["status"] == DONE, 0, merged["status"])
-    finite = status == 0
-    for key in merged:
-        v = merged[key]
-        if np.issubdtype(v.dtype, np.floating):
-            merged[key] = np.where(finite.reshape((-1,) + (1,) * (v.ndim - 1)), v, np.nan)
-    merged["status"] = status
-    merged["finite"] = finite
-    return SweepResult(**{k: jax.device_put(v) for k, v in merged.items()})
 
 
 class _NoBar:

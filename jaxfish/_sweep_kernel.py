@@ -6,6 +6,10 @@ stimulus periods. In the window the state is augmented with quadratures of `y r1
 `y r2/w0` and `e^2` (and the same for the ideal loop), so that gain, phase and RMS error
 are exact integrals of the continuous solution (no sampling). The convergence time of
 `omega_hat` is tracked after every accepted step.
+
+A lane stops early when its state leaves the divergence bound (`_divergence_bound`).
+Each lane's ideal loop is checked for being Hurwitz at the stimulus frequency. Failed
+lanes are masked here, once, so the result in memory and the rows on disk are the same.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._lanes import DONE, as_lanes, integrate
+from ._lanes import SweepStatus, as_lanes, integrate
 from ._steady_state import steady_window
 from ._stimulus import Sine
 from ._system import layout_of, vector_field
@@ -36,6 +40,7 @@ class SweepSettings(eqx.Module):
     dt: Float[Array, ""]
     band: Float[Array, ""]
     window_fraction: Float[Array, ""]
+    divergence_bound: Float[Array, ""]
     method: str = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
 
@@ -94,6 +99,41 @@ def _window_metrics(q: Float[Array, "6 N"], window, amplitude):
     )
 
 
+def _divergence_bound(stimulus, y0, relative):
+    """Per-lane bound on `max_i |y_i|`: `relative` times the lane's own scale, the
+    largest of 1, the stimulus size `sum_k |A_k| (1 + w_k)` (its exosystem states are
+    `A sin` and `A w cos`), `w0^2` (the size of `theta_hat`) and `max_i |y0_i|`."""
+    w, a, _ = stimulus.components()
+    scale = jnp.maximum(jnp.sum(jnp.abs(a) * (1.0 + w), axis=-1), stimulus.ideal_omega**2)
+    scale = jnp.maximum(scale, jnp.max(jnp.abs(y0), axis=1))
+    return relative * jnp.maximum(scale, 1.0)
+
+
+def ideal_abscissa(model, stimulus):
+    """Spectral abscissa of each lane's ideal loop at its stimulus frequency (as
+    `jf.spectral_abscissa`, one matrix per lane, so a lane's value is the same in any
+    chunk)."""
+
+    def one(m, w):
+        return jnp.max(jnp.linalg.eigvals(m.closed_loop_matrix(w)).real)
+
+    return jax.vmap(one)(model, stimulus.ideal_omega)
+
+
+def mask_failures(out: dict[str, Array], status, abscissa) -> dict[str, Array]:
+    """The final status (`UNSTABLE` wherever the ideal loop is not Hurwitz) and NaN in
+    every floating metric of a lane that is not `OK`."""
+    status = jnp.where(abscissa < 0, status, int(SweepStatus.UNSTABLE)).astype(jnp.int32)
+    ok = status == int(SweepStatus.OK)
+    masked = {}
+    for key, v in out.items():
+        if jnp.issubdtype(v.dtype, jnp.floating):
+            v = jnp.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, jnp.nan).astype(v.dtype)
+        masked[key] = v
+    masked.update(status=status, finite=ok, ideal_abscissa=abscissa)
+    return masked
+
+
 def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[str, Array]:
     """Metrics for one chunk of lanes; modules and `y0` carry a leading lane axis."""
     n_lanes, n = y0.shape
@@ -111,6 +151,8 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         atol=settings.atol,
         dt=settings.dt,
         max_steps=settings.max_steps,
+        bound=_divergence_bound(stimulus, y0, settings.divergence_bound),
+        bound_states=n,  # the system's states, not the window's growing quadratures
     )
     observe_step = _convergence_observer(args, settings.band, n)
     lanes = as_lanes(y0)
@@ -134,19 +176,21 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         t1,
         observe=observe_step,
         observed0=first.observed,
+        status0=first.status,
+        num_steps0=first.num_steps,
+        num_rejected0=first.num_rejected,
         **kw,
     )
     y_final = jnp.stack(second.y[:n], axis=1)
     q = jnp.stack(second.y[n:])
-    status = jnp.where(first.status != DONE, first.status, second.status)
     out = _final_metrics(model, identifier, stimulus, y_final, q, t1 - t_w, single)
     out.update(
         convergence_time=second.observed,
-        status=status,
-        num_steps=first.num_steps + second.num_steps,
-        num_rejected=first.num_rejected + second.num_rejected,
+        num_steps=second.num_steps,
+        num_rejected=second.num_rejected,
     )
-    return out
+    abscissa = ideal_abscissa(model, stimulus).astype(y0.dtype)
+    return mask_failures(out, second.status, abscissa)
 
 
 def _final_metrics(model, identifier, stimulus, y_final, q, window, single):

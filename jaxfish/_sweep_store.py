@@ -1,93 +1,311 @@
-"""On-disk results of a sweep: one Parquet file per finished chunk, written atomically.
+"""On-disk results of a sweep: Parquet chunk files that carry their own proof of origin.
 
 Layout of an `out` directory:
 
-- `_manifest.json`: the fingerprint (SHA-256 of every input array and setting), the
-  jaxfish version and the number of trajectories;
-- `chunk-00000.parquet`, ...: one row per trajectory with the column `index` (position
-  in the input batch) and the metrics of `SweepResult`; vector metrics are split into
-  columns `x_final_0` ... `x_final_5`.
+- `_manifest.json`: the sweep's fingerprint (SHA-256 of every input array and numerical
+  setting, not of the chunk size, device count or ordering, which do not change
+  results), the jaxfish version and the number of trajectories. It is created
+  exclusively (`O_CREAT | O_EXCL`), and a sweep holds an exclusive lock on `.lock` for its
+  whole run, so two sweeps never write into one directory: the second is refused.
+- `chunk-00000.parquet`, `chunk-00001.parquet`, ...: each holds the rows of some finished
+  trajectories, in ascending `index` (the position in the input batch), with one column
+  per result field (vector fields split into `x_final_0` ... `x_final_5`) and one per
+  input field. Its Parquet metadata (key `jaxfish`) holds the fingerprint, the input
+  indices of its rows, the shape of every field and a SHA-256 checksum of its data.
+- `_rejected/`: chunk files that failed verification, moved aside with a warning.
 
-`pandas.read_parquet(out)` loads every finished chunk as one table (sort by `index`).
+`pandas.read_parquet(out).sort_values("index", ignore_index=True)` is the sweep in
+input order (the leading `_` and `.` hide the other files from pandas and pyarrow).
 A file appears only complete (written to a temporary name, flushed, then renamed), so a
-killed run leaves either a whole chunk or none, and a rerun recomputes only what is missing.
+killed run leaves whole chunks; a resume verifies every chunk (fingerprint, indices,
+checksum, duplicates) and recomputes the rows of any that fails, whatever chunk size or
+devices either run used. Chunk files without a manifest are an error, not a fresh start.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import json
 import os
 import pathlib
+import warnings
 
 import numpy as np
 
+_META_KEY = b"jaxfish"
+_FORMAT = 2  # of the chunk files and manifest; part of the fingerprint
+_CHUNK_GLOB = "chunk-*.parquet"
+
 
 class SweepStore:
-    def __init__(self, out, fingerprint_parts: list, writer: bool = True):
-        self.writer = writer  # under jax.distributed only process 0 writes
+    """The chunk files of one sweep (or Monte Carlo pass) in the directory `out`.
+
+    **Arguments:**
+
+    - `out`: the directory (created if missing).
+    - `fingerprint_parts`: arrays and values that identify the computation.
+    - `writer`: False on the processes of a `jax.distributed` run other than process 0,
+      which neither lock, nor create, nor write anything.
+    - `num_rows`: the number of trajectories, if known (indices are checked against it).
+    - `lock`: hold an exclusive lock on `out` until `close()`, remove stale temporary
+      files and refuse a second concurrent writer.
+    """
+
+    def __init__(
+        self,
+        out,
+        fingerprint_parts: list,
+        writer: bool = True,
+        *,
+        num_rows: int | None = None,
+        lock: bool = False,
+    ):
+        self.writer = writer
         self.path = pathlib.Path(out)
+        self.num_rows = num_rows
+        self.fingerprint = _digest([f"format {_FORMAT}"] + list(fingerprint_parts))
+        self._lock_fd = None
+        if not writer:
+            return
+        if self.path.exists() and not self.path.is_dir():
+            raise ValueError(f"out={str(self.path)!r} exists and is not a directory")
         self.path.mkdir(parents=True, exist_ok=True)
-        self.fingerprint = _digest(fingerprint_parts)
+        try:
+            if lock:
+                self._lock()
+                for tmp in self.path.glob(".*.tmp"):  # left by a killed run
+                    tmp.unlink(missing_ok=True)
+            self._open_manifest()
+        except BaseException:
+            self.close()
+            raise
+
+    def _lock(self) -> None:
+        fd = os.open(self.path / ".lock", os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            os.close(fd)
+            if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise RuntimeError(
+                    f"out={str(self.path)!r} is in use by another running sweep (its lock "
+                    "is held); wait for it to finish or use another directory"
+                ) from None
+            raise
+        self._lock_fd = fd
+
+    def close(self) -> None:
+        """Release the lock (if held)."""
+        if self._lock_fd is not None:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _open_manifest(self) -> None:
         manifest = self.path / "_manifest.json"
-        if manifest.exists():
-            found = json.loads(manifest.read_text()).get("fingerprint")
-            if found != self.fingerprint:
+        body = {"fingerprint": self.fingerprint, "num_rows": self.num_rows, "format": _FORMAT}
+        if not manifest.exists():
+            if any(self.path.glob(_CHUNK_GLOB)):
                 raise ValueError(
-                    f"out={str(self.path)!r} holds results of a different sweep (inputs or "
-                    "settings differ); use a new directory or delete it"
+                    f"out={str(self.path)!r} holds chunk files but no _manifest.json, so "
+                    "their origin is unknown; use a new directory or delete them"
                 )
-        elif writer:
             from . import __version__
 
-            _atomic_write(
-                manifest,
-                json.dumps(
-                    {"fingerprint": self.fingerprint, "jaxfish": __version__}, indent=1
-                ).encode(),
+            try:
+                fd = os.open(manifest, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                pass  # created by a concurrent writer: compared below
+            else:
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(json.dumps({**body, "jaxfish": __version__}, indent=1).encode())
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                return
+        try:
+            found = json.loads(manifest.read_text())
+        except (OSError, ValueError) as err:
+            raise ValueError(
+                f"out={str(self.path)!r}: its _manifest.json is unreadable ({err}); use a new "
+                "directory or delete it"
+            ) from None
+        if not isinstance(found, dict) or found.get("fingerprint") != self.fingerprint:
+            raise ValueError(
+                f"out={str(self.path)!r} holds results of a different sweep (inputs or "
+                "settings differ); use a new directory or delete it"
             )
+
+    # -- writing ------------------------------------------------------------------
 
     def _file(self, i: int) -> pathlib.Path:
         return self.path / f"chunk-{i:05d}.parquet"
 
-    def has(self, i: int) -> bool:
-        return self._file(i).exists()
-
-    def save(self, i: int, index: np.ndarray, result: dict[str, np.ndarray]) -> None:
+    def save(self, i: int, index: np.ndarray, result: dict[str, np.ndarray], inputs=None):
+        """Write the rows `index` (input positions) of `result` as chunk file `i`; `inputs`
+        (optional) adds input columns."""
         if not self.writer:
             return
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        columns = {"index": np.asarray(index, dtype=np.int64)}
-        for key, value in result.items():
-            value = np.asarray(value)
-            if value.ndim == 1:
-                columns[key] = value
-            else:
-                for j in range(value.shape[1]):
-                    columns[f"{key}_{j}"] = value[:, j]
+        index = np.asarray(index, dtype=np.int64)
+        order = np.argsort(index, kind="stable")
+        fields = {k: np.asarray(v)[order] for k, v in result.items()}
+        columns = {"index": index[order]}
+        columns.update(flat_columns(fields))
+        if inputs is not None:
+            columns.update(flat_columns({k: np.asarray(v)[order] for k, v in inputs.items()}))
+        meta = {
+            "fingerprint": self.fingerprint,
+            "indices": columns["index"].tolist(),
+            "fields": {k: [list(v.shape[1:]), str(v.dtype)] for k, v in fields.items()},
+            "checksum": _checksum(columns),
+        }
+        table = pa.table(columns).replace_schema_metadata({_META_KEY: json.dumps(meta)})
         # Names starting with "." or "_" are skipped by pandas/pyarrow dataset reads.
-        tmp = self.path / f".{self._file(i).name}.{os.getpid()}.tmp"
-        pq.write_table(pa.table(columns), tmp)
+        target = self._file(i)
+        tmp = self.path / f".{target.name}.{os.getpid()}.tmp"
+        pq.write_table(table, tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
-        os.replace(tmp, self._file(i))
+        os.replace(tmp, target)
 
-    def load(self, i: int) -> dict[str, np.ndarray]:
+    def next_number(self) -> int:
+        """The first chunk number after every existing chunk file."""
+        numbers = [_number(p) for p in self.path.glob(_CHUNK_GLOB)]
+        return max([k for k in numbers if k is not None], default=-1) + 1
+
+    # -- reading ------------------------------------------------------------------
+
+    def _read(self, path: pathlib.Path, expect: dict | None):
+        """`(indices, fields)` of a verified chunk file, or the reason it is rejected."""
         import pyarrow.parquet as pq
 
-        table = pq.read_table(self._file(i))
-        cols = {name: table.column(name).to_numpy() for name in table.column_names}
-        cols.pop("index")
-        out: dict[str, list] = {}
-        for name in cols:
-            base, _, j = name.rpartition("_")
-            key = base if j.isdigit() and base else name
-            out.setdefault(key, []).append(cols[name])
-        return {
-            k: v[0] if len(v) == 1 and k in cols else np.stack(v, axis=1) for k, v in out.items()
-        }
+        try:
+            table = pq.read_table(path)
+        except Exception as err:  # truncated or not Parquet at all
+            return f"unreadable ({type(err).__name__})"
+        raw = (table.schema.metadata or {}).get(_META_KEY)
+        if raw is None:
+            return "no jaxfish metadata (not written by a sweep)"
+        try:
+            meta = json.loads(raw)
+            if meta["fingerprint"] != self.fingerprint:
+                return "written by a different sweep (fingerprint differs)"
+            columns = {name: table.column(name).to_numpy() for name in table.column_names}
+            if meta["checksum"] != _checksum(columns):
+                return "its data do not match its checksum (edited or damaged)"
+            index = columns["index"]
+            if index.tolist() != meta["indices"] or np.unique(index).size != index.size:
+                return "its index column does not match its metadata"
+            if (
+                self.num_rows is not None
+                and index.size
+                and not (index.min() >= 0 and index.max() < self.num_rows)
+            ):
+                return "indices outside the sweep"
+            fields = {}
+            for key, (tail, dtype) in meta["fields"].items():
+                if expect is not None and expect.get(key) != (tuple(tail), dtype):
+                    return f"field {key!r} has another shape or dtype than this sweep's"
+                names = list(flat_columns({key: np.zeros((0, *tail))}))
+                parts = [columns[name] for name in names]
+                v = parts[0] if not tail else np.stack(parts, axis=1)
+                fields[key] = v.reshape((index.size, *tail)).astype(dtype, copy=False)
+            if expect is not None and set(expect) != set(fields):
+                return "its fields are not this sweep's"
+        except (KeyError, TypeError, ValueError) as err:
+            return f"malformed ({type(err).__name__}: {err})"
+        return index, fields
+
+    def _reject(self, path: pathlib.Path, reason: str) -> None:
+        warnings.warn(
+            f"sweep store {str(self.path)!r}: chunk {path.name} is {reason}; moved to "
+            "_rejected/ and its rows will be recomputed",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        if self.writer:
+            rejected = self.path / "_rejected"
+            rejected.mkdir(exist_ok=True)
+            os.replace(path, rejected / f"{path.name}.{os.getpid()}")
+
+    def finished(self, expect: dict | None = None):
+        """Every verified row on disk: `(indices, fields)`, fields keyed by name with a
+        leading row axis. A chunk file that fails verification (foreign, edited,
+        truncated, or holding rows another file already holds) is moved to `_rejected/`
+        with a warning. `expect` maps field names to `(trailing shape, dtype)`."""
+        indices, parts = [], []
+        seen: set[int] = set()
+        for path in sorted(self.path.glob(_CHUNK_GLOB)):
+            got = self._read(path, expect)
+            if isinstance(got, str):
+                self._reject(path, got)
+                continue
+            index, fields = got
+            if seen.intersection(index.tolist()):
+                self._reject(path, "a duplicate: another chunk holds some of its rows")
+                continue
+            seen.update(index.tolist())
+            indices.append(index)
+            parts.append(fields)
+        if not parts:
+            return np.zeros(0, np.int64), {}
+        merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return np.concatenate(indices), merged
+
+    # -- chunk-number access (Monte Carlo passes) ---------------------------------
+
+    def has(self, i: int) -> bool:
+        return self._file(i).exists()
+
+    def load(self, i: int) -> dict[str, np.ndarray] | None:
+        """The fields of chunk file `i` in its rows' order, or None (recompute) if it is
+        missing or fails verification (then moved aside with a warning)."""
+        path = self._file(i)
+        if not path.exists():
+            return None
+        got = self._read(path, None)
+        if isinstance(got, str):
+            self._reject(path, got)
+            return None
+        return got[1]
+
+
+def flat_columns(fields: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """One 1-D column per entry: `x` (N,) stays `x`, `x` (N, 6) gives `x_0` ... `x_5`,
+    `Am` (N, 2, 2) gives `Am_0_0` ... `Am_1_1` (row-major)."""
+    out = {}
+    for key, v in fields.items():
+        v = np.asarray(v)
+        if v.ndim == 1:
+            out[key] = v
+            continue
+        for pos in np.ndindex(*v.shape[1:]):
+            out[key + "".join(f"_{j}" for j in pos)] = v[(slice(None), *pos)]
+    return out
+
+
+def _number(path: pathlib.Path) -> int | None:
+    digits = path.name[len("chunk-") : -len(".parquet")]
+    return int(digits) if digits.isdigit() else None
+
+
+def _checksum(columns: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name, v in columns.items():
+        v = np.ascontiguousarray(v)
+        h.update(f"{name}:{v.dtype.str}:{v.shape}".encode())
+        h.update(v.tobytes())
+    return h.hexdigest()
 
 
 def _digest(parts: list) -> str:
@@ -99,12 +317,3 @@ def _digest(parts: list) -> str:
         else:
             h.update(repr(p).encode())
     return h.hexdigest()
-
-
-def _atomic_write(path: pathlib.Path, data: bytes) -> None:
-    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)

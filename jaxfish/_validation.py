@@ -99,3 +99,46 @@ def _show(v: np.ndarray) -> str:
         return repr(v.item())
     bad = v[~np.isfinite(v)] if not np.all(np.isfinite(v)) else v
     return f"array of shape {v.shape} (e.g. {bad.ravel()[0]!r})"
+
+
+def check_real(name: str, value: Any) -> float:
+    """A real, finite number (Python or numpy scalar, or a 0-d array; not a bool or a
+    string), as a float; `TypeError`/`ValueError` naming `name` otherwise."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    try:
+        v = np.asarray(value)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a real number, got {value!r}") from err
+    if v.ndim != 0:
+        raise ValueError(f"{name} must be a scalar, got shape {v.shape}")
+    if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    if not np.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {v.item()!r}")
+    return float(v)
+
+
+def check_bool(name: str, value: Any) -> bool:
+    """A Python or numpy bool; `TypeError` naming `name` otherwise."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a bool, got {value!r}")
+    return bool(value)
+
+
+def as_real_array(name: str, value: Any) -> np.ndarray:
+    """`value` as a finite real numpy array (integers allowed, not bools or strings);
+    `TypeError`/`ValueError` naming `name` otherwise. Runs no JAX operation."""
+    if isinstance(value, (str, bytes)) or value is None:
+        raise TypeError(f"{name} must be a real number or array, got {value!r}")
+    try:
+        v = np.asarray(value)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a real number or array, got {value!r}") from err
+    if v.dtype == np.bool_ or not (
+        np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)
+    ):
+        raise TypeError(f"{name} must be real-valued, got dtype {v.dtype}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be finite, got {_show(v)}")
+    return v
