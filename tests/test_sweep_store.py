@@ -1,0 +1,132 @@
+"""The Parquet store of `jf.sweep`: verified chunks, one sweep per directory."""
+
+import json
+import shutil
+import threading
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+import jaxfish as jf
+
+FREQ = np.array([0.5, 0.9, 1.3, 0.7, 1.1, 1.6])
+KW = dict(t1=10.0, progress=False, chunk_size=2)
+
+
+def _args(k4=2.0):
+    return jf.TrackingModel(k4=k4), jf.AdaptiveIdentifier(), jf.Sine(FREQ)
+
+
+@pytest.fixture(scope="module")
+def clean():
+    return jf.sweep(*_args(), progress=False, t1=10.0)
+
+
+def _assert_same(a, b):
+    for name in jf.SweepResult.__dataclass_fields__:
+        if name != "inputs":
+            np.testing.assert_array_equal(
+                np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), err_msg=name
+            )
+
+
+def _table(out):
+    return pd.read_parquet(out).sort_values("index", ignore_index=True)
+
+
+def _duplicate(out, files, tmp_path):
+    shutil.copy(files[0], files[2])  # a chunk copied over another
+
+
+def _edit(out, files, tmp_path):
+    table = pq.read_table(files[1])  # keeps the jaxfish metadata, changes one gain
+    gain = table.column("gain").to_numpy().copy()
+    gain[0] *= 1.01
+    table = table.set_column(table.column_names.index("gain"), "gain", [gain])
+    pq.write_table(table, files[1])
+
+
+def _truncate(out, files, tmp_path):
+    data = files[1].read_bytes()
+    files[1].write_bytes(data[: len(data) // 2])
+
+
+def _foreign(out, files, tmp_path):
+    other = tmp_path / "other"
+    jf.sweep(*_args(k4=2.5), out=other, **KW)
+    shutil.copy(sorted(other.glob("chunk-*.parquet"))[0], files[0])
+
+
+@pytest.mark.parametrize(
+    "damage, reason",
+    [
+        (_duplicate, "duplicate"),
+        (_edit, "checksum"),
+        (_truncate, "unreadable"),
+        (_foreign, "different sweep"),
+    ],
+)
+def test_damaged_chunk_is_detected_and_recomputed(tmp_path, clean, damage, reason):
+    out = tmp_path / "sweep"
+    jf.sweep(*_args(), out=out, **KW)
+    files = sorted(out.glob("chunk-*.parquet"))
+    assert len(files) == 3
+    damage(out, files, tmp_path)
+    with pytest.warns(RuntimeWarning, match=reason):
+        resumed = jf.sweep(*_args(), out=out, **KW)
+    _assert_same(resumed, clean)
+    assert len(list((out / "_rejected").iterdir())) == 1
+    table = _table(out)  # the damaged file is out of the table, its rows recomputed
+    pd.testing.assert_frame_equal(table, clean.to_dataframe())
+
+
+def test_chunks_without_manifest_are_an_error(tmp_path):
+    out = tmp_path / "sweep"
+    jf.sweep(*_args(), out=out, **KW)
+    (out / "_manifest.json").unlink()
+    with pytest.raises(ValueError, match="no _manifest.json"):
+        jf.sweep(*_args(), out=out, **KW)
+
+
+def test_other_sweep_and_stale_temp_files(tmp_path, clean):
+    out = tmp_path / "sweep"
+    jf.sweep(*_args(), out=out, **KW)
+    stale = out / ".chunk-00007.parquet.12345.tmp"
+    stale.write_bytes(b"half a chunk")
+    with pytest.raises(ValueError, match="different sweep"):
+        jf.sweep(*_args(k4=2.5), out=out, **KW)
+    # Chunk size and sort do not enter the fingerprint: the finished run is reused.
+    again = jf.sweep(*_args(), out=out, t1=10.0, progress=False, chunk_size=5, sort=False)
+    _assert_same(again, clean)
+    assert not stale.exists()
+    assert json.loads((out / "_manifest.json").read_text())["num_rows"] == FREQ.size
+
+
+def test_two_sweeps_started_at_once_never_mix(tmp_path):
+    kw = dict(t1=5.0, progress=False, chunk_size=2)
+    k4s = (1.5, 2.5)
+    refs = [jf.sweep(*_args(k), **kw).to_dataframe() for k in k4s]
+    for rep in range(20):
+        out = tmp_path / f"race{rep}"
+        barrier = threading.Barrier(2)
+        outcome = [None, None]
+
+        def run(i):
+            barrier.wait()
+            try:
+                outcome[i] = jf.sweep(*_args(k4s[i]), out=out, **kw)
+            except (RuntimeError, ValueError) as err:
+                outcome[i] = err
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        won = [i for i in range(2) if isinstance(outcome[i], jf.SweepResult)]
+        assert len(won) == 1, outcome
+        err = outcome[1 - won[0]]
+        assert isinstance(err, Exception) and str(out) in str(err)
+        pd.testing.assert_frame_equal(_table(out), refs[won[0]])
