@@ -147,11 +147,12 @@ def test_nonfinite_trajectories_are_flagged_not_averaged():
         max_steps=20_000,
     )
     assert list(np.asarray(res.finite)) == [True, False, True]
-    assert int(res.status[1]) in (2, 3)
+    failed = (jf.SweepStatus.NONFINITE, jf.SweepStatus.MAX_STEPS, jf.SweepStatus.DIVERGED)
+    assert int(res.status[1]) in failed and int(res.status[0]) == jf.SweepStatus.OK
     assert np.isnan(float(res.gain[1])) and np.isnan(float(res.l_final[1]))
     s = res.summary()
     assert s["n_finite"] == 2 and sum(s["failures"].values()) == 1
-    assert np.isfinite(s["mean_gain"])
+    assert s["mean_gain"] == float(np.mean(np.asarray(res.gain)[[0, 2]]))
 
 
 def test_fixed_step_rk4_and_float32(batch, result):
@@ -177,7 +178,7 @@ def test_bad_sweep_arguments():
     m, i = jf.TrackingModel(), jf.AdaptiveIdentifier()
     with pytest.raises(ValueError, match="batch sizes differ"):
         jf.sweep(jf.TrackingModel(k4=np.ones(3)), i, jf.Sine(np.ones(4)), t1=10.0)
-    with pytest.raises(ValueError, match="t1 must exceed one period"):
+    with pytest.raises(ValueError, match="t1 = 10.0 s is too short"):
         jf.sweep(m, i, jf.Sine(0.05), t1=10.0)
     with pytest.raises(ValueError, match="dt is required"):
         jf.sweep(m, i, jf.Sine(0.5), t1=10.0, method="rk4")
@@ -198,7 +199,7 @@ _SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_resume_after_sigkill_recomputes_nothing_finished(tmp_path):
+def test_resume_after_sigkill_with_other_chunks_and_devices_is_bitwise_clean(tmp_path):
     out = tmp_path / "sweep"
     proc = subprocess.Popen([sys.executable, "-c", _SCRIPT, str(out)])
     deadline = time.time() + 240
@@ -209,19 +210,23 @@ def test_resume_after_sigkill_recomputes_nothing_finished(tmp_path):
     done = sorted(out.glob("chunk-*.parquet"))
     assert 2 <= len(done) < 6, "the run was not interrupted mid-way"
     stamps = {p.name: p.stat().st_mtime_ns for p in done}
+    rows_done = len(pd.read_parquet(out))
     f = np.linspace(0.2, 2.0, 12)
-    kw = dict(t1=20.0, chunk_size=2, progress=False, rtol=1e-9, atol=1e-9)
+    kw = dict(t1=20.0, progress=False, rtol=1e-9, atol=1e-9)
     args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(f))
-    resumed = jf.sweep(*args, out=out, **kw)
+    # Another chunk size and one device instead of two: the finished rows are reused.
+    resumed = jf.sweep(*args, out=out, chunk_size=3, devices=jax.devices()[:1], **kw)
     for p in done:  # finished chunks were read, not rewritten
         assert p.stat().st_mtime_ns == stamps[p.name]
-    assert len(list(out.glob("chunk-*.parquet"))) == 6
+    new = [p for p in out.glob("chunk-*.parquet") if p.name not in stamps]
+    assert sum(len(pd.read_parquet(p)) for p in new) == 12 - rows_done
     fresh = jf.sweep(*args, **kw)
-    for name in ("x_final", "gain", "convergence_time", "num_steps"):
-        np.testing.assert_array_equal(
-            np.asarray(getattr(resumed, name)), np.asarray(getattr(fresh, name)), err_msg=name
-        )
-    table = pd.read_parquet(out).sort_values("index")
-    assert_allclose(table["gain"].to_numpy(), fresh.gain, rtol=0, atol=0)
+    for name in jf.SweepResult.__dataclass_fields__:
+        if name != "inputs":
+            np.testing.assert_array_equal(
+                np.asarray(getattr(resumed, name)), np.asarray(getattr(fresh, name)), err_msg=name
+            )
+    table = pd.read_parquet(out).sort_values("index", ignore_index=True)
+    pd.testing.assert_frame_equal(table, fresh.to_dataframe())
     with pytest.raises(ValueError, match="different sweep"):
         jf.sweep(jf.TrackingModel(k4=3.0), *args[1:], out=out, **kw)
