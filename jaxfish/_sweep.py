@@ -371,9 +371,14 @@ def sweep(
         bar = _progress(len(chunks), progress)
         for k, idx in enumerate(chunks):
             part = runner.run(_take(lanes, idx), size=chunk if len(chunks) > 1 else None)
-            part = {key: part[key] for key in result_fields()}
             if store is not None:
-                store.save(number + k, idx, part, {key: v[idx] for key, v in inputs.items()})
+                rows = np.argsort(idx, kind="stable")  # each file's rows in input order
+                store.save(
+                    number + k,
+                    idx[rows],
+                    {key: part[key][rows] for key in result_fields()},
+                    {key: v[idx[rows]] for key, v in inputs.items()},
+                )
             for key, v in part.items():
                 if key not in fields:
                     fields[key] = np.zeros((n, *v.shape[1:]), v.dtype)
@@ -409,7 +414,8 @@ def _finished_rows(store, runner, lanes, n) -> dict[str, np.ndarray]:
     if runner.multiprocess:
         from jax.experimental import multihost_utils
 
-        fields = {k: np.asarray(v) for k, v in multihost_utils.broadcast_one_to_all(fields).items()}
+        sent = multihost_utils.broadcast_one_to_all(fields)
+        fields = {k: np.array(v) for k, v in sent.items()}  # writable copies
     return fields
 
 

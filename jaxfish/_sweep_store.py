@@ -149,20 +149,18 @@ class SweepStore:
         return self.path / f"chunk-{i:05d}.parquet"
 
     def save(self, i: int, index: np.ndarray, result: dict[str, np.ndarray], inputs=None):
-        """Write the rows `index` (input positions) of `result` as chunk file `i`; `inputs`
-        (optional) adds input columns."""
+        """Write the rows `index` (input positions) of `result`, in the given order, as
+        chunk file `i`; `inputs` (optional) adds input columns."""
         if not self.writer:
             return
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        index = np.asarray(index, dtype=np.int64)
-        order = np.argsort(index, kind="stable")
-        fields = {k: np.asarray(v)[order] for k, v in result.items()}
-        columns = {"index": index[order]}
+        fields = {k: np.asarray(v) for k, v in result.items()}
+        columns = {"index": np.asarray(index, dtype=np.int64)}
         columns.update(flat_columns(fields))
         if inputs is not None:
-            columns.update(flat_columns({k: np.asarray(v)[order] for k, v in inputs.items()}))
+            columns.update(flat_columns({k: np.asarray(v) for k, v in inputs.items()}))
         meta = {
             "fingerprint": self.fingerprint,
             "indices": columns["index"].tolist(),

@@ -6,6 +6,7 @@ import sys
 import textwrap
 
 import numpy as np
+import pandas as pd
 
 import jaxfish as jf
 
@@ -22,10 +23,13 @@ _WORKER = textwrap.dedent("""
     import jaxfish as jf
     assert jax.device_count() == 2 and jax.local_device_count() == 1
     f = np.linspace(0.2, 2.0, 20)
-    res = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(f), t1=15.0,
-                   chunk_size=16, progress=False)
+    args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(f))
+    res = jf.sweep(*args, t1=15.0, chunk_size=16, progress=False, out=f"{out}/store")
+    # A rerun: process 0 reads and verifies the store and sends the rows to process 1.
+    again = jf.sweep(*args, t1=15.0, chunk_size=16, progress=False, out=f"{out}/store")
     np.savez(f"{out}/p{pid}.npz", x=np.asarray(res.x_final), gain=np.asarray(res.gain),
-             steps=np.asarray(res.num_steps))
+             steps=np.asarray(res.num_steps), x_again=np.asarray(again.x_final),
+             status_again=np.asarray(again.status))
     jax.distributed.shutdown()
 """)
 
@@ -59,3 +63,8 @@ def test_two_processes_match_one_process(tmp_path):
         np.testing.assert_array_equal(got["x"], np.asarray(ref.x_final))
         np.testing.assert_array_equal(got["gain"], np.asarray(ref.gain))
         np.testing.assert_array_equal(got["steps"], np.asarray(ref.num_steps))
+        np.testing.assert_array_equal(got["x_again"], np.asarray(ref.x_final))
+        np.testing.assert_array_equal(got["status_again"], np.asarray(ref.status))
+    # Only process 0 wrote: each row once, the same as the one-process result.
+    table = pd.read_parquet(tmp_path / "store").sort_values("index", ignore_index=True)
+    pd.testing.assert_frame_equal(table, ref.to_dataframe())
