@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from ._sweep_kernel import SweepSettings, run_chunk
+from ._sweep_kernel import SweepSettings, finalize, run_chunk
 from ._system import initial_state
 
 # Lanes per device are padded to a multiple of this: whole unrolled AVX-512 loop bodies,
@@ -71,11 +71,13 @@ class ShardedRunner:
     def output_spec(self, lanes) -> dict[str, jax.ShapeDtypeStruct]:
         """Shapes and dtypes of `run`'s results for `lanes` (traced, not run)."""
         dynamic, static = eqx.partition(self.settings, eqx.is_array)
-        return jax.eval_shape(lambda *a: _chunk_program(*a, dynamic, static), *lanes)
+        raw = jax.eval_shape(lambda *a: _chunk_program(*a, dynamic, static), *lanes)
+        rows = finalize({k: np.zeros(v.shape, v.dtype) for k, v in raw.items()})
+        return {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in rows.items()}
 
     def run(self, lanes, size: int | None = None) -> dict[str, np.ndarray]:
         """Results for `lanes = (model, identifier, stimulus, theta0, r_hat0)` (leading
-        lane axis), in order.
+        lane axis), in order, finalized (`_sweep_kernel.finalize`).
 
         Lanes are padded (by repeating the last) to `size` and to whole blocks of
         `_LANE_BLOCK` per device, and dealt round-robin to the devices so that each gets
@@ -103,4 +105,4 @@ class ShardedRunner:
             out = {k: np.concatenate(list(v)) for k, v in gathered.items()}
         inverse = np.empty(total, dtype=np.int64)
         inverse[deal] = np.arange(total)
-        return {k: v[inverse][:n] for k, v in out.items()}
+        return finalize({k: v[inverse][:n] for k, v in out.items()})

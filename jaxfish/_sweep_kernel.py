@@ -8,8 +8,9 @@ are exact integrals of the continuous solution (no sampling). The convergence ti
 `omega_hat` is tracked after every accepted step.
 
 A lane stops early when its state leaves the divergence bound (`_divergence_bound`).
-Each lane's ideal loop is checked for being Hurwitz at the stimulus frequency. Failed
-lanes are masked here, once, so the result in memory and the rows on disk are the same.
+`finalize` checks each lane's ideal loop for being Hurwitz at the stimulus frequency and
+masks failed lanes, once per chunk, so the result in memory and the rows on disk are the
+same.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._lanes import SweepStatus, as_lanes, integrate
@@ -109,28 +111,30 @@ def _divergence_bound(stimulus, y0, relative):
     return relative * jnp.maximum(scale, 1.0)
 
 
-def ideal_abscissa(model, stimulus):
-    """Spectral abscissa of each lane's ideal loop at its stimulus frequency (as
-    `jf.spectral_abscissa`, one matrix per lane, so a lane's value is the same in any
-    chunk)."""
-
-    def one(m, w):
-        return jnp.max(jnp.linalg.eigvals(m.closed_loop_matrix(w)).real)
-
-    return jax.vmap(one)(model, stimulus.ideal_omega)
+def ideal_loop_matrices(model, stimulus):
+    """Each lane's ideal closed-loop matrix at its stimulus frequency, `(N, n, n)`."""
+    return jax.vmap(lambda m, w: m.closed_loop_matrix(w))(model, stimulus.ideal_omega)
 
 
-def mask_failures(out: dict[str, Array], status, abscissa) -> dict[str, Array]:
-    """The final status (`UNSTABLE` wherever the ideal loop is not Hurwitz) and NaN in
-    every floating metric of a lane that is not `OK`."""
-    status = jnp.where(abscissa < 0, status, int(SweepStatus.UNSTABLE)).astype(jnp.int32)
+def finalize(out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A chunk's raw results -> its rows: `ideal_abscissa` from the matrices (numpy's
+    LAPACK, one matrix at a time, so a lane's value does not depend on its chunk, and no
+    LAPACK call runs inside the devices' concurrent programs), the final status
+    (`UNSTABLE` wherever the ideal loop is not Hurwitz, else the solver's), `finite`, and
+    NaN in every floating field of a lane that is not `OK`. Applied once per computed
+    chunk, before the rows go to memory or to disk."""
+    out = dict(out)
+    mats = out.pop("ideal_loop_matrix")
+    abscissa = np.max(np.linalg.eigvals(mats).real, axis=-1).astype(mats.dtype)
+    unstable = ~(abscissa < 0)  # NaN counts as not Hurwitz
+    status = np.where(unstable, int(SweepStatus.UNSTABLE), out.pop("status")).astype(np.int32)
     ok = status == int(SweepStatus.OK)
     masked = {}
     for key, v in out.items():
-        if jnp.issubdtype(v.dtype, jnp.floating):
-            v = jnp.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, jnp.nan).astype(v.dtype)
+        if np.issubdtype(v.dtype, np.floating):
+            v = np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, np.nan).astype(v.dtype)
         masked[key] = v
-    masked.update(status=status, finite=ok, ideal_abscissa=abscissa)
+    masked.update(ideal_abscissa=abscissa, finite=ok, status=status)
     return masked
 
 
@@ -189,8 +193,8 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         num_steps=second.num_steps,
         num_rejected=second.num_rejected,
     )
-    abscissa = ideal_abscissa(model, stimulus).astype(y0.dtype)
-    return mask_failures(out, second.status, abscissa)
+    out.update(status=second.status, ideal_loop_matrix=ideal_loop_matrices(model, stimulus))
+    return out
 
 
 def _final_metrics(model, identifier, stimulus, y_final, q, window, single):
