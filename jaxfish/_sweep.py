@@ -225,6 +225,8 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
         tol[name] = check_real(name, value)
         if tol[name] <= 0:
             raise ValueError(f"{name} must be > 0, got {tol[name]}")
+    if tol["rtol"] >= 1:  # a relative error of 100% or more controls nothing
+        raise ValueError(f"rtol must be < 1, got {tol['rtol']}")
     if method == "rk4":
         if dt is None:
             raise ValueError("dt is required with method='rk4' (the fixed step, in s)")
@@ -297,7 +299,7 @@ def sweep(
     - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device.
     - `progress`: a progress bar on stderr.
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
-      (default) or `"dopri5"` with tolerances `rtol`, `atol` (> 0), or fixed-step
+      (default) or `"dopri5"` with tolerances `rtol` (in (0, 1)) and `atol` (> 0), or fixed-step
       `"rk4"` with step `dt` (required there, in (0, t1); an error with the adaptive
       methods); `max_steps` bounds each trajectory's step attempts. With the default
       tolerances the error of `x_final` is larger than with 1e-8 (see

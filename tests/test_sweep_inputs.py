@@ -28,6 +28,7 @@ CASES = [
     ("t1", ValueError, dict(t1=[10.0, 20.0])),
     ("rtol", ValueError, dict(rtol=-1.0)),
     ("rtol", ValueError, dict(rtol=0.0)),
+    ("rtol", ValueError, dict(rtol=1.0)),
     ("rtol", ValueError, dict(rtol=float("nan"))),
     ("rtol", ValueError, dict(rtol=float("inf"))),
     ("rtol", TypeError, dict(rtol="1e-7")),
