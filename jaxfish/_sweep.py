@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import pathlib
 import sys
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -19,7 +21,7 @@ from ._lanes import SweepStatus
 from ._simulate import DEFAULT_THETA0, _check_types
 from ._sweep_kernel import SweepSettings
 from ._sweep_store import SweepStore, flat_columns
-from ._validation import as_real_array, check_bool, check_int, check_real, is_concrete
+from ._validation import check_int, is_concrete
 
 _METHODS = ("tsit5", "dopri5", "rk4")
 # Means in `summary()`, over the OK trajectories only.
@@ -171,6 +173,50 @@ def _input_columns(modules, theta0, r_hat0, n) -> dict[str, np.ndarray]:
     return out
 
 
+def _real_number(name: str, value: Any) -> float:
+    """A real, finite number (Python or numpy scalar, or a 0-d array; not a bool or a
+    string), as a float; `TypeError`/`ValueError` naming `name` otherwise."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    try:
+        v = np.asarray(value)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a real number, got {value!r}") from err
+    if v.ndim != 0:
+        raise ValueError(f"{name} must be a scalar, got shape {v.shape}")
+    if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    if not np.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {v.item()!r}")
+    return float(v)
+
+
+def _bool_option(name: str, value: Any) -> bool:
+    """A Python or numpy bool; `TypeError` naming `name` otherwise."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a bool, got {value!r}")
+    return bool(value)
+
+
+def _real_array(name: str, value: Any) -> np.ndarray:
+    """`value` as a finite real numpy array (integers allowed, not bools or strings);
+    `TypeError`/`ValueError` naming `name` otherwise. Runs no JAX operation."""
+    if isinstance(value, (str, bytes)) or value is None:
+        raise TypeError(f"{name} must be a real number or array, got {value!r}")
+    try:
+        v = np.asarray(value)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a real number or array, got {value!r}") from err
+    if v.dtype == np.bool_ or not (
+        np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)
+    ):
+        raise TypeError(f"{name} must be real-valued, got dtype {v.dtype}")
+    if not np.all(np.isfinite(v)):
+        bad = v[~np.isfinite(v)].ravel()[0]
+        raise ValueError(f"{name} must be finite, got {bad!r} in shape {v.shape}")
+    return v
+
+
 def _check_window(stimulus, t1, fraction):
     w = np.asarray(stimulus.ideal_omega)
     if is_concrete(stimulus.ideal_omega) and np.any(2 * np.pi / w > fraction * t1):
@@ -206,14 +252,17 @@ def _check_out(out):
     path = os.fspath(out)
     if isinstance(path, bytes) or not path:
         raise ValueError(f"out must be a non-empty directory path, got {out!r}")
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise ValueError(f"out={path!r} exists and is not a directory")
+    for p in (path, *map(str, pathlib.Path(path).parents)):
+        if os.path.exists(p):  # the nearest existing ancestor must be a directory
+            if not os.path.isdir(p):
+                raise ValueError(f"out={path!r}: {p!r} exists and is not a directory")
+            break
     return path
 
 
 def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, fraction, bound):
     """The sweep's scalar options, checked and normalised (floats, ints)."""
-    t1 = check_real("t1", t1)
+    t1 = _real_number("t1", t1)
     if t1 <= 0:
         raise ValueError(f"t1 must be > 0, got {t1}")
     if not isinstance(method, str):
@@ -222,7 +271,7 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
         raise ValueError(f"method must be 'tsit5', 'dopri5' or 'rk4', got {method!r}")
     tol = {}
     for name, value in (("rtol", rtol), ("atol", atol)):
-        tol[name] = check_real(name, value)
+        tol[name] = _real_number(name, value)
         if tol[name] <= 0:
             raise ValueError(f"{name} must be > 0, got {tol[name]}")
     if tol["rtol"] >= 1:  # a relative error of 100% or more controls nothing
@@ -230,7 +279,7 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
     if method == "rk4":
         if dt is None:
             raise ValueError("dt is required with method='rk4' (the fixed step, in s)")
-        dt = check_real("dt", dt)
+        dt = _real_number("dt", dt)
         if not 0 < dt < t1:
             raise ValueError(f"dt must be in (0, t1) = (0, {t1}), got {dt}")
     elif dt is not None:
@@ -241,13 +290,13 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
     check_int("max_steps", max_steps, 1)
     if chunk_size is not None:
         check_int("chunk_size", chunk_size, 1)
-    band = check_real("band", band)
+    band = _real_number("band", band)
     if not 0 < band < 1:
         raise ValueError(f"band must be in (0, 1) (relative to the frequency), got {band}")
-    fraction = check_real("window_fraction", fraction)
+    fraction = _real_number("window_fraction", fraction)
     if not 0 < fraction <= 1:
         raise ValueError(f"window_fraction must be in (0, 1], got {fraction}")
-    bound = check_real("divergence_bound", bound)
+    bound = _real_number("divergence_bound", bound)
     if bound <= 0:
         raise ValueError(f"divergence_bound must be > 0, got {bound}")
     return t1, tol["rtol"], tol["atol"], dt, int(max_steps), band, fraction, bound
@@ -329,13 +378,13 @@ def sweep(
     t1, rtol, atol, dt, max_steps, band, window_fraction, divergence_bound = _check_options(
         t1, rtol, atol, dt, method, max_steps, chunk_size, band, window_fraction, divergence_bound
     )
-    check_bool("progress", progress)
-    check_bool("sort", sort)
+    _bool_option("progress", progress)
+    _bool_option("sort", sort)
     devices = _check_devices(devices)
     out = _check_out(out)
     dtype = require_dtype("dtype", dtype)
-    theta0 = as_real_array("theta0", theta0)
-    r_hat0 = as_real_array("r_hat0", r_hat0)
+    theta0 = _real_array("theta0", theta0)
+    r_hat0 = _real_array("r_hat0", r_hat0)
     n = _batch_size(model, identifier, stimulus, theta0)
     if r_hat0.shape not in ((2,), (n, 2)):
         raise ValueError(f"r_hat0 must have shape (2,) or (N, 2) = ({n}, 2), got {r_hat0.shape}")

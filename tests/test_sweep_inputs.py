@@ -109,6 +109,8 @@ def test_out_that_is_a_file_is_named(tmp_path):
     path.write_bytes(b"not a directory")
     with pytest.raises(ValueError, match="out=.*not a directory"):
         jf.sweep(*_args(), out=path, **GOOD)
+    with pytest.raises(ValueError, match="out=.*not a directory"):
+        jf.sweep(*_args(), out=path / "sub", **GOOD)
     assert path.read_bytes() == b"not a directory"
 
 
