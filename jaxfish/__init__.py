@@ -49,6 +49,7 @@ from ._identifier_only import (
     IdentifierTrajectory as IdentifierTrajectory,
     simulate_identifier as simulate_identifier,
 )
+from ._lanes import SweepStatus as SweepStatus
 from ._limbs import (
     LIMBS_FREQ_HZ as LIMBS_FREQ_HZ,
     LimbsBatch as LimbsBatch,

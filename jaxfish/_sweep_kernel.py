@@ -6,6 +6,11 @@ stimulus periods. In the window the state is augmented with quadratures of `y r1
 `y r2/w0` and `e^2` (and the same for the ideal loop), so that gain, phase and RMS error
 are exact integrals of the continuous solution (no sampling). The convergence time of
 `omega_hat` is tracked after every accepted step.
+
+A lane stops early when its state leaves the divergence bound (`_divergence_bound`).
+`finalize` checks each lane's ideal loop for being Hurwitz at the stimulus frequency and
+masks failed lanes, once per chunk, so the result in memory and the rows on disk are the
+same.
 """
 
 from __future__ import annotations
@@ -13,9 +18,10 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-from ._lanes import DONE, as_lanes, integrate
+from ._lanes import SweepStatus, as_lanes, integrate
 from ._steady_state import steady_window
 from ._stimulus import Sine
 from ._system import layout_of, vector_field
@@ -36,6 +42,7 @@ class SweepSettings(eqx.Module):
     dt: Float[Array, ""]
     band: Float[Array, ""]
     window_fraction: Float[Array, ""]
+    divergence_bound: Float[Array, ""]
     method: str = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
 
@@ -94,6 +101,43 @@ def _window_metrics(q: Float[Array, "6 N"], window, amplitude):
     )
 
 
+def _divergence_bound(stimulus, y0, relative):
+    """Per-lane bound on `max_i |y_i|`: `relative` times the lane's own scale, the
+    largest of 1, the stimulus size `sum_k |A_k| (1 + w_k)` (its exosystem states are
+    `A sin` and `A w cos`), `w0^2` (the size of `theta_hat`) and `max_i |y0_i|`."""
+    w, a, _ = stimulus.components()
+    scale = jnp.maximum(jnp.sum(jnp.abs(a) * (1.0 + w), axis=-1), stimulus.ideal_omega**2)
+    scale = jnp.maximum(scale, jnp.max(jnp.abs(y0), axis=1))
+    return relative * jnp.maximum(scale, 1.0)
+
+
+def ideal_loop_matrices(model, stimulus):
+    """Each lane's ideal closed-loop matrix at its stimulus frequency, `(N, n, n)`."""
+    return jax.vmap(lambda m, w: m.closed_loop_matrix(w))(model, stimulus.ideal_omega)
+
+
+def finalize(out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A chunk's raw results -> its rows: `ideal_abscissa` from the matrices (numpy's
+    LAPACK, one matrix at a time, so a lane's value does not depend on its chunk, and no
+    LAPACK call runs inside the devices' concurrent programs), the final status
+    (`UNSTABLE` wherever the ideal loop is not Hurwitz, else the solver's), `finite`, and
+    NaN in every floating field of a lane that is not `OK`. Applied once per computed
+    chunk, before the rows go to memory or to disk."""
+    out = dict(out)
+    mats = out.pop("ideal_loop_matrix")
+    abscissa = np.max(np.linalg.eigvals(mats).real, axis=-1).astype(mats.dtype)
+    unstable = ~(abscissa < 0)  # NaN counts as not Hurwitz
+    status = np.where(unstable, int(SweepStatus.UNSTABLE), out.pop("status")).astype(np.int32)
+    ok = status == int(SweepStatus.OK)
+    masked = {}
+    for key, v in out.items():
+        if np.issubdtype(v.dtype, np.floating):
+            v = np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, np.nan).astype(v.dtype)
+        masked[key] = v
+    masked.update(ideal_abscissa=abscissa, finite=ok, status=status)
+    return masked
+
+
 def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[str, Array]:
     """Metrics for one chunk of lanes; modules and `y0` carry a leading lane axis."""
     n_lanes, n = y0.shape
@@ -111,6 +155,8 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         atol=settings.atol,
         dt=settings.dt,
         max_steps=settings.max_steps,
+        bound=_divergence_bound(stimulus, y0, settings.divergence_bound),
+        bound_states=n,  # the system's states, not the window's growing quadratures
     )
     observe_step = _convergence_observer(args, settings.band, n)
     lanes = as_lanes(y0)
@@ -134,18 +180,20 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         t1,
         observe=observe_step,
         observed0=first.observed,
+        status0=first.status,
+        num_steps0=first.num_steps,
+        num_rejected0=first.num_rejected,
         **kw,
     )
     y_final = jnp.stack(second.y[:n], axis=1)
     q = jnp.stack(second.y[n:])
-    status = jnp.where(first.status != DONE, first.status, second.status)
     out = _final_metrics(model, identifier, stimulus, y_final, q, t1 - t_w, single)
     out.update(
         convergence_time=second.observed,
-        status=status,
-        num_steps=first.num_steps + second.num_steps,
-        num_rejected=first.num_rejected + second.num_rejected,
+        num_steps=second.num_steps,
+        num_rejected=second.num_rejected,
     )
+    out.update(status=second.status, ideal_loop_matrix=ideal_loop_matrices(model, stimulus))
     return out
 
 
