@@ -1,0 +1,491 @@
+"""Native SIMD anchor for the sweep benchmark (issue 13), timed beside jaxfish's sweep.
+
+    python benchmarks/native_anchor.py [--n 4096] [--repeats 3] [--threads 2] [--json]
+        [--methods tsit5,dopri8] [--no-jaxfish] [--no-check]
+
+The workload is that of `sweep_throughput.py` (`baselines.sample_problem`: N trajectories
+of 30 s, 17 states, float64, random stable gains and identifiers, 0.1-2.05 Hz). The anchor
+is a C kernel generated from `native/anchor.c.in` and compiled here at run time
+(`gcc -O3 -march=native -fopenmp`, into a temporary directory, loaded with ctypes; `$CC`
+overrides the compiler). It runs jaxfish's own per-lane algorithm (`jaxfish/_lanes.py`:
+explicit FSAL Runge-Kutta, diffrax's RMS error norm, I-controller with safety 0.9 and
+factors in [0.2, 10], Hairer's initial step, last step landing on `t1`), with one
+trajectory per SIMD lane (8 float64 lanes with AVX-512, 4 with AVX, 2 otherwise), each with
+its own step size and masked accept, lanes refilled as soon as their trajectory is done,
+and OpenMP threads over the cores. The tableaus are diffrax's (`diffrax.Tsit5.tableau`,
+`diffrax.Dopri8.tableau`), written into the C source as exact hex floats.
+
+Before timing, the C vector field is checked against `jaxfish._system.vector_field` on
+random states, and the C Tsit5 kernel against `jaxfish._lanes.integrate` on a few lanes
+(final states and step counts). Each method then runs at the cheapest tolerance whose
+final loop state `x` is within 1e-6 of the reference on all N (the criterion and reference
+of `sweep_throughput.py`), and is timed warm (minimum of `--repeats`) against jaxfish's
+sweep in the same process.
+
+Flops are counted, per lane and step, from the vector field and the tableau: additions,
+subtractions, multiplications, divisions and square roots of double values (negations,
+`abs`, `max`, comparisons, selects and the controller's scalar work are not counted).
+GFLOP/s divide the flops of all attempted steps (and of the initial-step heuristic) by
+the warm wall time. For jaxfish's sweep the same per-step count of the 17-state system
+is used with its own step counts; its window quadratures (6 more states over the last
+stimulus periods) are not counted, so its figure is a lower bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import hashlib
+import json
+import os
+import pathlib
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+import baselines as bl  # noqa: E402
+import sweep_throughput as st  # noqa: E402
+
+TEMPLATE = HERE / "native" / "anchor.c.in"
+NATIVE_TOLS = (1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10)
+N_CONST = 18  # columns of baselines._constants
+STATUS_NAMES = {0: "running", 1: "done", 2: "nonfinite", 3: "max_steps"}
+
+# Flops of one evaluation of the 17-state vector field, per lane, counted on
+# native/anchor.c.in::field (the same expressions as jaxfish/_system.py):
+#   identifier: d1, d2 (2), sqrt (1), ds2 (1), drh1 (4), drh2 (5), dth (5)    = 18
+#   each loop:  u (5), e (3), dz12 (2), dz22 (5), dv2 (5)                      = 20
+FIELD_FLOPS = 18 + 2 * 20
+N_STATES = bl.N_STATES
+
+
+@dataclass(frozen=True)
+class Tableau:
+    """An explicit FSAL Runge-Kutta tableau: `a[s]` are the coefficients of stage `s + 1`
+    (the last row is the solution, evaluated again as the next step's first stage),
+    `b_error` those of the error estimate, `order` the controller's exponent order."""
+
+    name: str
+    a: tuple[tuple[float, ...], ...]
+    b_error: tuple[float, ...]
+    order: int
+
+    @property
+    def stages(self) -> int:
+        return len(self.a) + 1
+
+
+def tableau(method: str) -> Tableau:
+    """diffrax's tableau of `"tsit5"` or `"dopri8"`, checked to be FSAL."""
+    import diffrax
+
+    solvers = {"tsit5": diffrax.Tsit5, "dopri8": diffrax.Dopri8}
+    if method not in solvers:
+        raise ValueError(f"method must be one of {sorted(solvers)}, got {method!r}")
+    solver = solvers[method]()
+    t = solver.tableau
+    a = tuple(tuple(float(v) for v in row) for row in t.a_lower)
+    b_sol = tuple(float(v) for v in t.b_sol)
+    if not (t.fsal and b_sol[-1] == 0.0 and a[-1] == b_sol[:-1]):
+        raise ValueError(f"{method}: the anchor needs an FSAL tableau whose last row is b_sol")
+    # diffrax's controller exponent is 1 / error_order (the method's order for an ODE).
+    order = int(solver.error_order(None))
+    return Tableau(method, a, tuple(float(v) for v in t.b_error), order)
+
+
+def flops_per_step(tab: Tableau) -> int:
+    """Flops of one attempted step per lane (see the module docstring for what counts).
+
+    `stages - 1` field evaluations (FSAL); each stage input `y + h sum_j a_j k_j` over
+    `m` nonzero coefficients costs `2 m + 1` per state; the error estimate over `e`
+    nonzero coefficients `2 e` per state, its scaled RMS norm 5 per state, and 6 per
+    lane (mean, sqrt, the controller's power and two products, the `t + h` of the step).
+    """
+    stage_inputs = sum(2 * sum(v != 0.0 for v in row) + 1 for row in tab.a)
+    nonzero_err = sum(v != 0.0 for v in tab.b_error)
+    per_state = stage_inputs + 2 * nonzero_err + 5
+    return (tab.stages - 1) * FIELD_FLOPS + N_STATES * per_state + 6
+
+
+# Hairer's initial step per lane: two field evaluations; per state the scale (2), three
+# scaled squares summed (3 each), the Euler step (2) and the difference of slopes (1);
+# per lane 14 (means, square roots, the step formulas).
+INITIAL_STEP_FLOPS = 2 * FIELD_FLOPS + N_STATES * (2 + 3 * 3 + 2 + 1) + 14
+
+
+def _hex(v: float) -> str:
+    return float(v).hex()
+
+
+def _comb(coeffs, k: str, i: str) -> str:
+    terms = [f"{_hex(c)} * {k}[{j}][{i}]" for j, c in enumerate(coeffs) if c != 0.0]
+    return " + ".join(terms) if terms else "0.0"
+
+
+def c_source(tab: Tableau) -> str:
+    """The C kernel for `tab`: the template with the tableau written in."""
+    calls = []
+    for s, row in enumerate(tab.a, start=1):
+        out = "y1" if s == len(tab.a) else "yt"
+        calls.append(
+            f"            for (int i = 0; i < NS; i++) {out}[i] = y[i] + hu * "
+            f"({_comb(row, 'k', 'i')});\n"
+            f"            field({out}, c, k[{s}]);"
+        )
+    src = TEMPLATE.read_text()
+    for key, val in (
+        ("@STAGES@", str(tab.stages)),
+        ("@ORDER@", str(tab.order)),
+        ("@ERROR_COMB@", _comb(tab.b_error, "k", "i")),
+        ("@STAGE_CALLS@", "\n".join(calls)),
+    ):
+        src = src.replace(key, val)
+    return src
+
+
+def cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def compiler() -> str:
+    cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    if not cc or not shutil.which(cc):
+        raise RuntimeError(
+            "native_anchor needs a C compiler with OpenMP (gcc): none found on PATH "
+            "(set CC to one, or install gcc, e.g. `apt-get install gcc`)"
+        )
+    return cc
+
+
+class NativeKernel:
+    """A compiled anchor kernel for one tableau, loaded with ctypes."""
+
+    def __init__(self, tab: Tableau, build_dir: pathlib.Path):
+        self.tableau = tab
+        self.cc = compiler()
+        src = c_source(tab)
+        digest = hashlib.sha256(src.encode()).hexdigest()[:12]
+        c_path = build_dir / f"anchor_{tab.name}_{digest}.c"
+        c_path.write_text(src)
+        so_path = c_path.with_suffix(".so")
+        base = [self.cc, "-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fPIC"]
+        base += ["-shared", str(c_path), "-o", str(so_path)]
+        if "avx512f" in cpu_flags():
+            # GCC prefers 256-bit vectors on AVX-512 CPUs unless told otherwise.
+            base.insert(3, "-mprefer-vector-width=512")
+        t0 = time.perf_counter()
+        attempts = [base[:-2] + ["-DANCHOR_MVEC"] + base[-2:] + ["-lmvec", "-lm"], base + ["-lm"]]
+        errors = []
+        for cmd in attempts:
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode == 0:
+                break
+            errors.append(proc.stderr.strip()[-2000:])
+        else:
+            raise RuntimeError(f"compiling the native anchor failed:\n{errors[-1]}")
+        self.build_s = time.perf_counter() - t0
+        self.command = " ".join(cmd[:1] + [a for a in cmd[1:] if a.startswith("-")])
+        self.vector_pow = "-DANCHOR_MVEC" in cmd
+        self.lib = ctypes.CDLL(str(so_path))
+        dp = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
+        ip = np.ctypeslib.ndpointer(np.int32, flags="C_CONTIGUOUS")
+        self.lib.anchor_lanes.restype = ctypes.c_int
+        self.lib.anchor_field.argtypes = [ctypes.c_int, dp, dp, dp]
+        self.lib.anchor_field.restype = None
+        self.lib.anchor_run.argtypes = [ctypes.c_int, dp, dp] + [ctypes.c_double] * 3
+        self.lib.anchor_run.argtypes += [ctypes.c_int, ctypes.c_int, dp, ip, ip, ip]
+        self.lib.anchor_run.restype = ctypes.c_int
+        self.lanes = int(self.lib.anchor_lanes())
+        self.last_stats: dict = {}
+
+    def field(self, y: np.ndarray, consts: np.ndarray) -> np.ndarray:
+        """The C vector field at states `y` (n, 17) with constants (n, 18)."""
+        y = np.ascontiguousarray(y, np.float64)
+        consts = np.ascontiguousarray(consts, np.float64)
+        if y.ndim != 2 or y.shape[1] != N_STATES:
+            raise ValueError(f"y must have shape (n, {N_STATES}), got {y.shape}")
+        if consts.shape != (y.shape[0], N_CONST):
+            raise ValueError(
+                f"consts must have shape ({y.shape[0]}, {N_CONST}), got {consts.shape}"
+            )
+        dy = np.empty_like(y)
+        self.lib.anchor_field(y.shape[0], y, consts, dy)
+        return dy
+
+    def final(
+        self,
+        problem: dict,
+        tol: float,
+        *,
+        threads: int = 2,
+        max_steps: int = 100_000,
+        y0: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Final states (n, 17) at `bl.T_FINAL` with `rtol = atol = tol`; failed lanes are
+        NaN and counted in `last_stats` (with the step statistics)."""
+        if not (isinstance(tol, float) and np.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be a positive finite float, got {tol!r}")
+        if not (isinstance(threads, int) and threads >= 1):
+            raise ValueError(f"threads must be a positive int, got {threads!r}")
+        y0 = bl.initial_state(problem) if y0 is None else np.ascontiguousarray(y0, np.float64)
+        consts = bl._constants(problem)
+        n = y0.shape[0]
+        out = np.full_like(y0, np.nan)
+        nsteps = np.zeros(n, np.int32)
+        nrej = np.zeros(n, np.int32)
+        status = np.zeros(n, np.int32)
+        used = self.lib.anchor_run(
+            n, y0, consts, bl.T_FINAL, tol, tol, max_steps, threads, out, nsteps, nrej, status
+        )
+        failed = status != 1
+        out[failed] = np.nan
+        self.last_stats = {
+            "threads": int(used),
+            "num_steps": nsteps,
+            "num_rejected": nrej,
+            "status": status,
+            "num_failed": int(failed.sum()),
+            "mean_steps": float(nsteps.mean()),
+            "mean_rejected": float(nrej.mean()),
+        }
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# Checks against jaxfish itself
+# --------------------------------------------------------------------------------------------
+
+
+def _jaxfish_args(p: dict):
+    model, ident, stim, theta0 = st.jaxfish_modules(p)
+    return (model, ident, stim, ident.P), theta0
+
+
+def check_field(kernel: NativeKernel, p: dict, seed: int = 1) -> float:
+    """Max relative difference of the C field and `jaxfish._system.vector_field` at random
+    states (theta_hat of both signs, so both branches of omega_hat are exercised)."""
+    import jax.numpy as jnp
+
+    from jaxfish._system import vector_field
+
+    rng = np.random.default_rng(seed)
+    n = p["k1"].shape[0]
+    y = rng.normal(size=(n, N_STATES))
+    y[:, 4] = rng.uniform(-30.0, 5.0, n)
+    args, _ = _jaxfish_args(p)
+    ref = np.stack(
+        [np.asarray(v) for v in vector_field(tuple(jnp.asarray(y[:, i]) for i in range(17)), args)],
+        axis=1,
+    )
+    got = kernel.field(y, bl._constants(p))
+    return float(np.max(np.abs(got - ref) / (1.0 + np.abs(ref))))
+
+
+def check_algorithm(kernel: NativeKernel, p: dict, tol: float) -> dict:
+    """The C kernel against `jaxfish._lanes.integrate` (the sweep's engine) on the same
+    problem: max |y_final difference| and how many lanes took a different step count."""
+    import jax.numpy as jnp
+
+    from jaxfish._lanes import as_lanes, integrate
+    from jaxfish._system import vector_field
+
+    args, _ = _jaxfish_args(p)
+    y0 = bl.initial_state(p)
+    n = y0.shape[0]
+    res = integrate(
+        vector_field,
+        as_lanes(jnp.asarray(y0)),
+        args,
+        jnp.zeros(n),
+        jnp.full(n, bl.T_FINAL),
+        method=kernel.tableau.name,
+        rtol=tol,
+        atol=tol,
+    )
+    ref = np.stack([np.asarray(v) for v in res.y], axis=1)
+    got = kernel.final(p, tol)
+    steps = kernel.last_stats["num_steps"]
+    return {
+        "lanes": n,
+        "tol": tol,
+        "max_abs_diff": float(np.max(np.abs(got - ref))),
+        "lanes_with_other_step_count": int(np.sum(steps != np.asarray(res.num_steps))),
+        "mean_steps_native": float(steps.mean()),
+        "mean_steps_jaxfish_lanes": float(np.asarray(res.num_steps).mean()),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Benchmark
+# --------------------------------------------------------------------------------------------
+
+
+def machine(kernels: dict) -> dict:
+    info = st.machine_info()
+    flags = cpu_flags()
+    info["avx512f"] = "avx512f" in flags
+    info["avx2"] = "avx2" in flags
+    info["affinity_cores"] = (
+        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    )
+    cc = compiler()
+    ver = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
+    info["cc"] = ver.splitlines()[0] if ver else cc
+    if kernels:
+        k = next(iter(kernels.values()))
+        info["cc_command"] = k.command
+        info["simd_lanes_float64"] = k.lanes
+        info["vector_pow_libmvec"] = k.vector_pow
+    info["platform_machine"] = platform.machine()
+    return info
+
+
+def _row_flops(tab: Tableau, stats: dict) -> float:
+    n = stats["num_steps"].shape[0]
+    return flops_per_step(tab) * float(stats["num_steps"].sum()) + INITIAL_STEP_FLOPS * n
+
+
+def jaxfish_steps(p: dict, setting) -> np.ndarray:
+    import jaxfish as jf
+
+    method, tol = setting
+    model, ident, stim, theta0 = st.jaxfish_modules(p)
+    res = jf.sweep(
+        model, ident, stim, t1=bl.T_FINAL, theta0=theta0, progress=False, method=method,
+        rtol=tol, atol=tol,
+    )  # fmt: skip
+    return np.asarray(res.num_steps)
+
+
+def _table(results: dict, base: str | None) -> str:
+    ref = results[base]["warm_min_s"] if base else float("nan")
+    head = (
+        f"{'method':34s} {'setting':>18s} {'max err':>9s} {'warm (s)':>9s} {'first (s)':>9s} "
+        f"{'CPU/wall':>8s} {'GFLOP/s':>8s} {'steps/traj':>10s} {'/ jaxfish':>9s}"
+    )
+    lines = [head]
+    for name, r in sorted(results.items(), key=lambda kv: kv[1]["warm_min_s"]):
+        lines.append(
+            f"{name:34s} {r['setting']!s:>18s} {r['error']:9.2e} {r['warm_min_s']:9.3f} "
+            f"{r['first_call_s']:9.2f} {r['cpu_per_wall']:8.2f} {r['gflops']:8.1f} "
+            f"{r['mean_steps']:10.0f} {r['warm_min_s'] / ref:9.2f}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=4096)
+    ap.add_argument("--subsample", type=int, default=64)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=None, help="OpenMP threads (default: cores)")
+    ap.add_argument("--methods", default="tsit5,dopri8")
+    ap.add_argument("--no-jaxfish", action="store_true", help="skip jaxfish's sweep")
+    ap.add_argument("--no-check", action="store_true", help="skip the checks against jaxfish")
+    ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    args = ap.parse_args(argv)
+    for name in ("n", "subsample", "repeats"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name} must be >= 1")
+    methods = [m for m in args.methods.split(",") if m]
+    import jaxfish
+
+    jaxfish.configure()  # float64, one CPU device per core, XLA CPU tuning
+
+    def log(msg):
+        print(msg, file=sys.stderr if args.json else sys.stdout, flush=True)
+
+    load_start = os.getloadavg()
+    threads = args.threads or (
+        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    )
+    kernels = {}
+    with tempfile.TemporaryDirectory(prefix="jaxfish-native-") as tmp:
+        for m in methods:
+            kernels[m] = NativeKernel(tableau(m), pathlib.Path(tmp))
+            log(f"built native {m}: {kernels[m].build_s:.2f} s, {kernels[m].lanes} lanes")
+    p = bl.sample_problem(args.n, 0)
+    checks = {}
+    if not args.no_check:
+        small = bl.subset_problem(p, st.hard_subsample(p, min(32, args.n)))
+        for m, k in kernels.items():
+            checks[f"{m} field vs jaxfish"] = check_field(k, small)
+            log(f"check {m}: C field vs jaxfish vector_field, max rel diff "
+                f"{checks[f'{m} field vs jaxfish']:.1e}")  # fmt: skip
+        if "tsit5" in kernels:
+            checks["tsit5 vs jaxfish lanes"] = c = check_algorithm(kernels["tsit5"], small, 1e-8)
+            log(
+                f"check tsit5 vs jaxfish._lanes.integrate on {c['lanes']} lanes at 1e-8: max "
+                f"|y diff| {c['max_abs_diff']:.1e}, {c['lanes_with_other_step_count']} lanes "
+                f"with another step count (mean {c['mean_steps_native']:.1f} vs "
+                f"{c['mean_steps_jaxfish_lanes']:.1f})"
+            )
+    idx = st.hard_subsample(p, min(args.subsample, args.n))
+    ref, gap = st.reference(p, idx[:32], log)
+    candidates = {}
+    for m, k in kernels.items():
+        fn = lambda q, tol, k=k: k.final(q, tol, threads=threads)[:, bl.X_SLICE]  # noqa: E731
+        candidates[f"C SIMD {m} ({k.lanes} lanes, {threads} thr)"] = (fn, list(NATIVE_TOLS))
+    if not args.no_jaxfish:
+        candidates["jaxfish sweep (tsit5)"] = (
+            st.jaxfish_final,
+            [("tsit5", t) for t in st.TOLS],
+        )
+    log("accuracy matching (cheapest setting with max |x - ref| <= 1e-6 on all N):")
+    results = st.choose_and_time(candidates, p, idx, ref, args.repeats, log)
+    for name, r in results.items():
+        if name.startswith("C SIMD"):
+            m = name.split()[2]
+            k = kernels[m]
+            k.final(p, r["setting"], threads=threads)
+            stats = k.last_stats
+            r["compile_s"] = k.build_s
+            r["first_call_s"] += k.build_s  # the build is this kernel's compile step
+            r["flops_per_step"] = flops_per_step(k.tableau)
+            r["threads"] = stats["threads"]
+            r["failed"] = stats["num_failed"]
+        else:
+            m = "tsit5"
+            steps = jaxfish_steps(p, r["setting"])
+            stats = {"num_steps": steps, "num_rejected": None}
+            r["flops_per_step"] = flops_per_step(tableau("tsit5"))
+        r["gflops"] = _row_flops(tableau(m), stats) / r["warm_min_s"] / 1e9
+        r["mean_steps"] = float(stats["num_steps"].mean())
+    base = "jaxfish sweep (tsit5)" if "jaxfish sweep (tsit5)" in results else None
+    for r in results.values():
+        r["ratio_to_jaxfish"] = r["warm_min_s"] / results[base]["warm_min_s"] if base else None
+    out = {
+        "machine": machine(kernels),
+        "load_average_start": load_start,
+        "load_average_end": os.getloadavg(),
+        "n": args.n,
+        "accuracy": st.ACCURACY,
+        "reference_vs_dop853": gap,
+        "checks": checks,
+        "results": results,
+    }
+    if results:
+        log("\n" + _table(results, base))
+    log(f"load average (1, 5, 15 min): start {load_start}, end {out['load_average_end']}")
+    if args.json:
+        print(json.dumps(out, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    return out
+
+
+if __name__ == "__main__":
+    main()
