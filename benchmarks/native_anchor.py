@@ -199,7 +199,7 @@ class NativeKernel:
         else:
             raise RuntimeError(f"compiling the native anchor failed:\n{errors[-1]}")
         self.build_s = time.perf_counter() - t0
-        self.command = " ".join(cmd[:1] + [a for a in cmd[1:] if a.startswith("-")])
+        self.command = " ".join(cmd[:1] + [a for a in cmd[1:] if a.startswith("-") and a != "-o"])
         self.vector_pow = "-DANCHOR_MVEC" in cmd
         self.lib = ctypes.CDLL(str(so_path))
         dp = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
@@ -296,33 +296,48 @@ def check_field(kernel: NativeKernel, p: dict, seed: int = 1) -> float:
     return float(np.max(np.abs(got - ref) / (1.0 + np.abs(ref))))
 
 
+def _lanes_tableau(tab: Tableau):
+    """`tab` as a `jaxfish._lanes.Tableau`, so jaxfish's engine can run it too."""
+    from jaxfish import _lanes
+
+    b = tab.a[-1] + (0.0,)
+    return _lanes.Tableau(tab.a, b, tab.b_error, error_order=tab.order, fsal=True)
+
+
 def check_algorithm(kernel: NativeKernel, p: dict, tol: float) -> dict:
     """The C kernel against `jaxfish._lanes.integrate` (the sweep's engine) on the same
-    problem: max |y_final difference| and how many lanes took a different step count."""
+    problem and tableau: max |y_final difference| and how many lanes took a different step
+    count. The engine knows Tsit5 but not Dopri8; for Dopri8 its tableau lookup is
+    patched, for this call only, to return diffrax's Dopri8 tableau."""
+    from unittest import mock
+
     import jax.numpy as jnp
 
-    from jaxfish._lanes import as_lanes, integrate
+    from jaxfish import _lanes
     from jaxfish._system import vector_field
 
     args, _ = _jaxfish_args(p)
     y0 = bl.initial_state(p)
     n = y0.shape[0]
-    res = integrate(
-        vector_field,
-        as_lanes(jnp.asarray(y0)),
-        args,
-        jnp.zeros(n),
-        jnp.full(n, bl.T_FINAL),
-        method=kernel.tableau.name,
-        rtol=tol,
-        atol=tol,
-    )
+    tab = _lanes_tableau(kernel.tableau)
+    with mock.patch.object(_lanes, "tableau_of", lambda method: tab):
+        res = _lanes.integrate(
+            vector_field,
+            _lanes.as_lanes(jnp.asarray(y0)),
+            args,
+            jnp.zeros(n),
+            jnp.full(n, bl.T_FINAL),
+            method=kernel.tableau.name,
+            rtol=tol,
+            atol=tol,
+        )
     ref = np.stack([np.asarray(v) for v in res.y], axis=1)
     got = kernel.final(p, tol)
     steps = kernel.last_stats["num_steps"]
     return {
         "lanes": n,
         "tol": tol,
+        "jaxfish_all_done": bool(np.all(np.asarray(res.status) == _lanes.DONE)),
         "max_abs_diff": float(np.max(np.abs(got - ref))),
         "lanes_with_other_step_count": int(np.sum(steps != np.asarray(res.num_steps))),
         "mean_steps_native": float(steps.mean()),
@@ -388,11 +403,31 @@ def _table(results: dict, base: str | None) -> str:
     return "\n".join(lines)
 
 
+def retime(results: dict, candidates: dict, p: dict, repeats: int, rounds: int) -> None:
+    """Time every chosen method again, `rounds` times in turn, so that a change of the
+    machine's load during the run hits all of them alike; keep the minimum."""
+    for r in results.values():
+        r["warm_all_s"] = []
+    for _ in range(rounds):
+        for name, r in results.items():
+            fn = candidates[name][0]
+            for _ in range(repeats):
+                t0, c0 = time.perf_counter(), time.process_time()
+                fn(p, r["setting"])
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                r["warm_all_s"].append(wall)
+                if wall < r["warm_min_s"]:
+                    r["warm_min_s"], r["cpu_per_wall"] = wall, cpu / wall
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=4096)
     ap.add_argument("--subsample", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument(
+        "--rounds", type=int, default=2, help="extra interleaved timing rounds (default 2)"
+    )
     ap.add_argument("--threads", type=int, default=None, help="OpenMP threads (default: cores)")
     ap.add_argument("--methods", default="tsit5,dopri8")
     ap.add_argument("--no-jaxfish", action="store_true", help="skip jaxfish's sweep")
@@ -402,6 +437,10 @@ def main(argv=None) -> dict:
     for name in ("n", "subsample", "repeats"):
         if getattr(args, name) < 1:
             ap.error(f"--{name} must be >= 1")
+    if args.rounds < 0:
+        ap.error("--rounds must be >= 0")
+    if args.threads is not None and args.threads < 1:
+        ap.error("--threads must be >= 1")
     methods = [m for m in args.methods.split(",") if m]
     import jaxfish
 
@@ -427,10 +466,10 @@ def main(argv=None) -> dict:
             checks[f"{m} field vs jaxfish"] = check_field(k, small)
             log(f"check {m}: C field vs jaxfish vector_field, max rel diff "
                 f"{checks[f'{m} field vs jaxfish']:.1e}")  # fmt: skip
-        if "tsit5" in kernels:
-            checks["tsit5 vs jaxfish lanes"] = c = check_algorithm(kernels["tsit5"], small, 1e-8)
+        for m, k in kernels.items():
+            checks[f"{m} vs jaxfish lanes"] = c = check_algorithm(k, small, 1e-8)
             log(
-                f"check tsit5 vs jaxfish._lanes.integrate on {c['lanes']} lanes at 1e-8: max "
+                f"check {m} vs jaxfish._lanes.integrate on {c['lanes']} lanes at 1e-8: max "
                 f"|y diff| {c['max_abs_diff']:.1e}, {c['lanes_with_other_step_count']} lanes "
                 f"with another step count (mean {c['mean_steps_native']:.1f} vs "
                 f"{c['mean_steps_jaxfish_lanes']:.1f})"
@@ -448,6 +487,9 @@ def main(argv=None) -> dict:
         )
     log("accuracy matching (cheapest setting with max |x - ref| <= 1e-6 on all N):")
     results = st.choose_and_time(candidates, p, idx, ref, args.repeats, log)
+    if args.rounds:
+        log(f"{args.rounds} more interleaved timing rounds of {args.repeats} calls each")
+        retime(results, candidates, p, args.repeats, args.rounds)
     for name, r in results.items():
         if name.startswith("C SIMD"):
             m = name.split()[2]
