@@ -16,11 +16,13 @@ and OpenMP threads over the cores. The tableaus are diffrax's (`diffrax.Tsit5.ta
 `diffrax.Dopri8.tableau`), written into the C source as exact hex floats.
 
 Before timing, the C vector field is checked against `jaxfish._system.vector_field` on
-random states, and the C Tsit5 kernel against `jaxfish._lanes.integrate` on a few lanes
-(final states and step counts). Each method then runs at the cheapest tolerance whose
-final loop state `x` is within 1e-6 of the reference on all N (the criterion and reference
-of `sweep_throughput.py`), and is timed warm (minimum of `--repeats`) against jaxfish's
-sweep in the same process.
+random states, and each C kernel against `jaxfish._lanes.integrate` (the sweep's engine)
+with the same tableau on a few lanes (final states and step counts). Each method then
+runs at the cheapest tolerance whose final loop state `x` is within 1e-6 of the reference
+on all N (the criterion and reference of `sweep_throughput.py`), and is timed warm (minimum
+of `--repeats`, then `--rounds` more rounds of all methods in turn) against jaxfish's sweep
+in the same process. `--scalar` adds the same kernels built with one trajectory per
+register, which shows what the SIMD lanes give.
 
 Flops are counted, per lane and step, from the vector field and the tableau: additions,
 subtractions, multiplications, divisions and square roots of double values (negations,
@@ -175,12 +177,14 @@ def compiler() -> str:
 class NativeKernel:
     """A compiled anchor kernel for one tableau, loaded with ctypes."""
 
-    def __init__(self, tab: Tableau, build_dir: pathlib.Path):
+    def __init__(self, tab: Tableau, build_dir: pathlib.Path, lanes: int | None = None):
+        if lanes is not None and lanes not in (1, 2, 4, 8):
+            raise ValueError(f"lanes must be None, 1, 2, 4 or 8, got {lanes!r}")
         self.tableau = tab
         self.cc = compiler()
         src = c_source(tab)
         digest = hashlib.sha256(src.encode()).hexdigest()[:12]
-        c_path = build_dir / f"anchor_{tab.name}_{digest}.c"
+        c_path = build_dir / f"anchor_{tab.name}_{lanes or 'auto'}_{digest}.c"
         c_path.write_text(src)
         so_path = c_path.with_suffix(".so")
         base = [self.cc, "-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fPIC"]
@@ -188,6 +192,8 @@ class NativeKernel:
         if "avx512f" in cpu_flags():
             # GCC prefers 256-bit vectors on AVX-512 CPUs unless told otherwise.
             base.insert(3, "-mprefer-vector-width=512")
+        if lanes is not None:
+            base.insert(3, f"-DW={lanes}")
         t0 = time.perf_counter()
         attempts = [base[:-2] + ["-DANCHOR_MVEC"] + base[-2:] + ["-lmvec", "-lm"], base + ["-lm"]]
         errors = []
@@ -430,6 +436,9 @@ def main(argv=None) -> dict:
     )
     ap.add_argument("--threads", type=int, default=None, help="OpenMP threads (default: cores)")
     ap.add_argument("--methods", default="tsit5,dopri8")
+    ap.add_argument(
+        "--scalar", action="store_true", help="also time the kernels built with one lane"
+    )
     ap.add_argument("--no-jaxfish", action="store_true", help="skip jaxfish's sweep")
     ap.add_argument("--no-check", action="store_true", help="skip the checks against jaxfish")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -453,11 +462,13 @@ def main(argv=None) -> dict:
     threads = args.threads or (
         len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     )
-    kernels = {}
+    kernels, scalar = {}, {}
     with tempfile.TemporaryDirectory(prefix="jaxfish-native-") as tmp:
         for m in methods:
             kernels[m] = NativeKernel(tableau(m), pathlib.Path(tmp))
             log(f"built native {m}: {kernels[m].build_s:.2f} s, {kernels[m].lanes} lanes")
+            if args.scalar:
+                scalar[m] = NativeKernel(tableau(m), pathlib.Path(tmp), lanes=1)
     p = bl.sample_problem(args.n, 0)
     checks = {}
     if not args.no_check:
@@ -476,10 +487,13 @@ def main(argv=None) -> dict:
             )
     idx = st.hard_subsample(p, min(args.subsample, args.n))
     ref, gap = st.reference(p, idx[:32], log)
-    candidates = {}
-    for m, k in kernels.items():
-        fn = lambda q, tol, k=k: k.final(q, tol, threads=threads)[:, bl.X_SLICE]  # noqa: E731
-        candidates[f"C SIMD {m} ({k.lanes} lanes, {threads} thr)"] = (fn, list(NATIVE_TOLS))
+    candidates, kernel_of = {}, {}
+    for kind, ks in (("SIMD", kernels), ("scalar", scalar)):
+        for m, k in ks.items():
+            name = f"C {kind} {m} ({k.lanes} lane{'s' if k.lanes > 1 else ''}, {threads} thr)"
+            fn = lambda q, tol, k=k: k.final(q, tol, threads=threads)[:, bl.X_SLICE]  # noqa: E731
+            candidates[name] = (fn, list(NATIVE_TOLS))
+            kernel_of[name] = k
     if not args.no_jaxfish:
         candidates["jaxfish sweep (tsit5)"] = (
             st.jaxfish_final,
@@ -491,9 +505,9 @@ def main(argv=None) -> dict:
         log(f"{args.rounds} more interleaved timing rounds of {args.repeats} calls each")
         retime(results, candidates, p, args.repeats, args.rounds)
     for name, r in results.items():
-        if name.startswith("C SIMD"):
-            m = name.split()[2]
-            k = kernels[m]
+        if name in kernel_of:
+            k = kernel_of[name]
+            m = k.tableau.name
             k.final(p, r["setting"], threads=threads)
             stats = k.last_stats
             r["compile_s"] = k.build_s
