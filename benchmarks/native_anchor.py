@@ -137,11 +137,14 @@ def c_source(tab: Tableau) -> str:
     calls = []
     for s, row in enumerate(tab.a, start=1):
         out = "y1" if s == len(tab.a) else "yt"
-        calls.append(
-            f"            for (int i = 0; i < NS; i++) {out}[i] = y[i] + hu * "
-            f"({_comb(row, 'k', 'i')});\n"
-            f"            field({out}, c, k[{s}]);"
-        )
+        # Coefficient by coefficient over all states: 17 independent accumulators, rather
+        # than one chain of fused multiply-adds per state (the same sums, a few % faster).
+        terms = [(j, v) for j, v in enumerate(row) if v != 0.0]
+        loops = [f"acc[i] = {_hex(terms[0][1])} * k[{terms[0][0]}][i];"]
+        loops += [f"acc[i] += {_hex(v)} * k[{j}][i];" for j, v in terms[1:]]
+        loops.append(f"{out}[i] = y[i] + hu * acc[i];")
+        calls += [f"            for (int i = 0; i < NS; i++) {ln}" for ln in loops]
+        calls.append(f"            field({out}, c, k[{s}]);")
     src = TEMPLATE.read_text()
     for key, val in (
         ("@STAGES@", str(tab.stages)),
