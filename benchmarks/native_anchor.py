@@ -1,7 +1,7 @@
 """Native SIMD anchor for the sweep benchmark (issue 13), timed beside jaxfish's sweep.
 
-    python benchmarks/native_anchor.py [--n 4096] [--repeats 3] [--threads 2] [--json]
-        [--methods tsit5,dopri8] [--no-jaxfish] [--no-check]
+    python benchmarks/native_anchor.py [--n 4096] [--repeats 3] [--rounds 2] [--threads 2]
+        [--methods tsit5,dopri8] [--scalar] [--no-jaxfish] [--no-check] [--json]
 
 The workload is that of `sweep_throughput.py` (`baselines.sample_problem`: N trajectories
 of 30 s, 17 states, float64, random stable gains and identifiers, 0.1-2.05 Hz). The anchor
@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import enum
 import hashlib
 import json
 import os
@@ -59,7 +60,17 @@ import sweep_throughput as st  # noqa: E402
 TEMPLATE = HERE / "native" / "anchor.c.in"
 NATIVE_TOLS = (1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10)
 N_CONST = 18  # columns of baselines._constants
-STATUS_NAMES = {0: "running", 1: "done", 2: "nonfinite", 3: "max_steps"}
+
+
+class LaneStatus(enum.IntEnum):
+    """Per-trajectory outcome of the C kernel (the codes of `anchor.c.in` and of
+    `jaxfish/_lanes.py`)."""
+
+    RUNNING = 0
+    DONE = 1
+    NONFINITE = 2
+    MAX_STEPS = 3
+
 
 # Flops of one evaluation of the 17-state vector field, per lane, counted on
 # native/anchor.c.in::field (the same expressions as jaxfish/_system.py):
@@ -178,7 +189,19 @@ def compiler() -> str:
 
 
 class NativeKernel:
-    """A compiled anchor kernel for one tableau, loaded with ctypes."""
+    """The anchor kernel for one tableau, compiled on construction and loaded with ctypes.
+
+    **Arguments:**
+
+    - `tab`: the tableau (see `tableau`).
+    - `build_dir`: directory for the generated C source and the shared library.
+    - `lanes`: trajectories per register; `None` lets the compiler's target decide (8 with
+      AVX-512); `1` builds the same kernel one trajectory at a time.
+
+    **Raises:**
+
+    `RuntimeError` when no C compiler is found or the build fails.
+    """
 
     def __init__(self, tab: Tableau, build_dir: pathlib.Path, lanes: int | None = None):
         if lanes is not None and lanes not in (1, 2, 4, 8):
@@ -190,6 +213,8 @@ class NativeKernel:
         c_path = build_dir / f"anchor_{tab.name}_{lanes or 'auto'}_{digest}.c"
         c_path.write_text(src)
         so_path = c_path.with_suffix(".so")
+        # -fno-math-errno lets sqrt compile to the vector instruction (no errno to set for
+        # negative input); it changes no result.
         base = [self.cc, "-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fPIC"]
         base += ["-shared", str(c_path), "-o", str(so_path)]
         if "avx512f" in cpu_flags():
@@ -245,15 +270,34 @@ class NativeKernel:
         max_steps: int = 100_000,
         y0: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Final states (n, 17) at `bl.T_FINAL` with `rtol = atol = tol`; failed lanes are
-        NaN and counted in `last_stats` (with the step statistics)."""
+        """Integrate every trajectory of `problem` from 0 to `bl.T_FINAL`.
+
+        **Arguments:**
+
+        - `problem`: a `baselines.sample_problem` dict.
+        - `tol`: `rtol = atol = tol`.
+        - `threads`: OpenMP threads.
+        - `max_steps`: attempted steps after which a trajectory stops as `MAX_STEPS`.
+        - `y0`: initial states (n, 17); default `baselines.initial_state(problem)`.
+
+        **Returns:**
+
+        Final states (n, 17); trajectories that did not finish (`LaneStatus`) are NaN.
+        Step counts, status codes and the number of failures are in `last_stats`.
+        """
         if not (isinstance(tol, float) and np.isfinite(tol) and tol > 0):
             raise ValueError(f"tol must be a positive finite float, got {tol!r}")
         if not (isinstance(threads, int) and threads >= 1):
             raise ValueError(f"threads must be a positive int, got {threads!r}")
-        y0 = bl.initial_state(problem) if y0 is None else np.ascontiguousarray(y0, np.float64)
+        if not (isinstance(max_steps, int) and max_steps >= 1):
+            raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+        n = problem["k1"].shape[0]
+        if y0 is None:
+            y0 = bl.initial_state(problem)
+        y0 = np.ascontiguousarray(y0, np.float64)
+        if y0.shape != (n, N_STATES):
+            raise ValueError(f"y0 must have shape ({n}, {N_STATES}), got {y0.shape}")
         consts = bl._constants(problem)
-        n = y0.shape[0]
         out = np.full_like(y0, np.nan)
         nsteps = np.zeros(n, np.int32)
         nrej = np.zeros(n, np.int32)
@@ -261,7 +305,7 @@ class NativeKernel:
         used = self.lib.anchor_run(
             n, y0, consts, bl.T_FINAL, tol, tol, max_steps, threads, out, nsteps, nrej, status
         )
-        failed = status != 1
+        failed = status != LaneStatus.DONE
         out[failed] = np.nan
         self.last_stats = {
             "threads": int(used),
@@ -269,6 +313,7 @@ class NativeKernel:
             "num_rejected": nrej,
             "status": status,
             "num_failed": int(failed.sum()),
+            "status_counts": {s.name: int(np.sum(status == s)) for s in LaneStatus},
             "mean_steps": float(nsteps.mean()),
             "mean_rejected": float(nrej.mean()),
         }
