@@ -233,7 +233,8 @@ class NativeKernel:
         else:
             raise RuntimeError(f"compiling the native anchor failed:\n{errors[-1]}")
         self.build_s = time.perf_counter() - t0
-        self.command = " ".join(cmd[:1] + [a for a in cmd[1:] if a.startswith("-") and a != "-o"])
+        flags = [a for a in cmd[1:] if a.startswith("-") and a != "-o"]
+        self.command = " ".join([os.path.basename(cmd[0])] + flags)
         self.vector_pow = "-DANCHOR_MVEC" in cmd
         self.lib = ctypes.CDLL(str(so_path))
         dp = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
