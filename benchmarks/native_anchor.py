@@ -444,16 +444,19 @@ def jaxfish_steps(p: dict, setting) -> np.ndarray:
 
 def _table(results: dict, base: str | None) -> str:
     ref = results[base]["warm_min_s"] if base else float("nan")
+    ref_cpu = results[base]["cpu_s"] if base else float("nan")
     head = (
         f"{'method':34s} {'setting':>18s} {'max err':>9s} {'warm (s)':>9s} {'first (s)':>9s} "
-        f"{'CPU/wall':>8s} {'GFLOP/s':>8s} {'steps/traj':>10s} {'/ jaxfish':>9s}"
+        f"{'CPU/wall':>8s} {'GFLOP/s':>8s} {'steps/traj':>10s} {'/ jaxfish':>9s} "
+        f"{'CPU / jaxfish':>13s}"
     )
     lines = [head]
     for name, r in sorted(results.items(), key=lambda kv: kv[1]["warm_min_s"]):
         lines.append(
             f"{name:34s} {r['setting']!s:>18s} {r['error']:9.2e} {r['warm_min_s']:9.3f} "
             f"{r['first_call_s']:9.2f} {r['cpu_per_wall']:8.2f} {r['gflops']:8.1f} "
-            f"{r['mean_steps']:10.0f} {r['warm_min_s'] / ref:9.2f}"
+            f"{r['mean_steps']:10.0f} {r['warm_min_s'] / ref:9.2f} "
+            f"{r['cpu_s'] / ref_cpu:13.2f}"
         )
     return "\n".join(lines)
 
@@ -573,7 +576,12 @@ def main(argv=None) -> dict:
         r["mean_steps"] = float(stats["num_steps"].mean())
     base = "jaxfish sweep (tsit5)" if "jaxfish sweep (tsit5)" in results else None
     for r in results.values():
+        # CPU seconds of the fastest call: less sensitive than wall time to other processes
+        # taking the cores, which favours short runs (they more often catch a quiet moment).
+        r["cpu_s"] = r["cpu_per_wall"] * r["warm_min_s"]
+    for r in results.values():
         r["ratio_to_jaxfish"] = r["warm_min_s"] / results[base]["warm_min_s"] if base else None
+        r["cpu_ratio_to_jaxfish"] = r["cpu_s"] / results[base]["cpu_s"] if base else None
     out = {
         "machine": machine(kernels),
         "load_average_start": load_start,
