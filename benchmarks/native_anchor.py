@@ -400,6 +400,15 @@ def check_algorithm(kernel: NativeKernel, p: dict, tol: float) -> dict:
     }
 
 
+def check_invariance(kernel: NativeKernel, p: dict, threads: int) -> bool:
+    """Whether each trajectory's result is bitwise independent of the lanes and threads it
+    ran on: one thread against `threads`, and the batch against its reverse."""
+    one = kernel.final(p, 1e-8, threads=1)
+    many = kernel.final(p, 1e-8, threads=threads)
+    rev = kernel.final(bl.subset_problem(p, np.arange(one.shape[0])[::-1]), 1e-8, threads=threads)
+    return bool(np.array_equal(one, many) and np.array_equal(one, rev[::-1]))
+
+
 # --------------------------------------------------------------------------------------------
 # Benchmark
 # --------------------------------------------------------------------------------------------
@@ -529,6 +538,11 @@ def main(argv=None) -> dict:
             checks[f"{m} field vs jaxfish"] = check_field(k, small)
             log(f"check {m}: C field vs jaxfish vector_field, max rel diff "
                 f"{checks[f'{m} field vs jaxfish']:.1e}")  # fmt: skip
+        for m, k in kernels.items():
+            checks[f"{m} bitwise invariant to lanes and threads"] = ok = check_invariance(
+                k, small, threads
+            )
+            log(f"check {m}: results bitwise invariant to lanes and threads: {ok}")
         for m, k in kernels.items():
             checks[f"{m} vs jaxfish lanes"] = c = check_algorithm(k, small, 1e-8)
             log(
