@@ -3,6 +3,9 @@
     python benchmarks/native_anchor.py [--n 4096] [--repeats 3] [--rounds 2] [--threads 2]
         [--methods tsit5,dopri8] [--scalar] [--no-jaxfish] [--no-check] [--json]
 
+Needs gcc (or `$CC`) with OpenMP, and numba from the `bench` extra for the reference that
+`sweep_throughput.py` computes (cached in `benchmarks/.cache`).
+
 The workload is that of `sweep_throughput.py` (`baselines.sample_problem`: N trajectories
 of 30 s, 17 states, float64, random stable gains and identifiers, 0.1-2.05 Hz). The anchor
 is a C kernel generated from `native/anchor.c.in` and compiled here at run time
