@@ -184,8 +184,9 @@ def cpu_flags() -> set[str]:
 def compiler() -> str:
     cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
     if not cc or not shutil.which(cc):
+        found = f"CC={cc!r} is not an executable" if cc else "none found on PATH"
         raise RuntimeError(
-            "native_anchor needs a C compiler with OpenMP (gcc): none found on PATH "
+            f"the native anchor needs a C compiler with OpenMP (gcc): {found} "
             "(set CC to one, or install gcc, e.g. `apt-get install gcc`)"
         )
     return cc
@@ -529,7 +530,11 @@ def main(argv=None) -> dict:
     kernels, scalar = {}, {}
     with tempfile.TemporaryDirectory(prefix="jaxfish-native-") as tmp:
         for m in methods:
-            kernels[m] = NativeKernel(tableau(m), pathlib.Path(tmp))
+            try:
+                kernels[m] = NativeKernel(tableau(m), pathlib.Path(tmp))
+            except (RuntimeError, ValueError) as err:
+                print(f"native_anchor: {err}", file=sys.stderr)
+                sys.exit(2)
             log(f"built native {m}: {kernels[m].build_s:.2f} s, {kernels[m].lanes} lanes")
             if args.scalar:
                 scalar[m] = NativeKernel(tableau(m), pathlib.Path(tmp), lanes=1)
