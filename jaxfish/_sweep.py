@@ -412,8 +412,7 @@ def sweep(
     if out is not None:
         # Inputs and numerical settings only: chunking, devices and order change nothing.
         fingerprint = _fingerprint_inputs((lanes, settings, str(dtype)))
-        writer = jax.process_index() == 0
-        store = SweepStore(out, fingerprint, writer=writer, num_rows=n, lock=writer)
+        store = _open_store(out, fingerprint, n, runner.multiprocess)
     try:
         fields = _finished_rows(store, runner, lanes, n)
         todo = order[~fields.pop(".done")[order]] if fields else order
@@ -443,6 +442,33 @@ def sweep(
         **{k: jax.device_put(fields[k]) for k in result_fields()},
         inputs={k: jax.device_put(np.ascontiguousarray(v)) for k, v in inputs.items()},
     )
+
+
+def _open_store(out, fingerprint, n: int, multiprocess: bool) -> SweepStore:
+    """The store (process 0 writes and locks). Under jax.distributed every process learns
+    whether any of them could not open it, so that none waits for ever in the collectives
+    that follow: the process that failed raises its own error, the others say which did."""
+    writer = jax.process_index() == 0
+    store, error = None, None
+    try:
+        store = SweepStore(out, fingerprint, writer=writer, num_rows=n, lock=writer)
+    except Exception as err:  # re-raised below, after the others have been told
+        error = err
+    if multiprocess:
+        from jax.experimental import multihost_utils
+
+        failed = np.asarray(multihost_utils.process_allgather(np.int32(error is not None)))
+        if error is None and failed.any():
+            if store is not None:
+                store.close()
+            who = ", ".join(str(i) for i in np.flatnonzero(failed.reshape(-1)))
+            raise RuntimeError(
+                f"out={str(out)!r}: process {who} could not open the sweep's store (see its "
+                "error); nothing was computed"
+            )
+    if error is not None:
+        raise error
+    return store
 
 
 def _finished_rows(store, runner, lanes, n) -> dict[str, np.ndarray]:

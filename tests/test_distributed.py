@@ -68,3 +68,44 @@ def test_two_processes_match_one_process(tmp_path):
     # Only process 0 wrote: each row once, the same as the one-process result.
     table = pd.read_parquet(tmp_path / "store").sort_values("index", ignore_index=True)
     pd.testing.assert_frame_equal(table, ref.to_dataframe())
+
+
+_REFUSED = textwrap.dedent("""
+    import sys
+    import numpy as np
+    import jax
+    pid, port, out = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.config.update("jax_num_cpu_devices", 1)
+    jax.config.update("jax_enable_x64", True)
+    jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2,
+                               process_id=pid, initialization_timeout=120)
+    import jaxfish as jf
+    try:
+        jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.array([0.5, 1.0])),
+                 t1=8.0, progress=False, out=out)
+    except (ValueError, RuntimeError) as err:
+        print(type(err).__name__, err)
+    jax.distributed.shutdown()
+""")
+
+
+def test_a_store_refused_on_process_0_stops_every_process(tmp_path):
+    """Process 0 refuses `out` (it holds another sweep); process 1 must not wait for ever."""
+    out = tmp_path / "store"
+    args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.array([0.6, 1.2])))
+    jf.sweep(*args, t1=8.0, progress=False, out=out)  # a different sweep
+    port = str(_free_port())
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _REFUSED, str(i), port, str(out)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    # The last line each printed (gloo logs its connections on stdout first).
+    said = [p.communicate(timeout=300)[0].strip().splitlines()[-1] for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    assert said[0].startswith("ValueError out=") and "different sweep" in said[0]
+    assert said[1].startswith("RuntimeError out=") and "process 0" in said[1]
