@@ -1,0 +1,544 @@
+"""The lane integrator (`jaxfish._lanes`) tested as an integrator.
+
+References are independent of the module: exact solutions (`cos`, `scipy.linalg.expm`),
+a NumPy Runge-Kutta loop, and `diffrax.diffeqsolve` for the step counts.
+"""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+from conftest import assert_allclose
+
+from jaxfish._lanes import DONE, MAX_STEPS, NONFINITE, integrate, rk_step, tableau_of
+
+ADAPTIVE = ("tsit5", "dopri5")
+
+
+def oscillator(y, w):
+    """Harmonic oscillator x'' = -w^2 x, one frequency per lane."""
+    x, v = y
+    return (v, -w * w * x)
+
+
+def linear(y, a):
+    """dy/dt = A y with one (n, n) matrix per lane: `a` has shape (N, n, n)."""
+    n = len(y)
+    return tuple(sum(a[:, i, j] * y[j] for j in range(n)) for i in range(n))
+
+
+def _matrices(n_lanes, n=3, seed=0):
+    """Well-conditioned, mildly damped matrices (eigenvalues of modulus about 1 to 3)."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(n_lanes, n, n))
+    return a - 0.5 * np.eye(n)
+
+
+def _lanes(y):
+    """(N, n) array -> tuple of n (N,) arrays."""
+    y = jnp.asarray(y)
+    return tuple(y[:, i] for i in range(y.shape[1]))
+
+
+def _stack(lanes):
+    return np.stack([np.asarray(v) for v in lanes], axis=1)
+
+
+def _expm_solution(a, y0, t):
+    return np.stack([scipy.linalg.expm(ai * t) @ yi for ai, yi in zip(a, y0)])
+
+
+def _full(n, value):
+    return jnp.full((n,), value, jnp.float64)
+
+
+def _observed_order(errors, ratio=2.0):
+    errors = np.asarray(errors)
+    return np.log(errors[:-1] / errors[1:]) / np.log(ratio)
+
+
+# --------------------------------------------------------------------------------------
+# Order of convergence
+
+
+def test_rk4_global_order_four():
+    """Fixed-step RK4 on dy/dt = A y: halving dt divides the global error by ~2^4."""
+    a = _matrices(4)
+    y0 = np.ones((4, 3))
+    exact = _expm_solution(a, y0, 1.0)
+    errors = []
+    for steps in (16, 32, 64, 128):
+        # dt a power of two: the steps land on t1 = 1 exactly, with no shortened step.
+        res = integrate(
+            linear,
+            _lanes(y0),
+            jnp.asarray(a),
+            _full(4, 0.0),
+            _full(4, 1.0),
+            method="rk4",
+            dt=1.0 / steps,
+        )
+        assert np.all(np.asarray(res.status) == DONE)
+        assert np.all(np.asarray(res.num_steps) == steps)
+        errors.append(np.max(np.abs(_stack(res.y) - exact)))
+    orders = _observed_order(errors)
+    assert np.all((orders > 3.9) & (orders < 4.15)), orders
+
+
+def test_rk4_matches_numpy_loop():
+    """The fused RK4 step is the textbook RK4 step (a NumPy loop), to rounding."""
+    a = _matrices(3, seed=1)
+    y0 = np.array([[1.0, 0.0, -1.0], [0.5, 2.0, 0.0], [0.0, 0.0, 1.0]])
+    dt, steps = 0.125, 16
+    y = y0.copy()
+    for _ in range(steps):
+        f = lambda v: np.einsum("nij,nj->ni", a, v)  # noqa: E731
+        k1 = f(y)
+        k2 = f(y + dt / 2 * k1)
+        k3 = f(y + dt / 2 * k2)
+        k4 = f(y + dt * k3)
+        y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    res = integrate(
+        linear,
+        _lanes(y0),
+        jnp.asarray(a),
+        _full(3, 0.0),
+        _full(3, dt * steps),
+        method="rk4",
+        dt=dt,
+    )
+    assert_allclose(_stack(res.y), y, rtol=1e-13, atol=1e-13)
+
+
+def _fixed_oscillator(method, w, t1, steps):
+    """A Python loop of `rk_step` with a constant step: the method without its control."""
+    tab = tableau_of(method)
+    y = (jnp.ones(w.size), jnp.zeros(w.size))
+    h = _full(w.size, t1 / steps)
+    for _ in range(steps):
+        y, _, _ = rk_step(oscillator, tab, y, oscillator(y, w), h, w)
+    return _stack(y)
+
+
+def _oscillator_exact(w, t):
+    w = np.asarray(w)
+    return np.stack([np.cos(w * t), -w * np.sin(w * t)], axis=1)
+
+
+def _energy_error(y, w, t):
+    """|y - exact| in the norm sqrt(x^2 + (v / w)^2), in which the exact flow is a
+    rotation: the error then falls smoothly with h instead of with the phase."""
+    d = y - _oscillator_exact(w, t)
+    return np.hypot(d[:, 0], d[:, 1] / np.asarray(w))
+
+
+@pytest.mark.parametrize("method", ADAPTIVE)
+def test_adaptive_methods_global_order_five(method):
+    """Tsit5 and Dopri5 with a constant step (no control): global error ~ h^5."""
+    w = jnp.array([1.0, 1.5, 2.0])
+    errors = [
+        np.max(_energy_error(_fixed_oscillator(method, w, 2.0, steps), w, 2.0))
+        for steps in (16, 32, 64, 128)
+    ]
+    orders = _observed_order(errors)
+    assert np.all((orders > 4.8) & (orders < 5.5)), orders
+
+
+@pytest.mark.parametrize("method", ADAPTIVE)
+def test_one_step_local_orders(method):
+    """One step of size h vs h/2: the embedded error estimate falls ~2^5 (the
+    `error_order` of 5 the controller uses) and the solution's local error ~2^6 (a
+    fifth-order method). Tsit5's principal error coefficient is deliberately small, so
+    its h^7 term still shows at the larger steps: there the ratio exceeds 2^6, and only
+    the smallest pair is held to 2^6."""
+    tab = tableau_of(method)
+    w = jnp.array([1.0, 1.5, 2.0])
+    local, estimate = [], []
+    for h in (0.2, 0.1, 0.05, 0.025):
+        y = (jnp.ones(3), jnp.zeros(3))
+        y1, _, err = rk_step(oscillator, tab, y, oscillator(y, w), _full(3, h), w)
+        local.append(np.max(np.abs(_stack(y1) - _oscillator_exact(w, h))))
+        estimate.append(np.max(np.abs(_stack(err))))
+    assert tab.error_order == 5
+    local_orders, estimate_orders = _observed_order(local), _observed_order(estimate)
+    assert np.all((estimate_orders > 4.9) & (estimate_orders < 5.1)), estimate_orders
+    assert np.all((local_orders > 5.8) & (local_orders < 7.2)), local_orders
+    assert 5.8 < local_orders[-1] < 6.2, local_orders
+
+
+# --------------------------------------------------------------------------------------
+# Accuracy against tolerance
+
+
+@pytest.mark.parametrize("method", ADAPTIVE)
+def test_global_error_falls_with_tolerance(method):
+    """Oscillator over ten time units: the error against cos(w t) stays within a small
+    multiple of the tolerance and falls about proportionally to it."""
+    w = jnp.array([0.5, 1.0, 2.0, 4.0, 8.0])
+    n, t1 = w.size, 10.0
+    tols = (1e-4, 1e-6, 1e-8, 1e-10)
+    errors, steps = [], []
+    for tol in tols:
+        res = integrate(
+            oscillator,
+            (jnp.ones(n), jnp.zeros(n)),
+            w,
+            _full(n, 0.0),
+            _full(n, t1),
+            method=method,
+            rtol=tol,
+            atol=tol,
+        )
+        assert np.all(np.asarray(res.status) == DONE)
+        assert_allclose(res.t, np.full(n, t1), rtol=0, atol=0)
+        x = np.cos(np.asarray(w) * t1)
+        v = -np.asarray(w) * np.sin(np.asarray(w) * t1)
+        # Scaled like the controller's norm: absolute for |y| < 1, relative above.
+        err = np.maximum(
+            np.abs(np.asarray(res.y[0]) - x), np.abs(np.asarray(res.y[1]) - v) / np.asarray(w)
+        )
+        errors.append(err.max())
+        steps.append(np.asarray(res.num_steps))
+        assert err.max() < 100 * tol, (tol, err)
+    slope = np.polyfit(np.log10(tols), np.log10(errors), 1)[0]
+    assert 0.8 < slope < 1.3, (slope, errors)
+    # Tighter tolerance costs more steps, about tol^(-1/5) per lane.
+    cost = np.log10(steps[-1] / steps[0]) / np.log10(tols[0] / tols[-1])
+    assert np.all((cost > 0.12) & (cost < 0.3)), cost
+
+
+# --------------------------------------------------------------------------------------
+# Accept / reject and the independence of lanes
+
+
+def transient(y, lam):
+    """Prothero-Robinson with tau' = 1: u' = -lam (u - cos tau) - sin tau, whose exact
+    solution u = cos tau + (u0 - 1) exp(-lam tau) has an initial layer of width 1/lam
+    and, for large lam, holds explicit steps at their stability limit."""
+    tau, u = y
+    return (jnp.ones_like(tau), -lam * (u - jnp.cos(tau)) - jnp.sin(tau))
+
+
+def _transient_exact(lam, tau, u0=2.0):
+    return np.cos(tau) + (u0 - 1.0) * np.exp(-np.asarray(lam) * tau)
+
+
+def _solve_transient(lam, **kw):
+    lam = jnp.asarray(lam, jnp.float64)
+    n = lam.size
+    kw = dict(rtol=1e-8, atol=1e-8) | kw
+    return integrate(
+        transient, (jnp.zeros(n), jnp.full(n, 2.0)), lam, _full(n, 0.0), _full(n, 1.0), **kw
+    )
+
+
+@pytest.mark.parametrize("method", ADAPTIVE)
+def test_sharp_transient_forces_rejections_and_meets_tolerance(method):
+    """The steep lane's steps outgrow the initial layer and the stability limit and are
+    rejected; the accepted solution still meets the tolerance on every lane."""
+    lam = np.array([1.0, 30.0, 1000.0])
+    res = _solve_transient(lam, method=method)
+    assert np.all(np.asarray(res.status) == DONE)
+    rejected = np.asarray(res.num_rejected)
+    assert rejected[2] > 0 and rejected[2] >= rejected[0], rejected
+    assert np.all(np.asarray(res.num_steps)[2] > 5 * np.asarray(res.num_steps)[:2])
+    err = np.abs(np.asarray(res.y[1]) - _transient_exact(lam, 1.0))
+    assert np.all(err < 10 * 1e-8), err
+
+
+@pytest.mark.parametrize("method", (*ADAPTIVE, "rk4"))
+def test_lanes_are_independent_bitwise(method):
+    """A lane gives bitwise the same result whatever lanes share its batch and wherever
+    it sits in it, including next to stiff lanes that keep the loop running (and reject
+    steps, or go non-finite under rk4) long after it has finished."""
+    kw = dict(method=method, dt=1e-3) if method == "rk4" else dict(method=method)
+    easy = 2.0
+    batches = ([easy, 1.0], [1000.0, easy, 50.0, 5000.0], [30.0] * 4 + [easy])
+    results = [(_solve_transient(lam, **kw), lam.index(easy)) for lam in batches]
+    ref, i_ref = results[0]
+    for res, i in results[1:]:
+        for field in ("t", "status", "num_steps", "num_rejected"):
+            np.testing.assert_array_equal(
+                np.asarray(getattr(res, field))[i], np.asarray(getattr(ref, field))[i_ref]
+            )
+        for got, want in zip(res.y, ref.y):
+            np.testing.assert_array_equal(np.asarray(got)[i], np.asarray(want)[i_ref])
+    hard = results[1][0]
+    if method == "rk4":
+        # lam dt = 5 is far outside RK4's stability interval.
+        assert np.asarray(hard.status)[3] == NONFINITE
+    else:
+        assert np.asarray(hard.num_steps)[3] > np.asarray(ref.num_steps)[i_ref]
+
+
+@pytest.mark.parametrize("method", ADAPTIVE)
+def test_single_lane_matches_batch_to_rounding(method):
+    """A batch of one lane takes the same steps as that lane in a larger batch and
+    agrees to a few ulp, but not bitwise: XLA compiles the (1,)-shaped arrays
+    differently (found by this test; see the report of issue 11 item 5)."""
+    alone = _solve_transient([2.0], method=method)
+    batch = _solve_transient([1000.0, 2.0], method=method)
+    for field in ("t", "status", "num_steps", "num_rejected"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(batch, field))[1], np.asarray(getattr(alone, field))[0]
+        )
+    assert_allclose(_stack(batch.y)[1], _stack(alone.y)[0], rtol=4e-16, atol=0)
+
+
+# --------------------------------------------------------------------------------------
+# Failure paths
+
+
+@pytest.mark.parametrize("method", (*ADAPTIVE, "rk4"))
+def test_max_steps(method):
+    """A lane that cannot finish in `max_steps` attempts stops with MAX_STEPS after
+    exactly `max_steps` attempts; the others finish and are exact to tolerance."""
+    w = jnp.array([1.0, 1.0, 1.0])
+    t1 = jnp.array([1.0, 500.0, 2.0])
+    kw = dict(dt=0.05) if method == "rk4" else dict(rtol=1e-8, atol=1e-8)
+    res = integrate(
+        oscillator,
+        (jnp.ones(3), jnp.zeros(3)),
+        w,
+        _full(3, 0.0),
+        t1,
+        method=method,
+        max_steps=100,
+        **kw,
+    )
+    status, steps = np.asarray(res.status), np.asarray(res.num_steps)
+    assert status.tolist() == [DONE, MAX_STEPS, DONE]
+    assert steps[1] == 100 and np.all(steps[[0, 2]] < 100)
+    assert not np.asarray(res.success)[1]
+    assert 0 < float(res.t[1]) < 500.0
+    tol = 1e-4 if method == "rk4" else 1e-6
+    assert_allclose(np.asarray(res.y[0])[[0, 2]], np.cos([1.0, 2.0]), rtol=0, atol=tol)
+
+
+@pytest.mark.parametrize("method", (*ADAPTIVE, "rk4"))
+def test_blow_up_is_nonfinite(method):
+    """y' = y^2 from y(0) = 1 blows up at t = 1: that lane stops NONFINITE past no
+    later than t ~ 1, the lane with y(0) = 0.1 (blow-up at t = 10) finishes at t = 2."""
+    res = integrate(
+        lambda y, _: (y[0] * y[0],),
+        (jnp.array([1.0, 0.1]),),
+        None,
+        _full(2, 0.0),
+        _full(2, 2.0),
+        method=method,
+        dt=0.01,
+    )
+    assert np.asarray(res.status).tolist() == [NONFINITE, DONE]
+    assert 0.9 < float(res.t[0]) < 1.1
+    assert_allclose(res.y[0][1], 0.1 / (1 - 0.1 * 2.0), rtol=1e-6, atol=0)
+
+
+@pytest.mark.parametrize("method", (*ADAPTIVE, "rk4"))
+def test_nan_field_is_nonfinite(method):
+    """A field that returns NaN (sqrt of a negative state) stops the lane NONFINITE
+    with its last accepted state finite; a lane that never leaves the domain finishes."""
+    res = integrate(
+        lambda y, _: (-jnp.ones_like(y[0]), jnp.sqrt(y[0])),
+        (jnp.array([0.5, 5.0]), jnp.zeros(2)),
+        None,
+        _full(2, 0.0),
+        _full(2, 1.0),
+        method=method,
+        dt=0.01,
+    )
+    assert np.asarray(res.status).tolist() == [NONFINITE, DONE]
+    assert np.all(np.isfinite(_stack(res.y)))
+    assert float(res.t[0]) <= 0.5
+
+
+# --------------------------------------------------------------------------------------
+# Step counts against diffrax
+
+
+def _diffrax_counts(w, t1, tol):
+    def one(wi):
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(lambda t, y, a: jnp.stack([y[1], -a * a * y[0]])),
+            diffrax.Tsit5(),
+            0.0,
+            t1,
+            None,
+            jnp.array([1.0, 0.0]),
+            wi,
+            stepsize_controller=diffrax.PIDController(rtol=tol, atol=tol),
+            max_steps=100_000,
+        )
+        return sol.stats["num_steps"], sol.stats["num_accepted_steps"], sol.ys[-1]
+
+    return jax.vmap(one)(w)
+
+
+@pytest.mark.parametrize("tol", (1e-6, 1e-9))
+def test_step_counts_match_diffrax_pid(tol):
+    """Tsit5 accepted steps within 10%, and all attempts within 20%, of
+    `diffrax.diffeqsolve(Tsit5(), PIDController(rtol, atol))` on the same oscillators,
+    and the same solution to tolerance. Attempts differ more because the controllers
+    reject differently (first point below).
+
+    Shared: the tableau, the RMS error norm of `err / (atol + rtol max(|y0|, |y1|))`,
+    the I-control exponent `1 / 5` with safety 0.9 and factor limits 0.2 and 10, and the
+    Hairer-Norsett-Wanner starting step (II.4). Where they differ:
+
+    - on acceptance diffrax clips the factor to `[1, 10]`, so it never shrinks after an
+      accepted step; the lanes clip to `[0.2, 10]` and shrink by up to 0.9 after a
+      borderline accept, so they take slightly smaller steps and are rejected less;
+    - diffrax accepts `error < 1`, the lanes `error <= 1`;
+    - diffrax lands on `t1` whenever the next step ends within about 100 ulp of it (and
+      halves the distance to `t1` on a rejected final step); the lanes compare exactly,
+      so they may take one extra tiny step;
+    - a NaN candidate: diffrax measures the error against `y0`, the lanes stop the lane.
+
+    `num_steps` counts attempts (accepted and rejected) in both.
+    """
+    w = jnp.array([0.5, 1.0, 2.0, 4.0, 8.0])
+    t1 = 10.0
+    res = integrate(
+        oscillator,
+        (jnp.ones(5), jnp.zeros(5)),
+        w,
+        _full(5, 0.0),
+        _full(5, t1),
+        method="tsit5",
+        rtol=tol,
+        atol=tol,
+    )
+    steps, accepted, ys = _diffrax_counts(w, t1, tol)
+    lane_steps = np.asarray(res.num_steps)
+    lane_accepted = lane_steps - np.asarray(res.num_rejected)
+    ratio = lane_steps / np.asarray(steps)
+    assert np.all(np.abs(ratio - 1) < 0.2), (lane_steps, np.asarray(steps))
+    ratio_accepted = lane_accepted / np.asarray(accepted)
+    assert np.all(np.abs(ratio_accepted - 1) < 0.1), (lane_accepted, np.asarray(accepted))
+    assert_allclose(_stack(res.y), np.asarray(ys), rtol=0, atol=100 * tol)
+
+
+# --------------------------------------------------------------------------------------
+# The observer
+
+
+def _recorder(capacity):
+    """observe() that writes (t, y) into row `count` of a buffer, per lane. The lane axis
+    is last: `integrate` selects observer leaves with an (N,) mask, which broadcasts
+    against trailing axes only."""
+
+    def observe(t, y, obs):
+        count, ts, xs = obs
+        rows = jnp.arange(capacity, dtype=jnp.int32)[:, None] == count[None, :]
+        ts = jnp.where(rows, t[None, :], ts)
+        xs = jnp.where(rows[:, None, :], jnp.stack(y)[None], xs)
+        return count + 1, ts, xs
+
+    def init(n, dim):
+        return (
+            jnp.zeros((n,), jnp.int32),
+            jnp.full((capacity, n), jnp.nan),
+            jnp.full((capacity, dim, n), jnp.nan),
+        )
+
+    return observe, init
+
+
+def _unpack(observed):
+    """count (N,), times (N, capacity), states (N, capacity, dim)."""
+    count, ts, xs = (np.asarray(v) for v in observed)
+    return count, ts.T, np.moveaxis(xs, -1, 0)
+
+
+def test_observe_sees_every_rk4_step():
+    """Fixed step: the observer's trajectory is that of a NumPy RK4 loop, step by step."""
+    w = np.array([1.0, 3.0])
+    dt, t1 = 0.125, 2.0
+    observe, init = _recorder(32)
+    res = integrate(
+        oscillator,
+        (jnp.ones(2), jnp.zeros(2)),
+        jnp.asarray(w),
+        _full(2, 0.0),
+        _full(2, t1),
+        method="rk4",
+        dt=dt,
+        observe=observe,
+        observed0=init(2, 2),
+    )
+    count, ts, xs = _unpack(res.observed)
+    steps = int(t1 / dt)
+    assert count.tolist() == [steps, steps]
+    y = np.stack([np.ones(2), np.zeros(2)], axis=1)
+    f = lambda v: np.stack([v[:, 1], -(w**2) * v[:, 0]], axis=1)  # noqa: E731
+    for i in range(steps):
+        k1 = f(y)
+        k2 = f(y + dt / 2 * k1)
+        k3 = f(y + dt / 2 * k2)
+        k4 = f(y + dt * k3)
+        y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        assert_allclose(ts[:, i], np.full(2, (i + 1) * dt), rtol=0, atol=1e-15)
+        assert_allclose(xs[:, i], y, rtol=1e-13, atol=1e-13)
+    assert np.all(np.isnan(ts[:, steps:]))
+
+
+@pytest.mark.parametrize("method", ADAPTIVE)
+def test_observe_sees_every_accepted_step(method):
+    """Adaptive: the observer is called once per accepted step (not on rejected ones),
+    in order, with the state that belongs to that time (checked against the exact
+    solution), ending on `t1` with the returned state."""
+    lam = np.array([2.0, 1000.0])
+    observe, init = _recorder(1000)
+    res = _solve_transient(lam, method=method, observe=observe, observed0=init(2, 2))
+    count, ts, xs = _unpack(res.observed)
+    accepted = np.asarray(res.num_steps) - np.asarray(res.num_rejected)
+    assert np.asarray(res.num_rejected)[1] > 0
+    np.testing.assert_array_equal(count, accepted)
+    for lane in range(2):
+        t = ts[lane, : count[lane]]
+        assert np.all(np.diff(t) > 0)
+        assert t[-1] == 1.0
+        assert_allclose(xs[lane, : count[lane], 0], t, rtol=1e-13, atol=1e-13)
+        assert_allclose(
+            xs[lane, : count[lane], 1], _transient_exact(lam[lane], t), rtol=0, atol=1e-7
+        )
+        assert_allclose(xs[lane, count[lane] - 1], _stack(res.y)[lane], rtol=0, atol=0)
+        assert np.all(np.isnan(ts[lane, count[lane] :]))
+
+
+# --------------------------------------------------------------------------------------
+# Differentiability
+
+
+def _final_linear(method):
+    a = jnp.asarray(_matrices(2, seed=4))
+    kw = dict(dt=1.0 / 64) if method == "rk4" else dict(rtol=1e-10, atol=1e-10)
+
+    def final(y0):
+        res = integrate(linear, _lanes(y0), a, _full(2, 0.0), _full(2, 1.0), method=method, **kw)
+        return jnp.stack(res.y, axis=1)
+
+    return a, final
+
+
+@pytest.mark.parametrize("method", (*ADAPTIVE, "rk4"))
+def test_forward_mode_works(method):
+    """`jax.jvp` through the while loop: the tangent of y(1) is expm(A) applied to the
+    tangent of y0 (a linear problem, so exactly the propagated direction)."""
+    a, final = _final_linear(method)
+    y0 = jnp.array([[1.0, 0.0, 0.5], [0.0, 1.0, -1.0]])
+    dy0 = jnp.array([[0.3, -1.0, 2.0], [1.0, 0.5, 0.0]])
+    _, tangent = jax.jvp(final, (y0,), (dy0,))
+    tol = 1e-6 if method == "rk4" else 1e-8
+    want = _expm_solution(np.asarray(a), np.asarray(dy0), 1.0)
+    assert_allclose(tangent, want, rtol=0, atol=tol)
+
+
+def test_reverse_mode_is_unsupported():
+    """`jax.grad` through `integrate` raises (reverse mode of `lax.while_loop`), so
+    `jf.sweep`, built on it, is not reverse-differentiable."""
+    _, final = _final_linear("tsit5")
+    y0 = jnp.array([[1.0, 0.0, 0.5], [0.0, 1.0, -1.0]])
+    with pytest.raises(ValueError, match="Reverse-mode differentiation does not work"):
+        jax.grad(lambda y: final(y).sum())(y0)
