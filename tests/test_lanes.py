@@ -542,3 +542,85 @@ def test_reverse_mode_is_unsupported():
     y0 = jnp.array([[1.0, 0.0, 0.5], [0.0, 1.0, -1.0]])
     with pytest.raises(ValueError, match="Reverse-mode differentiation does not work"):
         jax.grad(lambda y: final(y).sum())(y0)
+
+
+def test_sweep_is_not_differentiable():
+    """`jf.sweep` is a host-level driver (NumPy preparation, chunks, Parquet store), so
+    neither reverse nor forward mode traces through it; differentiate `jf.simulate`
+    instead. The error must come from tracing (today JAX's `TracerArrayConversionError`,
+    a `TypeError`), not from the arguments; a clearer message from `sweep` that says
+    "traced" or "differentiable" keeps this test valid."""
+    import jaxfish as jf
+
+    ident = jf.AdaptiveIdentifier(np.array([[-4.0, 1.0], [-4.0, -4.0]]), np.eye(2), 200.0)
+    stim = jf.Sine(jnp.array([0.5, 1.0]), 1.0, 0.0)
+
+    def loss(k4):
+        model = jf.TrackingModel(k1=3.0, k2=1.0, k3=2.0, k4=k4, zeta=0.2, tau=0.1)
+        return jf.sweep(model, ident, stim, t1=5.0, progress=False).l_final.sum()
+
+    with pytest.raises(TypeError, match="(?i)trac|differentiab"):
+        jax.grad(loss)(1.0)
+    with pytest.raises(TypeError, match="(?i)trac|differentiab"):
+        jax.jvp(loss, (1.0,), (1.0,))
+
+
+# --------------------------------------------------------------------------------------
+# Arguments and edge cases
+
+
+@pytest.mark.parametrize("method", ADAPTIVE)
+def test_per_lane_tolerances(method):
+    """Array `rtol`/`atol` act per lane: each lane as if solved alone with its scalar."""
+    lam = [1000.0, 1000.0]
+    tols = jnp.array([1e-5, 1e-9])
+    both = _solve_transient(lam, method=method, rtol=tols, atol=tols)
+    for i, tol in enumerate((1e-5, 1e-9)):
+        one = _solve_transient(lam, method=method, rtol=tol, atol=tol)
+        np.testing.assert_array_equal(np.asarray(both.num_steps)[i], np.asarray(one.num_steps)[i])
+        assert_allclose(_stack(both.y)[i], _stack(one.y)[i], rtol=1e-15, atol=0)
+    assert np.asarray(both.num_steps)[1] > np.asarray(both.num_steps)[0]
+
+
+@pytest.mark.parametrize("method", (*ADAPTIVE, "rk4"))
+def test_per_lane_spans(method):
+    """Each lane runs its own [t0, t1] and lands on t1 exactly; an empty span is done at
+    once with its initial state and no step."""
+    t0 = jnp.array([0.0, 1.0, 2.0])
+    t1 = jnp.array([1.0, 3.0, 2.0])
+    w = jnp.ones(3)
+    # Start each lane on the exact solution at its t0, so the end state is cos/sin(t1).
+    y0 = (jnp.cos(t0), -jnp.sin(t0))
+    res = integrate(oscillator, y0, w, t0, t1, method=method, dt=1.0 / 256)
+    np.testing.assert_array_equal(np.asarray(res.t), np.asarray(t1))
+    assert np.asarray(res.status).tolist() == [DONE] * 3
+    assert np.asarray(res.num_steps)[2] == 0
+    assert_allclose(_stack(res.y), _oscillator_exact(w, np.asarray(t1)), rtol=0, atol=1e-7)
+
+
+def test_invalid_arguments():
+    y0, t = (jnp.ones(2), jnp.zeros(2)), _full(2, 1.0)
+    with pytest.raises(ValueError, match="method"):
+        integrate(oscillator, y0, jnp.ones(2), _full(2, 0.0), t, method="euler")
+    with pytest.raises(ValueError, match="dt"):
+        integrate(oscillator, y0, jnp.ones(2), _full(2, 0.0), t, method="rk4")
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="rk4 accumulates t += dt and compares exactly with t1, so a dt that does not "
+    "divide the span in binary floating point ends with an extra step of about 1e-16 "
+    "(diffrax clips to t1 within about 100 ulp); reported on issue 11 item 5",
+)
+def test_rk4_takes_span_over_dt_steps():
+    """Ten steps of dt = 0.1 cover [0, 1], so `num_steps` should be 10."""
+    res = integrate(
+        oscillator,
+        (jnp.ones(1), jnp.zeros(1)),
+        jnp.ones(1),
+        _full(1, 0.0),
+        _full(1, 1.0),
+        method="rk4",
+        dt=0.1,
+    )
+    assert int(res.num_steps[0]) == 10
