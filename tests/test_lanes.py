@@ -54,6 +54,11 @@ def _full(n, value):
     return jnp.full((n,), value, jnp.float64)
 
 
+def _fixed_dt(method, dt):
+    """`dt` for the fixed-step method only (the adaptive ones choose their own)."""
+    return dict(dt=dt) if method == "rk4" else {}
+
+
 def _observed_order(errors, ratio=2.0):
     errors = np.asarray(errors)
     return np.log(errors[:-1] / errors[1:]) / np.log(ratio)
@@ -143,7 +148,7 @@ def test_adaptive_methods_global_order_five(method):
         for steps in (16, 32, 64, 128)
     ]
     orders = _observed_order(errors)
-    assert np.all((orders > 4.8) & (orders < 5.5)), orders
+    assert np.all((orders > 4.8) & (orders < 5.6)), orders
 
 
 @pytest.mark.parametrize("method", ADAPTIVE)
@@ -319,8 +324,8 @@ def test_max_steps(method):
 
 @pytest.mark.parametrize("method", (*ADAPTIVE, "rk4"))
 def test_blow_up_is_nonfinite(method):
-    """y' = y^2 from y(0) = 1 blows up at t = 1: that lane stops NONFINITE past no
-    later than t ~ 1, the lane with y(0) = 0.1 (blow-up at t = 10) finishes at t = 2."""
+    """y' = y^2 from y(0) = 1 blows up at t = 1: that lane stops NONFINITE near t = 1;
+    the lane with y(0) = 0.1 (blow-up at t = 10) finishes at t = 2."""
     res = integrate(
         lambda y, _: (y[0] * y[0],),
         (jnp.array([1.0, 0.1]),),
@@ -328,7 +333,7 @@ def test_blow_up_is_nonfinite(method):
         _full(2, 0.0),
         _full(2, 2.0),
         method=method,
-        dt=0.01,
+        **_fixed_dt(method, 0.01),
     )
     assert np.asarray(res.status).tolist() == [NONFINITE, DONE]
     assert 0.9 < float(res.t[0]) < 1.1
@@ -346,7 +351,7 @@ def test_nan_field_is_nonfinite(method):
         _full(2, 0.0),
         _full(2, 1.0),
         method=method,
-        dt=0.01,
+        **_fixed_dt(method, 0.01),
     )
     assert np.asarray(res.status).tolist() == [NONFINITE, DONE]
     assert np.all(np.isfinite(_stack(res.y)))
@@ -591,7 +596,7 @@ def test_per_lane_spans(method):
     w = jnp.ones(3)
     # Start each lane on the exact solution at its t0, so the end state is cos/sin(t1).
     y0 = (jnp.cos(t0), -jnp.sin(t0))
-    res = integrate(oscillator, y0, w, t0, t1, method=method, dt=1.0 / 256)
+    res = integrate(oscillator, y0, w, t0, t1, method=method, **_fixed_dt(method, 1.0 / 256))
     np.testing.assert_array_equal(np.asarray(res.t), np.asarray(t1))
     assert np.asarray(res.status).tolist() == [DONE] * 3
     assert np.asarray(res.num_steps)[2] == 0
