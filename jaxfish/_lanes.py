@@ -230,7 +230,9 @@ def integrate(
     def body(c):
         t, h, y, k, status, nsteps, nrej, obs = c
         active = status == _RUNNING
-        last = h >= t1 - t
+        # A step ending within 100 ulp of t1 lands on t1 (as diffrax clips): accumulated
+        # rounding must not leave a last step of 1e-16 s (e.g. rk4 with dt = 0.1 on [0, 1]).
+        last = t + h >= t1 - 100 * jnp.finfo(t.dtype).eps * jnp.abs(t1)
         h_use = jnp.where(last, t1 - t, h)
         y1, k_last, err = rk_step(f, tab, y, k, h_use, args)
         if adaptive:

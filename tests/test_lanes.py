@@ -12,7 +12,10 @@ import pytest
 import scipy.linalg
 from conftest import assert_allclose
 
-from jaxfish._lanes import DONE, MAX_STEPS, NONFINITE, integrate, rk_step, tableau_of
+from jaxfish._lanes import SweepStatus, integrate, rk_step, tableau_of
+
+# The integrator's lane codes are the sweep's.
+DONE, MAX_STEPS, NONFINITE = SweepStatus.OK, SweepStatus.MAX_STEPS, SweepStatus.NONFINITE
 
 ADAPTIVE = ("tsit5", "dopri5")
 
@@ -611,12 +614,6 @@ def test_invalid_arguments():
         integrate(oscillator, y0, jnp.ones(2), _full(2, 0.0), t, method="rk4")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="rk4 accumulates t += dt and compares exactly with t1, so a dt that does not "
-    "divide the span in binary floating point ends with an extra step of about 1e-16 "
-    "(diffrax clips to t1 within about 100 ulp); reported on issue 11 item 5",
-)
 def test_rk4_takes_span_over_dt_steps():
     """Ten steps of dt = 0.1 cover [0, 1], so `num_steps` should be 10."""
     res = integrate(
