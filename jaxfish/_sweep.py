@@ -327,6 +327,10 @@ def sweep(
 ) -> SweepResult:
     """Run a batch of trajectories and reduce each to per-trajectory metrics.
 
+    `sweep` is a host-side driver (inputs go through numpy, chunks to disk) around a
+    `lax.while_loop` per chunk, so it is not differentiable, in either mode; differentiate
+    `jaxfish.simulate` (diffrax, with its adjoints) instead.
+
     **Arguments:**
 
     - `model`, `identifier`, `stimulus`: modules whose fields carry a leading batch axis
