@@ -284,7 +284,9 @@ def simulate(
       both ends included, at most `DEFAULT_MAX_SAMPLES` (evenly spread beyond).
     - `theta0`: initial `theta_hat` (default `-(2 pi 0.1)^2`, i.e. 0.1 Hz).
     - `r_hat0`: initial state estimate; `x0`, `x_ideal0`: initial loop states (zeros).
-    - `rtol`, `atol`: tolerances of the default adaptive controller (finite, > 0).
+    - `rtol`, `atol`: tolerances of the default adaptive controller (finite, > 0); `atol`
+      is relative to the stimulus amplitude (`atol * max |A_k|`), since every state scales
+      with it: a refuge measured in mm or in km is solved alike.
     - `solver`: a diffrax solver, default `diffrax.Tsit5()`; fixed-step solvers need `dt0`.
     - `stepsize_controller`, `dt0`, `max_steps`, `adjoint`: passed to `diffrax.diffeqsolve`
       (default adjoint: `RecursiveCheckpointAdjoint`, i.e. reverse-mode through the solver);
@@ -317,9 +319,12 @@ def simulate(
         _vector("x_ideal0", x_ideal0, n, dtype),
     )
     solver = diffrax.Tsit5() if solver is None else solver
-    controller = make_controller(solver, stepsize_controller, rtol, atol, dt0)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     model, identifier, stimulus = _cast((model, identifier, stimulus), dtype)
+    # The states are proportional to the stimulus amplitude: an absolute tolerance of the
+    # amplitude's size keeps a tiny refuge from being solved by rtol alone (or not at all).
+    scale = jnp.max(jnp.abs(stimulus.components()[1]))
+    controller = make_controller(solver, stepsize_controller, rtol, atol * scale, dt0)
     theta0 = jnp.asarray(theta0, dtype)
     y0 = jnp.stack(initial_state(model, identifier, stimulus, theta0, *y0_parts))
     t1 = jnp.asarray(t1, dtype)

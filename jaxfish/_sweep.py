@@ -78,7 +78,10 @@ class SweepResult(eqx.Module):
     def summary(self) -> dict:
         """`n`, `n_finite`, `counts` (trajectories per status name), `failures` (the
         counts of the statuses other than ok) and `mean_*` over the OK trajectories
-        only (NaN if there is none)."""
+        only (NaN if there is none). An OK trajectory's metrics are all finite, except
+        `convergence_time`, which is inf where `omega_hat` is outside its band at `t1`:
+        `mean_convergence_time` is over the converged ones, and `n_not_converged` counts
+        the others. Gain and phase are NaN for sum-of-sines stimuli (no mean then)."""
         status = np.asarray(self.status)
         ok = status == SweepStatus.OK
         counts = {s.name.lower(): int(np.sum(status == s)) for s in SweepStatus}
@@ -92,6 +95,7 @@ class SweepResult(eqx.Module):
             v = np.asarray(getattr(self, key))[ok].astype(np.float64)
             v = v[np.isfinite(v)]
             out[f"mean_{key}"] = float(v.mean()) if v.size else float("nan")
+        out["n_not_converged"] = int(np.sum(np.isinf(np.asarray(self.convergence_time)[ok])))
         return out
 
     def to_dataframe(self):
@@ -352,7 +356,8 @@ def sweep(
     - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device.
     - `progress`: a progress bar on stderr.
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
-      (default) or `"dopri5"` with tolerances `rtol` (in (0, 1)) and `atol` (> 0), or fixed-step
+      (default) or `"dopri5"` with tolerances `rtol` (in (0, 1)) and `atol` (> 0, relative
+      to each lane's stimulus amplitude `max |A_k|`, as the states scale with it), or fixed-step
       `"rk4"` with step `dt` (required there, in (0, t1); an error with the adaptive
       methods); `max_steps` bounds each trajectory's step attempts. With the default
       tolerances the error of `x_final` is larger than with 1e-8 (see

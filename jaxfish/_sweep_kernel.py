@@ -101,6 +101,9 @@ def _window_metrics(q: Float[Array, "6 N"], window, amplitude):
     )
 
 
+_GAIN_PHASE = ("gain", "phase_deg", "gain_ideal", "phase_deg_ideal")
+
+
 def _divergence_bound(stimulus, y0, relative):
     """Per-lane bound on `max_i |y_i|`: `relative` times the lane's own scale, the
     largest of 1, the stimulus size `sum_k |A_k| (1 + w_k)` (its exosystem states are
@@ -152,7 +155,7 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
     kw = dict(
         method=settings.method,
         rtol=settings.rtol,
-        atol=settings.atol,
+        atol=settings.atol * _amplitude_scale(stimulus),
         dt=settings.dt,
         max_steps=settings.max_steps,
         bound=_divergence_bound(stimulus, y0, settings.divergence_bound),
@@ -193,8 +196,34 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         num_steps=second.num_steps,
         num_rejected=second.num_rejected,
     )
-    out.update(status=second.status, ideal_loop_matrix=ideal_loop_matrices(model, stimulus))
+    out.update(
+        status=_undefined_metrics_fail(out, second.status, single),
+        ideal_loop_matrix=ideal_loop_matrices(model, stimulus),
+    )
     return out
+
+
+def _undefined_metrics_fail(out, status, single):
+    """A lane that finished but whose metrics are not all finite (e.g. the window's
+    quadratures underflowed for a tiny amplitude) is `NONFINITE`, not `OK` with a NaN or
+    inf beside numbers. Gain and phase count for single sines only (NaN by design
+    otherwise); `convergence_time` is inf by definition when `omega_hat` is outside its
+    band at `t1`."""
+    skip = {"convergence_time"} | (set() if single else set(_GAIN_PHASE))
+    finite = jnp.ones(status.shape, bool)
+    for key, v in out.items():
+        if key not in skip and jnp.issubdtype(v.dtype, jnp.floating):
+            finite &= jnp.all(jnp.isfinite(v.reshape(v.shape[0], -1)), axis=1)
+    ok = status == int(SweepStatus.OK)
+    return jnp.where(ok & ~finite, int(SweepStatus.NONFINITE), status).astype(status.dtype)
+
+
+def _amplitude_scale(stimulus):
+    """The lane's signal scale, `max_k |A_k|`: the loop's states are proportional to it,
+    so the absolute tolerance is relative to it (a refuge in mm or in km is solved alike;
+    exactly `atol` for unit amplitudes)."""
+    _, a, _ = stimulus.components()
+    return jnp.max(jnp.abs(a), axis=-1)
 
 
 def _final_metrics(model, identifier, stimulus, y_final, q, window, single):
@@ -211,7 +240,7 @@ def _final_metrics(model, identifier, stimulus, y_final, q, window, single):
     metrics = _window_metrics(q, window, amplitude)
     if not single:
         # Gain and phase against r1 are defined for a single sine only.
-        for key in ("gain", "phase_deg", "gain_ideal", "phase_deg_ideal"):
+        for key in _GAIN_PHASE:
             metrics[key] = jnp.full_like(metrics[key], jnp.nan)
     out.update(metrics)
     return out

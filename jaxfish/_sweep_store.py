@@ -118,18 +118,32 @@ class SweepStore:
                     f"out={str(self.path)!r} holds chunk files but no _manifest.json, so "
                     "their origin is unknown; use a new directory or delete them"
                 )
+            others = sorted(p.name for p in self.path.iterdir() if not p.name.startswith("."))
+            if others:
+                # pandas.read_parquet(out) reads every visible file: the table must be ours.
+                raise ValueError(
+                    f"out={str(self.path)!r} is not empty ({', '.join(others[:3])}"
+                    f"{', ...' if len(others) > 3 else ''}) and holds no sweep; use a new or "
+                    "empty directory"
+                )
             from . import __version__
 
+            # Written whole under a temporary name, then linked into place: os.link fails
+            # if the manifest exists (exclusive, as O_EXCL), and a kill leaves either a
+            # complete manifest or none, never an empty one.
+            tmp = self.path / f".{manifest.name}.{os.getpid()}.tmp"
+            with open(tmp, "wb") as fh:
+                fh.write(json.dumps({**body, "jaxfish": __version__}, indent=1).encode())
+                fh.flush()
+                os.fsync(fh.fileno())
             try:
-                fd = os.open(manifest, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+                os.link(tmp, manifest)
             except FileExistsError:
                 pass  # created by a concurrent writer: compared below
             else:
-                with os.fdopen(fd, "wb") as fh:
-                    fh.write(json.dumps({**body, "jaxfish": __version__}, indent=1).encode())
-                    fh.flush()
-                    os.fsync(fh.fileno())
                 return
+            finally:
+                tmp.unlink(missing_ok=True)
         try:
             found = json.loads(manifest.read_text())
         except (OSError, ValueError) as err:
@@ -226,7 +240,7 @@ class SweepStore:
 
     def _reject(self, path: pathlib.Path, reason: str) -> None:
         warnings.warn(
-            f"sweep store {str(self.path)!r}: chunk {path.name} is {reason}; moved to "
+            f"sweep store {str(self.path)!r}: chunk {path.name} rejected: {reason}; moved to "
             "_rejected/ and its rows will be recomputed",
             RuntimeWarning,
             stacklevel=3,
