@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Complex, Float
+from jaxtyping import Array, ArrayLike, Complex, Float
 
 from ._validation import as_float_array, check_broadcast, check_finite, check_nonnegative
 
 
-def as_complex(x, like: Array) -> Array:
+def as_complex(x: ArrayLike, like: ArrayLike) -> Array:
     """`x` cast to the complex dtype of `like` (explicit, as strict dtype promotion requires)."""
-    return jnp.asarray(x).astype(like.dtype)
+    return jnp.asarray(x).astype(jnp.asarray(like).dtype)
 
 
 class SecondOrderPathway(eqx.Module):
@@ -27,9 +27,9 @@ class SecondOrderPathway(eqx.Module):
     `u1 = [k2, k1] z1`.
     """
 
-    k1: Float[Array, ""] = eqx.field(converter=as_float_array("k1"))
-    k2: Float[Array, ""] = eqx.field(converter=as_float_array("k2"))
-    k3: Float[Array, ""] = eqx.field(converter=as_float_array("k3"))
+    k1: Float[Array, "*#batch"] = eqx.field(converter=as_float_array("k1"))
+    k2: Float[Array, "*#batch"] = eqx.field(converter=as_float_array("k2"))
+    k3: Float[Array, "*#batch"] = eqx.field(converter=as_float_array("k3"))
 
     def __check_init__(self):
         for name in ("k1", "k2", "k3"):
@@ -49,7 +49,7 @@ class SecondOrderPathway(eqx.Module):
         a = jnp.stack([jnp.stack([zero, one]), jnp.stack([zero, -self.k3])])
         return a, jnp.stack([zero, one]), jnp.stack([self.k2, self.k1])
 
-    def transfer(self, s: Complex[Array, "*s"]) -> Complex[Array, "*s"]:
+    def transfer(self, s: Complex[ArrayLike, ...]) -> Complex[Array, ...]:
         k1, k2, k3 = (as_complex(k, s) for k in (self.k1, self.k2, self.k3))
         return (k1 * s + k2) / (s * (s + k3))
 
@@ -62,8 +62,8 @@ class DampedOscillator(eqx.Module):
     adaptive loop and `w0` in the ideal loop.
     """
 
-    k4: Float[Array, ""] = eqx.field(converter=as_float_array("k4"))
-    zeta: Float[Array, ""] = eqx.field(converter=as_float_array("zeta"))
+    k4: Float[Array, "*#batch"] = eqx.field(converter=as_float_array("k4"))
+    zeta: Float[Array, "*#batch"] = eqx.field(converter=as_float_array("zeta"))
 
     def __check_init__(self):
         check_finite("k4", self.k4)
@@ -77,13 +77,13 @@ class DampedOscillator(eqx.Module):
     def output(self, z):
         return self.k4 * z[0]
 
-    def state_space(self, w: Float[Array, ""]):
+    def state_space(self, w: Float[ArrayLike, ...]):
         """`(A, B, C)` at frequency `w` (rad/s)."""
         w = jnp.asarray(w, dtype=self.zeta.dtype)
         zero, one = jnp.zeros_like(w), jnp.ones_like(w)
         a = jnp.stack([jnp.stack([zero, one]), jnp.stack([-(w * w), -2.0 * self.zeta * w])])
         return a, jnp.stack([zero, one]), jnp.stack([self.k4, zero])
 
-    def transfer(self, s: Complex[Array, "*s"], w: Float[Array, "*s"]) -> Complex[Array, "*s"]:
+    def transfer(self, s: Complex[ArrayLike, ...], w: Float[ArrayLike, ...]) -> Complex[Array, ...]:
         k4, zeta, w = (as_complex(v, s) for v in (self.k4, self.zeta, w))
         return k4 / (s * s + 2.0 * zeta * w * s + w * w)

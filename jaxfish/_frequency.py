@@ -6,11 +6,12 @@ import functools
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Complex, Float
+from jaxtyping import Array, Complex, Float
 
 from ._batching import batch_shape, broadcast_module
 from ._blocks import as_complex
 from ._model import TrackingModel
+from ._types import ArrayInput
 from ._validation import as_float_array, check_finite, check_nonnegative, check_positive
 
 
@@ -30,7 +31,7 @@ def _check_batch(model, name, x):
         ) from None
 
 
-def frequency_response(model: TrackingModel, freq_hz: ArrayLike) -> Complex[Array, ...]:
+def frequency_response(model: TrackingModel, freq_hz: ArrayInput) -> Complex[Array, ...]:
     """Closed-loop response `r1 -> y` of the ideal loop, `L / (1 + L)` at `s = j 2 pi f`.
 
     At each frequency the oscillator is tuned to that frequency (as after the
@@ -84,7 +85,7 @@ def _over_batch(fn, model: TrackingModel, omega):
     return out.reshape(shape + out.shape[1:])
 
 
-def closed_loop_matrix(model: TrackingModel, omega: ArrayLike) -> Float[Array, "... n n"]:
+def closed_loop_matrix(model: TrackingModel, omega: ArrayInput) -> Float[Array, "... n n"]:
     """`A_c + D F - B C` with the oscillator at `omega` (rad/s); batched over broadcast axes."""
     _check_model(model)
     omega = as_float_array("omega")(omega)
@@ -93,7 +94,7 @@ def closed_loop_matrix(model: TrackingModel, omega: ArrayLike) -> Float[Array, "
     return _over_batch(lambda m, w: m.closed_loop_matrix(w), model, omega)
 
 
-def spectral_abscissa(model: TrackingModel, omega: ArrayLike) -> Float[Array, ...]:
+def spectral_abscissa(model: TrackingModel, omega: ArrayInput) -> Float[Array, ...]:
     """Largest real part of the eigenvalues of `closed_loop_matrix(model, omega)`.
 
     Negative means the ideal loop is Hurwitz (the assumption of the paper's Prop. 2);

@@ -5,8 +5,9 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
+from ._types import AnyArray
 from ._validation import (
     as_float_array,
     check_broadcast,
@@ -17,7 +18,7 @@ from ._validation import (
 )
 
 
-def solve_lyapunov(a: Float[Array, "n n"], q: Float[Array, "n n"]) -> Float[Array, "n n"]:
+def solve_lyapunov(a: Float[AnyArray, "n n"], q: Float[AnyArray, "n n"]) -> Float[Array, "n n"]:
     """Solve `a^T P + P a = -q` for `P` (differentiable; small `n`).
 
     Uses the Kronecker form `(I kron a^T + a^T kron I) vec(P) = -vec(q)`, which for
@@ -30,8 +31,9 @@ def solve_lyapunov(a: Float[Array, "n n"], q: Float[Array, "n n"]) -> Float[Arra
     return 0.5 * (p + p.T)
 
 
-def safe_sqrt(x: Array) -> Array:
+def safe_sqrt(x: ArrayLike) -> Array:
     """`sqrt(x)` for `x >= 0` with a finite (zero) gradient at `x = 0`."""
+    x = jnp.asarray(x)
     positive = x > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
@@ -61,14 +63,14 @@ class AdaptiveIdentifier(eqx.Module):
     - `omega_min`: optional projection floor in rad/s (> 0), or `None` (no projection).
     """
 
-    Am: Float[Array, "2 2"] = eqx.field(
+    Am: Float[Array, "*#batch 2 2"] = eqx.field(
         default=((-4.0, 1.0), (-4.0, -4.0)), converter=as_float_array("Am")
     )
-    Q: Float[Array, "2 2"] = eqx.field(
+    Q: Float[Array, "*#batch 2 2"] = eqx.field(
         default=((1.0, 0.0), (0.0, 1.0)), converter=as_float_array("Q")
     )
-    gamma: Float[Array, ""] = eqx.field(default=200.0, converter=as_float_array("gamma"))
-    omega_min: Float[Array, ""] | None = eqx.field(
+    gamma: Float[Array, "*#batch"] = eqx.field(default=200.0, converter=as_float_array("gamma"))
+    omega_min: Float[Array, "*#batch"] | None = eqx.field(
         default=None, converter=lambda x: None if x is None else as_float_array("omega_min")(x)
     )
 
@@ -99,21 +101,21 @@ class AdaptiveIdentifier(eqx.Module):
                 raise ValueError("Q must be positive definite")
 
     @property
-    def P(self) -> Float[Array, "2 2"]:
+    def P(self) -> Float[Array, "*#batch 2 2"]:
         """The Lyapunov matrix `P` solving `Am^T P + P Am = -Q` (batched if the fields are)."""
         solve = jnp.vectorize(solve_lyapunov, signature="(n,n),(n,n)->(n,n)")
         return solve(self.Am, self.Q)
 
-    def project(self, theta: Float[Array, ""]) -> Float[Array, ""]:
+    def project(self, theta: Float[ArrayLike, ...]) -> Float[Array, ...]:
         """Map an initial `theta_hat` into the admissible set (`<= -omega_min^2`)."""
         if self.omega_min is None:
-            return theta
+            return jnp.asarray(theta)
         return jnp.minimum(theta, -(self.omega_min**2))
 
-    def omega(self, theta_hat: Float[Array, ""]) -> Float[Array, ""]:
+    def omega(self, theta_hat: Float[ArrayLike, ...]) -> Float[Array, ...]:
         """`omega_hat` in rad/s from `theta_hat`."""
         floor = 0.0 if self.omega_min is None else self.omega_min**2
-        return safe_sqrt(jnp.maximum(-theta_hat, floor))
+        return safe_sqrt(jnp.maximum(jnp.negative(theta_hat), floor))
 
     def derivative(self, r_hat, theta_hat, r, P):
         """`(dr_hat/dt, dtheta_hat/dt)`, elementwise in tuples `r_hat = (r_hat1, r_hat2)`

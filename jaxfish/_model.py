@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Complex, Float
+from jaxtyping import Array, ArrayLike, Complex, Float
 
 from ._blocks import DampedOscillator, SecondOrderPathway
 from ._pade import PadeDelay
@@ -38,12 +38,12 @@ class TrackingModel(eqx.Module):
     Hz), as Roth et al. (2011) report for the fish.
     """
 
-    k1: Float[Array, ""] = eqx.field(default=3.037, converter=as_float_array("k1"))
-    k2: Float[Array, ""] = eqx.field(default=1.395, converter=as_float_array("k2"))
-    k3: Float[Array, ""] = eqx.field(default=2.297, converter=as_float_array("k3"))
-    k4: Float[Array, ""] = eqx.field(default=2.0, converter=as_float_array("k4"))
-    zeta: Float[Array, ""] = eqx.field(default=0.1, converter=as_float_array("zeta"))
-    tau: Float[Array, ""] = eqx.field(default=0.0918, converter=as_float_array("tau"))
+    k1: Float[Array, "*#batch"] = eqx.field(default=3.037, converter=as_float_array("k1"))
+    k2: Float[Array, "*#batch"] = eqx.field(default=1.395, converter=as_float_array("k2"))
+    k3: Float[Array, "*#batch"] = eqx.field(default=2.297, converter=as_float_array("k3"))
+    k4: Float[Array, "*#batch"] = eqx.field(default=2.0, converter=as_float_array("k4"))
+    zeta: Float[Array, "*#batch"] = eqx.field(default=0.1, converter=as_float_array("zeta"))
+    tau: Float[Array, "*#batch"] = eqx.field(default=0.0918, converter=as_float_array("tau"))
     pade_order: int = eqx.field(default=2, static=True)
 
     def __check_init__(self):
@@ -86,7 +86,7 @@ class TrackingModel(eqx.Module):
             + self.delay.derivative(x[4:], u)
         )
 
-    def matrices(self, w: Float[Array, ""]):
+    def matrices(self, w: Float[ArrayLike, ...]):
         """The paper's `(A(w), B, C, D, F)`, so that `dx/dt = (A + D F - B C) x + B ref`."""
         a1, b1, c1 = self.pathway.state_space()
         a2, b2, c2 = self.oscillator.state_space(w)
@@ -100,11 +100,13 @@ class TrackingModel(eqx.Module):
         c = jnp.concatenate([feed * c1, feed * c2, cv])
         return a, b, c, d, f
 
-    def closed_loop_matrix(self, w: Float[Array, ""]) -> Float[Array, "n n"]:
+    def closed_loop_matrix(self, w: Float[ArrayLike, ...]) -> Float[Array, "n n"]:
         """`A(w) + D F - B C` at oscillator frequency `w` (rad/s)."""
         a, b, c, d, f = self.matrices(w)
         return a + jnp.outer(d, f) - jnp.outer(b, c)
 
-    def open_loop(self, s: Complex[Array, "*s"], w: Float[Array, "*s"]) -> Complex[Array, "*s"]:
+    def open_loop(
+        self, s: Complex[ArrayLike, ...], w: Float[ArrayLike, ...]
+    ) -> Complex[Array, ...]:
         """`L(s) = (pathway(s) + oscillator(s; w)) * pade(s)`."""
         return (self.pathway.transfer(s) + self.oscillator.transfer(s, w)) * self.delay.transfer(s)

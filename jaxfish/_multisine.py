@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import functools
+import operator
+from collections.abc import Sequence
 from math import comb
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Complex, Float
+from jaxtyping import Array, ArrayLike, Complex, Float
 
 from ._blocks import as_complex
+from ._types import ArrayInput
 from ._validation import (
     as_float_array,
     check_core_shape,
@@ -20,16 +24,19 @@ from ._validation import (
 )
 
 
-def _safe_sqrt(x: Array) -> Array:
+def _safe_sqrt(x: ArrayLike) -> Array:
     """`sqrt(x)` for `x >= 0` with a finite (zero) gradient at `x = 0`."""
+    x = jnp.asarray(x)
     positive = x > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
-def polynomial_roots(a: Float[Array, "*b n"]) -> Complex[Array, "*b n"]:
+def polynomial_roots(a: Float[ArrayLike, "*b n"]) -> Complex[Array, "*b n"]:
     """Roots of `p^n + a_{n-1} p^{n-1} + ... + a_0` (coefficients `a_0..a_{n-1}` on the
     last axis): closed forms for `n <= 2` (differentiable on every backend), the
     companion matrix's eigenvalues for `n >= 3`."""
+    # A JAX array, so that every branch returns one (numpy input gave numpy for n = 1).
+    a = jnp.asarray(a)
     n = a.shape[-1]
     cdt = jnp.complex128 if a.dtype == jnp.float64 else jnp.complex64
     if n == 1:
@@ -93,10 +100,14 @@ class MultiSineIdentifier(eqx.Module):
     """
 
     n: int = eqx.field(static=True)
-    filter_rate: Float[Array, ""] = eqx.field(default=2.0, converter=as_float_array("filter_rate"))
-    forgetting: Float[Array, ""] = eqx.field(default=0.2, converter=as_float_array("forgetting"))
-    p0: Float[Array, ""] = eqx.field(default=100.0, converter=as_float_array("p0"))
-    floor: Float[Array, ""] = eqx.field(default=1e-24, converter=as_float_array("floor"))
+    filter_rate: Float[Array, "*#batch"] = eqx.field(
+        default=2.0, converter=as_float_array("filter_rate")
+    )
+    forgetting: Float[Array, "*#batch"] = eqx.field(
+        default=0.2, converter=as_float_array("forgetting")
+    )
+    p0: Float[Array, "*#batch"] = eqx.field(default=100.0, converter=as_float_array("p0"))
+    floor: Float[Array, "*#batch"] = eqx.field(default=1e-24, converter=as_float_array("floor"))
 
     def __check_init__(self):
         check_int("n", self.n, 1)
@@ -113,7 +124,7 @@ class MultiSineIdentifier(eqx.Module):
         m = 2 * self.n
         return tuple(comb(m, j) * self.filter_rate ** (m - j) for j in range(m))
 
-    def coefficients(self, omegas: Float[Array, "*b n"]) -> Float[Array, "*b n"]:
+    def coefficients(self, omegas: ArrayInput) -> Float[Array, "*b n"]:
         """`a_0..a_{n-1}` of `prod_i (p + omegas_i^2)` (frequencies in rad/s)."""
         omegas = jnp.asarray(omegas)
         check_core_shape("omegas", omegas, (self.n,))
@@ -183,14 +194,11 @@ class MultiSineIdentifier(eqx.Module):
         return self.omega(tuple(y[2 * self.n : 3 * self.n]))
 
 
-def _unpack(cov, n):
-    """The symmetric matrix (nested tuples) from its upper triangle, row by row."""
-    full = [[None] * n for _ in range(n)]
+def _unpack(cov: Sequence[ArrayLike], n: int) -> list[list[ArrayLike]]:
+    """The symmetric matrix (nested lists) from its upper triangle, row by row."""
     it = iter(cov)
-    for i in range(n):
-        for j in range(i, n):
-            full[i][j] = full[j][i] = next(it)
-    return full
+    upper = {(i, j): next(it) for i in range(n) for j in range(i, n)}
+    return [[upper[min(i, j), max(i, j)] for j in range(n)] for i in range(n)]
 
 
 class MultiOscillator(eqx.Module):
@@ -242,7 +250,7 @@ class MultiOscillator(eqx.Module):
             out = out + self.k4[..., i] * z[2 * i]
         return out
 
-    def state_space(self, omegas: Float[Array, " n"]):
+    def state_space(self, omegas: ArrayInput):
         """`(A, B, C)` at frequencies `omegas` (rad/s, shape `(n,)`) of an unbatched
         module: `A` block diagonal `2n x 2n`, `B`, `C` of shape `(2n,)`."""
         omegas = jnp.asarray(omegas, dtype=self.zeta.dtype)
@@ -260,14 +268,16 @@ class MultiOscillator(eqx.Module):
             c = c.at[2 * i].set(self.k4[i])
         return a, b, c
 
-    def transfer(self, s: Complex[Array, "*s"], omegas) -> Complex[Array, "*s"]:
+    def transfer(self, s: Complex[ArrayLike, ...], omegas) -> Complex[Array, ...]:
         """`sum_i k4_i / (s^2 + 2 zeta_i w_i s + w_i^2)`; `omegas` has last axis `n`
         (broadcast against `s`)."""
         omegas = jnp.asarray(omegas)
-        total = 0.0
+        s = jnp.asarray(s)
+        terms = []
         for i in range(self.n):
             k4, zeta, w = (
                 as_complex(v, s) for v in (self.k4[..., i], self.zeta[..., i], omegas[..., i])
             )
-            total = total + k4 / (s * s + 2.0 * zeta * w * s + w * w)
-        return total
+            terms.append(k4 / (s * s + 2.0 * zeta * w * s + w * w))
+        # Summed from the first term (an Array), not from the float 0.
+        return functools.reduce(operator.add, terms)

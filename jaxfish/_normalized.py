@@ -5,7 +5,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._identifier import AdaptiveIdentifier
 from ._validation import as_float_array, check_positive, is_concrete
@@ -57,16 +57,16 @@ class NormalizedIdentifier(eqx.Module):
     initial value is `initial_power(r(0))`.
     """
 
-    Am: Float[Array, "2 2"] = eqx.field(
+    Am: Float[Array, "*#batch 2 2"] = eqx.field(
         default=((-4.0, 1.0), (-4.0, -4.0)), converter=as_float_array("Am")
     )
-    Q: Float[Array, "2 2"] = eqx.field(
+    Q: Float[Array, "*#batch 2 2"] = eqx.field(
         default=((1.0, 0.0), (0.0, 1.0)), converter=as_float_array("Q")
     )
-    gamma: Float[Array, ""] = eqx.field(default=1000.0, converter=as_float_array("gamma"))
-    lambda_m: Float[Array, ""] = eqx.field(default=1.0, converter=as_float_array("lambda_m"))
-    floor: Float[Array, ""] = eqx.field(default=1e-12, converter=as_float_array("floor"))
-    omega_min: Float[Array, ""] | None = eqx.field(
+    gamma: Float[Array, "*#batch"] = eqx.field(default=1000.0, converter=as_float_array("gamma"))
+    lambda_m: Float[Array, "*#batch"] = eqx.field(default=1.0, converter=as_float_array("lambda_m"))
+    floor: Float[Array, "*#batch"] = eqx.field(default=1e-12, converter=as_float_array("floor"))
+    omega_min: Float[Array, "*#batch"] | None = eqx.field(
         default=None, converter=lambda x: None if x is None else as_float_array("omega_min")(x)
     )
 
@@ -93,21 +93,21 @@ class NormalizedIdentifier(eqx.Module):
         return AdaptiveIdentifier(self.Am, self.Q, self.gamma, self.omega_min)
 
     @property
-    def P(self) -> Float[Array, "2 2"]:
+    def P(self) -> Float[Array, "*#batch 2 2"]:
         """The Lyapunov matrix `P` solving `Am^T P + P Am = -Q`."""
         return self.paper.P
 
     @property
-    def max_lambda_m(self) -> Float[Array, ""]:
+    def max_lambda_m(self) -> Float[Array, "*#batch"]:
         """The largest `lambda_m` with `lambda_m P <= Q`: the smallest eigenvalue of
         `P^{-1} Q` (real and positive, as both are symmetric positive definite)."""
         ev = jnp.linalg.eigvals(jnp.linalg.solve(self.P, self.Q)).real
         return jnp.min(ev, axis=-1)
 
-    def project(self, theta: Float[Array, ""]) -> Float[Array, ""]:
+    def project(self, theta: Float[ArrayLike, ...]) -> Float[Array, ...]:
         return self.paper.project(theta)
 
-    def omega(self, theta_hat: Float[Array, ""]) -> Float[Array, ""]:
+    def omega(self, theta_hat: Float[ArrayLike, ...]) -> Float[Array, ...]:
         """`omega_hat` in rad/s from `theta_hat` (as the paper's identifier)."""
         return self.paper.omega(theta_hat)
 
@@ -138,13 +138,13 @@ class NormalizedIdentifier(eqx.Module):
         return self.omega(y[2])
 
 
-def normalize_update(dtheta: Array, m: Array) -> Array:
+def normalize_update(dtheta: ArrayLike, m: ArrayLike) -> Array:
     """The normalised update `dtheta / m`. Dividing by `m > 0` keeps the sign, so the
     paper's projection (applied before) needs no change: `AdaptiveIdentifier(normalized=True)`
     is its derivative with `dtheta = normalize_update(dtheta, m)`."""
-    return dtheta / m
+    return jnp.divide(dtheta, m)
 
 
-def power_derivative(identifier: NormalizedIdentifier, m: Array, r) -> Array:
+def power_derivative(identifier: NormalizedIdentifier, m: ArrayLike, r) -> Array:
     """`dm/dt = -lambda_m (m - r1^2 - r2^2 - floor)`."""
     return -identifier.lambda_m * (m - r[0] * r[0] - r[1] * r[1] - identifier.floor)

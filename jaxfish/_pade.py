@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Complex, Float
+from jaxtyping import Array, ArrayLike, Complex, Float
 
 from ._blocks import as_complex
 from ._validation import as_float_array, check_int, check_positive
@@ -46,7 +48,7 @@ class PadeDelay(eqx.Module):
     - `order`: Pade order `n >= 1` (static configuration). Default 2.
     """
 
-    tau: Float[Array, ""] = eqx.field(converter=as_float_array("tau"))
+    tau: Float[Array, "*#batch"] = eqx.field(converter=as_float_array("tau"))
     order: int = eqx.field(default=2, static=True)
 
     def __check_init__(self):
@@ -94,6 +96,10 @@ class PadeDelay(eqx.Module):
         bvec = jnp.zeros(n, dtype=self.tau.dtype).at[n - 1].set(b)
         return amat, bvec, jnp.stack([jnp.asarray(ck, self.tau.dtype) for ck in c]), feed
 
-    def transfer(self, s: Complex[Array, "*s"]) -> Complex[Array, "*s"]:
+    def transfer(self, s: Complex[ArrayLike, ...]) -> Complex[Array, ...]:
+        s = jnp.asarray(s)
         num, den = ([as_complex(c, s) for c in p] for p in self.polynomials())
-        return sum(a * s**k for k, a in enumerate(num)) / sum(d * s**k for k, d in enumerate(den))
+        # Start each sum from its constant term (an Array), not from the int 0.
+        numer = functools.reduce(operator.add, (a * s**k for k, a in enumerate(num)))
+        denom = functools.reduce(operator.add, (d * s**k for k, d in enumerate(den)))
+        return numer / denom

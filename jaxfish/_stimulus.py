@@ -103,9 +103,11 @@ class Sine(AbstractStimulus):
     - `phase`: phase in radians.
     """
 
-    freq_hz: Float[Array, ""] = eqx.field(converter=as_float_array("freq_hz"))
-    amplitude: Float[Array, ""] = eqx.field(default=1.0, converter=as_float_array("amplitude"))
-    phase: Float[Array, ""] = eqx.field(default=0.0, converter=as_float_array("phase"))
+    freq_hz: Float[Array, "*#batch"] = eqx.field(converter=as_float_array("freq_hz"))
+    amplitude: Float[Array, "*#batch"] = eqx.field(
+        default=1.0, converter=as_float_array("amplitude")
+    )
+    phase: Float[Array, "*#batch"] = eqx.field(default=0.0, converter=as_float_array("phase"))
 
     def __check_init__(self):
         _check_components(

@@ -11,6 +11,7 @@ axis N, used by `sweep`), where XLA fuses it across the batch.
 
 from __future__ import annotations
 
+import diffrax
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array
@@ -97,3 +98,20 @@ def observe(model: TrackingModel, identifier, stimulus, y: State) -> dict:
         e=r_hat[0] - y_fish,
         e_ideal=r[0] - y_ideal,
     )
+
+
+def saved_states(sol: diffrax.Solution) -> Array:
+    """`sol.ys` of a solve whose state is one array: diffrax types `ys` as optional (it is
+    `None` when nothing is saved), and every solve here saves through its `SaveAt`.
+
+    **Arguments:**
+
+    - `sol`: the solution of `diffrax.diffeqsolve`.
+
+    **Returns:**
+
+    The saved states, an array with the time axis first.
+    """
+    if sol.ys is None:
+        raise ValueError("sol saved no states: the solve's SaveAt asked for none")
+    return sol.ys

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.core
 import jax.numpy as jnp
 import numpy as np
 
@@ -136,8 +137,11 @@ def check_broadcast(owner: str, **fields: Any) -> None:
         raise ValueError(f"{owner}: the shapes of its fields do not broadcast: {shapes}") from err
 
 
-def _show(v: np.ndarray, bad_mask: np.ndarray | None = None) -> str:
-    """`v` for a message: the value, or for an array its shape and an offending entry."""
+def _show(v: np.ndarray, bad_mask: np.ndarray | np.bool_ | None = None) -> str:
+    """`v` for a message: the value, or for an array its shape and an offending entry.
+
+    `bad_mask` is a 0-d `np.bool_` when `v` is 0-d (numpy's comparisons return scalars).
+    """
     if v.ndim == 0:
         return repr(v.item())
     bad = v[~np.isfinite(v) if bad_mask is None else bad_mask]

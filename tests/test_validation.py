@@ -103,11 +103,17 @@ def test_simulate_arguments(kwargs, exc, match):
         jf.simulate(*_args(), **kwargs)
 
 
+def _wrong_type(name, message):
+    """The library's own message, or under the jaxtyping + beartype hook (which checks the
+    annotation before the function runs) the hook's; both name the argument."""
+    return pytest.raises(TypeError, match=rf"{message}|typechecking parameter '{name}'")
+
+
 def test_simulate_module_types_and_batches():
     model, ident, stim = _args()
-    with pytest.raises(TypeError, match="identifier must be a jf.AdaptiveIdentifier"):
+    with _wrong_type("identifier", "identifier must be a jf.AdaptiveIdentifier"):
         jf.simulate(model, model, stim, t1=1.0)
-    with pytest.raises(TypeError, match="stimulus must be"):
+    with _wrong_type("stimulus", "stimulus must be"):
         jf.simulate(model, ident, 0.55, t1=1.0)
     with pytest.raises(ValueError, match="model has batch shape"):
         jf.simulate(jf.TrackingModel(k1=jnp.array([1.0, 2.0])), ident, stim, t1=1.0)
@@ -119,7 +125,7 @@ def test_linear_functions():
         jf.frequency_response(model, [0.1, 0.0])
     with pytest.raises(ValueError, match="omega must be >= 0"):
         jf.spectral_abscissa(model, -1.0)
-    with pytest.raises(TypeError, match="model must be a jf.TrackingModel"):
+    with _wrong_type("model", "model must be a jf.TrackingModel"):
         jf.closed_loop_matrix(jf.AdaptiveIdentifier(), 1.0)
 
 
