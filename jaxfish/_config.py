@@ -91,7 +91,7 @@ def require_dtype(name: str, dtype) -> np.dtype:
         raise TypeError(f"{name} must be a floating dtype, got {dtype!r}") from err
     if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
         raise TypeError(f"{name} must be float32 or float64, got {dt}")
-    if dt == np.float64 and not jax.config.jax_enable_x64:
+    if dt == np.float64 and not jax.config.read("jax_enable_x64"):
         raise ValueError(
             f"{name}=float64 needs JAX's 64-bit mode, which is off: call jaxfish.configure() "
             "(or jax.config.update('jax_enable_x64', True)) before any computation, or pass "

@@ -293,7 +293,7 @@ def _check_options(variant, degree, zeta, n_starts, steps, polish_steps, learnin
 def _weights(data: BodeData, absolute_sigma: bool):
     if (data.gain_sd is None) != (data.phase_sd_deg is None):
         raise ValueError("data: give both gain_sd and phase_sd_deg, or neither")
-    if data.gain_sd is None:
+    if data.gain_sd is None or data.phase_sd_deg is None:  # both None (checked above)
         if absolute_sigma:
             raise ValueError("absolute_sigma=True needs data with gain_sd and phase_sd_deg")
         return jnp.ones(2 * data.freq_hz.shape[0], data.gain.dtype)
@@ -453,7 +453,7 @@ def bootstrap_imp(fit: ImpFit, data: BodeData, *, key, n_resamples: int = 100, *
     t = fit.response()
     sds = (
         {}
-        if data.gain_sd is None
+        if data.gain_sd is None or data.phase_sd_deg is None
         else dict(
             gain_sd=jnp.broadcast_to(data.gain_sd, shape),
             phase_sd_deg=jnp.broadcast_to(data.phase_sd_deg, shape),

@@ -27,6 +27,7 @@ from ._gauss_newton import (
     summarise,
 )
 from ._lsq import INITIAL_DAMPING, damped_step, next_damping
+from ._types import AnyArray
 from ._validation import as_float_array, check_finite, check_int, check_positive, is_concrete
 
 __all__ = ["OpenLoopFit", "fit_open_loop", "open_loop_response"]
@@ -77,13 +78,13 @@ class OpenLoopFit(eqx.Module):
     polish_steps: int = eqx.field(static=True)
     n_starts: int = eqx.field(static=True)
 
-    def response(self, freq_hz: Float[Array, " F"]) -> Complex[Array, "*N F"]:
+    def response(self, freq_hz: Float[AnyArray, " F"]) -> Complex[Array, "*N F"]:
         """The fitted open loop at `freq_hz` (Hz); see [`jaxfish.open_loop_response`][]."""
         return open_loop_response(self.params, freq_hz)
 
 
 def open_loop_response(
-    params: Float[Array, "*N 4"], freq_hz: Float[Array, " F"]
+    params: Float[AnyArray, "*N 4"], freq_hz: Float[AnyArray, " F"]
 ) -> Complex[Array, "*N F"]:
     """Open loop `CP(s) = (k1 s + k2) / (s (s + k3)) exp(-tau s)` at `s = 2 pi j freq_hz`.
 
@@ -108,8 +109,8 @@ def open_loop_response(
 
 
 def fit_open_loop(
-    freq_hz: Float[Array, " F"],
-    cp: Complex[Array, "*N F"],
+    freq_hz: Float[AnyArray, " F"],
+    cp: Complex[AnyArray, "*N F"],
     *,
     n_starts: int = 16,
     steps: int = 200,
@@ -344,7 +345,8 @@ def _solve(z0, w, data, lower, upper, lr, *, steps, polish_steps):
     init = (z0, optimiser.init(z0), z0, jnp.asarray(jnp.inf, z0.dtype))
     (z, _, z_best, c_best), _ = jax.lax.scan(adam_step, init, length=steps)
     r, _ = res(z)
-    z = jnp.where(r @ r < c_best, z, z_best)
+    # optax types apply_updates' result as a generic pytree; z is an array.
+    z = jnp.where(r @ r < c_best, jnp.asarray(z), z_best)
     z, r, jac = _levenberg_marquardt(res, z, polish_steps)
     return z, r @ r, jnp.linalg.norm(2 * jac.T @ r), jac
 

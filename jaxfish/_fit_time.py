@@ -32,6 +32,7 @@ from ._gauss_newton import (
 from ._lsq import INITIAL_DAMPING, damped_step, next_damping
 from ._time_data import TrialData, prepare_trials, record_trials
 from ._time_model import OSCILLATOR_NAMES, PATHWAY_NAMES, loop_system, periodic_response
+from ._types import AnyArray
 from ._validation import check_int, check_positive
 
 __all__ = [
@@ -99,8 +100,8 @@ class TimeDomainFit(eqx.Module):
 
 
 def fit_time_domain(
-    fish_x: Float[Array, "*N trials S"],
-    refuge_x: Float[Array, "*N trials S"],
+    fish_x: Float[AnyArray, "*N trials S"],
+    refuge_x: Float[AnyArray, "*N trials S"],
     *,
     sample_rate_hz: float = 25.0,
     oscillator_hz: float | None = None,
@@ -174,9 +175,9 @@ def fit_time_domain(
 
 
 def time_domain_cost(
-    params: Float[Array, " P"],
-    fish_x: Float[Array, "trials S"],
-    refuge_x: Float[Array, "trials S"],
+    params: Float[AnyArray, " P"],
+    fish_x: Float[AnyArray, "trials S"],
+    refuge_x: Float[AnyArray, "trials S"],
     *,
     sample_rate_hz: float = 25.0,
     oscillator_hz: float | None = None,

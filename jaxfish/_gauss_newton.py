@@ -18,9 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._lsq import INITIAL_DAMPING, damped_step, next_damping
+from ._types import AnyArray
 
 #: Singular values below `RANK_RTOL * s_max` count as zero (the fits' Jacobians are taken in
 #: logarithmic or similarly scaled parameters, so this compares relative sensitivities): a
@@ -35,7 +36,7 @@ RANK_RTOL = 1e-6
 AT_BOUND_Z = 28.0
 
 
-def at_bound(z: Float[Array, " P"], jac: Float[Array, "M P"]) -> Bool[Array, " P"]:
+def at_bound(z: Float[AnyArray, " P"], jac: Float[AnyArray, "M P"]) -> Bool[Array, " P"]:
     """Which parameters sit on a bound of their domain: their internal value `z` is within
     `AT_BOUND_Z` of the map's end, or their Jacobian column (in `z`, whose slope vanishes
     at the bound) is below `RANK_RTOL` of the largest singular value, so the data cannot
@@ -48,7 +49,7 @@ def at_bound(z: Float[Array, " P"], jac: Float[Array, "M P"]) -> Bool[Array, " P
 def require_precision(name: str, x) -> None:
     """Refuse float64 (or complex128) data while JAX's 64-bit mode is off, where JAX would
     silently fit them in float32. Data already in float32 (or JAX arrays) pass."""
-    if isinstance(x, jax.Array) or jax.config.jax_enable_x64:
+    if isinstance(x, jax.Array) or jax.config.read("jax_enable_x64"):
         return
     try:
         dtype = np.asarray(x).dtype
@@ -64,7 +65,7 @@ def require_precision(name: str, x) -> None:
 
 def require_x64(function: str) -> None:
     """`function` computes in float64 throughout: refuse to run it in float32."""
-    if not jax.config.jax_enable_x64:
+    if not jax.config.read("jax_enable_x64"):
         raise ValueError(
             f"{function} computes in float64, which needs JAX's 64-bit mode (off): call "
             "jaxfish.configure() (or jax.config.update('jax_enable_x64', True)) before any "
@@ -94,11 +95,11 @@ class FitStatus(enum.IntEnum):
 
 
 def fit_status(
-    cost: Float[Array, "*N"],
-    grad_ok: Bool[Array, "*N"],
-    identifiable: Bool[Array, "*N"],
-    at_bound: Bool[Array, "*N"],
-    stable: Bool[Array, "*N"] | bool = True,
+    cost: Float[AnyArray, "*N"],
+    grad_ok: Bool[AnyArray, "*N"],
+    identifiable: Bool[AnyArray, "*N"],
+    at_bound: Bool[AnyArray, "*N"],
+    stable: Bool[AnyArray, "*N"] | bool = True,
 ) -> Int[Array, "*N"]:
     """The [`jaxfish.FitStatus`][] code per dataset; the first failing test wins, in the
     order not finite, unstable, at a bound, unidentifiable, not converged."""
@@ -136,7 +137,7 @@ def _svd(jac):
     return s, vt, (s > tol) & jnp.isfinite(s[0]) & (s[0] > 0)
 
 
-def summarise(jac: Float[Array, "M P"]) -> JacobianSummary:
+def summarise(jac: Float[AnyArray, "M P"]) -> JacobianSummary:
     """Singular values, numerical rank and condition number of `jac`."""
     s, _, keep = _svd(jac)
     cond = jnp.where(s[-1] > 0, s[0] / jnp.where(s[-1] > 0, s[-1], 1.0), jnp.inf)
@@ -145,7 +146,7 @@ def summarise(jac: Float[Array, "M P"]) -> JacobianSummary:
 
 
 def covariance(
-    jac: Float[Array, "M P"], sigma2: Float[Array, ""]
+    jac: Float[AnyArray, "M P"], sigma2: Float[ArrayLike, ""]
 ) -> tuple[Float[Array, "P P"], Float[Array, "P P"]]:
     """`sigma2 (J^T J)^+` and an orthonormal null-space projector of `J` (P, P).
 
@@ -155,13 +156,13 @@ def covariance(
     """
     s, vt, keep = _svd(jac)
     inv_s2 = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0) ** 2, 0.0)
-    cov = sigma2 * (vt.T * inv_s2) @ vt
+    cov = jnp.asarray(sigma2) * (vt.T * inv_s2) @ vt
     null = (vt.T * (~keep).astype(vt.dtype)) @ vt
     return cov, null
 
 
 def derived_stderr(
-    grad: Float[Array, "K P"], cov: Float[Array, "P P"], null: Float[Array, "P P"]
+    grad: Float[AnyArray, "K P"], cov: Float[AnyArray, "P P"], null: Float[AnyArray, "P P"]
 ) -> Float[Array, " K"]:
     """Delta-method standard errors `sqrt(diag(G C G^T))` of K derived quantities with gradient
     `G` (K, P); `inf` where a row of `G` has a null-space component above 1e-6 of its norm (the
@@ -175,7 +176,7 @@ def derived_stderr(
 
 
 def residual_variance(
-    cost: Float[Array, ""], n_residuals: int | Array, rank: Int[Array, ""]
+    cost: Float[AnyArray, ""], n_residuals: int | Array, rank: Int[AnyArray, ""]
 ) -> Float[Array, ""]:
     """`cost / (M - rank)`, the residual variance estimate (NaN without degrees of freedom)."""
     dof = n_residuals - rank
@@ -231,7 +232,9 @@ def _open_loop_uncertainty(params, cp, w):
     return jax.vmap(one)(params, cp)
 
 
-def adam_then_levenberg_marquardt(res, z0: Float[Array, " P"], lr, steps: int, polish_steps: int):
+def adam_then_levenberg_marquardt(
+    res, z0: Float[AnyArray, " P"], lr, steps: int, polish_steps: int
+):
     """Minimise `|r(z)|^2` from `z0`: `steps` Adam steps (optax), then `polish_steps`
     Levenberg-Marquardt steps, in one `lax.scan`.
 
@@ -264,7 +267,8 @@ def adam_then_levenberg_marquardt(res, z0: Float[Array, " P"], lr, steps: int, p
             )
         lm = z - damped_step(jac, r, lam)
         next_adam = i + 1 < steps
-        cand = jnp.where(next_adam, optax.apply_updates(z, updates), lm)
+        # optax types its result as a generic pytree; here it is the array z.
+        cand = jnp.where(next_adam, jnp.asarray(optax.apply_updates(z, updates)), lm)
         state = jax.tree_util.tree_map(functools.partial(jnp.where, next_adam), new_state, state)
         return (cand, z, r, jac, lam, state, best), None
 

@@ -22,6 +22,7 @@ import scipy.linalg
 from jaxtyping import Array, Bool, Complex, Float, Int
 
 from ._config import require_dtype
+from ._types import AnyArray
 from ._validation import as_float_array, check_finite, is_concrete
 
 __all__ = ["LoewnerModel", "LoewnerStatus", "loewner"]
@@ -107,7 +108,7 @@ class LoewnerModel(eqx.Module, strict=True):
         """True where the model is usable (`status` OK or SINGULAR_E)."""
         return self.status <= LoewnerStatus.SINGULAR_E
 
-    def response(self, freq_hz: Float[Array, " F"]) -> Complex[Array, "*N F"]:
+    def response(self, freq_hz: Float[AnyArray, " F"]) -> Complex[Array, "*N F"]:
         """The model's frequency response `C (j w E - A)^-1 B + D`, `w = 2 pi freq_hz`.
 
         **Arguments:**
@@ -145,16 +146,16 @@ class LoewnerModel(eqx.Module, strict=True):
         out = np.full(batch + (self.order,), np.nan + 0j, dtype=np.complex128)
         for idx in np.ndindex(*batch):
             if ok[idx]:
-                p = scipy.linalg.eigvals(a[idx], e[idx])
+                p = np.asarray(scipy.linalg.eigvals(a[idx], e[idx]))
                 # Moduli rounded to 10 digits, so both members of a conjugate pair tie and
                 # the negative imaginary part comes first whatever the rounding.
-                out[idx] = p[np.lexsort((p.imag, _round_sig(np.abs(p), 10)))]
+                out[idx] = p[np.lexsort((np.imag(p), _round_sig(np.abs(p), 10)))]
         return jnp.asarray(out)
 
 
 def loewner(
-    freq_hz: Float[Array, " F"],
-    response: Complex[Array, "*N F"],
+    freq_hz: Float[AnyArray, " F"],
+    response: Complex[AnyArray, "*N F"],
     order: int | None = None,
     *,
     feedthrough: bool | None = None,

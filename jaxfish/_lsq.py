@@ -14,13 +14,15 @@ import jax.numpy as jnp
 from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Bool, Float
 
+from ._types import AnyArray
+
 #: Initial damping, and the range the damping is kept in.
 INITIAL_DAMPING = 1e-3
 _DAMPING_RANGE = (1e-12, 1e12)
 
 
 def damped_step(
-    jac: Float[Array, "M P"], r: Float[Array, " M"], lam: Float[Array, ""]
+    jac: Float[AnyArray, "M P"], r: Float[AnyArray, " M"], lam: Float[AnyArray, ""]
 ) -> Float[Array, " P"]:
     """The Levenberg-Marquardt step `(J^T J + lam D)^-1 J^T r` (to be subtracted).
 
@@ -35,6 +37,6 @@ def damped_step(
     return cho_solve(cho_factor(hess + jnp.diag(damping), lower=True), grad)
 
 
-def next_damping(lam: Float[Array, "*N"], accepted: Bool[Array, "*N"]) -> Float[Array, "*N"]:
+def next_damping(lam: Float[AnyArray, "*N"], accepted: Bool[AnyArray, "*N"]) -> Float[Array, "*N"]:
     """The damping after a step: `lam / 3` if it was accepted, `4 lam` if not, clipped."""
     return jnp.clip(jnp.where(accepted, lam / 3, lam * 4), *_DAMPING_RANGE)

@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Complex, Float
 
+from ._types import AnyArray
+
 
 def steady_window(t1, omega, fraction: float = 0.5):
     """Start time of the window of whole stimulus periods ending at `t1`.
@@ -19,7 +21,7 @@ def steady_window(t1, omega, fraction: float = 0.5):
 
 
 def phasor(
-    ts: Float[Array, " n"], signal: Float[Array, " n"], omega, t_start
+    ts: Float[AnyArray, " n"], signal: Float[AnyArray, " n"], omega, t_start
 ) -> Complex[Array, ""]:
     """Least-squares complex amplitude `c` of `signal ~ Im(c exp(j omega t)) + offset`.
 

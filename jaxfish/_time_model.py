@@ -26,6 +26,8 @@ import scipy.interpolate
 from jaxtyping import Array, Float
 
 from ._model import TrackingModel
+from ._system import saved_states
+from ._types import AnyArray
 
 PATHWAY_NAMES = ("k1", "k2", "k3", "tau")
 OSCILLATOR_NAMES = PATHWAY_NAMES + ("k4", "zeta")
@@ -46,7 +48,7 @@ def periodic_spline(refuge_x: np.ndarray, sample_rate_hz: float) -> tuple[np.nda
     return ts, coeffs
 
 
-def loop_system(params: Float[Array, " P"], omega: Float[Array, ""] | None):
+def loop_system(params: Float[AnyArray, " P"], omega: Float[AnyArray, ""] | None):
     """`(A_cl, B, C)` of the loop for `params` = (k1, k2, k3, tau[, k4, zeta])."""
     if omega is None:
         model = TrackingModel(params[0], params[1], params[2], 0.0, 0.0, params[3])
@@ -96,12 +98,12 @@ def _rest_solution(acl, b, ts, coeffs, substeps, solver, adjoint):
         adjoint=adjoint,
         max_steps=n_steps + 8,
     )
-    return sol.ys
+    return saved_states(sol)
 
 
 def periodic_response(
-    params: Float[Array, "N P"],
-    ts: Float[Array, " S+1"],
+    params: Float[AnyArray, "N P"],
+    ts: Float[AnyArray, " S+1"],
     coeffs: tuple,
     *,
     omega=None,
