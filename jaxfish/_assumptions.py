@@ -25,6 +25,7 @@ from ._monte_carlo_result import fit_decay_rate
 from ._simulate import DEFAULT_THETA0, simulate
 from ._stability import spectral_abscissa_batched
 from ._stimulus import Sine
+from ._system import saved_states
 from ._validation import as_float_array, check_int, check_positive
 
 
@@ -58,7 +59,7 @@ def _floquet_one(ident, stim, pieces, rtol, atol):
             stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
             max_steps=100_000,
         )
-        phi = sol.ys[-1]
+        phi = saved_states(sol)[-1]
         norm = jnp.max(jnp.abs(phi))
         # Renormalise every piece: over a period a fast identifier decays by up to
         # exp(-50), and the monodromy's entries would fall below atol.
@@ -176,7 +177,7 @@ def theta_positive_study(
     transient (`omega_hat` clamped to 0) against the projection floor `omega_min`, and
     a floor above the stimulus frequency (where the projection blocks convergence)."""
     model, stim = TrackingModel(), Sine(freq_hz)
-    out = {"clamp": _measure(model, AdaptiveIdentifier(), stim, t1=t1)}
+    out: dict[str, dict | float] = {"clamp": _measure(model, AdaptiveIdentifier(), stim, t1=t1)}
     for name, f_min in (("projection", omega_min_hz), ("floor_above_w0", 1.5 * freq_hz)):
         ident = AdaptiveIdentifier(omega_min=2.0 * np.pi * f_min)
         out[name] = {"omega_min_hz": f_min, **_measure(model, ident, stim, t1=t1)}

@@ -10,6 +10,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._multisine import MultiSineIdentifier
 from ._normalized import NormalizedIdentifier
 from ._stimulus import AbstractStimulus
+from ._system import saved_states
 from ._validation import check_finite, check_positive, is_concrete
 
 IDENTIFIERS = (NormalizedIdentifier, MultiSineIdentifier)
@@ -73,7 +74,7 @@ def _solve(identifier, stimulus, y0, t1, ts, rtol, atol, max_steps):
         throw=False,
     )
     ok = sol.result == diffrax.RESULTS.successful
-    ys = jnp.where(ok, sol.ys, jnp.nan)
+    ys = jnp.where(ok, saved_states(sol), jnp.nan)
     s = tuple(ys[:, i] for i in range(k))
     w = tuple(ys[:, i] for i in range(k, ys.shape[1]))
     r = jnp.stack(stimulus.output(s), -1)

@@ -145,7 +145,8 @@ def complete_sample(c: dict) -> dict:
 
 def sample_modules(s: dict):
     """`(model, identifier, stimulus)` batched over the samples of `s` (leading axis)."""
-    model = TrackingModel(*(jnp.asarray(s[k]) for k in ("k1", "k2", "k3", "k4", "zeta", "tau")))
+    k1, k2, k3, k4, zeta, tau = (jnp.asarray(s[k]) for k in ("k1", "k2", "k3", "k4", "zeta", "tau"))
+    model = TrackingModel(k1=k1, k2=k2, k3=k3, k4=k4, zeta=zeta, tau=tau)
     ident = AdaptiveIdentifier(jnp.asarray(s["Am"]), jnp.asarray(s["Q"]), jnp.asarray(s["gamma"]))
     stim = Sine(jnp.asarray(s["freq_hz"]), jnp.asarray(s["amplitude"]), jnp.asarray(s["phase"]))
     return model, ident, stim

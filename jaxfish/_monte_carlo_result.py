@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -282,7 +284,7 @@ class MonteCarloResult(eqx.Module):
     def row(self, i: int, before_extension: bool = False) -> dict:
         """Parameters and measurements of sample `i` (JSON-able), with `reason` (for the
         measurement within the base `t1` if `before_extension`)."""
-        out = {"index": i}
+        out: dict[str, Any] = {"index": i}  # JSON values of mixed types
         for k, v in self.params.items():
             v = np.asarray(v[i])
             out[k] = v.tolist() if v.ndim else float(v)

@@ -17,7 +17,7 @@ from ._identifier import AdaptiveIdentifier
 from ._model import TrackingModel
 from ._steady_state import phasor, steady_window
 from ._stimulus import AbstractStimulus
-from ._system import array_vector_field, initial_state, observe
+from ._system import array_vector_field, initial_state, observe, saved_states
 from ._validation import (
     check_int,
     check_positive_scalar,
@@ -248,7 +248,9 @@ def _solve(model, identifier, stimulus, y0, t1, ts, solver, controller, dt0, max
         adjoint=adjoint,
         throw=False,
     )
-    sig = observe(model, identifier, stimulus, tuple(sol.ys[:, i] for i in range(y0.shape[0])))
+    sig = observe(
+        model, identifier, stimulus, tuple(saved_states(sol)[:, i] for i in range(y0.shape[0]))
+    )
     ok = sol.result == diffrax.RESULTS.successful
     return sig, sol.stats["num_steps"], ok
 

@@ -29,6 +29,7 @@ from jaxtyping import Array, Bool, Complex, Float
 
 from ._frequency import closed_loop_matrix
 from ._model import TrackingModel
+from ._types import AnyArray
 from ._validation import (
     as_float_array,
     check_finite,
@@ -70,7 +71,7 @@ def characteristic_polynomial(model: TrackingModel, omega) -> Float[Array, "... 
 
 
 def polynomial_roots(
-    coeffs: Float[Array, "... m"], *, max_iter: int = 100, tol: float = 1e-12
+    coeffs: Float[AnyArray, "... m"], *, max_iter: int = 100, tol: float = 1e-12
 ) -> tuple[Complex[Array, "... m-1"], Bool[Array, ...]]:
     """All roots of monic real polynomials by the Aberth-Ehrlich iteration.
 
@@ -258,6 +259,7 @@ class StabilityMap(eqx.Module):
         path = str(path)
         np.savez(
             path,
+            allow_pickle=False,  # numbers and strings only
             abscissa=np.asarray(self.abscissa),
             names=np.array(self.names),
             **{f"axis_{k}": np.asarray(v) for k, v in self.axes.items()},

@@ -11,6 +11,7 @@ import matplotlib.colors as mcolors  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
 
 
 def stability_map_figure(smap, path, *, box=None, mark=None, title: str = "") -> pathlib.Path:
@@ -41,17 +42,18 @@ def stability_map_figure(smap, path, *, box=None, mark=None, title: str = "") ->
     norm = mcolors.TwoSlopeNorm(
         vmin=min(-1e-9, a.min()), vcenter=0.0, vmax=max(1e-9, a.max(), 0.05 * lim)
     )
+    meshes = []  # all share `norm`, so the first serves the colorbar
     for k, ax in enumerate(axes.ravel()):
         if k >= len(panels):
             ax.axis("off")
             continue
-        mesh = ax.pcolormesh(x, y, panels[k].T, cmap="RdBu_r", norm=norm, shading="auto")
+        meshes.append(ax.pcolormesh(x, y, panels[k].T, cmap="RdBu_r", norm=norm, shading="auto"))
         if panels[k].min() < 0 < panels[k].max():
             ax.contour(x, y, panels[k].T, levels=[0.0], colors="k", linewidths=1.2)
         if box is not None:
             (x0, x1), (y0, y1) = box
             ax.add_patch(
-                plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", ec="gold", lw=1.3)
+                Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", ec="gold", lw=1.3)
             )
         if mark is not None:
             ax.plot(*mark, marker="*", color="gold", mec="k", ms=9)
@@ -62,7 +64,7 @@ def stability_map_figure(smap, path, *, box=None, mark=None, title: str = "") ->
         ax.set_xlabel(xname) if k // cols == rows - 1 else None
         ax.set_ylabel(yname) if k % cols == 0 else None
     fig.colorbar(
-        mesh,
+        meshes[0],
         ax=axes.ravel().tolist(),
         shrink=0.85,
         label="spectral abscissa of $A_c + DF - BC$ (1/s)",

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Complex, Float
 
-from ._simulate import DEFAULT_THETA0, simulate
+from ._simulate import DEFAULT_THETA0, Trajectory, simulate
 from ._stimulus import SumOfSines
 from ._validation import check_finite, check_positive
 
@@ -124,7 +124,7 @@ def sum_of_sines_response(
     sample_rate: float = 25.0,
     theta0=DEFAULT_THETA0,
     **simulate_kw,
-) -> dict[str, Float[Array, ...]]:
+) -> dict[str, Float[Array, ...] | Trajectory]:
     """Per-frequency closed-loop response of the adaptive and the ideal loop to `stimulus`.
 
     Simulates `[0, t1]` and analyses the last `window` seconds sampled at `sample_rate`,
