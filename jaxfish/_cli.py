@@ -133,7 +133,7 @@ def _parser() -> Parser:
     )
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.set_defaults(run=_commands.reproduce_command)
-    p.commands = sub.choices  # name -> sub-parser, to report errors under the command's name
+    p.commands = dict(sub.choices)
     return p
 
 

@@ -28,9 +28,13 @@ class Parser(argparse.ArgumentParser):
     """An `ArgumentParser` whose errors are one line on stderr (exit 2) and whose options
     must all say what they mean."""
 
+    # name -> sub-parser of the top-level parser, to report errors under the command's name
+    commands: dict[str, argparse.ArgumentParser]
+
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
+        self.commands = {}
 
     def add_argument(self, *args, **kwargs):
         if args and args[0].startswith("-") and not kwargs.get("help"):

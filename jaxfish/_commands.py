@@ -99,7 +99,9 @@ def sweep_command(args) -> dict:
         g.identifier,
         g.stimulus,
         t1=args.t1,
-        theta0=g.theta0,
+        # sweep's theta0 is unannotated, so pyright takes its float default as its type;
+        # arrays are part of its contract.
+        theta0=g.theta0,  # pyright: ignore[reportArgumentType]
         rtol=args.rtol,
         atol=args.atol,
         chunk_size=args.chunk_size,

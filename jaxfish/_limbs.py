@@ -186,25 +186,28 @@ def _struct_entries(fish: Any, path: Path) -> list[mat_struct]:
 
 def _record(entry: mat_struct, name: str, path: Path, index: int) -> LimbsRecord:
     where = f"{path} (fish entry {index})"
-    fields = set(entry._fieldnames)
+    # loadmat sets a mat_struct's fields as attributes at run time, hence getattr.
+    fields = set(getattr(entry, "_fieldnames"))
     missing = [f for f in _REQUIRED if f not in fields]
     if missing:
         raise ValueError(f"{where} lacks required field(s) {missing}")
-    fish_x = _trials(entry.fishX, "fishX", where)
-    refuge_x = _trials(entry.shuttleX, "shuttleX", where)
+    fish_x = _trials(getattr(entry, "fishX"), "fishX", where)
+    refuge_x = _trials(getattr(entry, "shuttleX"), "shuttleX", where)
     if fish_x.shape != refuge_x.shape:
         raise ValueError(f"{where}: fishX {fish_x.shape} and shuttleX {refuge_x.shape} differ")
     clean = None
     if "fishXClean" in fields:
-        clean = _trials(entry.fishXClean, "fishXClean", where, allow_empty=True)
+        clean = _trials(getattr(entry, "fishXClean"), "fishXClean", where, allow_empty=True)
     n_freq = LIMBS_FREQ_HZ.shape[0]
     return LimbsRecord(
         fish=name,
-        lux=_scalar(entry.luxTickActual, "luxTickActual", where),
+        lux=_scalar(getattr(entry, "luxTickActual"), "luxTickActual", where),
         freq_hz=LIMBS_FREQ_HZ.copy(),
-        cp=_vector(entry.cpClean, "cpClean", where, n_freq, np.complex128),
-        gain=_vector(entry.gainMeanClean, "gainMeanClean", where, n_freq, np.float64),
-        phase_deg=_vector(entry.phaseMeanClean, "phaseMeanClean", where, n_freq, np.float64),
+        cp=_vector(getattr(entry, "cpClean"), "cpClean", where, n_freq, np.complex128),
+        gain=_vector(getattr(entry, "gainMeanClean"), "gainMeanClean", where, n_freq, np.float64),
+        phase_deg=_vector(
+            getattr(entry, "phaseMeanClean"), "phaseMeanClean", where, n_freq, np.float64
+        ),
         fish_x=fish_x,
         refuge_x=refuge_x,
         fish_x_clean=clean,
@@ -258,7 +261,7 @@ def _scalar(value: Any, field: str, where: str) -> float:
 
 
 def _optional_scalar(entry: mat_struct, field: str, where: str) -> float | None:
-    if field not in entry._fieldnames:
+    if field not in getattr(entry, "_fieldnames"):
         return None
     return _scalar(getattr(entry, field), field, where)
 

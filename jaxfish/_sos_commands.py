@@ -9,6 +9,7 @@ and the fish's measured sum-of-sines closed loop.
 from __future__ import annotations
 
 import pathlib
+from typing import Any, cast
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +22,7 @@ from ._frequency import frequency_response
 from ._identifier import AdaptiveIdentifier
 from ._limbs import load_limbs
 from ._model import TrackingModel
+from ._simulate import Trajectory
 from ._sum_of_sines import (
     LIMBS_STIMULUS_HZ,
     fit_sum_of_sines,
@@ -138,7 +140,8 @@ def _responses(model, stim, gammas, t1):
             atol=1e-10,
             max_steps=400_000,
         )
-        return out["response"], out["response_ideal"], out["traj"].omega_hat, out["traj"].ts
+        traj = cast(Trajectory, out["traj"])  # the one non-array entry
+        return out["response"], out["response_ideal"], traj.omega_hat, traj.ts
 
     return jax.vmap(one)(jnp.asarray(gammas))
 
@@ -177,7 +180,9 @@ def sos_command(args) -> dict:
             gammas, h_sos, "os^v", ("tab:orange", "tab:red", "tab:purple", "tab:brown")
         )
     ]
-    result = dict(info, k4=args.k4, zeta=args.zeta, gammas=gammas, freq_hz=freqs.tolist())
+    result: dict[str, Any] = dict(  # JSON values of mixed types
+        info, k4=args.k4, zeta=args.zeta, gammas=gammas, freq_hz=freqs.tolist()
+    )
     if fish is not None:
         points.append(
             (

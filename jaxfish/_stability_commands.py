@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import pathlib
 import time
+from typing import Any
 
 import jax
 import numpy as np
@@ -49,26 +50,26 @@ def _map_section(out: pathlib.Path, size: int) -> dict:
     from ._stability import stability_map
     from ._stability_figures import stability_map_figure
 
-    axes = dict(
-        freq_hz=np.array(MAP_FREQS_HZ),
-        k4=np.linspace(0.0, 40.0, size),
-        zeta=np.linspace(0.0, 1.0, size),
+    freq_hz, k4, zeta = (
+        np.array(MAP_FREQS_HZ),
+        np.linspace(0.0, 40.0, size),
+        np.linspace(0.0, 1.0, size),
     )
     t = time.perf_counter()
     log("  stability maps: first call (compiles) ...")
-    smap = jax.block_until_ready(stability_map(**axes).abscissa)
+    smap = jax.block_until_ready(stability_map(freq_hz=freq_hz, k4=k4, zeta=zeta).abscissa)
     first = time.perf_counter() - t
     log(f"  stability maps: compiled and ran in {first:.1f} s; 3 timed runs ...")
     warm = []
     for _ in range(3):
         t = time.perf_counter()
-        smap = stability_map(**axes)
+        smap = stability_map(freq_hz=freq_hz, k4=k4, zeta=zeta)
         jax.block_until_ready(smap.abscissa)
         warm.append(time.perf_counter() - t)
     # The reference: LAPACK on every matrix of the same grid.
     log("  stability maps: the LAPACK reference on every matrix ...")
     t = time.perf_counter()
-    ref = stability_map(method="eigvals", **axes)
+    ref = stability_map(method="eigvals", freq_hz=freq_hz, k4=k4, zeta=zeta)
     jax.block_until_ready(ref.abscissa)
     lapack = time.perf_counter() - t
     diff = np.abs(np.asarray(smap.abscissa) - np.asarray(ref.abscissa))
@@ -142,8 +143,10 @@ def _search_section(args, res) -> dict:
         m = {k: np.asarray(v) for k, v in res.metrics.items()}
         usable = m["finite"] & m["hurwitz"] & np.isfinite(m["ratio"])
         seeds = np.flatnonzero(usable)[np.argsort(m["ratio"][usable])[: args.search_starts]]
-    searches = [("slowest_rate", dict(objective="rate", starts=args.search_starts))]
-    if seeds.size:
+    searches: list[tuple[str, dict[str, Any]]] = [
+        ("slowest_rate", dict(objective="rate", starts=args.search_starts))
+    ]
+    if seeds.size and res is not None:
         searches.append(
             ("thinnest_margin", dict(objective="ratio", init=[res.row(int(i)) for i in seeds]))
         )
