@@ -27,7 +27,7 @@ from ._gauss_newton import (
     summarise,
 )
 from ._lsq import INITIAL_DAMPING, damped_step, next_damping
-from ._types import AnyArray
+from ._types import ArrayInput
 from ._validation import as_float_array, check_finite, check_int, check_positive, is_concrete
 
 __all__ = ["OpenLoopFit", "fit_open_loop", "open_loop_response"]
@@ -78,14 +78,12 @@ class OpenLoopFit(eqx.Module):
     polish_steps: int = eqx.field(static=True)
     n_starts: int = eqx.field(static=True)
 
-    def response(self, freq_hz: Float[AnyArray, " F"]) -> Complex[Array, "*N F"]:
+    def response(self, freq_hz: ArrayInput) -> Complex[Array, "*N F"]:
         """The fitted open loop at `freq_hz` (Hz); see [`jaxfish.open_loop_response`][]."""
         return open_loop_response(self.params, freq_hz)
 
 
-def open_loop_response(
-    params: Float[AnyArray, "*N 4"], freq_hz: Float[AnyArray, " F"]
-) -> Complex[Array, "*N F"]:
+def open_loop_response(params: ArrayInput, freq_hz: ArrayInput) -> Complex[Array, "*N F"]:
     """Open loop `CP(s) = (k1 s + k2) / (s (s + k3)) exp(-tau s)` at `s = 2 pi j freq_hz`.
 
     **Arguments:**
@@ -109,8 +107,8 @@ def open_loop_response(
 
 
 def fit_open_loop(
-    freq_hz: Float[AnyArray, " F"],
-    cp: Complex[AnyArray, "*N F"],
+    freq_hz: ArrayInput,
+    cp: ArrayInput,
     *,
     n_starts: int = 16,
     steps: int = 200,

@@ -32,7 +32,7 @@ from ._gauss_newton import (
 from ._lsq import INITIAL_DAMPING, damped_step, next_damping
 from ._time_data import TrialData, prepare_trials, record_trials
 from ._time_model import OSCILLATOR_NAMES, PATHWAY_NAMES, loop_system, periodic_response
-from ._types import AnyArray
+from ._types import ArrayInput
 from ._validation import check_int, check_positive
 
 __all__ = [
@@ -100,8 +100,8 @@ class TimeDomainFit(eqx.Module):
 
 
 def fit_time_domain(
-    fish_x: Float[AnyArray, "*N trials S"],
-    refuge_x: Float[AnyArray, "*N trials S"],
+    fish_x: ArrayInput,
+    refuge_x: ArrayInput,
     *,
     sample_rate_hz: float = 25.0,
     oscillator_hz: float | None = None,
@@ -175,9 +175,9 @@ def fit_time_domain(
 
 
 def time_domain_cost(
-    params: Float[AnyArray, " P"],
-    fish_x: Float[AnyArray, "trials S"],
-    refuge_x: Float[AnyArray, "trials S"],
+    params: ArrayInput,
+    fish_x: ArrayInput,
+    refuge_x: ArrayInput,
     *,
     sample_rate_hz: float = 25.0,
     oscillator_hz: float | None = None,
@@ -189,9 +189,11 @@ def time_domain_cost(
     checkpoint per solver step."""
     data = prepare_trials(fish_x, refuge_x, sample_rate_hz)
     if data.batched:
-        raise ValueError(f"fish_x must have shape (trials, S) here, got {np.shape(fish_x)}")
+        shape = np.shape(np.asarray(fish_x))
+        raise ValueError(f"fish_x must have shape (trials, S) here, got {shape}")
     _check_options(0, 0, substeps, 1.0, 1.0, oscillator_hz)
     n = len(PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES)
+    params = jnp.asarray(params)
     if jnp.shape(params) != (n,):
         raise ValueError(f"params must have shape ({n},), got {jnp.shape(params)}")
     check_positive("params", params)  # skipped for traced params, e.g. under jax.grad

@@ -22,7 +22,7 @@ import scipy.linalg
 from jaxtyping import Array, Bool, Complex, Float, Int
 
 from ._config import require_dtype
-from ._types import AnyArray
+from ._types import AnyArray, ArrayInput
 from ._validation import as_float_array, check_finite, is_concrete
 
 __all__ = ["LoewnerModel", "LoewnerStatus", "loewner"]
@@ -75,16 +75,18 @@ class LoewnerModel(eqx.Module, strict=True):
     - `order`: the McMillan degree (number of poles), static.
     """
 
-    E: Float[Array, "*N r r"]
-    A: Float[Array, "*N r r"]
-    B: Float[Array, "*N r"]
-    C: Float[Array, "*N r"]
-    D: Float[Array, "*N"]
-    feedthrough: Bool[Array, "*N"]
+    # The shapes of these fields are checked by __check_init__ (its message names the
+    # field and the shape the order asks for), so the annotations state dtypes only.
+    E: Float[AnyArray, ...]
+    A: Float[AnyArray, ...]
+    B: Float[AnyArray, ...]
+    C: Float[AnyArray, ...]
+    D: Float[AnyArray, ...]
+    feedthrough: Bool[AnyArray, ...]
     singular_values: Float[Array, "*N M"]
     singular_values_stacked: Float[Array, "*N M2"]
     singular_values_loewner: Float[Array, "*N M2"]
-    status: Int[Array, "*N"]
+    status: Int[AnyArray, ...]
     order: int = eqx.field(static=True)
 
     def __check_init__(self):
@@ -106,9 +108,9 @@ class LoewnerModel(eqx.Module, strict=True):
     @property
     def ok(self) -> Bool[Array, "*N"]:
         """True where the model is usable (`status` OK or SINGULAR_E)."""
-        return self.status <= LoewnerStatus.SINGULAR_E
+        return jnp.asarray(self.status) <= LoewnerStatus.SINGULAR_E
 
-    def response(self, freq_hz: Float[AnyArray, " F"]) -> Complex[Array, "*N F"]:
+    def response(self, freq_hz: ArrayInput) -> Complex[Array, "*N F"]:
         """The model's frequency response `C (j w E - A)^-1 B + D`, `w = 2 pi freq_hz`.
 
         **Arguments:**
@@ -154,8 +156,8 @@ class LoewnerModel(eqx.Module, strict=True):
 
 
 def loewner(
-    freq_hz: Float[AnyArray, " F"],
-    response: Complex[AnyArray, "*N F"],
+    freq_hz: ArrayInput,
+    response: ArrayInput,
     order: int | None = None,
     *,
     feedthrough: bool | None = None,

@@ -103,17 +103,18 @@ def _rest_solution(acl, b, ts, coeffs, substeps, solver, adjoint):
 
 def periodic_response(
     params: Float[AnyArray, "N P"],
-    ts: Float[AnyArray, " S+1"],
+    ts: Float[AnyArray, " knots"],
     coeffs: tuple,
     *,
     omega=None,
     substeps: int,
     solver: diffrax.AbstractSolver,
     adjoint: diffrax.AbstractAdjoint | None,
-) -> Float[Array, "N trials S"]:
-    """Periodic steady-state fish position `y` at the S sample times, for N parameter sets,
-    each driving its own trials (`coeffs` (S, N, trials) from `periodic_spline`). `adjoint`
-    None: `RecursiveCheckpointAdjoint` with one checkpoint per step."""
+) -> Float[Array, "N trials knots-1"]:
+    """Periodic steady-state fish position `y` at the S = knots - 1 sample times, for N
+    parameter sets, each driving its own trials (`coeffs` (S, N, trials) from
+    `periodic_spline`). `adjoint` None: `RecursiveCheckpointAdjoint` with one checkpoint
+    per step."""
     acl, b, c = jax.vmap(lambda p: loop_system(p, omega))(params)
     period = ts[-1] - ts[0]
     rest = _rest_solution(acl, b, ts, coeffs, substeps, solver, adjoint)  # (S+1, N, n, trials)
