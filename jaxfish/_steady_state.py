@@ -4,20 +4,25 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Complex, Float
+from jaxtyping import Array, ArrayLike, Complex, Float
 
 from ._types import AnyArray
 
 
-def steady_window(t1, omega, fraction: float = 0.5):
-    """Start time of the window of whole stimulus periods ending at `t1`.
+def steady_window(
+    t1: Float[ArrayLike, ...],
+    omega: Float[ArrayLike, ...],
+    fraction: Float[ArrayLike, ""] = 0.5,
+) -> Float[Array, ...]:
+    """Start time of the window of whole stimulus periods ending at `t1` (elementwise; the
+    sweep passes `fraction` as a traced scalar).
 
     The window holds the largest whole number of periods `2 pi / omega` that fits in
     the last `fraction` of `[0, t1]`, and at least one period.
     """
-    period = 2.0 * jnp.pi / omega
+    period = 2.0 * jnp.pi / jnp.asarray(omega)
     n = jnp.maximum(jnp.floor(fraction * t1 / period), 1.0)
-    return t1 - n * period
+    return jnp.asarray(t1) - n * period
 
 
 def phasor(
