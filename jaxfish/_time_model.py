@@ -26,6 +26,8 @@ import scipy.interpolate
 from jaxtyping import Array, Float
 
 from ._model import TrackingModel
+from ._system import saved_states
+from ._types import AnyArray
 
 PATHWAY_NAMES = ("k1", "k2", "k3", "tau")
 OSCILLATOR_NAMES = PATHWAY_NAMES + ("k4", "zeta")
@@ -46,7 +48,7 @@ def periodic_spline(refuge_x: np.ndarray, sample_rate_hz: float) -> tuple[np.nda
     return ts, coeffs
 
 
-def loop_system(params: Float[Array, " P"], omega: Float[Array, ""] | None):
+def loop_system(params: Float[AnyArray, " P"], omega: Float[AnyArray, ""] | None):
     """`(A_cl, B, C)` of the loop for `params` = (k1, k2, k3, tau[, k4, zeta])."""
     if omega is None:
         model = TrackingModel(params[0], params[1], params[2], 0.0, 0.0, params[3])
@@ -96,22 +98,23 @@ def _rest_solution(acl, b, ts, coeffs, substeps, solver, adjoint):
         adjoint=adjoint,
         max_steps=n_steps + 8,
     )
-    return sol.ys
+    return saved_states(sol)
 
 
 def periodic_response(
-    params: Float[Array, "N P"],
-    ts: Float[Array, " S+1"],
+    params: Float[AnyArray, "N P"],
+    ts: Float[AnyArray, " knots"],
     coeffs: tuple,
     *,
     omega=None,
     substeps: int,
     solver: diffrax.AbstractSolver,
     adjoint: diffrax.AbstractAdjoint | None,
-) -> Float[Array, "N trials S"]:
-    """Periodic steady-state fish position `y` at the S sample times, for N parameter sets,
-    each driving its own trials (`coeffs` (S, N, trials) from `periodic_spline`). `adjoint`
-    None: `RecursiveCheckpointAdjoint` with one checkpoint per step."""
+) -> Float[Array, "N trials knots-1"]:
+    """Periodic steady-state fish position `y` at the S = knots - 1 sample times, for N
+    parameter sets, each driving its own trials (`coeffs` (S, N, trials) from
+    `periodic_spline`). `adjoint` None: `RecursiveCheckpointAdjoint` with one checkpoint
+    per step."""
     acl, b, c = jax.vmap(lambda p: loop_system(p, omega))(params)
     period = ts[-1] - ts[0]
     rest = _rest_solution(acl, b, ts, coeffs, substeps, solver, adjoint)  # (S+1, N, n, trials)
