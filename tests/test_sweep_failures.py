@@ -23,14 +23,14 @@ def _abscissa_reference(k4, zeta, freq_hz):
 # ok; k4 = 32 at 0.55 Hz: ideal loop not Hurwitz; k4 = 64, zeta = 0.3 at 1.5 Hz with a
 # frozen identifier (gamma = 1e-6) whose oscillator stays at theta0's 0.1 Hz, where that
 # loop is unstable, while the ideal loop at 1.5 Hz is Hurwitz: the state grows without
-# bound; gamma = 1e9: too stiff for max_steps; amplitude 1e200: the window quadratures
-# of y r1 overflow; ok again at 0.8 Hz.
+# bound; gamma = 1e9: too stiff for max_steps; amplitude 1e-300: the window quadratures
+# of y r1 (~ A^2) underflow, so no gain can be computed; ok again at 0.8 Hz.
 LANES = dict(
     k4=np.array([2.0, 32.0, 64.0, 2.0, 2.0, 2.0]),
     zeta=np.array([0.1, 0.1, 0.3, 0.1, 0.1, 0.1]),
     gamma=np.array([200.0, 200.0, 1e-6, 1e9, 200.0, 200.0]),
     freq_hz=np.array([0.55, 0.55, 1.5, 0.55, 0.55, 0.8]),
-    amplitude=np.array([1.0, 1.0, 1.0, 1.0, 1e200, 2.0]),
+    amplitude=np.array([1.0, 1.0, 1.0, 1.0, 1e-300, 2.0]),
 )
 EXPECTED = [S.OK, S.UNSTABLE, S.DIVERGED, S.MAX_STEPS, S.NONFINITE, S.OK]
 KW = dict(t1=20.0, max_steps=20_000, progress=False)
@@ -175,3 +175,46 @@ def test_unstable_lanes_to_600s_are_flagged_and_left_out_of_the_summary():
     # Growth at +0.10/s stays below a bound of 1e300 over 600 s: still flagged.
     unbounded = run(np.arange(6), divergence_bound=1e300)
     np.testing.assert_array_equal(np.asarray(unbounded.status), status)
+
+
+def test_tiny_amplitudes_are_solved_alike_or_flagged_never_ok_with_a_wrong_number():
+    """The states scale with the refuge's amplitude, so `atol` does too: the ideal loop is
+    linear, and its gain must be the analytic one at every amplitude; where the window's
+    quadratures underflow (A^2 below the smallest float) the lane is NONFINITE, not OK."""
+    amp = np.array([1.0, 1e-8, 1e-30, 1e-100, 1e-300])
+    res = jf.sweep(
+        jf.TrackingModel(),
+        jf.AdaptiveIdentifier(),
+        jf.Sine(np.full(amp.size, 0.5), amplitude=amp),
+        t1=20.0,
+        progress=False,
+    )
+    status = np.asarray(res.status)
+    ok = status == jf.SweepStatus.OK
+    assert ok[:4].all() and status[4] == jf.SweepStatus.NONFINITE
+    gain_ideal = np.asarray(res.gain_ideal)  # the same linear loop: the same gain
+    np.testing.assert_allclose(gain_ideal[:4], gain_ideal[0], rtol=1e-6)
+    for key in ("gain", "phase_deg", "rms_error", "l_final"):
+        v = np.asarray(getattr(res, key))
+        assert np.all(np.isfinite(v[ok])) and np.all(np.isnan(v[~ok])), key
+    # The paper's law adapts at a rate proportional to A^2: at tiny amplitudes omega_hat
+    # stays where it started, which the summary says instead of averaging an inf.
+    summary = res.summary()
+    assert summary["n_not_converged"] == 3 and summary["counts"]["nonfinite"] == 1
+
+
+def test_simulate_tolerance_follows_the_amplitude():
+    def ideal_gain(amplitude):
+        traj = jf.simulate(
+            jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(0.5, amplitude), t1=20.0
+        )
+        return float(traj.steady_state()["gain_ideal"])
+
+    # Before, 1e-30 gave an ideal gain of 7e11 (the solve controlled by atol = 1e-10 alone).
+    np.testing.assert_allclose(ideal_gain(1e-30), ideal_gain(1.0), rtol=1e-6)
+
+
+def test_out_that_holds_other_files_is_refused(tmp_path):
+    (tmp_path / "notes.txt").write_text("not a sweep")
+    with pytest.raises(ValueError, match="out=.*not empty.*notes.txt"):
+        jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(0.5), t1=8.0, out=tmp_path)
