@@ -71,7 +71,15 @@ class ShardedRunner:
     def output_spec(self, lanes) -> dict[str, jax.ShapeDtypeStruct]:
         """Shapes and dtypes of `run`'s results for `lanes` (traced, not run)."""
         dynamic, static = eqx.partition(self.settings, eqx.is_array)
-        raw = jax.eval_shape(lambda *a: _chunk_program(*a, dynamic, static), *lanes)
+        model, identifier, stimulus, theta0, r_hat0 = lanes
+        raw = jax.eval_shape(
+            lambda m, i, s, th, rh: _chunk_program(m, i, s, th, rh, dynamic, static),
+            model,
+            identifier,
+            stimulus,
+            theta0,
+            r_hat0,
+        )
         rows = finalize({k: np.zeros(v.shape, v.dtype) for k, v in raw.items()})
         return {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in rows.items()}
 

@@ -202,9 +202,9 @@ def integrate(
     """
     tab = tableau_of(method)
     adaptive = tab.b_error is not None
-    if not adaptive and dt is None:
-        raise ValueError("dt is required for the fixed-step method 'rk4'")
-    if adaptive and dt is None:
+    if dt is None:
+        if not adaptive:
+            raise ValueError("dt is required for the fixed-step method 'rk4'")
         dt = 0.0
     k0 = f(y0, args)
     span = t1 - t0
@@ -235,7 +235,7 @@ def integrate(
         last = t + h >= t1 - 100 * jnp.finfo(t.dtype).eps * jnp.abs(t1)
         h_use = jnp.where(last, t1 - t, h)
         y1, k_last, err = rk_step(f, tab, y, k, h_use, args)
-        if adaptive:
+        if err is not None:  # adaptive: the tableau has an embedded error estimate
             en = error_norm(err, y, y1, rtol, atol)
             accept = en <= 1.0
             fac = jnp.clip(0.9 * jnp.maximum(en, 1e-10) ** (-1.0 / tab.error_order), 0.2, 10.0)

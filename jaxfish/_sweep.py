@@ -21,6 +21,7 @@ from ._lanes import SweepStatus
 from ._simulate import DEFAULT_THETA0, _check_types
 from ._sweep_kernel import SweepSettings
 from ._sweep_store import SweepStore, flat_columns
+from ._types import ArrayInput
 from ._validation import check_int, is_concrete
 
 _METHODS = ("tsit5", "dopri5", "rk4")
@@ -311,20 +312,20 @@ def sweep(
     identifier,
     stimulus,
     *,
-    t1: float,
+    t1: ArrayInput,
     theta0=DEFAULT_THETA0,
     r_hat0=(0.0, 0.0),
     out=None,
     chunk_size: int | None = None,
     progress: bool = True,
     method: str = "tsit5",
-    rtol: float = 1e-7,
-    atol: float = 1e-7,
-    dt: float | None = None,
+    rtol: ArrayInput = 1e-7,
+    atol: ArrayInput = 1e-7,
+    dt: ArrayInput | None = None,
     max_steps: int = 200_000,
-    band: float = 0.02,
-    window_fraction: float = 0.5,
-    divergence_bound: float = 1e6,
+    band: ArrayInput = 0.02,
+    window_fraction: ArrayInput = 0.5,
+    divergence_bound: ArrayInput = 1e6,
     sort: bool = True,
     devices=None,
     dtype=jnp.float64,
@@ -477,6 +478,7 @@ def _open_store(out, fingerprint, n: int, multiprocess: bool) -> SweepStore:
             )
     if error is not None:
         raise error
+    assert store is not None  # opened, or an error was raised above
     return store
 
 

@@ -15,6 +15,8 @@ same.
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -152,7 +154,8 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         t_w = steady_window(t1, stimulus.ideal_omega, settings.window_fraction)
     else:
         t_w = t1 * (1.0 - settings.window_fraction)
-    kw = dict(
+    # Keyword arguments of `integrate` shared by both phases (of mixed types).
+    kw: dict[str, Any] = dict(
         method=settings.method,
         rtol=settings.rtol,
         atol=settings.atol * _amplitude_scale(stimulus),
