@@ -255,6 +255,12 @@ def _check_data(freq_hz, response):
             f"got {h.shape}"
         )
     check_finite("response", h)
+    zero = ~np.any(h != 0, axis=-1)
+    if np.any(zero):
+        # No model of any order interpolates all-zero data meaningfully (the Loewner
+        # matrices vanish): say so instead of returning NaN under a valid-looking status.
+        which = "" if h.ndim == 1 else f" (datasets {np.flatnonzero(zero).tolist()[:5]})"
+        raise ValueError(f"response must not be all zero{which}")
     return f, h
 
 

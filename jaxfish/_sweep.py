@@ -393,6 +393,12 @@ def sweep(
     devices = _check_devices(devices)
     out = _check_out(out)
     dtype = require_dtype("dtype", dtype)
+    if rtol < 4 * np.finfo(dtype).eps:
+        # Below a few units of rounding no step can meet the tolerance (the lanes would
+        # end NONFINITE or MAX_STEPS after the fact): refuse it where it enters.
+        raise ValueError(
+            f"rtol must be >= 4 eps of {dtype} ({4 * np.finfo(dtype).eps:.3g}), got {rtol}"
+        )
     theta0 = _real_array("theta0", theta0)
     r_hat0 = _real_array("r_hat0", r_hat0)
     n = _batch_size(model, identifier, stimulus, theta0)

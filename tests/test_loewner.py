@@ -272,3 +272,9 @@ def test_model_checks_its_field_shapes():
         jf.LoewnerModel(**fields, order=0)
     with pytest.raises(ValueError, match="status"):
         jf.LoewnerModel(**{**fields, "status": np.zeros(2, np.int32)}, order=3)
+
+
+def test_all_zero_response_is_an_error_naming_it():
+    f = np.array([0.1, 0.3, 0.5, 1.0, 2.0])
+    with pytest.raises(ValueError, match="response must not be all zero"):
+        jf.loewner(f, np.zeros(5, complex))

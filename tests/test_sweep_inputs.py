@@ -153,3 +153,18 @@ def test_mismatched_batches_are_named():
         jf.sweep(
             jf.TrackingModel(k4=np.ones(3)), jf.AdaptiveIdentifier(), jf.Sine(np.ones(4)), t1=10.0
         )
+
+
+@pytest.mark.parametrize("dtype, rtol", [(np.float64, 1e-16), (np.float32, 1e-7)])
+def test_rtol_below_the_rounding_of_dtype_is_named(dtype, rtol):
+    with pytest.raises(ValueError, match="rtol must be >= 4 eps"):
+        jf.sweep(
+            jf.TrackingModel(),
+            jf.AdaptiveIdentifier(),
+            jf.Sine(0.5),
+            t1=8.0,
+            rtol=rtol,
+            atol=1e-6,
+            dtype=dtype,
+            progress=False,
+        )
