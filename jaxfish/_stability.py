@@ -32,6 +32,7 @@ from ._model import TrackingModel
 from ._types import AnyArray
 from ._validation import (
     as_float_array,
+    check_devices as validate_devices,
     check_finite,
     check_int,
     check_nonnegative,
@@ -219,18 +220,9 @@ def spectral_abscissa_batched(
 
 
 def check_devices(devices) -> tuple:
-    """`devices` as a non-empty tuple of JAX devices (default: all local devices)."""
-    if devices is None:
-        return tuple(jax.local_devices())
-    if isinstance(devices, (str, bytes)) or not hasattr(devices, "__iter__"):
-        raise TypeError(f"devices must be a sequence of JAX devices, got {devices!r}")
-    devices = tuple(devices)
-    if not devices:
-        raise ValueError("devices must not be empty")
-    for d in devices:
-        if not isinstance(d, jax.Device):
-            raise TypeError(f"devices must hold JAX devices (jax.devices()), got {d!r}")
-    return devices
+    """`devices` checked (see `_validation.check_devices`); default all local devices."""
+    checked = validate_devices(devices)
+    return tuple(jax.local_devices()) if checked is None else checked
 
 
 def _take_flat(model, shape, idx):

@@ -22,7 +22,7 @@ from ._simulate import DEFAULT_THETA0, _check_types
 from ._sweep_kernel import SweepSettings
 from ._sweep_store import SweepStore, flat_columns
 from ._types import ArrayInput
-from ._validation import check_int, is_concrete
+from ._validation import check_devices, check_int, is_concrete
 
 _METHODS = ("tsit5", "dopri5", "rk4")
 # Means in `summary()`, over the OK trajectories only.
@@ -233,22 +233,6 @@ def _check_window(stimulus, t1, fraction):
         )
 
 
-def _check_devices(devices):
-    if devices is None:
-        return None
-    if isinstance(devices, (str, bytes)) or not hasattr(devices, "__iter__"):
-        raise TypeError(f"devices must be a sequence of jax devices, got {devices!r}")
-    devices = tuple(devices)
-    if not devices:
-        raise ValueError("devices must be a non-empty sequence of jax devices, got none")
-    for d in devices:
-        if not isinstance(d, jax.Device):
-            raise TypeError(f"devices must hold jax devices (jax.devices()), got {d!r}")
-    if len(set(devices)) != len(devices):
-        raise ValueError(f"devices must not repeat a device, got {devices}")
-    return devices
-
-
 def _check_out(out):
     if out is None:
         return None
@@ -390,7 +374,7 @@ def sweep(
     )
     _bool_option("progress", progress)
     _bool_option("sort", sort)
-    devices = _check_devices(devices)
+    devices = check_devices(devices)
     out = _check_out(out)
     dtype = require_dtype("dtype", dtype)
     if rtol < 4 * np.finfo(dtype).eps:

@@ -146,3 +146,21 @@ def _show(v: np.ndarray, bad_mask: np.ndarray | np.bool_ | None = None) -> str:
         return repr(v.item())
     bad = v[~np.isfinite(v) if bad_mask is None else bad_mask]
     return f"array of shape {v.shape} (e.g. {bad.ravel()[0].item()!r})"
+
+
+def check_devices(devices: Any) -> tuple | None:
+    """`devices` as a non-empty tuple of distinct JAX devices, or `None` (the caller's
+    default) unchanged; `TypeError`/`ValueError` naming `devices` otherwise."""
+    if devices is None:
+        return None
+    if isinstance(devices, (str, bytes)) or not hasattr(devices, "__iter__"):
+        raise TypeError(f"devices must be a sequence of jax devices, got {devices!r}")
+    devices = tuple(devices)
+    if not devices:
+        raise ValueError("devices must be a non-empty sequence of jax devices, got none")
+    for d in devices:
+        if not isinstance(d, jax.Device):
+            raise TypeError(f"devices must hold jax devices (jax.devices()), got {d!r}")
+    if len(set(devices)) != len(devices):
+        raise ValueError(f"devices must not repeat a device, got {devices}")
+    return devices
