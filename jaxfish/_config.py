@@ -91,10 +91,17 @@ def require_dtype(name: str, dtype) -> np.dtype:
         raise TypeError(f"{name} must be a floating dtype, got {dtype!r}") from err
     if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
         raise TypeError(f"{name} must be float32 or float64, got {dt}")
-    if dt == np.float64 and not jax.config.read("jax_enable_x64"):
-        raise ValueError(
-            f"{name}=float64 needs JAX's 64-bit mode, which is off: call jaxfish.configure() "
-            "(or jax.config.update('jax_enable_x64', True)) before any computation, or pass "
-            f"{name}=jnp.float32"
-        )
+    if dt == np.float64:
+        require_x64(f"{name}=float64", alternative=f"pass {name}=jnp.float32")
     return dt
+
+
+def require_x64(what: str, *, alternative: str | None = None) -> None:
+    """Refuse to compute `what` in float64 while JAX's 64-bit mode is off (JAX would
+    silently compute it in float32): the one precision error of the package."""
+    if not jax.config.read("jax_enable_x64"):
+        raise ValueError(
+            f"{what} needs JAX's 64-bit mode, which is off: call jaxfish.configure() (or "
+            "jax.config.update('jax_enable_x64', True)) before any computation"
+            + ("" if alternative is None else f", or {alternative}")
+        )

@@ -220,7 +220,7 @@ def fit_imp(
             f"data must be a jf.BodeData (see jf.load_bode_csv), got {type(data).__name__}"
         )
     _check_options(variant, degree, zeta, n_starts, steps, polish_steps, learning_rate, gtol)
-    require_x64("fit_imp")
+    require_x64("fit_imp (it computes in float64)")
     weights = _weights(data, absolute_sigma)
     freq = np.asarray(data.freq_hz, dtype=np.float64)
     gk, gz, off = _designs(variant, freq, degree, zeta)

@@ -140,7 +140,7 @@ def fit_time_domain(
     A [`jaxfish.TimeDomainFit`][] with the batch shape of the inputs (none for 2-D inputs).
     """
     data = prepare_trials(fish_x, refuge_x, sample_rate_hz)
-    require_x64("fit_time_domain")
+    require_x64("fit_time_domain (it computes in float64)")
     names = PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES
     z0 = _initial(init, len(names))
     _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz)

@@ -20,6 +20,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from ._config import require_x64 as require_x64
 from ._lsq import INITIAL_DAMPING, damped_step, next_damping
 from ._types import AnyArray
 
@@ -56,21 +57,7 @@ def require_precision(name: str, x) -> None:
     except (TypeError, ValueError):
         return  # not array-like: the argument's own check reports it
     if dtype in (np.dtype(np.float64), np.dtype(np.complex128)):
-        raise ValueError(
-            f"{name} is {dtype} but JAX's 64-bit mode is off, so it would be fitted in "
-            "float32: call jaxfish.configure() (or jax.config.update('jax_enable_x64', True)) "
-            f"before any computation, or pass {name} as float32/complex64"
-        )
-
-
-def require_x64(function: str) -> None:
-    """`function` computes in float64 throughout: refuse to run it in float32."""
-    if not jax.config.read("jax_enable_x64"):
-        raise ValueError(
-            f"{function} computes in float64, which needs JAX's 64-bit mode (off): call "
-            "jaxfish.configure() (or jax.config.update('jax_enable_x64', True)) before any "
-            "computation"
-        )
+        require_x64(f"{name} ({dtype} data)", alternative=f"pass {name} as float32/complex64")
 
 
 class FitStatus(enum.IntEnum):
