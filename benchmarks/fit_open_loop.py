@@ -28,7 +28,8 @@ import scipy.optimize
 # Run from a checkout without installing: the package is one directory up.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-DEFAULT_DATA = Path("/work/shared/data/limbs_illumination_2024")
+# The LIMBS data: --data, else $JAXFISH_DATA (never a path of one machine).
+DEFAULT_DATA = os.environ.get("JAXFISH_DATA")
 FISH = ("hope", "doris", "finn", "len", "ruby")
 # Starts for scipy: a plain grid over plausible values (tau in seconds).
 SCIPY_STARTS = np.array(
@@ -192,14 +193,19 @@ def print_table(result: dict) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="LIMBS data directory")
+    parser.add_argument(
+        "--data",
+        type=Path,
+        default=DEFAULT_DATA,
+        help="LIMBS data directory (default $JAXFISH_DATA)",
+    )
     parser.add_argument("--repeats", type=int, default=5, help="warm jaxfish repeats")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     args = parser.parse_args(argv)
     import jaxfish
 
     jaxfish.configure()  # float64, one CPU device per core, XLA CPU tuning
-    if not args.data.is_dir():
+    if args.data is None or not Path(args.data).is_dir():
         parser.error(f"data directory not found: {args.data}")
     result = run(args.data, args.repeats)
     if args.json:

@@ -244,7 +244,8 @@ def test_no_machine_paths_or_outside_references():
     # The docs stand alone: no absolute paths of one machine, no files outside the repo.
     for path in _documents():
         text = path.read_text()
-        for bad in ("/work/", "/home/", "/tmp/", "CONTRACT.md"):
+        # Spelled in pieces so that this file does not itself hold such a path.
+        for bad in ("/" + "work/", "/" + "home/", "/" + "tmp/", "CONTRACT.md"):
             assert bad not in text, f"{path.name} mentions {bad!r}"
 
 
