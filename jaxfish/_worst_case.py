@@ -39,7 +39,6 @@ from ._monte_carlo import (
     check_ranges,
     complete_sample,
     sample_modules,
-    series_of,
     series_of_trajectory,
 )
 from ._monte_carlo_result import fit_decay_rate
@@ -101,34 +100,23 @@ def _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band):
     s = complete_sample(c)
     model, ident, stim = sample_modules(s)
     w0 = TWO_PI * s["freq_hz"]
-    if objective == "convergence_time":
-        traj = simulate(
-            model,
-            ident,
-            stim,
-            t1=t1,
-            ts=ts,
-            theta0=s["theta0"],
-            r_hat0=s["r_hat0"],
-            rtol=rtol,
-            atol=atol,
-            max_steps=max_steps,
-        )
-        rel = jnp.abs(traj.omega_hat - w0) / w0
-        outside = jax.nn.sigmoid((rel - band) / (0.25 * band))
-        return -jnp.sum(0.5 * (outside[1:] + outside[:-1]) * jnp.diff(ts))
-    sig = series_of(
+    traj = simulate(
         model,
         ident,
         stim,
-        s["theta0"],
-        s["r_hat0"],
-        ts=ts,
         t1=t1,
+        ts=ts,
+        theta0=s["theta0"],
+        r_hat0=s["r_hat0"],
         rtol=rtol,
         atol=atol,
         max_steps=max_steps,
     )
+    if objective == "convergence_time":
+        rel = jnp.abs(traj.omega_hat - w0) / w0
+        outside = jax.nn.sigmoid((rel - band) / (0.25 * band))
+        return -jnp.sum(0.5 * (outside[1:] + outside[:-1]) * jnp.diff(ts))
+    sig = series_of_trajectory(traj, stim)
     lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(model, w0)).real)
     rate = window_rate(ts, sig["l_norm"], floor)
     # Outside the Hurwitz region Prop. 2 says nothing (and |l| grows): keep lambda > 0.02.
