@@ -73,6 +73,7 @@ nav:
       - examples/fitting.md
       - examples/stability.md
       - examples/sum-of-sines.md
+      - examples/compare.md
   - cli.md
   - API:
       - api/model.md
@@ -85,6 +86,7 @@ nav:
       - api/sum-of-sines.md
       - api/identifiers.md
       - api/loewner.md
+      - api/compare.md
       - api/configure.md
   - development.md
   - changelog.md

@@ -18,6 +18,14 @@ except _NotFound:  # pragma: no cover - running from a source tree that is not i
 from ._assumptions import identifier_floquet_rate as identifier_floquet_rate
 from ._blocks import DampedOscillator as DampedOscillator, SecondOrderPathway as SecondOrderPathway
 from ._bode_data import BodeData as BodeData, load_bode_csv as load_bode_csv
+from ._compare import (
+    COMPARE_MODELS as COMPARE_MODELS,
+    ComparisonData as ComparisonData,
+    ModelComparison as ModelComparison,
+    ModelScores as ModelScores,
+    compare_models as compare_models,
+    comparison_data as comparison_data,
+)
 from ._config import configure as configure
 from ._fit_imp import (
     IMP_VARIANTS as IMP_VARIANTS,

@@ -16,6 +16,7 @@ import warnings
 
 from . import __version__, _commands
 from ._cliutil import Parser, number, one_line
+from ._compare_commands import add_compare_parser
 from ._fit_commands import add_fit_parser
 from ._jsonout import write as write_json
 from ._sos_commands import add_sos_parser
@@ -119,6 +120,7 @@ def _parser() -> Parser:
     add_sos_parser(sub)
     add_fit_parser(sub)
     add_stability_parser(sub)
+    add_compare_parser(sub)
 
     r = sub.add_parser(
         "reproduce",

@@ -1,0 +1,511 @@
+"""Model comparison against the fish: fit on half of each dataset's trials, score on the other.
+
+**The split.** Each LIMBS dataset's trials are the experimenters' kept trials (`fish_x_clean`;
+`fish_x` when a file lacks them). The training half is the even-indexed trials (0, 2, 4, ...),
+the test half the odd-indexed ones (1, 3, 5, ...). Each half's closed loop at the 12 LIMBS
+frequencies is `Y(f) / R(f)` of the NaN-skipping mean of its trials against the nominal refuge
+(`shuttle.mat`, the stimulus every trial received), by [`jaxfish.spectral_response`][]. With all
+trials this reproduces the data's `cp` (`cp = T / (1 - T)`); the per-trial `refuge_x` records
+are not used because some of them hold NaN dropouts.
+
+**The models** (all scored by [`jaxfish.log_complex_cost`][] of the closed loop `r1 -> y`):
+
+- `"pathway"`: `(k1 s + k2) / (s (s + k3))` and the Pade delay (4 parameters), fitted by
+  [`jaxfish.fit_open_loop`][] to the training open loop; its closed loop is
+  [`jaxfish.frequency_response`][] with `k4 = 0`.
+- `"imp"`, `"imp_normalized"`, `"imp_multisine"`: the pathway above plus an adaptive internal
+  model (`k4`, `zeta`: 6 parameters) whose response is *simulated* under the recorded refuge
+  ([`jaxfish.sum_of_sines_response`][], identifier running) with the paper's identifier, its
+  normalised law, or the n-frequency identifier. `k4`, `zeta` are chosen on a grid by the
+  training cost; every dataset and grid point is one lane of one `jax.vmap` of one
+  `jax.jit`-compiled simulation. The grid starts at a negligible `k4`, so these models nest
+  the pathway.
+- `"loewner"`: [`jaxfish.loewner`][] (strictly proper, real) of the training closed loop, its
+  order chosen from the singular values at the training data's own noise level (the relative
+  difference of the means of the training half's even and odd trials); `2 * order` parameters.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import warnings
+from collections.abc import Callable, Sequence
+from typing import cast
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Complex, Float, Int
+
+from ._fit_open_loop import fit_open_loop
+from ._frequency import frequency_response
+from ._identifier import AdaptiveIdentifier
+from ._limbs import LimbsRecord, load_limbs
+from ._loewner import loewner
+from ._model import TrackingModel
+from ._multisine import MultiSineIdentifier
+from ._normalized import NormalizedIdentifier
+from ._simulate import Trajectory
+from ._stimulus import SumOfSines
+from ._sum_of_sines import (
+    LIMBS_STIMULUS_HZ,
+    fit_sum_of_sines,
+    load_shuttle,
+    log_complex_cost,
+    spectral_response,
+    sum_of_sines_response,
+)
+from ._validation import check_finite, check_int, check_positive
+
+__all__ = [
+    "COMPARE_MODELS",
+    "ComparisonData",
+    "ModelComparison",
+    "ModelScores",
+    "compare_models",
+    "comparison_data",
+]
+
+#: The models [`jaxfish.compare_models`][] knows, in the order it reports them.
+COMPARE_MODELS = ("pathway", "imp", "imp_normalized", "imp_multisine", "loewner")
+_IMP_MODELS = ("imp", "imp_normalized", "imp_multisine")
+LIMBS_FISH = ("doris", "finn", "hope", "len", "ruby")
+# k4 from "no internal model" (1e-3 is below every pathway gain the fish data give) to far
+# above the pathway's gains; zeta across light to heavy damping.
+DEFAULT_K4_GRID = tuple(float(v) for v in np.geomspace(1e-3, 30.0, 12))
+DEFAULT_ZETA_GRID = (0.05, 0.2, 0.8)
+
+
+class ComparisonData(eqx.Module):
+    """The train/test split of LIMBS datasets, made by [`jaxfish.comparison_data`][].
+
+    **Fields:**
+
+    - `fish`: (N,) fish names (static).
+    - `lux`: (N,) illumination in lux.
+    - `freq_hz`: (F,) the LIMBS frequencies.
+    - `train`, `test`: (N, F) complex closed loops `r1 -> y` of the even and the odd trials.
+    - `noise`: (N,) relative noise of `train`: `median_f |log(T_a / T_b)| / 2` of the means of
+        the training half's own even and odd trials (the test half is not used).
+    - `n_train`, `n_test`: (N,) trials in each half.
+    - `stimulus`: the recorded refuge as a [`jaxfish.SumOfSines`][] in metres (13 sines,
+        least-squares fit of `shuttle.mat`).
+    """
+
+    fish: tuple[str, ...] = eqx.field(static=True)
+    lux: Float[Array, " N"]
+    freq_hz: Float[Array, " F"]
+    train: Complex[Array, "N F"]
+    test: Complex[Array, "N F"]
+    noise: Float[Array, " N"]
+    n_train: Int[Array, " N"]
+    n_test: Int[Array, " N"]
+    stimulus: SumOfSines
+
+    def __check_init__(self):
+        n, f = len(self.fish), self.freq_hz.shape[0]
+        for name in ("train", "test"):
+            if getattr(self, name).shape != (n, f):
+                raise ValueError(
+                    f"{name} must have shape {(n, f)}, got {getattr(self, name).shape}"
+                )
+        for name in ("lux", "noise", "n_train", "n_test"):
+            if getattr(self, name).shape != (n,):
+                raise ValueError(f"{name} must have shape {(n,)}, got {getattr(self, name).shape}")
+
+
+class ModelScores(eqx.Module):
+    """One model's fits of every dataset of a [`jaxfish.ModelComparison`][].
+
+    **Fields:**
+
+    - `cost_train`, `cost_test`: (N,) log-complex cost of the fitted closed loop against the
+        training and the test half; NaN where the fit failed.
+    - `n_params`: (N,) fitted parameters.
+    - `params`: (N, P) the fitted parameters (pathway and IMP: k1, k2, k3, tau[, k4, zeta];
+        Loewner: the order, then NaN padding).
+    - `n_residuals`: real residuals per dataset, `2 F` (static).
+    """
+
+    cost_train: Float[Array, " N"]
+    cost_test: Float[Array, " N"]
+    n_params: Int[Array, " N"]
+    params: Float[Array, "N P"]
+    n_residuals: int = eqx.field(static=True)
+
+    @property
+    def aic(self) -> Float[Array, " N"]:
+        """Akaike's criterion per dataset, Gaussian residuals of unknown variance:
+        `n log(cost_train / n) + 2 k`, `n = n_residuals`, `k = n_params`."""
+        n = self.n_residuals
+        k = self.n_params.astype(self.cost_train.dtype)
+        return n * jnp.log(self.cost_train / n) + 2.0 * k
+
+    @property
+    def bic(self) -> Float[Array, " N"]:
+        """The Bayesian (Schwarz) criterion per dataset: `n log(cost_train / n) + k log n`."""
+        n = self.n_residuals
+        k = self.n_params.astype(self.cost_train.dtype)
+        return n * jnp.log(self.cost_train / n) + float(np.log(n)) * k
+
+
+class ModelComparison(eqx.Module):
+    """Result of [`jaxfish.compare_models`][].
+
+    **Fields:**
+
+    - `fish`, `lux`: the datasets, as in [`jaxfish.ComparisonData`][].
+    - `scores`: model name -> [`jaxfish.ModelScores`][], for the models that ran.
+    - `skipped`: `(name, reason)` pairs of the models that could not run (static).
+    - `scale`: the factor applied to the refuge (1: metres, 100: centimetres; static).
+    - `method`: `(name, description)` pairs saying how each model was fitted (static).
+    """
+
+    fish: tuple[str, ...] = eqx.field(static=True)
+    lux: Float[Array, " N"]
+    scores: dict[str, ModelScores]
+    skipped: tuple[tuple[str, str], ...] = eqx.field(static=True)
+    scale: float = eqx.field(static=True)
+    method: tuple[tuple[str, str], ...] = eqx.field(static=True)
+
+
+def _half_closed_loop(trials, shuttle, freq_hz, ts):
+    """Closed loop of the NaN-skipping mean of `trials` against the nominal refuge."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN sample stays NaN
+        mean = np.nanmean(trials, axis=0)
+    return np.asarray(spectral_response(ts, mean, shuttle, freq_hz))
+
+
+def split_record(record: LimbsRecord, shuttle) -> dict:
+    """The even/odd split of one dataset (see the module docstring): `train`, `test`, `noise`,
+    `n_train`, `n_test`."""
+    trials = record.fish_x if record.fish_x_clean is None else record.fish_x_clean
+    shuttle = np.asarray(shuttle, dtype=float)
+    if trials.ndim != 2 or trials.shape[0] < 4:
+        raise ValueError(
+            f"{record.fish} at {record.lux} lux: the split needs at least 4 trials "
+            f"(two per half and one per training sub-half), got shape {trials.shape}"
+        )
+    if shuttle.shape != (trials.shape[1],):
+        raise ValueError(
+            f"shuttle must have {trials.shape[1]} samples (one per trial sample), "
+            f"got shape {shuttle.shape}"
+        )
+    ts = np.arange(trials.shape[1]) / record.sample_rate_hz
+    f = np.asarray(record.freq_hz)
+    even, odd = trials[0::2], trials[1::2]
+    train_a = _half_closed_loop(even[0::2], shuttle, f, ts)
+    train_b = _half_closed_loop(even[1::2], shuttle, f, ts)
+    return dict(
+        train=_half_closed_loop(even, shuttle, f, ts),
+        test=_half_closed_loop(odd, shuttle, f, ts),
+        noise=float(np.median(np.abs(np.log(train_a / train_b)))) / 2,
+        n_train=even.shape[0],
+        n_test=odd.shape[0],
+    )
+
+
+def comparison_data(
+    data_dir, *, fish: Sequence[str] | None = None, limit: int | None = None
+) -> ComparisonData:
+    """Load LIMBS datasets and split their trials into a training and a test half.
+
+    **Arguments:**
+
+    - `data_dir`: directory holding `{fish}Original.mat` and `shuttle.mat`.
+    - `fish`: fish names to use (default all five LIMBS fish, in alphabetical order).
+    - `limit`: keep only the first `limit` datasets (after `fish`), an int >= 1; None keeps all.
+
+    **Returns:**
+
+    A [`jaxfish.ComparisonData`][]: the split is the even-indexed trials for training, the
+    odd-indexed ones for testing (module docstring of `jaxfish._compare`).
+    """
+    data_dir = pathlib.Path(data_dir)
+    if not data_dir.is_dir():
+        raise ValueError(f"data_dir {str(data_dir)!r} is not a directory")
+    names = LIMBS_FISH if fish is None else tuple(fish)
+    if not names:
+        raise ValueError("fish must name at least one fish")
+    for name in names:
+        if not isinstance(name, str):
+            raise TypeError(f"fish must hold fish names (str), got {name!r}")
+        if not (data_dir / f"{name}Original.mat").is_file():
+            raise ValueError(f"fish {name!r}: no file {name}Original.mat in {str(data_dir)!r}")
+    if limit is not None:
+        check_int("limit", limit, 1)
+    _, shuttle = load_shuttle(data_dir / "shuttle.mat")
+    records = [r for name in names for r in load_limbs(data_dir / f"{name}Original.mat")]
+    records = records[:limit]
+    splits = [split_record(r, shuttle) for r in records]
+    ts = np.arange(shuttle.size) / 25.0
+    stimulus, _ = fit_sum_of_sines(ts, shuttle, LIMBS_STIMULUS_HZ)
+
+    def stack(key, dtype=None):
+        return jnp.asarray(np.array([s[key] for s in splits], dtype=dtype))
+
+    return ComparisonData(
+        fish=tuple(r.fish for r in records),
+        lux=jnp.asarray([float(r.lux) for r in records]),
+        freq_hz=jnp.asarray(records[0].freq_hz, dtype=float),
+        train=stack("train", complex),
+        test=stack("test", complex),
+        noise=stack("noise", float),
+        n_train=stack("n_train", int),
+        n_test=stack("n_test", int),
+        stimulus=stimulus,
+    )
+
+
+def _scores(model_train, model_test, data: ComparisonData, n_params, params) -> ModelScores:
+    ok = jnp.all(jnp.isfinite(model_train), axis=-1) & jnp.all(jnp.isfinite(model_test), axis=-1)
+    nan = jnp.asarray(jnp.nan)
+    return ModelScores(
+        cost_train=jnp.where(ok, log_complex_cost(model_train, data.train), nan),
+        cost_test=jnp.where(ok, log_complex_cost(model_test, data.test), nan),
+        n_params=jnp.broadcast_to(jnp.asarray(n_params), ok.shape),
+        params=jnp.asarray(params, dtype=float),
+        n_residuals=2 * int(data.freq_hz.shape[0]),
+    )
+
+
+def _pathway(data: ComparisonData) -> tuple[ModelScores, Float[Array, "N 4"]]:
+    open_loop = data.train / (1 - data.train)
+    fit = fit_open_loop(data.freq_hz, open_loop)
+    p = jnp.where(jnp.isfinite(fit.cost)[:, None], fit.params, jnp.nan)
+    k1, k2, k3, tau = (p[:, i, None] for i in range(4))
+    # k4 = 0 removes the internal model; zeta is then irrelevant but must be valid.
+    model = TrackingModel(k1, k2, k3, jnp.zeros_like(k1), jnp.full_like(k1, 0.1), tau)
+    h = frequency_response(model, data.freq_hz)
+    return _scores(h, h, data, 4, p), p
+
+
+def _identifier(name: str):
+    if name == "imp":
+        return AdaptiveIdentifier()
+    if name == "imp_normalized":
+        try:
+            return AdaptiveIdentifier(normalized=True)  # pyright: ignore[reportCallIssue]
+        except TypeError:
+            # TODO: drop once AdaptiveIdentifier(normalized=True) is merged (same law).
+            return NormalizedIdentifier()
+    return MultiSineIdentifier(n=3)
+
+
+_NEEDS = {
+    "imp_normalized": "jf.simulate with the normalised identifier "
+    "(jf.AdaptiveIdentifier(normalized=True))",
+    "imp_multisine": "jf.simulate with jf.MultiSineIdentifier(n=3) and its n-oscillator "
+    "internal model",
+}
+
+
+def _imp_lanes(identifier, stimulus, t1, rtol, atol, max_steps):
+    """One jit-compiled vmap: the simulated closed loop at the 13 stimulus frequencies."""
+
+    def one(k1, k2, k3, k4, zeta, tau):
+        model = TrackingModel(k1, k2, k3, k4, zeta, tau)
+        out = sum_of_sines_response(
+            model, identifier, stimulus, t1=t1, rtol=rtol, atol=atol, max_steps=max_steps
+        )
+        traj = cast(Trajectory, out["traj"])  # the one non-array entry
+        return jnp.where(traj.success, cast(Array, out["response"]), jnp.nan)
+
+    return jax.jit(jax.vmap(one))
+
+
+def _imp(
+    name,
+    data: ComparisonData,
+    pathway: Float[Array, "N 4"],
+    *,
+    scale,
+    k4_grid,
+    zeta_grid,
+    t1,
+    chunk,
+    progress,
+) -> ModelScores | str:
+    """Grid fit of (k4, zeta) through the simulated response; a string says why not run."""
+    identifier = _identifier(name)
+    amps = jnp.asarray(scale, data.stimulus.amplitudes.dtype) * data.stimulus.amplitudes
+    stimulus = SumOfSines(data.stimulus.freqs_hz, amps, data.stimulus.phases)
+    # ~2000 steps suffice for 40 s of a stable loop; a lane of an unstable one would hold up
+    # every lane of its vmap until max_steps, so fail it early (NaN, warned about).
+    run = _imp_lanes(identifier, stimulus, t1, 1e-7, 1e-9, 20_000)
+    k4g, zg = np.meshgrid(np.asarray(k4_grid, float), np.asarray(zeta_grid, float), indexing="ij")
+    k4g, zg = k4g.ravel(), zg.ravel()
+    g = k4g.size
+    n = pathway.shape[0]
+    # Lanes: dataset-major, grid-minor; padded to whole chunks so one compilation serves all.
+    lane_p = np.repeat(np.asarray(pathway), g, axis=0)
+    lane_k4, lane_z = np.tile(k4g, n), np.tile(zg, n)
+    # A failed pathway fit (NaN) would make the simulation's checks fail: simulate a
+    # placeholder and discard it.
+    bad = ~np.all(np.isfinite(lane_p), axis=1)
+    lane_p[bad] = (1.0, 1.0, 1.0, 0.1)
+    total = lane_k4.size
+    size = min(chunk, total)
+    pad = (-total) % size
+    cols = [lane_p[:, 0], lane_p[:, 1], lane_p[:, 2], lane_k4, lane_z, lane_p[:, 3]]
+    cols = [np.concatenate([c, np.full(pad, c[-1])]) for c in cols]
+    try:
+        jax.eval_shape(run, *(jnp.asarray(c[:size]) for c in cols))
+    except (TypeError, ValueError) as err:
+        return f"model {name} needs {_NEEDS.get(name, 'a working simulation')} ({err})"
+    out = []
+    for start in range(0, total + pad, size):
+        out.append(np.asarray(run(*(jnp.asarray(c[start : start + size]) for c in cols))))
+        if progress is not None:
+            progress(f"{name}: {min(start + size, total)}/{total} simulations")
+    freqs = np.asarray(data.stimulus.freqs_hz)
+    idx = np.array([int(np.argmin(np.abs(freqs - f))) for f in np.asarray(data.freq_hz)])
+    h = np.concatenate(out)[:total, idx].reshape(n, g, -1)
+    h[bad.reshape(n, g)] = np.nan
+    failed = int(np.sum(~np.all(np.isfinite(h), axis=-1)))
+    if failed:
+        warnings.warn(
+            f"model {name}: {failed} of {total} simulations failed (NaN, left out of the grid)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    cost = np.asarray(log_complex_cost(h, np.asarray(data.train)[:, None, :]))
+    cost = np.where(np.isfinite(cost), cost, np.inf)
+    best = np.argmin(cost, axis=1)
+    any_ok = np.isfinite(cost[np.arange(n), best])
+    h_best = np.where(any_ok[:, None], h[np.arange(n), best], np.nan)
+    params = np.concatenate([np.asarray(pathway), k4g[best][:, None], zg[best][:, None]], axis=1)
+    params[~any_ok] = np.nan
+    return _scores(jnp.asarray(h_best), jnp.asarray(h_best), data, 6, params)
+
+
+def _loewner(data: ComparisonData) -> ModelScores:
+    f = np.asarray(data.freq_hz)
+    n = len(data.fish)
+    h = np.full((n, f.size), np.nan + 0j)
+    orders = np.zeros(n, dtype=int)
+    for i in range(n):
+        train = np.asarray(data.train[i])
+        if not np.all(np.isfinite(train)):
+            continue
+        # The noise level is a relative error; the threshold must stay inside (0, 1).
+        rtol = float(np.clip(data.noise[i], 1e-10, 0.5))
+        model = loewner(f, train, feedthrough=False, rtol=rtol)
+        orders[i] = model.order
+        h[i] = np.asarray(model.response(f))
+    params = np.where(orders > 0, orders, np.nan)[:, None]
+    return _scores(jnp.asarray(h), jnp.asarray(h), data, jnp.asarray(2 * orders), params)
+
+
+def compare_models(
+    data: ComparisonData,
+    models: Sequence[str] = COMPARE_MODELS,
+    *,
+    scale: float = 1.0,
+    t1: float = 40.0,
+    k4_grid: Sequence[float] = DEFAULT_K4_GRID,
+    zeta_grid: Sequence[float] = DEFAULT_ZETA_GRID,
+    chunk_size: int = 256,
+    progress: Callable[[str], None] | None = None,
+) -> ModelComparison:
+    """Fit each model on the training half of every dataset and score it on the test half.
+
+    **Arguments:**
+
+    - `data`: a [`jaxfish.ComparisonData`][] from [`jaxfish.comparison_data`][].
+    - `models`: names from `COMPARE_MODELS` (`"pathway"`, `"imp"`, `"imp_normalized"`,
+        `"imp_multisine"`, `"loewner"`); the IMP models also fit the pathway.
+    - `scale`: factor applied to the refuge before simulating the IMP models (> 0; 1 keeps
+        metres, 100 gives centimetres). Linear models do not depend on it; the paper's
+        identifier does, through `gamma * amplitude^2`.
+    - `t1`: simulated seconds per IMP simulation; the last 20 s are analysed (> 20).
+    - `k4_grid`, `zeta_grid`: the grid of the IMP fit (k4 >= 0, zeta > 0).
+    - `chunk_size`: simulations per compiled call (an int >= 1; all calls share one
+        compilation).
+    - `progress`: called with a one-line message after each chunk and model (or None).
+
+    **Returns:**
+
+    A [`jaxfish.ModelComparison`][]. A model the installed jaxfish cannot simulate (an
+    identifier `jf.simulate` does not accept yet) is listed in `skipped` with the reason and
+    warned about, never given numbers.
+    """
+    if not isinstance(data, ComparisonData):
+        raise TypeError(f"data must be a jf.ComparisonData, got {type(data).__name__}")
+    if isinstance(models, str):
+        raise TypeError("models must be a sequence of model names, not one string")
+    models = tuple(models)
+    unknown = [m for m in models if m not in COMPARE_MODELS]
+    if unknown or not models:
+        raise ValueError(
+            f"models must be names from {', '.join(COMPARE_MODELS)}, got {list(models)}"
+        )
+    check_positive("scale", scale)
+    check_finite("scale", scale)
+    check_positive("t1", t1)
+    if t1 <= 20.0:
+        raise ValueError(f"t1 must exceed the 20 s analysis window, got {t1}")
+    k4s, zetas = np.asarray(k4_grid, float), np.asarray(zeta_grid, float)
+    for name, grid in (("k4_grid", k4s), ("zeta_grid", zetas)):
+        if grid.ndim != 1 or grid.size == 0:
+            raise ValueError(f"{name} must be a non-empty 1-D sequence, got shape {grid.shape}")
+        check_finite(name, grid)
+    if np.any(k4s < 0):
+        raise ValueError("k4_grid must be >= 0")
+    check_positive("zeta_grid", zetas)
+    check_int("chunk_size", chunk_size, 1)
+    say = progress if progress is not None else (lambda _msg: None)
+    scores: dict[str, ModelScores] = {}
+    skipped: list[tuple[str, str]] = []
+    pathway_params = None
+    if "pathway" in models or any(m in models for m in _IMP_MODELS):
+        pathway_scores, pathway_params = _pathway(data)
+        if "pathway" in models:
+            scores["pathway"] = pathway_scores
+        say("pathway: fitted")
+    for name in models:
+        if name in _IMP_MODELS:
+            assert pathway_params is not None
+            result = _imp(
+                name,
+                data,
+                pathway_params,
+                scale=float(scale),
+                k4_grid=k4s,
+                zeta_grid=zetas,
+                t1=float(t1),
+                chunk=int(chunk_size),
+                progress=progress,
+            )
+            if isinstance(result, str):
+                warnings.warn(result + "; skipped", RuntimeWarning, stacklevel=2)
+                skipped.append((name, result))
+            else:
+                scores[name] = result
+                say(f"{name}: fitted")
+        elif name == "loewner":
+            scores[name] = _loewner(data)
+            say("loewner: fitted")
+    grid_text = (
+        f"grid search over k4 in {k4s.tolist()} x zeta in {zetas.tolist()} by the "
+        f"training cost of the simulated response (t1 = {t1:g} s, last 20 s analysed, refuge "
+        f"x {scale:g}), pathway fixed from the pathway fit"
+    )
+    method = {
+        "pathway": "jf.fit_open_loop on the training open loop T / (1 - T)",
+        "imp": grid_text + ", jf.AdaptiveIdentifier()",
+        "imp_normalized": grid_text + ", normalised identifier",
+        "imp_multisine": grid_text + ", jf.MultiSineIdentifier(n=3)",
+        "loewner": "jf.loewner of the training closed loop, order from the singular values "
+        "at the training noise level, strictly proper",
+    }
+    return ModelComparison(
+        fish=data.fish,
+        lux=data.lux,
+        scores=scores,
+        skipped=tuple(skipped),
+        scale=float(scale),
+        method=tuple((m, method[m]) for m in models),
+    )

@@ -1,0 +1,226 @@
+"""`jaxfish compare`: every model fitted on half of each dataset's trials, scored on the other."""
+
+from __future__ import annotations
+
+import pathlib
+import time
+
+import numpy as np
+
+from ._cliutil import DATA_ENV, data_path, log, number, output_dir
+from ._compare import COMPARE_MODELS, LIMBS_FISH, ModelComparison, compare_models, comparison_data
+
+
+def add_compare_parser(sub) -> None:
+    p = sub.add_parser(
+        "compare",
+        help="held-out comparison of the models against the fish",
+        description="Fit each model on the even trials of every LIMBS dataset and score its "
+        "log-complex cost on the odd trials.",
+    )
+    p.add_argument(
+        "--data",
+        type=pathlib.Path,
+        default=None,
+        help=f"LIMBS data directory with FISHOriginal.mat and shuttle.mat (default ${DATA_ENV})",
+    )
+    p.add_argument(
+        "--models",
+        default=",".join(COMPARE_MODELS),
+        help="models to compare, comma-separated",
+    )
+    p.add_argument(
+        "--fish",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help=f"only this fish (repeatable; default all of {', '.join(LIMBS_FISH)})",
+    )
+    p.add_argument(
+        "--limit",
+        type=number("limit", kind="positive", integer=True),
+        default=None,
+        help="use only the first K datasets (default all)",
+    )
+    p.add_argument(
+        "--scale",
+        type=number("scale", kind="positive"),
+        default=1.0,
+        help="factor on the refuge for the IMP simulations (1: metres, 100: cm)",
+    )
+    p.add_argument(
+        "--t1",
+        type=number("t1", kind="positive"),
+        default=40.0,
+        help="simulated seconds per IMP simulation (the last 20 s are analysed)",
+    )
+    p.add_argument(
+        "--figure",
+        type=pathlib.Path,
+        default=None,
+        help="write a PNG of the held-out cost per model and dataset here (default: none)",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(run=compare_command)
+
+
+def _models(text: str) -> list[str]:
+    names = [m.strip() for m in text.split(",") if m.strip()]
+    unknown = [m for m in names if m not in COMPARE_MODELS]
+    if unknown or not names:
+        raise ValueError(
+            f"--models {text!r}: unknown model(s) {unknown or '(none given)'}; "
+            f"choose from {', '.join(COMPARE_MODELS)}"
+        )
+    return list(dict.fromkeys(names))
+
+
+def _figure_path(arg) -> pathlib.Path:
+    path = pathlib.Path(arg)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"--figure {path}: must end in .png")
+    if path.is_dir():
+        raise ValueError(f"--figure {path}: is a directory")
+    try:
+        output_dir(path.parent, option="--figure", create=False)
+    except ValueError as err:
+        raise ValueError(f"--figure {path}: {str(err).split(': ', 1)[1]}") from None
+    return path
+
+
+def _summary(values) -> dict:
+    v = np.asarray(values, dtype=float)
+    ok = v[np.isfinite(v)]
+    if ok.size == 0:
+        return {"median": None, "min": None, "max": None, "n_finite": 0}
+    return {
+        "median": float(np.median(ok)),
+        "min": float(ok.min()),
+        "max": float(ok.max()),
+        "n_finite": int(ok.size),
+    }
+
+
+def comparison_json(result: ModelComparison) -> dict:
+    """The `models` object of the command's JSON (strict JSON is made by `_jsonout`)."""
+    out: dict = {}
+    method = dict(result.method)
+    lux = np.asarray(result.lux)
+    # Totals over the datasets every compared model fitted, so that they compare.
+    common = np.ones(len(result.fish), dtype=bool)
+    for s in result.scores.values():
+        common &= np.isfinite(np.asarray(s.aic))
+    for name, s in result.scores.items():
+        train, test = np.asarray(s.cost_train), np.asarray(s.cost_test)
+        k, aic, bic = np.asarray(s.n_params), np.asarray(s.aic), np.asarray(s.bic)
+        datasets = [
+            {
+                "fish": fish,
+                "lux": float(lux[i]),
+                "cost_train": float(train[i]),
+                "cost_test": float(test[i]),
+                "n_params": int(k[i]),
+                "aic": float(aic[i]),
+                "bic": float(bic[i]),
+            }
+            for i, fish in enumerate(result.fish)
+        ]
+        out[name] = {
+            "status": "ok",
+            "method": method[name],
+            "datasets": datasets,
+            "cost_test": _summary(test),
+            "cost_train": _summary(train),
+            # Datasets are independent: the criteria of the whole collection add up.
+            "aic_total": float(np.sum(aic[common])),
+            "bic_total": float(np.sum(bic[common])),
+            "n_datasets_in_totals": int(common.sum()),
+            "information_criterion": "AIC = n log(cost_train / n) + 2 k, BIC = n log(cost_train "
+            "/ n) + k log n, n = 2 x frequencies real residuals, k = n_params",
+        }
+    for name, reason in result.skipped:
+        out[name] = {
+            "status": "skipped",
+            "reason": reason,
+            "method": method[name],
+            "datasets": None,
+        }
+    return {m: out[m] for m, _ in result.method}
+
+
+def compare_command(args) -> dict:
+    models = _models(args.models)
+    figure = None if args.figure is None else _figure_path(args.figure)
+    if args.t1 <= 20.0:
+        raise ValueError(f"--t1 {args.t1:g}: must exceed the 20 s analysis window")
+    data_dir = data_path(args.data, directory=True)
+    fish = LIMBS_FISH if args.fish is None else tuple(dict.fromkeys(args.fish))
+    for name in fish:
+        if not (data_dir / f"{name}Original.mat").is_file():
+            raise ValueError(f"--fish {name}: no file {name}Original.mat in {data_dir}")
+    if not (data_dir / "shuttle.mat").is_file():
+        raise ValueError(f"--data {data_dir}: no file shuttle.mat")
+    start = time.perf_counter()
+    data = comparison_data(data_dir, fish=fish, limit=args.limit)
+    log(f"compare: {len(data.fish)} datasets split into even (train) and odd (test) trials")
+    result = compare_models(
+        data,
+        models,
+        scale=args.scale,
+        t1=args.t1,
+        progress=lambda msg: log(f"compare: {msg} ({time.perf_counter() - start:.0f} s)"),
+    )
+    out = {
+        "models": comparison_json(result),
+        "data": str(data_dir),
+        "n_datasets": len(data.fish),
+        "split": "train = mean of the even-indexed kept trials (0, 2, ...), test = the "
+        "odd-indexed ones, each against the nominal refuge shuttle.mat",
+        "cost": "sum_f |log(T_model(f) / T_half(f))|^2 of the closed loop at the 12 LIMBS "
+        "frequencies",
+        "refuge_scale": args.scale,
+        "compare_time_s": round(time.perf_counter() - start, 1),
+    }
+    if figure is not None:
+        output_dir(figure.parent, option="--figure")
+        out["figure"] = str(comparison_figure(result, figure))
+    return out
+
+
+def comparison_figure(result: ModelComparison, path: pathlib.Path) -> pathlib.Path:
+    """Held-out cost per model (marker) and dataset (x, grouped by fish, lux ascending)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fish = list(result.fish)
+    lux = np.asarray(result.lux)
+    order = sorted(range(len(fish)), key=lambda i: (fish[i], lux[i]))
+    x = np.arange(len(order))
+    fig, ax = plt.subplots(figsize=(max(7.0, 0.2 * len(order) + 3), 4.8))
+    markers: dict[str, str] = dict(zip(COMPARE_MODELS, "osD^v"))
+    for name, s in result.scores.items():
+        cost = np.asarray(s.cost_test)[order]
+        med = np.nanmedian(cost) if np.any(np.isfinite(cost)) else np.nan
+        ax.plot(
+            x, cost, markers.get(name, "x"), ms=5, alpha=0.8, label=f"{name} (median {med:.3g})"
+        )
+    for name, _ in result.skipped:
+        ax.plot([], [], " ", label=f"{name}: skipped")
+    # Fish boundaries and names along the top.
+    for j, name in enumerate(dict.fromkeys(fish[i] for i in order)):
+        idx = [k for k, i in enumerate(order) if fish[i] == name]
+        if j:
+            ax.axvline(idx[0] - 0.5, color="0.7", lw=0.8)
+        ax.text(float(np.mean(idx)), 1.02, name, transform=ax.get_xaxis_transform(), ha="center")
+    ax.set_yscale("log")
+    ax.set_xticks(x, [f"{lux[i]:g}" for i in order], rotation=90, fontsize=7)
+    ax.set_xlabel("dataset: illumination (lux), grouped by fish")
+    ax.set_ylabel("held-out cost sum |log(T_model / T_test)|^2 (dimensionless)")
+    ax.grid(True, which="both", axis="y", alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
