@@ -7,6 +7,7 @@ import argparse
 import os
 import pathlib
 import sys
+import tempfile
 
 from ._validation import check_int, check_nonnegative, check_positive, check_real
 
@@ -105,6 +106,13 @@ def output_dir(arg, *, option: str = "--out", create: bool = True) -> pathlib.Pa
         raise ValueError(f"{option} {path}: {parent} is a file, not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise ValueError(f"{option} {path}: {parent} is not writable")
+    # os.access trusts the permission bits (always "writable" for root), not a read-only or
+    # virtual file system such as /proc: try to write.
+    try:
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as err:
+        raise ValueError(f"{option} {path}: {parent} is not writable ({err.strerror})") from None
     if create:
         try:
             path.mkdir(parents=True, exist_ok=True)

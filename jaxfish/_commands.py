@@ -92,7 +92,8 @@ def sweep_command(args) -> dict:
     except (ValueError, TypeError) as err:
         raise ValueError(f"--grid: {err}") from None
     if args.out is not None:
-        output_dir(args.out, create=False)
+        # Created now, so an unwritable --out fails before the sweep, naming the option.
+        output_dir(args.out)
     start = time.perf_counter()
     res = sweep(
         g.model,
@@ -111,7 +112,10 @@ def sweep_command(args) -> dict:
     jax.block_until_ready(res.x_final)
     elapsed = time.perf_counter() - start
     out = {
-        "axes": {k: [float(v.min()), float(v.max()), int(v.size)] for k, v in axes.items()},
+        "axes": {
+            k: {"min": float(v.min()), "max": float(v.max()), "count": int(v.size)}
+            for k, v in axes.items()
+        },
         "t1": args.t1,
         "devices": len(jax.devices()),
         "sweep_time_s": round(elapsed, 3),

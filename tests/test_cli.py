@@ -66,6 +66,35 @@ def test_sweep_json_and_out(tmp_path):
     result = json.loads(proc.stdout)
     assert result["n"] == 6 and result["n_finite"] == 6
     assert (tmp_path / "sw" / "_manifest.json").exists()
+    assert result["axes"] == {
+        "freq_hz": {"min": 0.2, "max": 1.0, "count": 2},
+        "k4": {"min": 1.0, "max": 3.0, "count": 3},
+    }
+
+
+@pytest.mark.parametrize("out", ["/proc/x", "/proc/x/y"])
+def test_sweep_unwritable_out_names_the_option(out, capsys):
+    from jaxfish._cli import main
+
+    argv = ["sweep", "--grid", "freq_hz=0.5", "--t1", "5", "--out", out, "--json"]
+    assert main(argv, configure_jax=False) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert err.startswith(f"jaxfish sweep: error: --out {out}: ") and "not writable" in err
+
+
+def test_output_dir_refuses_a_read_only_directory(tmp_path):
+    from jaxfish._cliutil import output_dir
+
+    if os.geteuid() == 0:
+        target = "/proc/jaxfish-test"  # root passes permission bits: use a virtual FS
+    else:
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        target = str(ro / "out")
+    with pytest.raises(ValueError, match="--out .*not writable"):
+        output_dir(target, create=False)
 
 
 def test_every_option_says_what_it_means_and_its_default():
@@ -81,6 +110,7 @@ def test_every_option_says_what_it_means_and_its_default():
         "sumofsines",
         "fit",
         "stability",
+        "compare",
         "reproduce",
     }
     for name, sub in parser.commands.items():
