@@ -39,12 +39,42 @@ def summary(values) -> dict:
     }
 
 
+def identifier_check(jf, stimulus) -> dict:
+    """omega_hat (Hz) over the analysis window [20, 40] s under the recorded refuge, per unit.
+
+    The identifier is driven by the refuge alone, so this is what the IMP models' oscillators
+    are tuned to in either unit: the paper's law through `jf.simulate`, the normalised law
+    through `jf.simulate_identifier` (it is not yet accepted by `jf.simulate`).
+    """
+    ts = np.arange(20.0, 40.0, 0.04)
+    out = {}
+    for unit, scale in SCALES.items():
+        stim = jf.SumOfSines(stimulus.freqs_hz, scale * stimulus.amplitudes, stimulus.phases)
+        paper = jf.simulate(
+            jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, t1=40.0, ts=ts, rtol=1e-8
+        ).omega_hat
+        normalized = jf.simulate_identifier(jf.NormalizedIdentifier(), stim, 40.0, ts=ts).omega_hat
+        for law, w in (("paper", paper), ("normalized", normalized)):
+            hz = np.asarray(w) / (2 * np.pi)
+            out.setdefault(law, {})[unit] = {
+                "mean_hz": float(hz.mean()),
+                "min_hz": float(hz.min()),
+                "max_hz": float(hz.max()),
+                "samples": hz,
+            }
+    for law, e in out.items():
+        a, b = e["m"].pop("samples"), e["cm"].pop("samples")
+        e["max_abs_difference_hz_m_cm"] = float(np.max(np.abs(a - b)))
+    return out
+
+
 def run(data_dir: pathlib.Path, limit) -> dict:
     import jaxfish as jf
 
     jf.configure()
     data = jf.comparison_data(data_dir, limit=limit)
     out: dict = {"n_datasets": len(data.fish), "models": {}}
+    out["omega_hat_in_window"] = identifier_check(jf, data.stimulus)
     for unit, scale in SCALES.items():
         start = time.perf_counter()
         result = jf.compare_models(
@@ -82,6 +112,13 @@ def strict(obj):
 
 
 def print_table(out: dict) -> None:
+    print("omega_hat over the analysis window [20, 40] s under the recorded refuge (Hz):")
+    for law, e in out["omega_hat_in_window"].items():
+        cells = "  ".join(
+            f"{u}: mean {e[u]['mean_hz']:.3g} [{e[u]['min_hz']:.3g}, {e[u]['max_hz']:.3g}]"
+            for u in SCALES
+        )
+        print(f"  {law:10s} {cells}  max abs. diff m/cm {e['max_abs_difference_hz_m_cm']:.2g} Hz")
     print(f"{out['n_datasets']} datasets; held-out cost sum |log(T_model / T_test)|^2")
     print(f"{'model':16s} {'unit':4s} {'median':>8s} {'min':>8s} {'max':>8s} {'n':>3s}")
     for name, entry in out["models"].items():
