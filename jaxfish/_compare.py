@@ -123,8 +123,8 @@ class ModelScores(eqx.Module):
     - `cost_train`, `cost_test`: (N,) log-complex cost of the fitted closed loop against the
         training and the test half; NaN where the fit failed.
     - `n_params`: (N,) fitted parameters.
-    - `params`: (N, P) the fitted parameters (pathway and IMP: k1, k2, k3, tau[, k4, zeta];
-        Loewner: the order, then NaN padding).
+    - `params`: (N, P) the fitted parameters (pathway: k1, k2, k3, tau; IMP: those and k4,
+        zeta; Loewner: P = 1, the order); NaN where the fit failed.
     - `n_residuals`: real residuals per dataset, `2 F` (static).
     """
 
@@ -220,8 +220,12 @@ def comparison_data(
 
     **Returns:**
 
-    A [`jaxfish.ComparisonData`][]: the split is the even-indexed trials for training, the
-    odd-indexed ones for testing (module docstring of `jaxfish._compare`).
+    A [`jaxfish.ComparisonData`][]. The trials are each dataset's kept trials
+    (`fish_x_clean`, else `fish_x`): the even-indexed ones (0, 2, ...) train, the odd-indexed
+    ones test. Each half's closed loop is `Y / R` of the NaN-skipping mean of its trials
+    against the nominal refuge `shuttle.mat` at the LIMBS frequencies (with all trials this
+    reproduces the dataset's `cp = T / (1 - T)`; the per-trial `refuge_x` is not used, as
+    some of its records hold NaN dropouts).
     """
     data_dir = pathlib.Path(data_dir)
     if not data_dir.is_dir():
@@ -428,9 +432,19 @@ def compare_models(
 
     **Returns:**
 
-    A [`jaxfish.ModelComparison`][]. A model the installed jaxfish cannot simulate (an
-    identifier `jf.simulate` does not accept yet) is listed in `skipped` with the reason and
-    warned about, never given numbers.
+    A [`jaxfish.ModelComparison`][]. The models: `"pathway"` is
+    [`jaxfish.fit_open_loop`][] on the training open loop `T / (1 - T)` (k1, k2, k3, tau),
+    its closed loop [`jaxfish.frequency_response`][] with `k4 = 0`. The IMP models keep that
+    pathway and choose `k4`, `zeta` on the grid by the training cost of the response
+    simulated under `data.stimulus` ([`jaxfish.sum_of_sines_response`][]) with the paper's
+    identifier (`"imp"`), its normalised law (`"imp_normalized"`) or
+    `jf.MultiSineIdentifier(n=3)` (`"imp_multisine"`); every dataset and grid point is a lane
+    of one `jax.vmap` of one compiled simulation, and a failed simulation is NaN and left
+    out of the grid (warned about). `"loewner"` is [`jaxfish.loewner`][] (strictly proper)
+    of the training closed loop with the order from the singular values at `data.noise`,
+    `2 * order` parameters. A model the installed jaxfish cannot simulate (an identifier
+    `jf.simulate` does not accept yet) is listed in `skipped` with the reason and warned
+    about, never given numbers.
     """
     if not isinstance(data, ComparisonData):
         raise TypeError(f"data must be a jf.ComparisonData, got {type(data).__name__}")
