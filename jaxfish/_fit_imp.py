@@ -33,17 +33,8 @@ from jaxtyping import Array, Bool, Float, Int
 from ._bode_data import BodeData, load_bode_csv
 from ._fit_open_loop import _halton
 from ._frequency import frequency_response
-from ._gauss_newton import (
-    FitStatus,
-    adam_then_levenberg_marquardt,
-    at_bound,
-    covariance,
-    derived_stderr,
-    fit_status,
-    require_x64,
-    residual_variance,
-    summarise,
-)
+from ._gauss_newton import FitStatus, derived_stderr, require_x64
+from ._lsq import least_squares
 from ._model import TrackingModel
 from ._validation import check_int, check_positive
 
@@ -235,16 +226,12 @@ def fit_imp(
         jnp.broadcast_to(weights, obs.shape),
         jnp.asarray(z0),
         jnp.asarray(learning_rate),
+        jnp.asarray(gtol, dtype=jnp.float64),
         designs,
         steps=steps,
         polish_steps=polish_steps,
         absolute_sigma=absolute_sigma,
     )
-    grad_ok = out["grad_norm"] <= gtol * (1 + out["cost"])
-    identifiable = out["rank"] == out["z"].shape[-1]
-    bound = jnp.any(jax.vmap(at_bound)(out["z"], out["jacobian"]), axis=-1)
-    out["status"] = fit_status(out["cost"], grad_ok, identifiable, bound)
-    out["converged"] = out["status"] == FitStatus.CONVERGED
     if not batched:
         out = {k: v[0] for k, v in out.items()}
     return ImpFit(
@@ -348,7 +335,9 @@ def _unpack(z, designs):
     return jnp.exp(zc[:4]), jnp.exp(log_k4), jnp.exp(log_zeta)
 
 
-def _residuals(z, freq, obs, weight, designs):
+def _residuals(z, data, args):
+    obs, weight = data
+    freq, designs = args
     (k1, k2, k3, tau), k4, zeta = _unpack(z, designs)
     t = frequency_response(TrackingModel(k1, k2, k3, k4, zeta, tau), freq)
     n = freq.shape[0]
@@ -358,31 +347,42 @@ def _residuals(z, freq, obs, weight, designs):
 
 
 @eqx.filter_jit
-def _fit(freq, obs, weight, z0, lr, designs, *, steps, polish_steps, absolute_sigma):
-    def one_start(z, o, w):
-        res = functools.partial(_residuals, freq=freq, obs=o, weight=w, designs=designs)
-        return adam_then_levenberg_marquardt(
-            lambda v: (res(v), jax.jacfwd(res)(v)), z, lr, steps, polish_steps
-        )
-
-    def one_dataset(zs, o, w):
-        z, r, jac = jax.vmap(one_start, in_axes=(0, None, None))(zs, o, w)
-        cost = jnp.sum(r**2, axis=1)
-        best = jnp.argmin(jnp.where(jnp.isfinite(cost), cost, jnp.inf))
-        return _report(z[best], r[best], jac[best], designs, absolute_sigma) | {"start_index": best}
-
-    return jax.vmap(one_dataset)(z0, obs, weight)
-
-
-def _report(z, r, jac, designs, absolute_sigma):
-    """Parameters, Jacobian diagnostics and standard errors at the chosen `z` (residuals `r`,
-    Jacobian `jac`)."""
-    cost = r @ r
-    summary = summarise(jac)
-    sigma2 = (
-        jnp.ones_like(cost) if absolute_sigma else residual_variance(cost, r.shape[0], summary.rank)
+def _fit(freq, obs, weight, z0, lr, gtol, designs, *, steps, polish_steps, absolute_sigma):
+    fit = least_squares(
+        _residuals,
+        z0,
+        data=(obs, weight),
+        args=(freq, designs),
+        steps=steps,
+        # fit_imp's polish has always proposed one step more than `polish_steps` (its
+        # earlier fused loop evaluated one more candidate); kept so that its fits stay as
+        # they were.
+        polish_steps=polish_steps + 1,
+        learning_rate=lr,
+        gtol=gtol,
+        absolute_sigma=absolute_sigma,
     )
-    cov, null = covariance(jac, sigma2)
+    derived = jax.vmap(functools.partial(_derived, designs=designs))(
+        fit.z, fit.covariance, fit.null_space
+    )
+    return derived | dict(
+        z=fit.z,
+        cost=fit.cost,
+        grad_norm=fit.grad_norm,
+        start_index=fit.start_index,
+        status=fit.status,
+        converged=fit.status == FitStatus.CONVERGED,
+        jacobian=fit.jacobian,
+        singular_values=fit.singular_values,
+        rank=fit.rank,
+        condition_number=fit.condition_number,
+        sigma2=fit.sigma2,
+        cov=fit.covariance,
+    )
+
+
+def _derived(z, cov, null, *, designs):
+    """Parameters and their delta-method standard errors at the chosen `z`."""
 
     def derived(v):
         shared, k4, zeta = _unpack(v, designs)
@@ -397,15 +397,6 @@ def _report(z, r, jac, designs, absolute_sigma):
         shared=shared,
         k4=k4,
         zeta=zeta,
-        z=z,
-        cost=cost,
-        grad_norm=jnp.linalg.norm(2 * jac.T @ r),
-        jacobian=jac,
-        singular_values=summary.singular_values,
-        rank=summary.rank,
-        condition_number=summary.condition_number,
-        sigma2=sigma2,
-        cov=cov,
         stderr_shared=se[:4],
         stderr_k4=se[4 : 4 + n],
         stderr_zeta=se[4 + n : 4 + 2 * n],

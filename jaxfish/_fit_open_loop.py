@@ -1,8 +1,9 @@
 """Batched fit of the second-order open loop `(k1 s + k2) / (s (s + k3)) exp(-tau s)`.
 
 Every (dataset, start) pair is an independent 4-parameter problem; all of them run in one
-jit-compiled, vmapped program: Adam (optax) from a deterministic set of starts, then a short
-Levenberg-Marquardt polish, then the best start per dataset is kept.
+jit-compiled program of the least-squares engine (`_lsq.least_squares`): Adam from a
+deterministic set of starts, then a short Levenberg-Marquardt polish, then the best start per
+dataset is kept.
 """
 
 from __future__ import annotations
@@ -13,20 +14,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, Bool, Complex, Float, Int
 
-from ._gauss_newton import (
-    FitStatus,
-    at_bound,
-    covariance,
-    derived_stderr,
-    fit_status,
-    require_precision,
-    residual_variance,
-    summarise,
-)
-from ._lsq import INITIAL_DAMPING, damped_step, next_damping
+from ._gauss_newton import FitStatus, derived_stderr, require_precision
+from ._lsq import least_squares
 from ._types import ArrayInput
 from ._validation import as_float_array, check_finite, check_int, check_positive, is_concrete
 
@@ -157,32 +148,25 @@ def fit_open_loop(
     batched = cp.ndim == 2
     cp2 = cp if batched else cp[None]
     lr = jnp.asarray(learning_rate, dtype=freq_hz.dtype)
-    params, cost, gnorm, index, z, jac = _fit(
-        freq_hz, cp2, lower, upper, lr, n_starts=n_starts, steps=steps, polish_steps=polish_steps
+    fit, params, cost, stderr = _fit(
+        freq_hz,
+        cp2,
+        lower,
+        upper,
+        lr,
+        jnp.asarray(gtol, dtype=freq_hz.dtype),
+        n_starts=n_starts,
+        steps=steps,
+        polish_steps=polish_steps,
     )
-    stderr, rank, cond, at_bound = jax.vmap(functools.partial(_diagnose, lower=lower, upper=upper))(
-        z, jac, cost
-    )
-    identifiable = rank == 4
-    status = fit_status(cost, gnorm <= gtol * (1 + cost), identifiable, jnp.any(at_bound, -1))
-    converged = status == FitStatus.CONVERGED
-    out = (params, cost, gnorm, converged, index, status, stderr, identifiable, rank, cond)
-    out = out + (at_bound,)
+    stderr = jnp.where(fit.at_bound, jnp.inf, stderr)
+    identifiable = fit.rank == 4
+    converged = fit.status == FitStatus.CONVERGED
+    out = (params, cost, fit.grad_norm, converged, fit.start_index, fit.status, stderr)
+    out = out + (identifiable, fit.rank, fit.condition_number, fit.at_bound)
     if not batched:
         out = tuple(x[0] for x in out)
     return OpenLoopFit(*out, steps=steps, polish_steps=polish_steps, n_starts=n_starts)
-
-
-def _diagnose(z, jac, cost, *, lower, upper):
-    """Standard errors, rank, condition number and bound flags of one fit from the residual
-    Jacobian in the internal parameters `z` (where a parameter at a bound has a vanishing
-    column, so it is rank-deficient too)."""
-    summary = summarise(jac)
-    cov, null = covariance(jac, residual_variance(cost, jac.shape[0], summary.rank))
-    _, slope = _to_params(z, lower, upper)
-    bound = at_bound(z, jac)
-    stderr = derived_stderr(jnp.diag(slope), cov, null)
-    return jnp.where(bound, jnp.inf, stderr), summary.rank, summary.condition_number, bound
 
 
 def _check_inputs(freq_hz, cp, bounds):
@@ -229,26 +213,27 @@ def _check_options(n_starts, steps, polish_steps, learning_rate, gtol):
 
 
 @eqx.filter_jit
-def _fit(freq_hz, cp, lower, upper, lr, *, n_starts, steps, polish_steps):
+def _fit(freq_hz, cp, lower, upper, lr, gtol, *, n_starts, steps, polish_steps):
     w = 2 * jnp.pi * freq_hz
     data = jnp.concatenate([jnp.log(jnp.abs(cp)), jnp.angle(cp)], axis=-1)
     unit = jnp.asarray(_halton(n_starts), dtype=w.dtype)
     z0 = jax.vmap(lambda c: _starts(w, c, unit, lower, upper))(cp)
-    solve = functools.partial(_solve, steps=steps, polish_steps=polish_steps)
-    over_starts = jax.vmap(solve, in_axes=(0, None, None, None, None, None))
-    over_data = jax.vmap(over_starts, in_axes=(0, None, 0, None, None, None))
-    z, _, gnorm, jac = over_data(z0, w, data, lower, upper, lr)
-    params, _ = _to_params(z, lower, upper)
+    fit = least_squares(
+        _residuals,
+        z0,
+        data=data,
+        args=(w, lower, upper),
+        with_jacobian=_residuals_and_jacobian,
+        steps=steps,
+        polish_steps=polish_steps,
+        learning_rate=lr,
+        gtol=gtol,
+    )
+    params, slope = _to_params(fit.z, lower, upper)
     # Report the contract's cost (complex principal log) rather than the internal residuals.
-    model = _response(params, w)
-    cost = jnp.sum(jnp.abs(jnp.log(model / cp[:, None, :])) ** 2, axis=-1)
-    cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
-    best = jnp.argmin(cost, axis=1)
-    pick = functools.partial(jnp.take_along_axis, indices=best[:, None], axis=1)
-    params = jnp.take_along_axis(params, best[:, None, None], axis=1)[:, 0]
-    z = jnp.take_along_axis(z, best[:, None, None], axis=1)[:, 0]
-    jac = jnp.take_along_axis(jac, best[:, None, None, None], axis=1)[:, 0]
-    return params, pick(cost)[:, 0], pick(gnorm)[:, 0], best, z, jac
+    cost = jnp.sum(jnp.abs(jnp.log(_response(params, w) / cp)) ** 2, axis=-1)
+    stderr = jax.vmap(derived_stderr)(jax.vmap(jnp.diag)(slope), fit.covariance, fit.null_space)
+    return fit, params, jnp.where(jnp.isfinite(cost), cost, jnp.inf), stderr
 
 
 def _response(params, w):
@@ -285,9 +270,14 @@ def _from_params(p, lower, upper):
     return jnp.where(finite, jnp.log(u) - jnp.log1p(-u), jnp.log(p - lower))
 
 
-def _residuals(z, w, data, lower, upper):
-    """Real and imaginary parts of log(CP_model / cp) (phase wrapped to [-pi, pi)), shape (2F,),
-    and their Jacobian (2F, 4) with respect to `z`."""
+def _residuals(z, data, args):
+    """Real and imaginary parts of log(CP_model / cp) (phase wrapped to [-pi, pi)), (2F,)."""
+    return _residuals_and_jacobian(z, data, args)[0]
+
+
+def _residuals_and_jacobian(z, data, args):
+    """`_residuals` and their Jacobian (2F, 4) with respect to `z`."""
+    w, lower, upper = args
     (k1, k2, k3, tau), slope = _to_params(z, lower, upper)
     num, den = k2**2 + (k1 * w) ** 2, w**2 + k3**2
     log_mag = 0.5 * jnp.log(num) - jnp.log(w) - 0.5 * jnp.log(den)
@@ -322,47 +312,6 @@ def _starts(w, cp, unit, lower, upper):
     p = jnp.maximum(p, lower + 1e-3 * span)
     p = jnp.where(finite, jnp.minimum(p, upper - 1e-3 * span), p)
     return _from_params(p, lower, upper)
-
-
-def _solve(z0, w, data, lower, upper, lr, *, steps, polish_steps):
-    """One start: Adam (keeping the best iterate), then Levenberg-Marquardt."""
-    res = functools.partial(_residuals, w=w, data=data, lower=lower, upper=upper)
-    optimiser = optax.adam(lr)
-
-    def adam_step(carry, _):
-        z, state, z_best, c_best = carry
-        r, jac = res(z)
-        c = r @ r
-        better = c < c_best
-        z_best, c_best = jnp.where(better, z, z_best), jnp.where(better, c, c_best)
-        # optax mixes its int32 step count with floats, which strict promotion would reject.
-        with jax.numpy_dtype_promotion("standard"):
-            updates, state = optimiser.update(2 * jac.T @ r, state)
-        return (optax.apply_updates(z, updates), state, z_best, c_best), None
-
-    init = (z0, optimiser.init(z0), z0, jnp.asarray(jnp.inf, z0.dtype))
-    (z, _, z_best, c_best), _ = jax.lax.scan(adam_step, init, length=steps)
-    r, _ = res(z)
-    # optax types apply_updates' result as a generic pytree; z is an array.
-    z = jnp.where(r @ r < c_best, jnp.asarray(z), z_best)
-    z, r, jac = _levenberg_marquardt(res, z, polish_steps)
-    return z, r @ r, jnp.linalg.norm(2 * jac.T @ r), jac
-
-
-def _levenberg_marquardt(res, z, n_steps):
-    def step(carry, _):
-        z, r, jac, lam = carry
-        z_new = z - damped_step(jac, r, lam)
-        r_new, jac_new = res(z_new)
-        ok = r_new @ r_new < r @ r  # False for NaN
-        keep = functools.partial(jnp.where, ok)
-        lam = next_damping(lam, ok)
-        return (keep(z_new, z), keep(r_new, r), keep(jac_new, jac), lam), None
-
-    r, jac = res(z)
-    init = (z, r, jac, jnp.asarray(INITIAL_DAMPING, z.dtype))
-    (z, r, jac, _), _ = jax.lax.scan(step, init, length=n_steps)
-    return z, r, jac
 
 
 @functools.lru_cache(maxsize=16)

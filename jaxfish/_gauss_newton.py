@@ -1,5 +1,5 @@
 """Least-squares machinery shared by the IMP and time-domain fits (JAX): identifiability and
-uncertainty from the residual Jacobian, and an Adam + Levenberg-Marquardt minimiser.
+uncertainty from the residual Jacobian (the minimiser is `_lsq.least_squares`).
 
 Everything works on one problem and runs under `jit`/`vmap`: singular values, numerical rank
 and condition number of the Jacobian, the Gauss-Newton covariance `sigma^2 (J^T J)^+` (a
@@ -11,17 +11,14 @@ then not identified by the data).
 from __future__ import annotations
 
 import enum
-import functools
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._config import require_x64 as require_x64
-from ._lsq import INITIAL_DAMPING, damped_step, next_damping
 from ._types import AnyArray
 
 #: Singular values below `RANK_RTOL * s_max` count as zero (the fits' Jacobians are taken in
@@ -217,52 +214,3 @@ def _open_loop_uncertainty(params, cp, w):
         return derived_stderr(jnp.eye(4, dtype=p.dtype), cov, null), cov
 
     return jax.vmap(one)(params, cp)
-
-
-def adam_then_levenberg_marquardt(
-    res, z0: Float[AnyArray, " P"], lr, steps: int, polish_steps: int
-):
-    """Minimise `|r(z)|^2` from `z0`: `steps` Adam steps (optax), then `polish_steps`
-    Levenberg-Marquardt steps, in one `lax.scan`.
-
-    Each iteration evaluates `res(candidate) -> (r, J)` once, then proposes the next
-    candidate, so the residual Jacobian is traced and compiled once for both phases. Adam's
-    iterates are all accepted (it may go uphill) and the best is kept; the polish starts from
-    that best and accepts only steps that lower the cost (Marquardt's diagonal scaling,
-    floored as in `fit_open_loop`). Returns `(z, r, J)` at the best point evaluated.
-    """
-    optimiser = optax.adam(lr)
-    shapes = jax.eval_shape(res, z0)
-
-    def step(carry, i):
-        cand, z, r, jac, lam, state, best = carry
-        r_new, jac_new = res(cand)
-        c_new = r_new @ r_new
-        improved = c_new < best[1] @ best[1]  # False for NaN
-        best = tuple(jnp.where(improved, n, b) for n, b in zip((cand, r_new, jac_new), best))
-        adam = i < steps
-        ok = c_new < r @ r
-        accept = adam | ok
-        z, r, jac = (jnp.where(accept, n, o) for n, o in ((cand, z), (r_new, r), (jac_new, jac)))
-        lam = jnp.where(adam, lam, next_damping(lam, ok))
-        # The polish continues from the best point Adam reached.
-        z, r, jac = (jnp.where(i == steps - 1, b, x) for b, x in zip(best, (z, r, jac)))
-        grad = jac.T @ r
-        with jax.numpy_dtype_promotion("standard"):  # optax's int32 step count
-            updates, new_state = optimiser.update(
-                jnp.where(jnp.isfinite(grad), 2 * grad, 0.0), state
-            )
-        lm = z - damped_step(jac, r, lam)
-        next_adam = i + 1 < steps
-        # optax types its result as a generic pytree; here it is the array z.
-        cand = jnp.where(next_adam, jnp.asarray(optax.apply_updates(z, updates)), lm)
-        state = jax.tree_util.tree_map(functools.partial(jnp.where, next_adam), new_state, state)
-        return (cand, z, r, jac, lam, state, best), None
-
-    # Placeholders with infinite cost: the first evaluation (of z0) is always accepted.
-    r0 = jnp.full(shapes[0].shape, jnp.inf, z0.dtype)
-    jac0 = jnp.zeros(shapes[1].shape, z0.dtype)
-    init = (z0, z0, r0, jac0, jnp.asarray(INITIAL_DAMPING, z0.dtype), optimiser.init(z0))
-    init = init + ((z0, r0, jac0),)
-    (*_, best), _ = jax.lax.scan(step, init, jnp.arange(steps + polish_steps + 1))
-    return best

@@ -122,13 +122,13 @@ def test_phase_wrapping_needs_the_spread_of_starts():
 @pytest.mark.parametrize("upper", [np.inf, 5.0])
 def test_internal_jacobian_matches_autodiff(upper):
     """The fitter's hand-written Jacobian against jax.jacfwd of its own residuals."""
-    from jaxfish._fit_open_loop import _residuals, _to_params
+    from jaxfish._fit_open_loop import _residuals_and_jacobian, _to_params
 
     w = jnp.asarray(2 * np.pi * FREQ_HZ)
     cp = noisy(np_open_loop(TRUE[2], FREQ_HZ), 0.3, seed=3)
     data = jnp.asarray(np.concatenate([np.log(np.abs(cp)), np.angle(cp)]))
     lower, upper = jnp.asarray([0.0, 0.1, 0.0, 0.0]), jnp.full(4, upper)
-    res = jax.jit(lambda z: _residuals(z, w, data, lower, upper))
+    res = jax.jit(lambda z: _residuals_and_jacobian(z, data, (w, lower, upper)))
     auto = jax.jit(jax.jacfwd(lambda z: res(z)[0]))
     for z in np.random.default_rng(4).normal(size=(5, 4)):
         r, jac = (np.asarray(x) for x in res(jnp.asarray(z)))
