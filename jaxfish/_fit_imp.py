@@ -36,6 +36,7 @@ from ._frequency import frequency_response
 from ._gauss_newton import FitStatus, derived_stderr, require_x64
 from ._lsq import least_squares
 from ._model import TrackingModel
+from ._pade import PadeDelay
 from ._validation import check_int, check_positive
 
 __all__ = ["BodeData", "ImpFit", "bootstrap_imp", "fit_imp", "load_bode_csv", "IMP_VARIANTS"]
@@ -66,7 +67,7 @@ class ImpFit(eqx.Module):
         zero, not infinite, along unidentified directions; see the standard errors).
     - `stderr_shared` (N, 4), `stderr_k4`, `stderr_zeta`, `stderr_ratio` (N, F): delta-method
         standard errors of `shared`, `k4`, `zeta` and `k4 / zeta`; `inf` when not identified.
-    - `variant`, `degree`, `zeta_fixed`, `absolute_sigma`: static configuration.
+    - `variant`, `degree`, `zeta_fixed`, `absolute_sigma`, `pade_order`: static configuration.
     """
 
     freq_hz: Float[Array, " F"]
@@ -93,6 +94,7 @@ class ImpFit(eqx.Module):
     degree: int = eqx.field(static=True)
     zeta_fixed: float | None = eqx.field(static=True)
     absolute_sigma: bool = eqx.field(static=True)
+    pade_order: int = eqx.field(default=2, static=True)
 
     def dataset(self, i: int) -> ImpFit:
         """The fit of dataset `i` of a batched fit (every field without its batch axis)."""
@@ -109,7 +111,7 @@ class ImpFit(eqx.Module):
     def model(self) -> TrackingModel:
         """A TrackingModel whose k4, zeta carry the frequency axis (batch axes lead)."""
         k1, k2, k3, tau = (self.shared[..., i, None] for i in range(4))
-        return TrackingModel(k1, k2, k3, self.k4, self.zeta, tau)
+        return TrackingModel(k1, k2, k3, self.k4, self.zeta, tau, pade_order=self.pade_order)
 
     def response(self, freq_hz=None):
         """Fitted closed-loop response at `freq_hz` (default: the fitted frequencies). Between
@@ -138,7 +140,9 @@ class ImpFit(eqx.Module):
                 for v in (self.k4, self.zeta)
             )
         k1, k2, k3, tau = (self.shared[..., i, None] for i in range(4))
-        model = TrackingModel(k1, k2, k3, jnp.exp(log_k4), jnp.exp(log_zeta), tau)
+        model = TrackingModel(
+            k1, k2, k3, jnp.exp(log_k4), jnp.exp(log_zeta), tau, pade_order=self.pade_order
+        )
         return frequency_response(model, jnp.exp(new))
 
 
@@ -175,6 +179,7 @@ def fit_imp(
     absolute_sigma: bool = False,
     init=None,
     gtol: float = 1e-6,
+    pade_order: int = 2,
 ) -> ImpFit:
     """Fit the adaptive-IMP model's tuned closed loop to gain/phase data, all datasets at once.
 
@@ -201,6 +206,8 @@ def fit_imp(
         the covariance by the residual variance. Needs SDs.
     - `init`: optional warm start, internal parameters (P,) such as another fit's `z` with the
         same variant; it replaces the first of the `n_starts` starts (all datasets).
+    - `pade_order`: order of the delay's Pade approximation in the model (`TrackingModel`'s
+        `pade_order`, default 2, the paper's).
 
     **Returns:**
 
@@ -211,13 +218,14 @@ def fit_imp(
             f"data must be a jf.BodeData (see jf.load_bode_csv), got {type(data).__name__}"
         )
     _check_options(variant, degree, zeta, n_starts, steps, polish_steps, learning_rate, gtol)
+    check_int("pade_order", pade_order, 1)
     require_x64("fit_imp (it computes in float64)")
     weights = _weights(data, absolute_sigma)
     freq = np.asarray(data.freq_hz, dtype=np.float64)
     gk, gz, off = _designs(variant, freq, degree, zeta)
     batched = data.gain.ndim == 2
     response = data.response if batched else data.response[None]
-    z0 = _with_init(_starts(freq, np.asarray(response), gk, gz, off, n_starts), init)
+    z0 = _with_init(_starts(freq, np.asarray(response), gk, gz, off, n_starts, pade_order), init)
     obs = jnp.concatenate([jnp.log(jnp.abs(response)), jnp.angle(response)], axis=-1)
     designs = (jnp.asarray(gk), jnp.asarray(gz), jnp.asarray(off))
     out = _fit(
@@ -231,6 +239,7 @@ def fit_imp(
         steps=steps,
         polish_steps=polish_steps,
         absolute_sigma=absolute_sigma,
+        pade_order=pade_order,
     )
     if not batched:
         out = {k: v[0] for k, v in out.items()}
@@ -241,6 +250,7 @@ def fit_imp(
         degree=degree,
         zeta_fixed=None if zeta is None else float(zeta),
         absolute_sigma=absolute_sigma,
+        pade_order=pade_order,
     )
 
 
@@ -288,7 +298,7 @@ def _weights(data: BodeData, absolute_sigma: bool):
     return jnp.concatenate([data.gain / data.gain_sd, 1 / jnp.deg2rad(data.phase_sd_deg)], -1)
 
 
-def _starts(freq, response, gk, gz, off, n_starts):
+def _starts(freq, response, gk, gz, off, n_starts, pade_order):
     """(N, S, P) starts. (tau, k3) spread over a Halton set as in `fit_open_loop`; for each,
     k1, k2 and one ratio g = k4 / zeta solve the linear least-squares problem
     `T / (1 - T) / pade(tau s) = (k1 s + k2) / (s (s + k3)) + g / (2 j w^2)` (relative error);
@@ -298,8 +308,7 @@ def _starts(freq, response, gk, gz, off, n_starts):
     tau = unit[:, 0] * 2 * np.pi / w.max()
     k3 = np.exp(np.log(0.1 * w.min()) + unit[:, 1] * np.log(100 * w.max() / w.min()))
     s = 1j * w
-    x = tau[:, None] * s
-    pade = (1 - x / 2 + x**2 / 12) / (1 + x / 2 + x**2 / 12)  # (S, F)
+    pade = np.asarray(PadeDelay(jnp.asarray(tau[:, None]), pade_order).transfer(s))  # (S, F)
     denom = np.where(np.abs(1 - response) < 1e-9, 1e-9, 1 - response)
     h = (response / denom)[:, None, :] / pade  # (N, S, F)
     basis = np.stack(
@@ -335,21 +344,30 @@ def _unpack(z, designs):
     return jnp.exp(zc[:4]), jnp.exp(log_k4), jnp.exp(log_zeta)
 
 
-def _residuals(z, data, args):
+def _residuals(z, data, args, *, pade_order):
     obs, weight = data
     freq, designs = args
     (k1, k2, k3, tau), k4, zeta = _unpack(z, designs)
-    t = frequency_response(TrackingModel(k1, k2, k3, k4, zeta, tau), freq)
+    model = TrackingModel(k1, k2, k3, k4, zeta, tau, pade_order=pade_order)
+    t = frequency_response(model, freq)
     n = freq.shape[0]
     d_phase = jnp.angle(t) - obs[n:]
     d_phase = d_phase - 2 * jnp.pi * jnp.round(d_phase / (2 * jnp.pi))
     return jnp.concatenate([jnp.log(jnp.abs(t)) - obs[:n], d_phase]) * weight
 
 
+@functools.cache
+def _residuals_of(pade_order: int):
+    # One function object per order, so that the engine's compilation cache recognises it.
+    return functools.partial(_residuals, pade_order=pade_order)
+
+
 @eqx.filter_jit
-def _fit(freq, obs, weight, z0, lr, gtol, designs, *, steps, polish_steps, absolute_sigma):
+def _fit(
+    freq, obs, weight, z0, lr, gtol, designs, *, steps, polish_steps, absolute_sigma, pade_order
+):
     fit = least_squares(
-        _residuals,
+        _residuals_of(pade_order),
         z0,
         data=(obs, weight),
         args=(freq, designs),
@@ -464,5 +482,6 @@ def bootstrap_imp(fit: ImpFit, data: BodeData, *, key, n_resamples: int = 100, *
         zeta=fit.zeta_fixed,
         absolute_sigma=fit.absolute_sigma,
         init=fit.z,
+        pade_order=fit.pade_order,
         **options,
     )

@@ -296,6 +296,8 @@ def test_fit_imp_bad_options():
         (dict(zeta=0.0), ValueError, "zeta"),
         (dict(n_starts=2.5), TypeError, "n_starts"),
         (dict(absolute_sigma=True), ValueError, "absolute_sigma"),
+        (dict(pade_order=0), ValueError, "pade_order"),
+        (dict(pade_order=2.0), TypeError, "pade_order"),
     ]:
         with pytest.raises(error, match=match):
             fit_imp(data, **kwargs)
@@ -304,3 +306,36 @@ def test_fit_imp_bad_options():
     half = BodeData(FREQ[:6], np.ones(6), np.zeros(6), gain_sd=np.ones(6))
     with pytest.raises(ValueError, match="both gain_sd and phase_sd_deg"):
         fit_imp(half)
+
+
+def np_pade_closed_loop(shared, k4, zeta, f, order):
+    """The closed loop with scipy's order-`order` Pade approximant of exp(-x) (from the Taylor
+    series, independent of jaxfish's formula)."""
+    import math
+
+    import scipy.interpolate
+
+    k1, k2, k3, tau = shared
+    s, w = 2j * np.pi * f, 2 * np.pi * f
+    p, q = scipy.interpolate.pade(
+        [(-1) ** k / math.factorial(k) for k in range(2 * order + 1)], order
+    )
+    loop = ((k1 * s + k2) / (s * (s + k3)) + k4 / (s * s + 2 * zeta * w * s + w * w)) * (
+        p(tau * s) / q(tau * s)
+    )
+    return loop / (1 + loop)
+
+
+def test_pade_order_3_recovers_data_of_an_order_3_delay():
+    t = np_pade_closed_loop(SHARED, K4, ZETA, FREQ, 3)
+    assert np.max(np.abs(t - np_closed_loop(SHARED, K4, ZETA, FREQ))) > 1e-5  # orders differ
+    data = BodeData(FREQ, np.abs(t), np.degrees(np.angle(t)))
+    fits = {n: fit_imp(data, variant="constant", zeta=ZETA, pade_order=n, **FAST) for n in (2, 3)}
+    fit = fits[3]
+    assert fit.pade_order == 3 and fit.model.pade_order == 3
+    assert float(fit.cost) < 1e-16
+    assert_allclose(fit.shared, SHARED, rtol=1e-6, atol=0)
+    assert_allclose(fit.k4, np.full(12, K4), rtol=1e-6, atol=0)
+    assert_allclose(fit.response(), t, rtol=1e-8, atol=0)
+    # The order-2 model cannot fit these data exactly.
+    assert float(fits[2].cost) > 1e6 * float(fit.cost)
