@@ -16,20 +16,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, Bool, Float, Int
 
-from ._gauss_newton import (
-    FitStatus,
-    at_bound,
-    covariance,
-    derived_stderr,
-    fit_status,
-    require_x64,
-    residual_variance,
-    summarise,
-)
-from ._lsq import INITIAL_DAMPING, damped_step, next_damping
+from ._gauss_newton import FitStatus, derived_stderr, fit_status, require_x64
+from ._lsq import least_squares
 from ._time_data import TrialData, prepare_trials, record_trials
 from ._time_model import OSCILLATOR_NAMES, PATHWAY_NAMES, loop_system, periodic_response
 from ._types import ArrayInput
@@ -145,23 +135,24 @@ def fit_time_domain(
     z0 = _initial(init, len(names))
     _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz)
     omega = None if oscillator_hz is None else jnp.asarray(2 * np.pi * float(oscillator_hz))
-    out = _fit(
+    fit, (params, stderr, cov, abscissa) = _fit(
         z0,
         data,
         omega,
         jnp.asarray(learning_rate),
+        jnp.asarray(gtol, dtype=jnp.float64),
         steps=steps,
         polish_steps=polish_steps,
         substeps=substeps,
     )
-    params, stderr, cov, cost, gnorm, abscissa, n, rank, cond, bound = out
-    identifiable = rank == len(names)
-    status = fit_status(
-        cost, gnorm <= gtol * (1 + cost), identifiable, jnp.any(bound, -1), abscissa < 0
-    )
+    identifiable = fit.rank == len(names)
+    grad_ok = fit.grad_norm <= gtol * (1 + fit.cost)
+    bound = fit.at_bound
+    status = fit_status(fit.cost, grad_ok, identifiable, jnp.any(bound, -1), abscissa < 0)
     converged = status == FitStatus.CONVERGED
-    out = (params, stderr, cov, cost, gnorm, abscissa, converged, n, status, identifiable, rank)
-    out = out + (cond, bound)
+    n = jnp.sum(data.mask, axis=(1, 2))
+    out = (params, stderr, cov, fit.cost, fit.grad_norm, abscissa, converged, n, status)
+    out = out + (identifiable, fit.rank, fit.condition_number, bound)
     if not data.batched:
         out = tuple(x[0] for x in out)
     return TimeDomainFit(
@@ -242,118 +233,63 @@ def _residuals(z, data, omega, substeps, adjoint, clip=True):
     return r.reshape(r.shape[0], -1)
 
 
+def _batch_residuals(z, arrays, args, adjoint=None):
+    """Residuals (N, 1, M) of the one start per dataset `z` (N, 1, P)."""
+    omega, substeps = args
+    return _residuals(z[:, 0], arrays, omega, substeps, adjoint)[:, None]
+
+
+def _forward_residuals(z, arrays, args):
+    # The Jacobian is taken in forward mode through the solve (a few tangents).
+    return _batch_residuals(z, arrays, args, diffrax.ForwardMode())
+
+
+def _costs_and_gradients(z, arrays, args):
+    """Costs (N, 1) and their gradients (N, 1, P), reverse mode through the checkpointed
+    solve. The datasets' costs are independent, so the gradient of their sum is each
+    dataset's own gradient."""
+
+    def total(v):
+        c = jnp.sum(_batch_residuals(v, arrays, args) ** 2, axis=-1)
+        return jnp.sum(c), c
+
+    (_, c), g = jax.value_and_grad(total, has_aux=True)(z)
+    return c, g
+
+
 @eqx.filter_jit
-def _fit(z0, data: TrialData, omega, lr, *, steps, polish_steps, substeps):
-    """All N datasets at once. Their costs are independent, so the gradient of the summed cost
-    is each dataset's own gradient, and one forward-mode pass with the same tangent for every
-    dataset gives each dataset's Jacobian column: no vmap around the solve is needed."""
-    arrays = data.arrays()
+def _fit(z0, data: TrialData, omega, lr, gtol, *, steps, polish_steps, substeps):
+    """All N datasets at once, as one ODE on a (datasets, states, trials) array: the engine
+    runs vectorised (no vmap around the solve), and one forward-mode pass with the same
+    tangent for every dataset gives each dataset's Jacobian column."""
     n = data.fish.shape[0]
-
-    def residuals(z, adjoint):
-        return _residuals(z, arrays, omega, substeps, adjoint)
-
-    def costs_and_grads(z):
-        def total(v):
-            c = jnp.sum(residuals(v, None) ** 2, axis=1)  # None: checkpointed reverse mode
-            return jnp.sum(c), c
-
-        (_, c), g = jax.value_and_grad(total, has_aux=True)(z)
-        return c, g
-
-    def residuals_and_jacobians(z):
-        def shifted(dz):
-            return residuals(z + dz, diffrax.ForwardMode())
-
-        zero = jnp.zeros(z.shape[1], z.dtype)
-        return shifted(zero), jax.jacfwd(shifted)(zero)  # (N, M), (N, M, P)
-
-    z = _adam(jnp.broadcast_to(z0, (n,) + z0.shape), costs_and_grads, lr, steps)
-    z, r, jac = _levenberg_marquardt_batch(residuals_and_jacobians, z, polish_steps)
-    return jax.vmap(functools.partial(_report, omega=omega))(z, r, jac, data.mask)
-
-
-def _adam(z0, costs_and_grads, lr, steps):
-    """Adam on every dataset at once (elementwise, so as if run separately); returns each
-    dataset's best evaluated iterate. The solve is traced once, inside the scan."""
-    if not steps:
-        return z0
-    optimiser = optax.adam(lr)
-
-    def step(carry, _):
-        z, state, z_best, c_best = carry
-        c, g = costs_and_grads(z)
-        better = c < c_best
-        z_best = jnp.where(better[:, None], z, z_best)
-        c_best = jnp.where(better, c, c_best)
-        with jax.numpy_dtype_promotion("standard"):  # optax's int32 step count
-            updates, state = optimiser.update(jnp.where(jnp.isfinite(g), g, 0.0), state)
-        return (optax.apply_updates(z, updates), state, z_best, c_best), None
-
-    init = (z0, optimiser.init(z0), z0, jnp.full(z0.shape[0], jnp.inf, z0.dtype))
-    (_, _, z_best, _), _ = jax.lax.scan(step, init, length=steps)
-    return z_best
-
-
-def _levenberg_marquardt_batch(res_jac, z0, n_steps):
-    """Levenberg-Marquardt with its own damping and accept/reject decision per dataset (the
-    step as in `fit_open_loop`). Each iteration evaluates the previous candidate, accepts it
-    if it lowers the cost, and proposes the next one from the accepted point, so the residual
-    Jacobian is traced once, inside the scan; returns the accepted point."""
-
-    def step(carry, _):
-        candidate, z, r, jac, cost, lam = carry
-        r_new, jac_new = res_jac(candidate)
-        c_new = jnp.sum(r_new**2, axis=1)
-        ok = c_new < cost  # False for NaN
-        # The first evaluation (against the infinite placeholder cost) leaves lam alone.
-        lam = jnp.where(jnp.isfinite(cost), next_damping(lam, ok), lam)
-
-        def keep(new, old):
-            return jnp.where(ok.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
-
-        z, r, jac, cost = keep(candidate, z), keep(r_new, r), keep(jac_new, jac), keep(c_new, cost)
-        return (z - jax.vmap(damped_step)(jac, r, lam), z, r, jac, cost, lam), None
-
-    n = z0.shape[0]
-    shapes = jax.eval_shape(res_jac, z0)
-    init = (
-        z0,
-        z0,
-        jnp.zeros(shapes[0].shape, z0.dtype),
-        jnp.zeros(shapes[1].shape, z0.dtype),
-        jnp.full(n, jnp.inf, z0.dtype),
-        jnp.full(n, INITIAL_DAMPING, z0.dtype),
+    fit = least_squares(
+        _forward_residuals,
+        jnp.broadcast_to(z0, (n, 1) + z0.shape),
+        data=data.arrays(),
+        args=(omega, substeps),
+        vectorised=True,
+        cost_and_gradient=_costs_and_gradients,
+        steps=steps,
+        polish_steps=polish_steps,
+        learning_rate=lr,
+        gtol=gtol,
+        n_residuals=jnp.sum(data.mask, axis=(1, 2)),
     )
-    (_, z, r, jac, _, _), _ = jax.lax.scan(step, init, length=n_steps + 1)
-    return z, r, jac
+    return fit, jax.vmap(functools.partial(_report, omega=omega))(
+        fit.z, fit.covariance, fit.null_space, fit.at_bound
+    )
 
 
-def _report(z, r, jac, mask, *, omega):
-    """Parameters, Gauss-Newton uncertainty and stability of one dataset."""
-    cost, p = r @ r, jnp.exp(jnp.clip(z, -_Z_CLIP, _Z_CLIP))
-    n = jnp.sum(mask)
-    summary = summarise(jac)
-    cov_z, null = covariance(jac, residual_variance(cost, n, summary.rank))
+def _report(z, cov_z, null, bound, *, omega):
+    """Parameters, their covariance and standard errors, and stability, of one dataset."""
+    p = jnp.exp(jnp.clip(z, -_Z_CLIP, _Z_CLIP))
     cov = cov_z * jnp.outer(p, p)  # z = log p
     acl, _, _ = loop_system(p, omega)
     abscissa = jnp.max(jnp.linalg.eigvals(acl).real)
     # The pseudo-inverse alone would give 0 along the null space: report those as inf.
-    bound = at_bound(z, jac)
     stderr = jnp.where(bound, jnp.inf, derived_stderr(jnp.diag(p), cov_z, null))
-    gnorm = jnp.linalg.norm(2 * jac.T @ r)
-    return (
-        p,
-        stderr,
-        cov,
-        cost,
-        gnorm,
-        abscissa,
-        n,
-        summary.rank,
-        summary.condition_number,
-        bound,
-    )
+    return p, stderr, cov, abscissa
 
 
 def bootstrap_time_domain(fish_x, refuge_x, *, key, n_resamples: int = 20, **options):

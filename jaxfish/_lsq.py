@@ -33,6 +33,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._gauss_newton import at_bound, covariance, fit_status, residual_variance, summarise
 from ._types import AnyArray
+from ._validation import check_int
 
 #: Initial damping, and the range the damping is kept in.
 INITIAL_DAMPING = 1e-3
@@ -104,19 +105,24 @@ def levenberg_marquardt(
     """
     step_of = jnp.vectorize(damped_step, signature="(m,p),(m),()->(p)")
 
-    def step(carry, _):
-        z, r, jac, lam = carry
-        z_new = z - step_of(jac, r, lam)
-        r_new, jac_new = residuals_and_jacobian(z_new)
-        ok = jnp.sum(r_new**2, -1) < jnp.sum(r**2, -1)  # False for NaN
+    # Candidate first: each iteration evaluates a candidate, then proposes the next one, so
+    # the residuals and their Jacobian are traced and compiled once (inside the scan). The
+    # first candidate is `z0` itself, accepted whatever its cost.
+    def step(carry, i):
+        candidate, z, r, jac, lam = carry
+        r_new, jac_new = residuals_and_jacobian(candidate)
+        first = i == 0
+        ok = first | (jnp.sum(r_new**2, -1) < jnp.sum(r**2, -1))  # False for NaN
         z, r, jac = (
-            jnp.where(_expand(ok, n), n, o) for n, o in ((z_new, z), (r_new, r), (jac_new, jac))
+            jnp.where(_expand(ok, n), n, o) for n, o in ((candidate, z), (r_new, r), (jac_new, jac))
         )
-        return (z, r, jac, next_damping(lam, ok)), None
+        lam = jnp.where(first, lam, next_damping(lam, ok))
+        return (z - step_of(jac, r, lam), z, r, jac, lam), None
 
-    r, jac = residuals_and_jacobian(z0)
-    init = (z0, r, jac, jnp.full(z0.shape[:-1], INITIAL_DAMPING, z0.dtype))
-    (z, r, jac, _), _ = jax.lax.scan(step, init, length=steps)
+    shapes = jax.eval_shape(residuals_and_jacobian, z0)
+    r0, jac0 = (jnp.zeros(x.shape, z0.dtype) for x in shapes)
+    init = (z0, z0, r0, jac0, jnp.full(z0.shape[:-1], INITIAL_DAMPING, z0.dtype))
+    (_, z, r, jac, _), _ = jax.lax.scan(step, init, jnp.arange(steps + 1))
     return z, r, jac
 
 
@@ -201,6 +207,10 @@ def least_squares(
 
     A `LeastSquaresResult`.
     """
+    if z0.ndim != 3:
+        raise ValueError(f"z0 must have shape (datasets, starts, parameters), got {z0.shape}")
+    for name, value in (("steps", steps), ("polish_steps", polish_steps)):
+        check_int(name, value, 0)
     if with_jacobian is None:
         with_jacobian = _forward_jacobian(residuals, vectorised)
     per_start = jax.vmap(with_jacobian, in_axes=(0, None, None))

@@ -31,7 +31,6 @@ from ._types import AnyArray
 
 PATHWAY_NAMES = ("k1", "k2", "k3", "tau")
 OSCILLATOR_NAMES = PATHWAY_NAMES + ("k4", "zeta")
-_PATHWAY_STATES = np.array([0, 1, 4, 5])  # z11, z12, v1, v2: the loop without the oscillator
 
 
 def periodic_spline(refuge_x: np.ndarray, sample_rate_hz: float) -> tuple[np.ndarray, tuple]:
@@ -49,19 +48,29 @@ def periodic_spline(refuge_x: np.ndarray, sample_rate_hz: float) -> tuple[np.nda
 
 
 def loop_system(params: Float[AnyArray, " P"], omega: Float[AnyArray, ""] | None):
-    """`(A_cl, B, C)` of the loop for `params` = (k1, k2, k3, tau[, k4, zeta])."""
-    if omega is None:
-        model = TrackingModel(params[0], params[1], params[2], 0.0, 0.0, params[3])
-        w = jnp.zeros((), params.dtype)
-    else:
-        model = TrackingModel(params[0], params[1], params[2], params[4], params[5], params[3])
-        w = omega
-    a, b, c, d, f = model.matrices(w)
-    acl = a + jnp.outer(d, f) - jnp.outer(b, c)
-    if omega is None:
-        keep = _PATHWAY_STATES
-        return acl[keep][:, keep], b[keep], c[keep]
-    return acl, b, c
+    """`(A_cl, B, C)` of the loop for `params` = (k1, k2, k3, tau[, k4, zeta]), assembled from
+    the blocks' state spaces (pathway, oscillator if `omega` is given, Pade delay of
+    `TrackingModel`'s default order), states in the model's order.
+
+    The controller blocks run in parallel on the error `e = ref - y` and sum to `u`; the
+    delay maps `u` to `y = C_v v + feed u`. Without the oscillator its states are left out
+    (with k4 = 0 they never reach the output)."""
+    model = TrackingModel(params[0], params[1], params[2], 0.0, 0.0, params[3])
+    blocks = [model.pathway.state_space()]
+    if omega is not None:
+        oscillator = TrackingModel(
+            params[0], params[1], params[2], params[4], params[5], params[3]
+        ).oscillator
+        blocks.append(oscillator.state_space(omega))
+    a_v, d_v, c_v, feed = model.delay.state_space()
+    a_p = jax.scipy.linalg.block_diag(*(a for a, _, _ in blocks))
+    b_p = jnp.concatenate([b for _, b, _ in blocks])
+    c_p = jnp.concatenate([c for _, _, c in blocks])
+    acl = jnp.block(
+        [[a_p - feed * jnp.outer(b_p, c_p), -jnp.outer(b_p, c_v)], [jnp.outer(d_v, c_p), a_v]]
+    )
+    b = jnp.concatenate([b_p, jnp.zeros_like(d_v)])
+    return acl, b, jnp.concatenate([feed * c_p, c_v])
 
 
 def _vector_field(t, x, args):

@@ -174,3 +174,12 @@ def test_a_start_with_non_finite_cost_never_wins(bad):
     fit = _fit(z0, y)
     assert np.isinf(np.asarray(fit.start_costs)[0, 1])
     assert int(fit.start_index[0]) != 1 and np.isfinite(float(fit.cost[0]))
+
+
+def test_bad_input_names_the_argument():
+    truth, y = _data(n=1)
+    # The annotation refuses it under the test suite's type checker, the check without it.
+    with pytest.raises((ValueError, TypeError), match="z0"):
+        _fit(truth, y)  # (N, P): no starts axis
+    with pytest.raises(TypeError, match="polish_steps"):
+        _fit(_starts(truth), y, polish_steps=2.0)

@@ -257,3 +257,18 @@ def test_bad_options():
         time_domain_cost(-TRUE, fish, refuge)
     with pytest.raises(TypeError, match="concrete"):
         jax.jit(lambda f: time_domain_cost(TRUE, f, refuge))(fish)
+
+
+@pytest.mark.parametrize("osc", [None, 2 * np.pi * 0.55])
+def test_loop_system_is_the_closed_loop(osc):
+    """`C (sI - A_cl)^-1 B` of the assembled loop against the numpy closed loop."""
+    from jaxfish._time_model import loop_system
+
+    p = np.array([3.037, 1.395, 2.297, 0.0918, 2.0, 0.1])
+    p = p if osc is not None else p[:4]
+    omega = None if osc is None else jnp.asarray(osc)
+    a, b, c = (np.asarray(x) for x in loop_system(jnp.asarray(p), omega))
+    assert a.shape == ((6, 6) if osc is not None else (4, 4))
+    f = np.array([0.1, 0.55, 1.3, 2.05])
+    h = [c @ np.linalg.solve(2j * np.pi * fi * np.eye(a.shape[0]) - a, b) for fi in f]
+    assert_allclose(np.array(h), np_closed_loop(p, f, osc), rtol=1e-12, atol=1e-14)
