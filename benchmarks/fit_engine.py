@@ -101,6 +101,27 @@ def _scipy_open_loop(params, w, cp):
     return float(np.sum(sol.fun**2))
 
 
+def _scipy_imp(z, freq, gain, phase_deg):
+    """The lowest cost scipy finds from `fit_imp`'s internal `z` (default variant: log k1..tau,
+    log k4 linear in log frequency, zeta fixed at 0.1), with the closed loop written in numpy
+    (order-2 Pade delay)."""
+    s, w = 2j * np.pi * freq, 2 * np.pi * freq
+    u = np.log(freq) - np.log(freq).mean()
+
+    def res(v):
+        k1, k2, k3, tau = np.exp(v[:4])
+        k4, zeta = np.exp(v[4] + v[5] * u), 0.1
+        x = tau * s
+        pade = (1 - x / 2 + x**2 / 12) / (1 + x / 2 + x**2 / 12)
+        loop = ((k1 * s + k2) / (s * (s + k3)) + k4 / (s * s + 2 * zeta * w * s + w * w)) * pade
+        t = loop / (1 + loop)
+        d = np.angle(t) - np.deg2rad(phase_deg)
+        return np.concatenate([np.log(np.abs(t) / gain), d - 2 * np.pi * np.round(d / (2 * np.pi))])
+
+    sol = scipy.optimize.least_squares(res, z, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+    return float(np.sum(res(z) ** 2)), float(np.sum(sol.fun**2))
+
+
 def compare(old: dict, new: dict, batch) -> dict:
     out = {}
     for fit, cost, params in (
@@ -108,6 +129,7 @@ def compare(old: dict, new: dict, batch) -> dict:
         ("fit_imp", "imp_cost", "imp_shared"),
     ):
         rel = np.abs(new[cost] - old[cost]) / np.maximum(np.abs(old[cost]), 1e-300)
+        # Parameters at the floor of a log parametrisation (below 1e-12) are compared absolutely.
         prel = np.abs(new[params] - old[params]) / np.maximum(np.abs(old[params]), 1e-12)
         ok = (new[cost.replace("cost", "status")] == 0) & (old[cost.replace("cost", "status")] == 0)
         out[fit] = {
@@ -127,6 +149,20 @@ def compare(old: dict, new: dict, batch) -> dict:
     sp = np.array([_scipy_open_loop(p, w, c) for p, c in zip(new["ol_params"], batch.cp)])
     out["fit_open_loop"]["scipy_from_new_lower_by_rel_max"] = float(
         np.max((new["ol_cost"] - sp) / new["ol_cost"])
+    )
+    # Only where the fit converged: elsewhere a parameter runs to a bound or is not
+    # identified, and scipy keeps creeping along it.
+    ok = new["imp_status"] == 0
+    imp = [
+        _scipy_imp(new["imp_z"][i], batch.freq_hz, batch.gain[i], batch.phase_deg[i])
+        for i in np.flatnonzero(ok)
+    ]
+    ours = np.array([c for c, _ in imp])
+    out["fit_imp"]["numpy_cost_rel_diff_max_converged"] = float(
+        np.max(np.abs(ours - new["imp_cost"][ok]) / new["imp_cost"][ok])
+    )
+    out["fit_imp"]["scipy_from_new_lower_by_rel_max_converged"] = float(
+        np.max([(c - c_sp) / c for c, c_sp in imp])
     )
     return out
 
