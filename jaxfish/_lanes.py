@@ -64,69 +64,111 @@ class Tableau(eqx.Module):
     fsal: bool = eqx.field(static=True)
 
 
+_METHODS = ("tsit5", "dopri5", "dopri8", "rk4")
+
+
 def tableau_of(method: str) -> Tableau:
-    """`"tsit5"`, `"dopri5"` (adaptive, from diffrax's tableaus) or `"rk4"` (fixed step)."""
-    if method in ("tsit5", "dopri5"):
-        t = (diffrax.Tsit5 if method == "tsit5" else diffrax.Dopri5).tableau
+    """`"tsit5"`, `"dopri5"`, `"dopri8"` (adaptive, diffrax's tableaus) or `"rk4"` (fixed step)."""
+    solvers = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8}
+    if method in solvers:
+        solver = solvers[method]()
+        t = solver.tableau
         a = tuple(tuple(float(v) for v in row) for row in t.a_lower)
+        b = tuple(float(v) for v in t.b_sol)
+        if not (t.fsal and b[-1] == 0.0 and a[-1] == b[:-1]):  # pragma: no cover
+            raise AssertionError(f"{method}: the lanes need an FSAL tableau ending in b_sol")
         return Tableau(
             a,
-            tuple(float(v) for v in t.b_sol),
+            b,
             tuple(float(v) for v in t.b_error),
-            error_order=5,
+            # diffrax's controller exponent is 1 / error_order (the method's order).
+            error_order=int(solver.error_order(None)),
             fsal=True,
         )
     if method == "rk4":
         a = ((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0))
         return Tableau(a, (1 / 6, 1 / 3, 1 / 3, 1 / 6), None, error_order=4, fsal=False)
-    raise ValueError(f"method must be 'tsit5', 'dopri5' or 'rk4', got {method!r}")
+    raise ValueError(f"method must be 'tsit5', 'dopri5', 'dopri8' or 'rk4', got {method!r}")
 
 
-def _axpy(y: Lanes, h: Array, terms) -> Lanes:
-    """`y + h * sum_j c_j k_j` componentwise; `terms` is `[(c_j, k_j), ...]`."""
-    terms = [(c, k) for c, k in terms if c != 0.0]
+def _axpy(y: Lanes, h: Array, ks: list[Lanes], coeffs) -> Lanes:
+    """`y + h * sum_j c_j k_j` componentwise, over the nonzero `c_j`."""
+    terms = [(c, k) for c, k in zip(coeffs, ks) if c != 0.0]
+    if not terms:
+        return y
     return tuple(yi + h * sum(c * k[i] for c, k in terms) for i, yi in enumerate(y))
+
+
+def _as_field(f, args, n_extra: int = 0, extra=None):
+    """`f` with `n_extra` trailing states whose rates `extra(y, args)` are taken where
+    `on` and 0 elsewhere."""
+
+    def field(y: Lanes, on=None) -> Lanes:
+        if extra is None or on is None:
+            return tuple(f(y, args))
+        lanes = y[: len(y) - n_extra]
+        rates = tuple(jnp.where(on, v, 0.0) for v in extra(lanes, args))
+        return tuple(f(lanes, args)) + rates
+
+    return field
+
+
+def _rk_step(field, tab: Tableau, y: Lanes, k1: Lanes, h: Array, on=None, on_last=None):
+    """One step: `(y1, k_last or None, error or None)`. The stages see `on`; the FSAL
+    stage at `y1`, which is the next step's first, sees `on_last`."""
+    ks = [k1]
+    for s, row in enumerate(tab.a):
+        fsal_stage = tab.fsal and s == len(tab.a) - 1
+        ks.append(field(_axpy(y, h, ks, row), on_last if fsal_stage else on))
+    if tab.fsal:
+        # The last stage of an FSAL tableau is evaluated at y1 itself.
+        y1 = _axpy(y, h, ks, tab.a[-1])
+        k_last = ks[-1]
+    else:
+        y1 = _axpy(y, h, ks, tab.b)
+        k_last = None
+    if tab.b_error is None:
+        return y1, k_last, None
+    err = _axpy(tuple(jnp.zeros_like(v) for v in y), h, ks, tab.b_error)
+    return y1, k_last, err
 
 
 def rk_step(f, tab: Tableau, y: Lanes, k1: Lanes, h: Array, args):
     """One step from `y` with `k1 = f(y)`: returns `(y1, k_last, error or None)`."""
-    ks = [k1]
-    for row in tab.a:
-        ks.append(f(_axpy(y, h, list(zip(row, ks))), args))
-    if tab.fsal:
-        # The last stage of an FSAL tableau is evaluated at y1 itself.
-        y1 = _axpy(y, h, list(zip(tab.a[-1], ks)))
-        k_last = ks[-1]
-    else:
-        y1 = _axpy(y, h, list(zip(tab.b, ks)))
-        k_last = None
-    err = (
-        None
-        if tab.b_error is None
-        else _axpy(tuple(jnp.zeros_like(v) for v in y), h, list(zip(tab.b_error, ks)))
-    )
-    return y1, k_last, err
+    return _rk_step(_as_field(f, args), tab, y, k1, h)
+
+
+def _sum_squares(err: Lanes, y0: Lanes, y1: Lanes, rtol, atol) -> Array:
+    """Per-lane sum over states of `(err / (atol + rtol max(|y0|, |y1|)))^2`."""
+    terms = [
+        jnp.square(e / (atol + rtol * jnp.maximum(jnp.abs(a), jnp.abs(b))))
+        for e, a, b in zip(err, y0, y1)
+    ]
+    return functools.reduce(jnp.add, terms)
 
 
 def error_norm(err: Lanes, y0: Lanes, y1: Lanes, rtol, atol) -> Array:
     """Per-lane RMS of `err / (atol + rtol max(|y0|, |y1|))` (diffrax's default norm)."""
-    total = sum(
-        jnp.square(e / (atol + rtol * jnp.maximum(jnp.abs(a), jnp.abs(b))))
-        for e, a, b in zip(err, y0, y1)
-    )
-    return jnp.sqrt(total / len(err))
+    return jnp.sqrt(_sum_squares(err, y0, y1, rtol, atol) / len(err))
 
 
 def initial_step(f, y0: Lanes, k0: Lanes, args, order: int, rtol, atol, span: Array) -> Array:
     """Hairer, Norsett & Wanner's starting step (II.4), per lane, capped at the span."""
-    scale = tuple(atol + rtol * jnp.abs(v) for v in y0)
-    n = len(y0)
-    d0 = jnp.sqrt(sum(jnp.square(v / s) for v, s in zip(y0, scale)) / n)
-    d1 = jnp.sqrt(sum(jnp.square(v / s) for v, s in zip(k0, scale)) / n)
+    return _hairer(_as_field(f, args), y0, k0, None, order, rtol, atol, span, len(y0))
+
+
+def _hairer(field, y0: Lanes, k0: Lanes, on, order: int, rtol, atol, span, n: int) -> Array:
+    """`initial_step` measured on the first `n` states (those in the error norm at the
+    start); `field` sees `on`."""
+    scale = tuple(atol + rtol * jnp.abs(v) for v in y0[:n])
+
+    def rms(v):
+        return jnp.sqrt(sum(jnp.square(a / s) for a, s in zip(v, scale)) / n)
+
+    d0, d1 = rms(y0), rms(k0)
     h0 = jnp.where((d0 < 1e-5) | (d1 < 1e-5), 1e-6, 0.01 * d0 / d1)
-    y1 = tuple(v + h0 * k for v, k in zip(y0, k0))
-    k1 = f(y1, args)
-    d2 = jnp.sqrt(sum(jnp.square((a - b) / s) for a, b, s in zip(k1, k0, scale)) / n) / h0
+    k1 = field(tuple(v + h0 * k for v, k in zip(y0, k0)), on)
+    d2 = rms(tuple(a - b for a, b in zip(k1, k0))) / h0
     dmax = jnp.maximum(d1, d2)
     h1 = jnp.where(
         dmax <= 1e-15,
@@ -151,6 +193,17 @@ class LaneResult(eqx.Module):
         return self.status == SweepStatus.OK
 
 
+class Quadratures(eqx.Module):
+    """Integrals that start during a solve: `integrate` appends `len(rates(y, args))`
+    states, 0 until each lane's time `start` and `d/dt = rates(y, args)` from there on
+    (in the error norm from there on too). Each lane lands a step exactly on its
+    `start`, so every step lies wholly before or after it."""
+
+    start: Float[Array, " N"]
+    rates: Callable[[Lanes, Any], Lanes] = eqx.field(static=True)
+    size: int = eqx.field(static=True)
+
+
 def _select(mask, new, old):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(mask, a, b), new, old)
 
@@ -171,9 +224,7 @@ def integrate(
     observed0: Any = None,
     bound: Float[Array, " N"] | None = None,
     bound_states: int | None = None,
-    status0: Int[Array, " N"] | None = None,
-    num_steps0: Int[Array, " N"] | None = None,
-    num_rejected0: Int[Array, " N"] | None = None,
+    quadratures: Quadratures | None = None,
 ) -> LaneResult:
     """Integrate the autonomous lane-wise ODE `dy/dt = f(y, args)` from `t0` to `t1`.
 
@@ -182,23 +233,25 @@ def integrate(
     - `f`: elementwise-over-lanes vector field on a tuple of `(N,)` arrays.
     - `y0`, `args`: initial state and (lane-batched) constants.
     - `t0`, `t1`: per-lane start and end times; each lane lands exactly on its `t1`.
-    - `method`: `"tsit5"` or `"dopri5"` (adaptive, per-lane I-controller, safety 0.9,
-      factors in [0.2, 10]) or `"rk4"` (fixed step `dt`, shortened to land on `t1`).
+    - `method`: `"tsit5"`, `"dopri5"` or `"dopri8"` (adaptive, per-lane I-controller,
+      safety 0.9, factors in [0.2, 10]) or `"rk4"` (fixed step `dt`, shortened to land
+      on `t1`).
     - `observe`: optional `observe(t, y, observed) -> observed`, called for every lane
-      after each accepted step (its result is kept only for lanes that stepped).
+      after each accepted step with the states of `y0` (its result is kept only for
+      lanes that stepped).
     - `bound`, `bound_states`: a lane whose first `bound_states` components (default
-      all) reach `max_i |y_i| > bound` after an accepted step stops there with status
-      `DIVERGED` (one max over the state per step: cheap next to the stages).
-    - `status0`, `num_steps0`, `num_rejected0`: the outcome of an earlier phase of the
-      same lanes: lanes not `OK` there keep their status and do not step; the step
-      counters continue from these, and `max_steps` bounds their total.
+      all of `y0`) reach `max_i |y_i| > bound` after an accepted step stops there with
+      status `DIVERGED` (one max over the state per step: cheap next to the stages).
+    - `quadratures`: optional `Quadratures`, integrals appended to the state from a
+      per-lane start time on (in the same loop, so one compiled step serves both).
 
     **Returns:**
 
-    A `LaneResult` whose `status` is a `SweepStatus` per lane: `OK` on reaching `t1`,
-    `NONFINITE` when the state or error estimate becomes non-finite, `DIVERGED` (see
-    `bound`), `MAX_STEPS` when `max_steps` attempts (counted from `num_steps0`) did not
-    reach `t1`; `num_steps <= max_steps` always.
+    A `LaneResult` whose `y` holds the states of `y0` followed by the quadratures, and
+    whose `status` is a `SweepStatus` per lane: `OK` on reaching `t1`, `NONFINITE` when
+    the state or error estimate becomes non-finite, `DIVERGED` (see `bound`),
+    `MAX_STEPS` when `max_steps` attempts did not reach `t1`; `num_steps <= max_steps`
+    always.
     """
     tab = tableau_of(method)
     adaptive = tab.b_error is not None
@@ -206,23 +259,30 @@ def integrate(
         if not adaptive:
             raise ValueError("dt is required for the fixed-step method 'rk4'")
         dt = 0.0
-    k0 = f(y0, args)
+    n = len(y0)
     span = t1 - t0
+    y = tuple(jnp.broadcast_to(v, span.shape) for v in y0)
+    if quadratures is None:
+        field = _as_field(f, args)
+        t_switch = None
+        on0 = None
+    else:
+        field = _as_field(f, args, quadratures.size, quadratures.rates)
+        y = y + tuple(jnp.zeros_like(span) for _ in range(quadratures.size))
+        # A start outside [t0, t1] is clipped: the integrals then cover the whole span
+        # or nothing.
+        t_switch = jnp.clip(quadratures.start, t0, t1)
+        on0 = t0 >= t_switch
+    k0 = field(y, on0)
+    n_all = len(y)
     h0 = (
-        initial_step(f, y0, k0, args, tab.error_order, rtol, atol, span)
+        _hairer(field, y, k0, on0, tab.error_order, rtol, atol, span, n)
         if adaptive
         else jnp.full_like(span, dt)
     )
     zero = jnp.zeros(span.shape, jnp.int32)
-    nsteps0 = zero if num_steps0 is None else num_steps0.astype(jnp.int32)
-    nrej0 = zero if num_rejected0 is None else num_rejected0.astype(jnp.int32)
     start = jnp.where(span > 0, _RUNNING, int(SweepStatus.OK)).astype(jnp.int32)
-    if status0 is not None:
-        start = jnp.where(status0 == int(SweepStatus.OK), start, status0).astype(jnp.int32)
-    start = jnp.where(
-        (start == _RUNNING) & (nsteps0 >= max_steps), int(SweepStatus.MAX_STEPS), start
-    ).astype(jnp.int32)
-    n_bound = len(y0) if bound_states is None else bound_states
+    n_bound = n if bound_states is None else bound_states
 
     def cond(c):
         return jnp.any(c[4] == _RUNNING)
@@ -230,13 +290,27 @@ def integrate(
     def body(c):
         t, h, y, k, status, nsteps, nrej, obs = c
         active = status == _RUNNING
-        # A step ending within 100 ulp of t1 lands on t1 (as diffrax clips): accumulated
-        # rounding must not leave a last step of 1e-16 s (e.g. rk4 with dt = 0.1 on [0, 1]).
-        last = t + h >= t1 - 100 * jnp.finfo(t.dtype).eps * jnp.abs(t1)
-        h_use = jnp.where(last, t1 - t, h)
-        y1, k_last, err = rk_step(f, tab, y, k, h_use, args)
+        if t_switch is None:
+            on, target = None, t1
+        else:
+            on = t >= t_switch
+            target = jnp.where(on, t1, t_switch)
+        # A step ending within 100 ulp of its target lands on it (as diffrax clips):
+        # accumulated rounding must not leave a last step of 1e-16 s (e.g. rk4 with
+        # dt = 0.1 on [0, 1]).
+        last = t + h >= target - 100 * jnp.finfo(t.dtype).eps * jnp.abs(target)
+        h_use = jnp.where(last, target - t, h)
+        # The FSAL stage at y1 is the next step's first: it sees the quadratures when
+        # this step ends on their start.
+        on_last = None if on is None else on | last
+        y1, k_last, err = _rk_step(field, tab, y, k, h_use, on, on_last)
         if err is not None:  # adaptive: the tableau has an embedded error estimate
-            en = error_norm(err, y, y1, rtol, atol)
+            total = _sum_squares(err[:n], y[:n], y1[:n], rtol, atol)
+            if on is None:
+                en = jnp.sqrt(total / n)
+            else:
+                q = _sum_squares(err[n:], y[n:], y1[n:], rtol, atol)
+                en = jnp.sqrt(jnp.where(on, (total + q) / n_all, total / n))
             accept = en <= 1.0
             fac = jnp.clip(0.9 * jnp.maximum(en, 1e-10) ** (-1.0 / tab.error_order), 0.2, 10.0)
             h_next = h_use * fac
@@ -244,29 +318,35 @@ def integrate(
         else:
             accept = jnp.ones_like(active)
             h_next = h
-            finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in y1]), axis=0)
+            finite = functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in y1])
         step = active & accept & finite
-        t_new = jnp.where(last, t1, t + h_use)
-        if not tab.fsal:
-            k_last = f(y1, args)
+        t_new = jnp.where(last, target, t + h_use)
+        if k_last is None:
+            k_last = field(y1, on_last)
         y = _select(step, y1, y)
         k = _select(step, k_last, k)
         if observe is not None:
-            obs = _select(step, observe(t_new, y, obs), obs)
+            obs = _select(step, observe(t_new, y[:n], obs), obs)
         t = jnp.where(step, t_new, t)
         nsteps = nsteps + active.astype(jnp.int32)
         status = jnp.where(active & ~finite, int(SweepStatus.NONFINITE), status)
-        status = jnp.where(step & last, int(SweepStatus.OK), status)
+        status = jnp.where(step & last & (target >= t1), int(SweepStatus.OK), status)
         if bound is not None:
             size = functools.reduce(jnp.maximum, [jnp.abs(v) for v in y[:n_bound]])
             status = jnp.where(step & (size > bound), int(SweepStatus.DIVERGED), status)
         status = jnp.where(
             (status == _RUNNING) & (nsteps >= max_steps), int(SweepStatus.MAX_STEPS), status
         )
+        if adaptive and on is not None:
+            # A step shortened to land on the quadratures' start says little about the
+            # step size after it: continue from the larger of its proposal and the step
+            # the controller had chosen before shortening it.
+            landed = step & last & ~on
+            h_next = jnp.where(landed, jnp.maximum(h_next, h), h_next)
         h = jnp.where(active, h_next, h)
         return t, h, y, k, status, nsteps, nrej + (active & ~accept).astype(jnp.int32), obs
 
-    init = (t0, h0, y0, k0, start, nsteps0, nrej0, observed0)
+    init = (t0, h0, y, k0, start, zero, zero, observed0)
     t, _, y, _, status, nsteps, nrej, obs = jax.lax.while_loop(cond, body, init)
     return LaneResult(y, obs, t, status, nsteps, nrej)
 

@@ -24,7 +24,7 @@ from ._sweep_store import SweepStore, flat_columns
 from ._types import ArrayInput
 from ._validation import check_devices, check_int, is_concrete
 
-_METHODS = ("tsit5", "dopri5", "rk4")
+_METHODS = ("tsit5", "dopri5", "dopri8", "rk4")
 # Means in `summary()`, over the OK trajectories only.
 _MEANS = ("l_final", "gain", "phase_deg", "rms_error", "convergence_time", "num_steps")
 
@@ -257,7 +257,7 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
     if not isinstance(method, str):
         raise TypeError(f"method must be a string, got {method!r}")
     if method not in _METHODS:
-        raise ValueError(f"method must be 'tsit5', 'dopri5' or 'rk4', got {method!r}")
+        raise ValueError(f"method must be 'tsit5', 'dopri5', 'dopri8' or 'rk4', got {method!r}")
     tol = {}
     for name, value in (("rtol", rtol), ("atol", atol)):
         tol[name] = _real_number(name, value)
@@ -341,7 +341,8 @@ def sweep(
     - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device.
     - `progress`: a progress bar on stderr.
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
-      (default) or `"dopri5"` with tolerances `rtol` (in (0, 1)) and `atol` (> 0, relative
+      (default), `"dopri5"` or `"dopri8"` (diffrax's eighth-order tableau: fewer,
+      dearer steps) with tolerances `rtol` (in (0, 1)) and `atol` (> 0, relative
       to each lane's stimulus amplitude `max |A_k|`, as the states scale with it), or fixed-step
       `"rk4"` with step `dt` (required there, in (0, t1); an error with the adaptive
       methods); `max_steps` bounds each trajectory's step attempts. With the default

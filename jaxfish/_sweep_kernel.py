@@ -1,8 +1,8 @@
 """The per-chunk computation of a sweep: integrate every lane and reduce it to metrics.
 
-Each lane runs in two phases with its own adaptive steps (`_lanes.integrate`):
-`[0, t_w]` and the steady-state window `[t_w, t1]`, which holds a whole number of
-stimulus periods. In the window the state is augmented with quadratures of `y r1`,
+Each lane runs from 0 to `t1` with its own adaptive steps (`_lanes.integrate`), landing
+a step on `t_w`, the start of the steady-state window `[t_w, t1]`, which holds a whole
+number of stimulus periods. In the window the state is augmented with quadratures of `y r1`,
 `y r2/w0` and `e^2` (and the same for the ideal loop), so that gain, phase and RMS error
 are exact integrals of the continuous solution (no sampling). The convergence time of
 `omega_hat` is tracked after every accepted step.
@@ -15,15 +15,13 @@ same.
 
 from __future__ import annotations
 
-from typing import Any
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._lanes import SweepStatus, as_lanes, integrate
+from ._lanes import Quadratures, SweepStatus, as_lanes, integrate
 from ._steady_state import steady_window
 from ._stimulus import Sine
 from ._system import layout_of, vector_field
@@ -58,11 +56,6 @@ def _quadrature_rates(y, args):
     r1, c1 = r[0], r[1] / stimulus.ideal_omega  # A sin, A cos of the stimulus phase
     e, e_ideal = r_hat[0] - y_fish, r1 - y_ideal
     return y_fish * r1, y_fish * c1, y_ideal * r1, y_ideal * c1, e * e, e_ideal * e_ideal
-
-
-def _augmented_field(y_aug, args):
-    y = y_aug[: len(y_aug) - NUM_QUADRATURES]
-    return vector_field(y, args) + _quadrature_rates(y, args)
 
 
 def _outside_band(y, args, band):
@@ -154,42 +147,27 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         t_w = steady_window(t1, stimulus.ideal_omega, settings.window_fraction)
     else:
         t_w = t1 * (1.0 - settings.window_fraction)
-    # Keyword arguments of `integrate` shared by both phases (of mixed types).
-    kw: dict[str, Any] = dict(
+    observe_step = _convergence_observer(args, settings.band, n)
+    lanes = as_lanes(y0)
+    conv0 = jnp.where(_outside_band(lanes, args, settings.band), jnp.inf, 0.0).astype(y0.dtype)
+    # One loop for the transient and the window: the quadratures start at t_w (one
+    # compiled step instead of two; each lane lands a step on its t_w).
+    second = integrate(
+        vector_field,
+        lanes,
+        args,
+        jnp.zeros_like(t1),
+        t1,
         method=settings.method,
         rtol=settings.rtol,
         atol=settings.atol * _amplitude_scale(stimulus),
         dt=settings.dt,
         max_steps=settings.max_steps,
         bound=_divergence_bound(stimulus, y0, settings.divergence_bound),
-        bound_states=n,  # the system's states, not the window's growing quadratures
-    )
-    observe_step = _convergence_observer(args, settings.band, n)
-    lanes = as_lanes(y0)
-    conv0 = jnp.where(_outside_band(lanes, args, settings.band), jnp.inf, 0.0).astype(y0.dtype)
-    first = integrate(
-        vector_field,
-        lanes,
-        args,
-        jnp.zeros_like(t1),
-        t_w,
+        bound_states=n,  # the system's states, not the window's quadratures
         observe=observe_step,
         observed0=conv0,
-        **kw,
-    )
-    zeros = tuple(jnp.zeros((n_lanes,), y0.dtype) for _ in range(NUM_QUADRATURES))
-    second = integrate(
-        _augmented_field,
-        first.y + zeros,
-        args,
-        t_w,
-        t1,
-        observe=observe_step,
-        observed0=first.observed,
-        status0=first.status,
-        num_steps0=first.num_steps,
-        num_rejected0=first.num_rejected,
-        **kw,
+        quadratures=Quadratures(t_w, _quadrature_rates, NUM_QUADRATURES),
     )
     y_final = jnp.stack(second.y[:n], axis=1)
     q = jnp.stack(second.y[n:])

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 from conftest import assert_allclose
+from scipy.integrate import solve_ivp
 
-from jaxfish._lanes import SweepStatus, integrate, rk_step, tableau_of
+from jaxfish._lanes import Quadratures, SweepStatus, integrate, rk_step, tableau_of
 
 # The integrator's lane codes are the sweep's.
 DONE, MAX_STEPS, NONFINITE = SweepStatus.OK, SweepStatus.MAX_STEPS, SweepStatus.NONFINITE
@@ -176,6 +177,148 @@ def test_one_step_local_orders(method):
     assert 5.8 < local_orders[-1] < 6.2, local_orders
 
 
+def _dop853(a, y0, t1, tol=1e-13):
+    """scipy's DOP853 on dy/dt = A y, lane by lane: the eighth-order reference."""
+    return np.stack(
+        [
+            solve_ivp(
+                lambda t, y, m=ai: m @ y, (0.0, t1), yi, method="DOP853", rtol=tol, atol=tol
+            ).y[:, -1]
+            for ai, yi in zip(a, y0)
+        ]
+    )
+
+
+def pendulum(y, w):
+    """x'' = -w^2 sin x: nonlinear, so the order conditions a linear problem cannot see
+    are exercised too."""
+    x, v = y
+    return (v, -w * w * jnp.sin(x))
+
+
+def test_dopri8_global_order_eight():
+    """Dopri8 (diffrax's tableau) with a constant step on the pendulum: halving the step
+    divides the global error against scipy's DOP853 (at 1e-14) by at least ~2^8. The
+    rates come out between 8 and 10 at these steps (the tableau's next-order error terms
+    are small), far above the 2^5 of the fifth-order methods."""
+    w = np.array([1.0, 1.5, 2.0])
+    y0 = np.array([[1.0, 0.0], [2.0, 0.5], [0.5, -1.0]])
+    t1 = 4.0
+    ref = np.stack(
+        [
+            solve_ivp(
+                lambda t, y, wi=wi: [y[1], -wi * wi * np.sin(y[0])],
+                (0.0, t1),
+                yi,
+                method="DOP853",
+                rtol=3e-14,
+                atol=1e-14,
+            ).y[:, -1]
+            for wi, yi in zip(w, y0)
+        ]
+    )
+    tab = tableau_of("dopri8")
+    assert tab.error_order == 8
+    errors = []
+    for steps in (8, 16, 32):
+        y = _lanes(y0)
+        h = _full(3, t1 / steps)
+        wj = jnp.asarray(w)
+        for _ in range(steps):
+            y, _, _ = rk_step(pendulum, tab, y, pendulum(y, wj), h, wj)
+        errors.append(np.max(np.abs(_stack(y) - ref)))
+    orders = _observed_order(errors)
+    assert np.all((orders > 7.8) & (orders < 10.5)), (orders, errors)
+    assert errors[-1] > 100 * 1e-14  # above the reference's own error
+
+
+@pytest.mark.parametrize("tol", (1e-6, 1e-10))
+def test_dopri8_adaptive_meets_tolerance_against_dop853(tol):
+    """Adaptive Dopri8 lanes on dy/dt = A y land on t1 within a small multiple of the
+    tolerance of scipy's DOP853, and need fewer steps than Tsit5 at the same tolerance."""
+    a = _matrices(4, seed=9)
+    y0 = np.random.default_rng(10).normal(size=(4, 3))
+    t1 = 3.0
+    kw = dict(rtol=tol, atol=tol)
+    res = integrate(
+        linear, _lanes(y0), jnp.asarray(a), _full(4, 0.0), _full(4, t1), method="dopri8", **kw
+    )
+    tsit = integrate(linear, _lanes(y0), jnp.asarray(a), _full(4, 0.0), _full(4, t1), **kw)
+    assert np.all(np.asarray(res.status) == DONE)
+    assert_allclose(res.t, np.full(4, t1), rtol=0, atol=0)
+    ref = _dop853(a, y0, t1)
+    scale = np.maximum(1.0, np.abs(ref))
+    assert np.max(np.abs(_stack(res.y) - ref) / scale) < 30 * tol
+    assert np.all(np.asarray(res.num_steps) < np.asarray(tsit.num_steps))
+
+
+# --------------------------------------------------------------------------------------
+# Quadratures that start during the solve
+
+
+def _oscillator_quadratures(w, start, method="tsit5", **kw):
+    """x^2 and x v from `start` on, for the oscillator from (1, 0); returns the result
+    and the (t, y) of every accepted step."""
+    n = w.size
+    observe, init = _recorder(4000)
+    res = integrate(
+        oscillator,
+        (jnp.ones(n), jnp.zeros(n)),
+        w,
+        _full(n, 0.0),
+        _full(n, 4.0),
+        method=method,
+        rtol=1e-10,
+        atol=1e-10,
+        observe=observe,
+        observed0=init(n, 2),
+        quadratures=Quadratures(start, lambda y, _: (y[0] * y[0], y[0] * y[1]), 2),
+        **kw,
+    )
+    return res, _unpack(res.observed)
+
+
+@pytest.mark.parametrize("method", (*ADAPTIVE, "dopri8"))
+def test_quadratures_from_their_start(method):
+    """The integrals of x^2 = cos^2 and x v = -w cos sin over [start, t1] match their
+    closed forms; each lane lands a step on its start; and up to the start the lane
+    takes bitwise the steps of a solve that stops there (the quadratures stay out of the
+    error norm until they start)."""
+    w = jnp.array([1.0, 2.0, 3.0])
+    start = jnp.array([1.0, 2.5, 0.0])
+    res, (count, ts, xs) = _oscillator_quadratures(w, start, method)
+    assert np.all(np.asarray(res.status) == DONE)
+    wn, s, t1 = np.asarray(w), np.asarray(start), 4.0
+
+    def cos2(t):
+        return t / 2 + np.sin(2 * wn * t) / (4 * wn)
+
+    want_x2 = cos2(t1) - cos2(s)
+    want_xv = -(np.sin(wn * t1) ** 2 - np.sin(wn * s) ** 2) / 2
+    assert_allclose(np.asarray(res.y[2]), want_x2, rtol=0, atol=1e-8)
+    assert_allclose(np.asarray(res.y[3]), want_xv, rtol=0, atol=1e-8)
+    observe, init = _recorder(4000)
+    for lane in range(2):
+        assert s[lane] in ts[lane, : count[lane]]
+    alone = integrate(
+        oscillator,
+        (jnp.ones(3), jnp.zeros(3)),
+        w,
+        _full(3, 0.0),
+        jnp.where(start > 0, start, 4.0),
+        method=method,
+        rtol=1e-10,
+        atol=1e-10,
+        observe=observe,
+        observed0=init(3, 2),
+    )
+    a_count, a_ts, a_xs = _unpack(alone.observed)
+    for lane in range(2):
+        k = a_count[lane]
+        np.testing.assert_array_equal(ts[lane, :k], a_ts[lane, :k])
+        np.testing.assert_array_equal(xs[lane, :k], a_xs[lane, :k])
+
+
 # --------------------------------------------------------------------------------------
 # Accuracy against tolerance
 
@@ -256,7 +399,7 @@ def test_sharp_transient_forces_rejections_and_meets_tolerance(method):
     assert np.all(err < 10 * 1e-8), err
 
 
-@pytest.mark.parametrize("method", (*ADAPTIVE, "rk4"))
+@pytest.mark.parametrize("method", (*ADAPTIVE, "dopri8", "rk4"))
 def test_lanes_are_independent_bitwise(method):
     """A lane gives bitwise the same result whatever lanes share its batch and wherever
     it sits in it, including next to stiff lanes that keep the loop running (and reject
@@ -325,7 +468,7 @@ def test_max_steps(method):
     assert_allclose(np.asarray(res.y[0])[[0, 2]], np.cos([1.0, 2.0]), rtol=0, atol=tol)
 
 
-@pytest.mark.parametrize("method", (*ADAPTIVE, "rk4"))
+@pytest.mark.parametrize("method", (*ADAPTIVE, "dopri8", "rk4"))
 def test_blow_up_is_nonfinite(method):
     """y' = y^2 from y(0) = 1 blows up at t = 1: that lane stops NONFINITE near t = 1;
     the lane with y(0) = 0.1 (blow-up at t = 10) finishes at t = 2."""
