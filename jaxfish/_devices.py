@@ -15,6 +15,8 @@ processes receive the whole result by one all-gather (gloo on CPU).
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -42,9 +44,24 @@ def _chunk_program(model, identifier, stimulus, theta0, r_hat0, dynamic, static)
     return run_chunk(model, identifier, stimulus, y0, eqx.combine(dynamic, static))
 
 
-# Plain jax.jit (not eqx.filter_jit, whose call returned only after the computation had
-# finished): the call returns at once, so the devices' shares run concurrently.
-_run_chunk = jax.jit(_chunk_program, static_argnums=6)
+_LANES = jax.sharding.PartitionSpec("lanes")
+_REPLICATED = jax.sharding.PartitionSpec()
+
+
+@functools.cache
+def _run_sharded(mesh, static):
+    """The chunk program over `mesh`: each device runs `_chunk_program` on its share of
+    the lanes (no collectives), all in one compiled SPMD program."""
+
+    def program(model, identifier, stimulus, theta0, r_hat0, dynamic):
+        return _chunk_program(model, identifier, stimulus, theta0, r_hat0, dynamic, static)
+
+    specs = (_LANES,) * 5 + (_REPLICATED,)
+    # check_vma=False: lanes never meet, so there is no replication to track (the loop's
+    # freshly made constants would otherwise need casting to "varying" one by one).
+    return jax.jit(
+        jax.shard_map(program, mesh=mesh, in_specs=specs, out_specs=_LANES, check_vma=False)
+    )
 
 
 def default_devices() -> tuple:
@@ -99,14 +116,17 @@ class ShardedRunner:
         pad = np.concatenate([np.arange(n), np.full(total - n, n - 1)])
         deal = np.concatenate([np.arange(k, total, d) for k in range(d)])
         lanes = jax.tree_util.tree_map(np.asarray, lanes)
-        pending = []
-        for i in self._mine:  # asynchronous dispatch: the devices run concurrently
-            rows = pad[deal[i * per : (i + 1) * per]]
-            part = jax.tree_util.tree_map(lambda x: x[rows] if eqx.is_array(x) else x, lanes)
-            part = jax.device_put(part, self.devices[i])
-            dynamic, static = eqx.partition(self.settings, eqx.is_array)
-            pending.append(_run_chunk(*part, jax.device_put(dynamic, self.devices[i]), static))
-        local = {k: np.concatenate([np.asarray(p[k]) for p in pending]) for k in pending[0]}
+        # This process's devices' shares, one after the other, as one array sharded over
+        # them: one program compiled once for all of them (a program per device would be
+        # compiled once per device), each device running its own share's while loop.
+        rows = np.concatenate([pad[deal[i * per : (i + 1) * per]] for i in self._mine])
+        part = jax.tree_util.tree_map(lambda x: x[rows] if eqx.is_array(x) else x, lanes)
+        mesh = jax.sharding.Mesh(np.array([self.devices[i] for i in self._mine]), ("lanes",))
+        dynamic, static = eqx.partition(self.settings, eqx.is_array)
+        part = jax.device_put(part, jax.sharding.NamedSharding(mesh, _LANES))
+        dynamic = jax.device_put(dynamic, jax.sharding.NamedSharding(mesh, _REPLICATED))
+        result = _run_sharded(mesh, static)(*part, dynamic)
+        local = {k: np.asarray(v) for k, v in result.items()}
         out = local
         if self.multiprocess:
             gathered = multihost_utils.process_allgather(local, tiled=False)
