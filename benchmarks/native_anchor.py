@@ -61,6 +61,7 @@ import baselines as bl  # noqa: E402
 import sweep_throughput as st  # noqa: E402
 
 TEMPLATE = HERE / "native" / "anchor.c.in"
+JAXFISH_METHODS = ("tsit5", "dopri8")
 NATIVE_TOLS = (1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10)
 N_CONST = 18  # columns of baselines._constants
 
@@ -355,48 +356,39 @@ def check_field(kernel: NativeKernel, p: dict, seed: int = 1) -> float:
     return float(np.max(np.abs(got - ref) / (1.0 + np.abs(ref))))
 
 
-def _lanes_tableau(tab: Tableau):
-    """`tab` as a `jaxfish._lanes.Tableau`, so jaxfish's engine can run it too."""
-    from jaxfish import _lanes
-
-    b = tab.a[-1] + (0.0,)
-    return _lanes.Tableau(tab.a, b, tab.b_error, error_order=tab.order, fsal=True)
-
-
 def check_algorithm(kernel: NativeKernel, p: dict, tol: float) -> dict:
-    """The C kernel against `jaxfish._lanes.integrate` (the sweep's engine) on the same
-    problem and tableau: max |y_final difference| and how many lanes took a different step
-    count. The engine knows Tsit5 but not Dopri8; for Dopri8 its tableau lookup is
-    patched, for this call only, to return diffrax's Dopri8 tableau."""
-    from unittest import mock
-
+    """The C kernel against `jaxfish._lanes.integrate` (the sweep's engine) with the same
+    method on the same problem: max |y_final difference| and how many lanes took a
+    different step count. The tableaus are checked equal first."""
     import jax.numpy as jnp
 
     from jaxfish import _lanes
     from jaxfish._system import vector_field
 
+    name = kernel.tableau.name
+    engine = _lanes.tableau_of(name)
+    if engine.a != kernel.tableau.a or engine.b_error != kernel.tableau.b_error:
+        raise AssertionError(f"{name}: the anchor's tableau is not the engine's")
     args, _ = _jaxfish_args(p)
     y0 = bl.initial_state(p)
     n = y0.shape[0]
-    tab = _lanes_tableau(kernel.tableau)
-    with mock.patch.object(_lanes, "tableau_of", lambda method: tab):
-        res = _lanes.integrate(
-            vector_field,
-            _lanes.as_lanes(jnp.asarray(y0)),
-            args,
-            jnp.zeros(n),
-            jnp.full(n, bl.T_FINAL),
-            method=kernel.tableau.name,
-            rtol=tol,
-            atol=tol,
-        )
+    res = _lanes.integrate(
+        vector_field,
+        _lanes.as_lanes(jnp.asarray(y0)),
+        args,
+        jnp.zeros(n),
+        jnp.full(n, bl.T_FINAL),
+        method=name,
+        rtol=tol,
+        atol=tol,
+    )
     ref = np.stack([np.asarray(v) for v in res.y], axis=1)
     got = kernel.final(p, tol)
     steps = kernel.last_stats["num_steps"]
     return {
         "lanes": n,
         "tol": tol,
-        "jaxfish_all_done": bool(np.all(np.asarray(res.status) == _lanes.DONE)),
+        "jaxfish_all_done": bool(np.all(np.asarray(res.status) == _lanes.SweepStatus.OK)),
         "max_abs_diff": float(np.max(np.abs(got - ref))),
         "lanes_with_other_step_count": int(np.sum(steps != np.asarray(res.num_steps))),
         "mean_steps_native": float(steps.mean()),
@@ -455,21 +447,39 @@ def jaxfish_steps(p: dict, setting) -> np.ndarray:
     return np.asarray(res.num_steps)
 
 
+def jaxfish_compile_s(p: dict, setting) -> float:
+    """Compile time of jaxfish's sweep program for this workload's chunk shape: with JAX's
+    caches cleared, the first call on one chunk (512 lanes, the shape every chunk of the
+    full run has) minus a warm call on it. Includes tracing; no persistent cache is used
+    (the benchmark never turns it on)."""
+    import jax
+
+    sub = bl.subset_problem(p, np.arange(min(512, p["k1"].shape[0])))
+    jax.clear_caches()
+    t0 = time.perf_counter()
+    st.jaxfish_final(sub, setting)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    st.jaxfish_final(sub, setting)
+    return max(first - (time.perf_counter() - t0), 0.0)
+
+
 def _table(results: dict, base: str | None) -> str:
+    """One row per method; times relative to the native anchor `base` (wall and CPU)."""
     ref = results[base]["warm_min_s"] if base else float("nan")
     ref_cpu = results[base]["cpu_s"] if base else float("nan")
     head = (
-        f"{'method':34s} {'setting':>18s} {'max err':>9s} {'warm (s)':>9s} {'first (s)':>9s} "
-        f"{'CPU/wall':>8s} {'GFLOP/s':>8s} {'steps/traj':>10s} {'/ jaxfish':>9s} "
-        f"{'CPU / jaxfish':>13s}"
+        f"{'method':34s} {'setting':>18s} {'max err':>9s} {'warm (s)':>9s} {'compile (s)':>11s} "
+        f"{'CPU/wall':>8s} {'GFLOP/s':>8s} {'steps/traj':>10s} {'/ anchor':>9s} "
+        f"{'CPU / anchor':>12s}"
     )
     lines = [head]
     for name, r in sorted(results.items(), key=lambda kv: kv[1]["warm_min_s"]):
         lines.append(
             f"{name:34s} {r['setting']!s:>18s} {r['error']:9.2e} {r['warm_min_s']:9.3f} "
-            f"{r['first_call_s']:9.2f} {r['cpu_per_wall']:8.2f} {r['gflops']:8.1f} "
+            f"{r['compile_s']:11.2f} {r['cpu_per_wall']:8.2f} {r['gflops']:8.1f} "
             f"{r['mean_steps']:10.0f} {r['warm_min_s'] / ref:9.2f} "
-            f"{r['cpu_s'] / ref_cpu:13.2f}"
+            f"{r['cpu_s'] / ref_cpu:12.2f}"
         )
     return "\n".join(lines)
 
@@ -569,10 +579,8 @@ def main(argv=None) -> dict:
             candidates[name] = (fn, list(NATIVE_TOLS))
             kernel_of[name] = k
     if not args.no_jaxfish:
-        candidates["jaxfish sweep (tsit5)"] = (
-            st.jaxfish_final,
-            [("tsit5", t) for t in st.TOLS],
-        )
+        for m in JAXFISH_METHODS:
+            candidates[f"jaxfish sweep ({m})"] = (st.jaxfish_final, [(m, t) for t in st.TOLS])
     log("accuracy matching (cheapest setting with max |x - ref| <= 1e-6 on all N):")
     results = st.choose_and_time(candidates, p, idx, ref, args.repeats, log)
     if args.rounds:
@@ -590,20 +598,34 @@ def main(argv=None) -> dict:
             r["threads"] = stats["threads"]
             r["failed"] = stats["num_failed"]
         else:
-            m = "tsit5"
+            m = r["setting"][0]
             steps = jaxfish_steps(p, r["setting"])
             stats = {"num_steps": steps, "num_rejected": None}
-            r["flops_per_step"] = flops_per_step(tableau("tsit5"))
+            r["flops_per_step"] = flops_per_step(tableau(m))
+            r["compile_s"] = jaxfish_compile_s(p, r["setting"])
         r["gflops"] = _row_flops(tableau(m), stats) / r["warm_min_s"] / 1e9
         r["mean_steps"] = float(stats["num_steps"].mean())
-    base = "jaxfish sweep (tsit5)" if "jaxfish sweep (tsit5)" in results else None
+    # The anchor: the fastest native SIMD kernel (Dopri8 where it was built).
+    simd = [k for k in results if k.startswith("C SIMD")]
+    base = min(simd, key=lambda k: results[k]["warm_min_s"]) if simd else None
     for r in results.values():
         # CPU seconds of the fastest call: less sensitive than wall time to other processes
         # taking the cores, which favours short runs (they more often catch a quiet moment).
         r["cpu_s"] = r["cpu_per_wall"] * r["warm_min_s"]
     for r in results.values():
-        r["ratio_to_jaxfish"] = r["warm_min_s"] / results[base]["warm_min_s"] if base else None
-        r["cpu_ratio_to_jaxfish"] = r["cpu_s"] / results[base]["cpu_s"] if base else None
+        r["ratio_to_anchor"] = r["warm_min_s"] / results[base]["warm_min_s"] if base else None
+        r["cpu_ratio_to_anchor"] = r["cpu_s"] / results[base]["cpu_s"] if base else None
+    jax_rows = [k for k in results if k.startswith("jaxfish")]
+    summary = {"anchor": base}
+    if jax_rows:
+        best = min(jax_rows, key=lambda k: results[k]["warm_min_s"])
+        summary.update(
+            jaxfish=best,
+            jaxfish_warm_s=results[best]["warm_min_s"],
+            jaxfish_compile_s=results[best]["compile_s"],
+            ratio_to_anchor=results[best]["ratio_to_anchor"],
+            cpu_ratio_to_anchor=results[best]["cpu_ratio_to_anchor"],
+        )
     out = {
         "machine": machine(kernels),
         "load_average_start": load_start,
@@ -613,9 +635,11 @@ def main(argv=None) -> dict:
         "reference_vs_dop853": gap,
         "checks": checks,
         "results": results,
+        "summary": summary,
     }
     if results:
         log("\n" + _table(results, base))
+        log(json.dumps(summary))
     log(f"load average (1, 5, 15 min): start {load_start}, end {out['load_average_end']}")
     if args.json:
         print(json.dumps(out, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))

@@ -141,6 +141,7 @@ def _methods(skip: set[str]) -> dict:
     methods = {
         "jaxfish sweep (tsit5)": (jaxfish_final, [("tsit5", t) for t in TOLS]),
         "jaxfish sweep (dopri5)": (jaxfish_final, [("dopri5", t) for t in TOLS]),
+        "jaxfish sweep (dopri8)": (jaxfish_final, [("dopri8", t) for t in TOLS]),
         "numba dopri5": (lambda p, t: bl.numba_dopri5_final(p, t, t)[0][:, x], list(TOLS)),
         "numba rk4": (lambda p, dt: bl.numba_rk4_final(p, dt)[:, x], list(RK4_DTS)),
         "torchode dopri5": (lambda p, t: bl.torchode_final(p, t, t)[:, x], list(TOLS)),
