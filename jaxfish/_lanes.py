@@ -7,6 +7,11 @@ a tuple of `(N,)` arrays (one per state component, "struct of arrays"), the stag
 unrolled, and everything in a step is elementwise over lanes, so XLA fuses a whole step
 into a few vectorised loops instead of the per-stage loop of a generic solver.
 
+A stacked `(n, N)` state was tried and is slower: XLA then splits each stage into
+as many kernels and adds the concatenations. Integrals that start during a solve (the
+sweep's steady-state window) are extra states of the same loop (`Quadratures`), so one
+compiled step serves the whole solve.
+
 The vector field is applied to the lane tuple directly: jaxfish's model code is
 elementwise, so the same function that describes one system runs the whole batch
 without `vmap` and its reshapes. `diffrax.diffeqsolve` under `jax.vmap` runs the same
