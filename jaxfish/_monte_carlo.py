@@ -92,7 +92,7 @@ def _check_key(key):
     raise TypeError(f"key must be a JAX PRNG key (jax.random.key(seed)), got {type(key).__name__}")
 
 
-def sample_parameters(key, n: int, ranges: dict | None = None) -> dict[str, np.ndarray]:
+def sample_parameters(n: int, ranges: dict | None = None, *, key) -> dict[str, np.ndarray]:
     """Draw `n` samples: scalars `(n,)`, `Am`, `Q` `(n, 2, 2)`, `r_hat0` `(n, 2)`.
 
     Sample `i` uses `fold_in(key, i)`, split once per quantity, so it does not depend on
@@ -230,10 +230,10 @@ def _run(s, idx_all, program, size, store, progress, desc):
 
 
 def monte_carlo_stability(
-    key,
     n: int,
     ranges: dict | None = None,
     *,
+    key,
     t1: float = 60.0,
     extend: float = 4.0,
     extensions: int = 2,
@@ -253,9 +253,9 @@ def monte_carlo_stability(
 
     **Arguments:**
 
-    - `key`: a JAX PRNG key (required: results are reproducible from it).
     - `n`: number of samples.
     - `ranges`: overrides of `DEFAULT_RANGES` (keys and meanings documented there).
+    - `key`: a JAX PRNG key, keyword-only and required (results are reproducible from it).
     - `t1`, `sample_hz`: duration (s) and sampling rate (Hz) of the saved signals.
     - `extend`, `extensions`: samples without a clean fit window for `nu` or `|l|` within
       `t1` (slow identifiers) are simulated again over `extend * t1` and measured there,
@@ -292,7 +292,7 @@ def monte_carlo_stability(
     if not isinstance(progress, bool):
         raise TypeError(f"progress must be a bool, got {progress!r}")
     devices = check_devices(devices)
-    s = sample_parameters(_check_key(key), n, ranges)
+    s = sample_parameters(n, ranges, key=_check_key(key))
     model, ident, stim = sample_modules(s)
     lam = -np.asarray(spectral_abscissa_batched(model, TWO_PI * s["freq_hz"]))
     size = -(-chunk_size // len(devices)) * len(devices)

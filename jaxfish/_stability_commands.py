@@ -105,8 +105,8 @@ def _mc_section(args, out: pathlib.Path):
 
     t = time.perf_counter()
     res = monte_carlo_stability(
-        jax.random.key(args.seed),
         args.n,
+        key=jax.random.key(args.seed),
         t1=args.t1,
         chunk_size=args.chunk_size,
         out=out / "monte_carlo",
@@ -161,7 +161,7 @@ def _search_section(args, res) -> dict:
 
         def run(kwargs=kwargs):
             rep = worst_case_search(
-                jax.random.key(args.seed + 1),
+                key=jax.random.key(args.seed + 1),
                 steps=args.search_steps,
                 t1=args.t1,
                 callback=progress,

@@ -33,7 +33,10 @@ import optax
 
 from ._assumptions import identifier_floquet_rate
 from ._frequency import closed_loop_matrix
+from ._identifier import AdaptiveIdentifier
+from ._model import TrackingModel
 from ._monte_carlo import (
+    DEFAULT_RANGES,
     TWO_PI,
     _check_key,
     check_ranges,
@@ -42,33 +45,53 @@ from ._monte_carlo import (
     series_of_trajectory,
 )
 from ._monte_carlo_result import fit_decay_rate
-from ._simulate import simulate
+from ._simulate import DEFAULT_THETA0, simulate
 from ._stability import check_devices, spectral_abscissa_batched
+from ._stimulus import Sine
 from ._validation import check_int, check_positive
 
 SEARCH_NAMES = ("k1", "k2", "k3", "k4", "zeta", "tau", "gamma", "freq_hz", "amplitude", "theta0")
-# Coordinates not searched: the jaxfish defaults (Am = [[-4, 1], [-4, -4]], Q = I).
-FIXED = dict(
-    k1=3.037,
-    k2=1.395,
-    k3=2.297,
-    k4=2.0,
-    zeta=0.1,
-    tau=0.0918,
-    gamma=200.0,
-    am_a=4.0,
-    am_b=4.0,
-    am_c=4.0,
-    q_diag=float(np.sqrt(0.9)),
-    q_offdiag=0.0,
-    q_eps=0.1,
-    freq_hz=0.55,
-    amplitude=1.0,
-    phase=0.3,
-    theta0=-((TWO_PI * 0.1) ** 2),
-    u1=1.0,
-    u2=-1.0,
-)
+# Where the unsearched coordinates sit that no module default fixes: the identifier's
+# tuning frequency, a phase and an r_hat0 offset away from the degenerate zero.
+_SEARCH_FREQ_HZ, _SEARCH_PHASE, _SEARCH_U = 0.55, 0.3, (1.0, -1.0)
+
+
+@functools.cache
+def _default_point() -> tuple[tuple[str, float], ...]:
+    # Read from the modules themselves, so a changed default changes the search with it
+    # (computed on first use: import must not create arrays before the user configures JAX).
+    model, ident = TrackingModel(), AdaptiveIdentifier()
+    am = np.asarray(ident.Am, dtype=float)
+    if am[0, 1] != 1.0:
+        raise ValueError(f"the search box needs Am[0, 1] = 1, the default Am is {am.tolist()}")
+    q_eps = DEFAULT_RANGES["q_eps"][0]
+    low = np.linalg.cholesky(np.asarray(ident.Q, dtype=float) - q_eps * np.eye(2))
+    if not np.isclose(low[0, 0], low[1, 1], rtol=1e-12, atol=0):
+        raise ValueError("the search box needs Q - q_eps I with equal Cholesky diagonals")
+    point = {k: float(getattr(model, k)) for k in ("k1", "k2", "k3", "k4", "zeta", "tau")}
+    point.update(
+        gamma=float(ident.gamma),
+        am_a=float(-am[0, 0]),
+        am_b=float(-am[1, 0]),
+        am_c=float(-am[1, 1]),
+        q_diag=float(low[0, 0]),
+        q_offdiag=float(low[1, 0]),
+        q_eps=q_eps,
+        freq_hz=_SEARCH_FREQ_HZ,
+        amplitude=float(Sine(_SEARCH_FREQ_HZ).amplitude),
+        phase=_SEARCH_PHASE,
+        theta0=float(DEFAULT_THETA0),
+        u1=_SEARCH_U[0],
+        u2=_SEARCH_U[1],
+    )
+    return tuple(point.items())
+
+
+def default_point() -> dict[str, float]:
+    """The box point of the jaxfish defaults (`TrackingModel()`, `AdaptiveIdentifier()`,
+    `Sine`'s amplitude, `simulate`'s theta0) at 0.55 Hz: the coordinates a search keeps
+    fixed."""
+    return dict(_default_point())
 
 
 def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1e3, min_points=20):
@@ -159,8 +182,8 @@ def _grad_program(devices, names, objective, t1, num_ts, rtol, atol, max_steps, 
 
 
 def worst_case_search(
-    key,
     *,
+    key,
     objective: str = "rate",
     names: tuple[str, ...] = SEARCH_NAMES,
     ranges: dict | None = None,
@@ -183,12 +206,12 @@ def worst_case_search(
 
     **Arguments:**
 
-    - `key`: JAX PRNG key for the random starting points (required).
+    - `key`: JAX PRNG key for the random starting points (keyword-only, required).
     - `objective`: `"rate"` (minimise the `|l|` decay rate), `"ratio"` (minimise it over
       `min(lambda, nu)`) or `"convergence_time"` (maximise the smoothed time outside the
       2% band). All keep `lambda >= 0.02` by a penalty.
     - `names`: box coordinates searched (keys of `DEFAULT_RANGES`); the others keep
-      `FIXED` (the jaxfish defaults). `ranges`: overrides of the box.
+      `default_point()` (the jaxfish defaults). `ranges`: overrides of the box.
     - `starts`: random starts, uniform in the inner 90% of the box; `init`: instead, a
       list of coordinate dicts (e.g. Monte Carlo samples' `row(i)`), whose unsearched
       coordinates are also kept.
@@ -236,12 +259,12 @@ def worst_case_search(
         raise TypeError(f"callback must be callable or None, got {type(callback).__name__}")
     lo = jnp.array([box[k][0] for k in names])
     hi = jnp.array([box[k][1] for k in names])
-    points = _starting_points(key, names, box, starts, init)
+    points = _starting_points(names, box, starts, init, key=key)
     n_starts = len(points)
     devices = check_devices(devices)
     size = -(-n_starts // len(devices)) * len(devices)
     points += [points[-1]] * (size - n_starts)
-    fixed = {k: jnp.asarray([p[k] for p in points]) for k in FIXED}
+    fixed = {k: jnp.asarray([p[k] for p in points]) for k in default_point()}
     frac = np.array(
         [[(p[k] - box[k][0]) / (box[k][1] - box[k][0]) for k in names] for p in points]
     ).clip(0.02, 0.98)
@@ -271,14 +294,17 @@ def worst_case_search(
     return _report(names, lo, hi, points[:n_starts], *best, objective, settings)
 
 
-def _starting_points(key, names, box, starts, init) -> list[dict]:
+def _starting_points(names, box, starts, init, *, key) -> list[dict]:
     if init is not None:
-        return [{k: float(np.asarray(p[k])) for k in FIXED} for p in init]
+        return [{k: float(np.asarray(p[k])) for k in default_point()} for p in init]
     frac = np.asarray(
         jax.random.uniform(_check_key(key), (starts, len(names)), minval=0.05, maxval=0.95)
     )
     return [
-        {**FIXED, **{k: box[k][0] + (box[k][1] - box[k][0]) * f[i] for i, k in enumerate(names)}}
+        {
+            **default_point(),
+            **{k: box[k][0] + (box[k][1] - box[k][0]) * f[i] for i, k in enumerate(names)},
+        }
         for f in frac
     ]
 

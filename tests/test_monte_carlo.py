@@ -40,7 +40,7 @@ def mc_out(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def mc(mc_out):
-    return monte_carlo_stability(jax.random.key(7), out=str(mc_out), **RUN)
+    return monte_carlo_stability(key=jax.random.key(7), out=str(mc_out), **RUN)
 
 
 def test_fit_decay_rate_on_known_signals():
@@ -74,7 +74,7 @@ def test_window_rate_in_jax_matches_numpy(mc):
 
 def test_sampling_is_reproducible_prefix_stable_and_in_range():
     key = jax.random.key(3)
-    a, b = sample_parameters(key, 64), sample_parameters(key, 300)
+    a, b = sample_parameters(64, key=key), sample_parameters(300, key=key)
     for k in a:
         assert_allclose(a[k], b[k][:64], rtol=0, atol=0, err_msg=k)
     # Sample i is drawn from fold_in(key, i) split once per quantity, independently.
@@ -83,7 +83,7 @@ def test_sampling_is_reproducible_prefix_stable_and_in_range():
     lo, hi = DEFAULT_RANGES["k4"]
     k4 = jax.random.uniform(keys[names.index("k4")], (), minval=lo, maxval=hi)
     assert_allclose(b["k4"][280], k4, rtol=0, atol=0)
-    c = sample_parameters(jax.random.key(4), 64)
+    c = sample_parameters(64, key=jax.random.key(4))
     assert not np.allclose(a["k4"], c["k4"])
     for k, (lo, hi) in DEFAULT_RANGES.items():
         if k in b:
@@ -122,7 +122,19 @@ def test_monte_carlo_rejects_bad_input(kwargs, err, match):
     args = dict(key=jax.random.key(0), n=4, progress=False)
     args.update(kwargs)
     with pytest.raises(err, match=match):
-        monte_carlo_stability(args.pop("key"), args.pop("n"), **args)
+        monte_carlo_stability(**args)
+
+
+def test_keys_are_keyword_only_and_required():
+    # A positional key would silently become `n` or a range: refused by the signature.
+    with pytest.raises(TypeError):
+        monte_carlo_stability(jax.random.key(0), 4, progress=False)  # type: ignore[misc]
+    with pytest.raises(TypeError, match="key"):
+        monte_carlo_stability(4, progress=False)  # type: ignore[call-arg]
+    with pytest.raises(TypeError):
+        worst_case_search(jax.random.key(0), steps=1)  # type: ignore[misc]
+    with pytest.raises(TypeError, match="key"):
+        worst_case_search(steps=1)  # type: ignore[call-arg]
 
 
 def test_floquet_rate_matches_scipy_monodromy():
@@ -197,11 +209,11 @@ def test_monte_carlo_resumes_from_out(mc, mc_out, monkeypatch):
         raise AssertionError("a finished chunk was recomputed")
 
     monkeypatch.setattr(_monte_carlo, "_simulate_chunk", boom)
-    again = monte_carlo_stability(jax.random.key(7), out=str(mc_out), **RUN)
+    again = monte_carlo_stability(key=jax.random.key(7), out=str(mc_out), **RUN)
     for k in ("rate_l", "nu", "lam", "convergence_time", "t1_used"):
         assert_allclose(again.metrics[k], mc.metrics[k], rtol=0, atol=0, err_msg=k)
     with pytest.raises(ValueError, match="different"):
-        monte_carlo_stability(jax.random.key(8), out=str(mc_out), **RUN)
+        monte_carlo_stability(key=jax.random.key(8), out=str(mc_out), **RUN)
 
 
 def test_monte_carlo_figures_and_csv(mc, tmp_path):
@@ -219,7 +231,7 @@ def test_monte_carlo_figures_and_csv(mc, tmp_path):
 @pytest.mark.slow
 def test_worst_case_search_improves_and_is_checked():
     rep = worst_case_search(
-        jax.random.key(2),
+        key=jax.random.key(2),
         objective="rate",
         starts=2,
         steps=4,

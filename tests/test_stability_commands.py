@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from jaxfish import _stability_commands as sc
-from jaxfish._worst_case import FIXED, check_point
+from jaxfish._worst_case import check_point, default_point
 
 
 def _args(tmp_path, **kw):
@@ -52,7 +52,7 @@ class _FakeResult:
     }
 
     def row(self, i):
-        return dict(FIXED)
+        return dict(default_point())
 
 
 def _fake_phases(monkeypatch, calls):
@@ -72,7 +72,7 @@ def _fake_phases(monkeypatch, calls):
     monkeypatch.setattr(sc, "_map_section", fake_map)
     monkeypatch.setattr(sc, "_mc_section", fake_mc)
     monkeypatch.setattr(
-        "jaxfish._worst_case.worst_case_search", lambda key, **kw: fake_search(**kw)
+        "jaxfish._worst_case.worst_case_search", lambda *, key, **kw: fake_search(**kw)
     )
 
 
@@ -108,7 +108,7 @@ def test_a_failed_phase_is_reported_and_the_rest_still_runs(tmp_path, monkeypatc
     else:  # the search returns, but its check is flagged as failed
         monkeypatch.setattr(
             "jaxfish._worst_case.worst_case_search",
-            lambda key, **kw: {
+            lambda *, key, **kw: {
                 "check": {"ratio": math.nan, "rate_l": math.nan, "success": False},
                 "history": [[math.nan]],
             },
@@ -157,7 +157,7 @@ def test_bad_options_name_the_option(tmp_path, change, match):
 def test_check_point_flags_a_solve_out_of_steps():
     """The failure of `jaxfish stability --n 64`: the check's solve ran out of steps and
     raised. Now it is flagged, with NaN rates, and the shorter horizons are kept."""
-    point = dict(FIXED, freq_hz=0.3)
+    point = dict(default_point(), freq_hz=0.3)
     rep = check_point(point, t1=2.0, max_steps=20, extensions=1)
     assert rep["success"] is False and "max_steps" in rep["error"]
     assert math.isnan(rep["rate_l"]) and math.isnan(rep["ratio"]) and rep["meets"] is False
@@ -183,3 +183,24 @@ def test_command_completes_and_prints_strict_json(tmp_path, n, seed):
     assert result["monte_carlo"]["seed"] == seed and result["errors"] == []
     for phase in ("[1/3]", "[2/3]", "[3/3]", "worst case (slowest_rate): step 1/1"):
         assert phase in proc.stderr
+
+
+def test_default_point_is_the_modules_defaults():
+    """The search's fixed coordinates rebuild exactly the default modules (not a copy)."""
+    import jax.numpy as jnp
+
+    import jaxfish as jf
+    from jaxfish._monte_carlo import complete_sample, sample_modules
+
+    point = default_point()
+    model, ident, stim = sample_modules(
+        complete_sample({k: jnp.asarray(v) for k, v in point.items()})
+    )
+    default_model, default_ident = jf.TrackingModel(), jf.AdaptiveIdentifier()
+    for name in ("k1", "k2", "k3", "k4", "zeta", "tau"):
+        assert float(getattr(model, name)) == float(getattr(default_model, name)), name
+    np.testing.assert_allclose(ident.Am, default_ident.Am, rtol=0, atol=0)
+    np.testing.assert_allclose(ident.Q, default_ident.Q, rtol=0, atol=1e-15)
+    assert float(ident.gamma) == float(default_ident.gamma)
+    assert float(stim.amplitude) == float(jf.Sine(0.55).amplitude)
+    assert point["theta0"] == -((2 * np.pi * 0.1) ** 2)
