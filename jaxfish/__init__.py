@@ -94,4 +94,8 @@ from ._sum_of_sines import (
     sum_of_sines_response as sum_of_sines_response,
 )
 from ._sweep import SweepResult as SweepResult, sweep as sweep
-from ._worst_case import worst_case_search as worst_case_search
+from ._worst_case import (
+    PointCheck as PointCheck,
+    WorstCaseResult as WorstCaseResult,
+    worst_case_search as worst_case_search,
+)

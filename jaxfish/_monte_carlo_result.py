@@ -143,42 +143,6 @@ def two_mode_rate(lam: float, nu: float, t0: float, t1: float) -> float:
     return float(-np.polyfit(t, np.log(env), 1)[0])
 
 
-def explain(row: dict, threshold: float) -> str:
-    """Why a sample misses `rate >= threshold min(lambda, nu)` (measured causes)."""
-    reasons = []
-    lam, nu, rate = row["lam"], row["nu"], row["rate_l"]
-    if row["theta_error_in_window"] > 0.05:
-        reasons.append(
-            f"pre-asymptotic: the identifier is slow (nu = {nu:.3g}/s, gamma A^2 = "
-            f"{row['gamma'] * row['amplitude'] ** 2:.3g}) and at the start of the |l| fit "
-            f"window |theta_hat - theta| / w0^2 is still {row['theta_error_in_window']:.2g}; "
-            "|l| follows omega_hat - w0 nonlinearly there (the proof's A_p(t) ~ f(t) "
-            "linearisation holds only once this is small), so its rate is still rising "
-            "towards min(lambda, nu)"
-        )
-    if not (row["l_clean"] and row["nu_clean"]):
-        reasons.append(
-            f"no clean decay window within t1 = {row['t1_used']:g} s: fitted over "
-            "the second half of the run"
-        )
-    model = two_mode_rate(lam, nu, row["l_t0"], row["l_t1"])
-    if model < threshold * min(lam, nu) and rate >= 0.9 * model:
-        reasons.append(
-            f"lambda ~ nu (|lambda - nu| = {abs(lam - nu):.3g}): a resonant "
-            f"two-mode response over the same window has rate {model:.3g} "
-            f"(measured {rate:.3g}), a finite-window deficit of order 1/t"
-        )
-    exact = row.get("nu_floquet", np.nan)
-    if np.isfinite(exact) and abs(nu / exact - 1) > 0.05:
-        reasons.append(
-            f"measured nu {nu:.3g} differs from the exact Floquet rate "
-            f"{exact:.3g} (ratio with the exact nu: {row['ratio_exact']:.3g})"
-        )
-    if rate < 0:
-        reasons.append("|l| still growing at the end of the run")
-    return "; ".join(reasons) or "unexplained"
-
-
 class MonteCarloResult(eqx.Module):
     """Per-sample inputs and measurements of `monte_carlo_stability` (leading axis N).
 
@@ -274,16 +238,15 @@ class MonteCarloResult(eqx.Module):
             "convergence_time_s": {"n_converged": int(np.isfinite(tc).sum()), **_quantiles(tc)},
         }
 
-    def counterexamples(self, before_extension: bool = False) -> list[dict]:
-        """Every Hurwitz sample whose `|l|` rate misses the threshold, with parameters
-        (`before_extension`: as measured within the base `t1`, before longer runs, with
-        what the longer run measured)."""
+    def counterexamples(self, before_extension: bool = False) -> np.ndarray:
+        """Indices of every Hurwitz sample whose `|l|` rate misses the threshold
+        (`before_extension`: as measured within the base `t1`, before longer runs)."""
         key = "counterexample_base" if before_extension else "counterexample"
-        return [self.row(int(i), before_extension) for i in np.flatnonzero(self._np(key))]
+        return np.flatnonzero(self._np(key))
 
-    def row(self, i: int, before_extension: bool = False) -> dict:
-        """Parameters and measurements of sample `i` (JSON-able), with `reason` (for the
-        measurement within the base `t1` if `before_extension`)."""
+    def row(self, i: int) -> dict[str, Any]:
+        """Parameters and measurements of sample `i` as Python numbers (lists for `Am`,
+        `Q`, `r_hat0`): JSON-able, and a starting point for `worst_case_search(init=)`."""
         out: dict[str, Any] = {"index": i}  # JSON values of mixed types
         for k, v in self.params.items():
             v = np.asarray(v[i])
@@ -291,21 +254,6 @@ class MonteCarloResult(eqx.Module):
         for k, v in self.metrics.items():
             v = np.asarray(v[i])
             out[k] = bool(v) if v.dtype == bool else float(v)
-        thr = float(self.threshold)
-        if not before_extension:
-            out["reason"] = explain(out, thr)
-            return out
-        base = {**out, **{k: out[k + "_base"] for k in BASE_KEYS if k + "_base" in out}}
-        base["ratio_exact"] = base["rate_l"] / min(base["lam"], base["nu_floquet"])
-        out["reason"] = explain(base, thr)
-        if out["t1_used"] > base["t1_used"]:
-            verdict = "meets" if out["meets"] else "still misses"
-            out["reason"] += (
-                f"; over t1 = {out['t1_used']:g} s the fit window is "
-                f"{'clean' if out['l_clean'] and out['nu_clean'] else 'not clean'}"
-                f", |l| rate {out['rate_l']:.4g} = {out['ratio']:.3f} "
-                f"min(lambda, nu): {verdict}"
-            )
         return out
 
     def columns(self) -> dict[str, np.ndarray]:

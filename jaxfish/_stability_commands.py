@@ -3,6 +3,7 @@ search and the assumption-failure measurements, with figures and data in `--out`
 
 from __future__ import annotations
 
+import inspect
 import math
 import pathlib
 import time
@@ -102,6 +103,7 @@ def _map_section(out: pathlib.Path, size: int) -> dict:
 def _mc_section(args, out: pathlib.Path):
     from ._monte_carlo import monte_carlo_stability
     from ._stability_figures import convergence_figure, rate_scatter_figure
+    from ._stability_reports import counterexample_reports
 
     t = time.perf_counter()
     res = monte_carlo_stability(
@@ -123,8 +125,8 @@ def _mc_section(args, out: pathlib.Path):
         "t1": args.t1,
         "time_s": round(elapsed, 1),
         "summary": res.summary(),
-        "counterexamples": res.counterexamples(),
-        "counterexamples_before_extension": res.counterexamples(before_extension=True),
+        "counterexamples": counterexample_reports(res),
+        "counterexamples_before_extension": counterexample_reports(res, before_extension=True),
         "data": data,
         "figures": [str(f) for f in figs],
     }
@@ -134,6 +136,7 @@ def _search_section(args, res) -> dict:
     """Two searches: the slowest |l| decay in the box from random starts, and the thinnest
     Prop. 2 margin (ratio) refined from the Monte Carlo's lowest-ratio samples. Each search
     is its own sub-phase: a failure in one is reported and the other still runs."""
+    from ._stability_reports import search_report
     from ._worst_case import worst_case_search
 
     out = {}
@@ -160,13 +163,14 @@ def _search_section(args, res) -> dict:
             log(f"  worst case ({name}): step {step}/{steps}, best surrogate {best:.4g}")
 
         def run(kwargs=kwargs):
-            rep = worst_case_search(
+            found = worst_case_search(
                 key=jax.random.key(args.seed + 1),
                 steps=args.search_steps,
                 t1=args.t1,
                 callback=progress,
                 **kwargs,
             )
+            rep = search_report(found, _search_settings(worst_case_search, t1=args.t1))
             check = rep["check"]
             if m is not None:
                 ratio, rate = m["ratio"][usable], m["rate_l"][usable]
@@ -181,6 +185,13 @@ def _search_section(args, res) -> dict:
     return out
 
 
+def _search_settings(search, **given) -> dict:
+    """The measurement settings a search ran with: its own defaults, updated by `given`."""
+    names = ("t1", "sample_hz", "rtol", "atol", "max_steps", "floor", "band")
+    params = inspect.signature(search).parameters
+    return {k: given.get(k, params[k].default if k in params else None) for k in names}
+
+
 def _fraction(mask) -> float | None:
     return float(np.mean(mask)) if np.size(mask) else None
 
@@ -191,7 +202,7 @@ def _nanmin(values) -> float | None:
 
 
 def _assumption_section() -> dict:
-    from ._assumptions import amplitude_scaling, non_hurwitz_study, theta_positive_study
+    from ._stability_reports import amplitude_scaling, non_hurwitz_study, theta_positive_study
 
     studies = (
         ("theta_hat_positive", theta_positive_study),

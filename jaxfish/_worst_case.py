@@ -26,14 +26,17 @@ from __future__ import annotations
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jaxtyping import Array, Bool, Float, Int
 
 from ._assumptions import identifier_floquet_rate
 from ._frequency import closed_loop_matrix
 from ._identifier import AdaptiveIdentifier
+from ._lanes import SweepStatus
 from ._model import TrackingModel
 from ._monte_carlo import (
     DEFAULT_RANGES,
@@ -200,9 +203,9 @@ def worst_case_search(
     band: float = 0.02,
     devices=None,
     callback=None,
-) -> dict:
-    """Adam through the simulation from seeded points of the box; returns a JSON-able
-    report with the best point and its direct-simulation check.
+) -> WorstCaseResult:
+    """Adam through the simulation from seeded points of the box, then the best point
+    found checked by a direct simulation.
 
     **Arguments:**
 
@@ -224,9 +227,8 @@ def worst_case_search(
 
     **Returns:**
 
-    A dict: `best` (parameters, surrogate value, start and step found), `starts` (each
-    start's initial and best values), `history` (loss per step and start) and `check`
-    (the best point simulated directly and measured as a Monte Carlo sample).
+    A `WorstCaseResult`: every start's initial and best point and surrogate, the loss
+    history, the best point and its `check` (a `PointCheck`).
     """
     if objective not in ("rate", "ratio", "convergence_time"):
         raise ValueError(
@@ -291,7 +293,7 @@ def worst_case_search(
         float(band),
     )
     best = _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, callback)
-    return _report(names, lo, hi, points[:n_starts], *best, objective, settings)
+    return _result(names, lo, hi, points[:n_starts], *best, objective, settings)
 
 
 def _starting_points(names, box, starts, init, *, key) -> list[dict]:
@@ -340,6 +342,48 @@ def _point(names, lo, hi, u, base) -> dict:
     return c
 
 
+class PointCheck(eqx.Module):
+    """One box point simulated directly and measured as a Monte Carlo sample
+    (`check_point`).
+
+    Scalars: `lam` (= -spectral abscissa), `nu` and `rate_l` (fitted rates, 1/s),
+    `predicted = min(lam, nu)`, `ratio = rate_l / predicted`, `meets` (`rate_l >= 0.9
+    predicted`), `nu_floquet` (the exact identifier rate; NaN if its solve failed),
+    `nu_window`, `l_window` (fit windows, s), `clean` (both windows clean), `t1_used`
+    (the horizon measured), `rtol`, `status` (a `jf.SweepStatus` code: `OK`,
+    `MAX_STEPS` or `NONFINITE`), `success` (`status == OK`), `convergence_time`,
+    `theta_hat_max`, `num_steps` (-1 if nothing was measured). Per horizon tried
+    (leading axis H): `horizons` (s), `horizon_max_steps`, `horizon_status`, and
+    `horizon_nu`, `horizon_rate_l`, `horizon_ratio`, `horizon_clean` (NaN/False where
+    the solve failed).
+    """
+
+    lam: Float[Array, ""]
+    nu: Float[Array, ""]
+    rate_l: Float[Array, ""]
+    predicted: Float[Array, ""]
+    ratio: Float[Array, ""]
+    meets: Bool[Array, ""]
+    nu_floquet: Float[Array, ""]
+    nu_window: Float[Array, " 2"]
+    l_window: Float[Array, " 2"]
+    clean: Bool[Array, ""]
+    t1_used: Float[Array, ""]
+    rtol: Float[Array, ""]
+    status: Int[Array, ""]
+    success: Bool[Array, ""]
+    convergence_time: Float[Array, ""]
+    theta_hat_max: Float[Array, ""]
+    num_steps: Int[Array, ""]
+    horizons: Float[Array, " H"]
+    horizon_max_steps: Int[Array, " H"]
+    horizon_status: Int[Array, " H"]
+    horizon_nu: Float[Array, " H"]
+    horizon_rate_l: Float[Array, " H"]
+    horizon_ratio: Float[Array, " H"]
+    horizon_clean: Bool[Array, " H"]
+
+
 def check_point(
     c: dict,
     *,
@@ -352,21 +396,27 @@ def check_point(
     band=0.02,
     extend=4.0,
     extensions: int = 2,
-) -> dict:
+) -> PointCheck:
     """Simulate box point `c` directly and measure it as a Monte Carlo sample (again over
     `t1 extend^k`, k <= `extensions`, while a fit window is not clean, as the Monte Carlo
-    does); `history` lists the measurement at every horizon tried.
+    does).
 
     `max_steps` is the solver's step budget for `t1` and grows with the horizon, as in
     the Monte Carlo. A solve that still runs out of steps (or a candidate whose loop
-    diverges) is flagged, not raised: `success` is False, `error` says why and the rates
-    measured from it are NaN; the last clean horizon's values are kept if there is one.
+    diverges) is flagged, not raised: `status` says which, `success` is False and the
+    rates measured from it are NaN; the last clean horizon's values are kept if there is
+    one.
+
+    **Returns:**
+
+    A `PointCheck`.
     """
     s = complete_sample({k: jnp.asarray(v) for k, v in c.items()})
     model, ident, stim = sample_modules(s)
     w0 = TWO_PI * c["freq_hz"]
     lam = -float(spectral_abscissa_batched(model, w0))
-    history, error, traj, measured = [], None, None, None
+    nan = float("nan")
+    rows, status, traj, measured = [], SweepStatus.OK, None, None
     for k in range(extensions + 1):
         duration = t1 * extend**k
         ts = np.linspace(0.0, duration, int(round(sample_hz * duration)) + 1)
@@ -384,63 +434,53 @@ def check_point(
                 atol=atol,
                 max_steps=steps,
             )
-        except RuntimeError as err:  # out of steps: flag it, keep the shorter horizons
-            error = f"t1={duration:g} s: {err}"
-            history.append(dict(t1=duration, success=False, error=str(err)))
+        except RuntimeError:  # out of steps: flag it, keep the shorter horizons
+            status = SweepStatus.MAX_STEPS
+            rows.append((duration, steps, status, nan, nan, nan, False))
             break
         sig = {k2: np.asarray(v) for k2, v in series_of_trajectory(traj_k, stim).items()}
         if not (np.all(np.isfinite(sig["l_norm"])) and np.all(np.isfinite(sig["id_err"]))):
-            error = f"t1={duration:g} s: the simulated signals are not finite (diverged)"
-            history.append(dict(t1=duration, success=False, error=error))
+            status = SweepStatus.NONFINITE
+            rows.append((duration, steps, status, nan, nan, nan, False))
             break
         traj = traj_k
         nu, nu0, nu1, nu_clean = fit_decay_rate(ts, sig["id_err"], floor=floor * (1 + w0**2))
         rate, l0, l1, l_clean = fit_decay_rate(ts, sig["l_norm"], floor=floor)
         measured = (duration, nu, nu0, nu1, nu_clean, rate, l0, l1, l_clean)
-        history.append(
-            dict(
-                t1=duration,
-                success=True,
-                nu=nu,
-                rate_l=rate,
-                ratio=rate / min(lam, nu),
-                clean=bool(nu_clean and l_clean),
-            )
-        )
-        if (nu_clean and l_clean) or extend <= 1:
+        clean = bool(nu_clean and l_clean)
+        rows.append((duration, steps, SweepStatus.OK, nu, rate, rate / min(lam, nu), clean))
+        if clean or extend <= 1:
             break
-    nan = float("nan")
     duration, nu, nu0, nu1, nu_clean, rate, l0, l1, l_clean = measured or (
-        nan,
-        nan,
-        nan,
-        nan,
-        False,
-        nan,
-        nan,
-        nan,
-        False,
+        (nan,) * 4 + (False,) + (nan,) * 3 + (False,)
     )
     predicted = min(lam, nu) if measured else nan
-    return dict(
-        lam=lam,
-        nu=nu,
-        rate_l=rate,
-        predicted=predicted,
-        ratio=rate / predicted if measured else nan,
-        meets=bool(measured and rate >= 0.9 * predicted),
-        nu_floquet=_floquet_or_nan(ident, stim),
-        nu_window=[nu0, nu1],
-        l_window=[l0, l1],
-        clean=bool(nu_clean and l_clean),
-        t1_used=duration,
-        rtol=rtol,
-        success=error is None,
-        error=error,
-        convergence_time=nan if traj is None else float(traj.convergence_time(band)),
-        theta_hat_max=nan if traj is None else float(jnp.max(traj.theta_hat)),
-        num_steps=-1 if traj is None else int(traj.num_steps),
-        history=history,
+    cols = list(zip(*rows))
+    return PointCheck(
+        lam=jnp.asarray(lam),
+        nu=jnp.asarray(nu),
+        rate_l=jnp.asarray(rate),
+        predicted=jnp.asarray(predicted),
+        ratio=jnp.asarray(rate / predicted if measured else nan),
+        meets=jnp.asarray(bool(measured and rate >= 0.9 * predicted)),
+        nu_floquet=jnp.asarray(_floquet_or_nan(ident, stim)),
+        nu_window=jnp.asarray([nu0, nu1]),
+        l_window=jnp.asarray([l0, l1]),
+        clean=jnp.asarray(bool(nu_clean and l_clean)),
+        t1_used=jnp.asarray(duration),
+        rtol=jnp.asarray(float(rtol)),
+        status=jnp.asarray(int(status)),
+        success=jnp.asarray(status == SweepStatus.OK),
+        convergence_time=jnp.asarray(nan if traj is None else float(traj.convergence_time(band))),
+        theta_hat_max=jnp.asarray(nan if traj is None else float(jnp.max(traj.theta_hat))),
+        num_steps=jnp.asarray(-1 if traj is None else int(traj.num_steps)),
+        horizons=jnp.asarray(cols[0], dtype=float),
+        horizon_max_steps=jnp.asarray(cols[1], dtype=int),
+        horizon_status=jnp.asarray([int(v) for v in cols[2]], dtype=int),
+        horizon_nu=jnp.asarray(cols[3], dtype=float),
+        horizon_rate_l=jnp.asarray(cols[4], dtype=float),
+        horizon_ratio=jnp.asarray(cols[5], dtype=float),
+        horizon_clean=jnp.asarray(cols[6], dtype=bool),
     )
 
 
@@ -451,32 +491,59 @@ def _floquet_or_nan(ident, stim) -> float:
         return float("nan")
 
 
-def _report(names, lo, hi, bases, best_u, best_loss, best_step, history, objective, settings):
+class WorstCaseResult(eqx.Module):
+    """What `worst_case_search` found (S starts, D searched coordinates, K = steps + 1
+    evaluations).
+
+    - `names`, `objective`: the searched coordinates (order of the D axes) and the loss.
+    - `lo`, `hi` (D,): the box.
+    - `initial_params`, `params` (S, D): each start's point and its best point.
+    - `initial_loss`, `best_loss` (S,): the surrogate there; `best_step` (S,): the Adam
+      step of the best point; `history` (K, S): the surrogate at every step.
+    - `best_start`: the start with the lowest surrogate; `at_box_face` (D,): which of its
+      coordinates ended on a face of the box (sigmoid argument beyond +-4).
+    - `point`: the best point with every coordinate (also the unsearched ones).
+    - `check`: that point simulated directly (`PointCheck`).
+    """
+
+    lo: Float[Array, " D"]
+    hi: Float[Array, " D"]
+    initial_params: Float[Array, "S D"]
+    params: Float[Array, "S D"]
+    initial_loss: Float[Array, " S"]
+    best_loss: Float[Array, " S"]
+    best_step: Int[Array, " S"]
+    history: Float[Array, "K S"]
+    best_start: Int[Array, ""]
+    at_box_face: Bool[Array, " D"]
+    point: dict[str, Float[Array, ""]]
+    check: PointCheck
+    names: tuple[str, ...] = eqx.field(static=True)
+    objective: str = eqx.field(static=True)
+
+    @property
+    def best_params(self) -> Float[Array, " D"]:
+        """The searched coordinates of the best point (order of `names`)."""
+        return self.params[self.best_start]
+
+
+def _result(names, lo, hi, bases, best_u, best_loss, best_step, history, objective, settings):
     i = int(np.argmin(best_loss))
     points = [_point(names, lo, hi, u, b) for u, b in zip(best_u, bases)]
     found = points[i]
-    start_values = history[0]
-    return {
-        "objective": objective,
-        "names": list(names),
-        "settings": settings,
-        "best": {
-            "start": i,
-            "step": int(best_step[i]),
-            "surrogate": float(best_loss[i]),
-            "params": {k: found[k] for k in names},
-            "at_box_face": [k for j, k in enumerate(names) if abs(float(best_u[i][j])) > 4.0],
-        },
-        "starts": [
-            {
-                "initial_surrogate": float(v0),
-                "best_surrogate": float(b),
-                "initial_params": {k: b0[k] for k in names},
-                "params": {k: p[k] for k in names},
-            }
-            for v0, b, p, b0 in zip(start_values, best_loss, points, bases)
-        ],
-        "history": history,
-        "check": check_point(found, **settings),
-        "params_all": found,
-    }
+    return WorstCaseResult(
+        lo=jnp.asarray(lo),
+        hi=jnp.asarray(hi),
+        initial_params=jnp.asarray([[b[k] for k in names] for b in bases]),
+        params=jnp.asarray([[p[k] for k in names] for p in points]),
+        initial_loss=jnp.asarray(history[0], dtype=float),
+        best_loss=jnp.asarray(best_loss, dtype=float),
+        best_step=jnp.asarray(best_step, dtype=int),
+        history=jnp.asarray(history, dtype=float),
+        best_start=jnp.asarray(i),
+        at_box_face=jnp.asarray(np.abs(np.asarray(best_u[i], dtype=float)) > 4.0),
+        point={k: jnp.asarray(float(v)) for k, v in found.items()},
+        check=check_point(found, **settings),
+        names=tuple(names),
+        objective=objective,
+    )

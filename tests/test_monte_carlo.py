@@ -20,6 +20,7 @@ from jaxfish._monte_carlo import (
 )
 from jaxfish._monte_carlo_result import fit_decay_rate, two_mode_rate
 from jaxfish._stability_figures import convergence_figure, rate_scatter_figure
+from jaxfish._stability_reports import counterexample_reports, search_report
 from jaxfish._worst_case import window_rate, worst_case_search
 
 RUN = dict(
@@ -199,7 +200,10 @@ def test_monte_carlo_matches_direct_simulation_and_floquet(mc):
     summary = res.summary()
     assert summary["n"] == RUN["n"] and summary["failed"] == []
     assert summary["fraction_meeting"] == np.mean(m["meets"][m["hurwitz"]])
-    json.dumps(res.counterexamples())
+    assert res.counterexamples().tolist() == np.flatnonzero(m["counterexample"]).tolist()
+    reports = counterexample_reports(res) + counterexample_reports(res, before_extension=True)
+    assert all(r["reason"] for r in reports)
+    json.dumps(reports)
 
 
 def test_monte_carlo_resumes_from_out(mc, mc_out, monkeypatch):
@@ -230,7 +234,7 @@ def test_monte_carlo_figures_and_csv(mc, tmp_path):
 
 @pytest.mark.slow
 def test_worst_case_search_improves_and_is_checked():
-    rep = worst_case_search(
+    found = worst_case_search(
         key=jax.random.key(2),
         objective="rate",
         starts=2,
@@ -238,12 +242,16 @@ def test_worst_case_search_improves_and_is_checked():
         t1=30.0,
         names=("k4", "zeta", "gamma", "amplitude"),
     )
-    best = rep["best"]
-    assert best["surrogate"] <= min(s["initial_surrogate"] for s in rep["starts"])
+    i = int(found.best_start)
+    assert float(found.best_loss[i]) <= float(np.min(found.initial_loss))
+    assert found.history.shape == (5, 2) and found.params.shape == (2, 4)
     # The surrogate is the Monte Carlo measurement: the direct check reproduces it (unless
     # the check needed a longer run for a clean window).
-    first = rep["check"]["history"][0]
-    assert first["t1"] == 30.0 and rep["check"]["lam"] > 0.02  # no penalty in the surrogate
-    assert_allclose(first["rate_l"], best["surrogate"], rtol=1e-6, atol=0)
-    assert np.isfinite(rep["check"]["ratio"])
-    json.dumps(rep)
+    check = found.check
+    assert float(check.horizons[0]) == 30.0 and float(check.lam) > 0.02  # no penalty
+    assert_allclose(check.horizon_rate_l[0], found.best_loss[i], rtol=1e-6, atol=0)
+    assert np.isfinite(check.ratio)
+    # The best point's searched coordinates are the ones the check simulated.
+    for j, k in enumerate(found.names):
+        assert float(found.point[k]) == float(found.best_params[j])
+    json.dumps(search_report(found, {}))

@@ -10,12 +10,7 @@ from helpers import default_params, log_linear_rate
 from reference import reference_closed_loop_matrix
 
 import jaxfish as jf
-from jaxfish._assumptions import (
-    amplitude_scaling,
-    identifier_floquet_rate,
-    non_hurwitz_study,
-    theta_positive_study,
-)
+from jaxfish._assumptions import identifier_floquet_rate
 from jaxfish._monte_carlo_result import fit_decay_rate
 from jaxfish._stability import (
     characteristic_polynomial,
@@ -24,6 +19,7 @@ from jaxfish._stability import (
     stability_map,
 )
 from jaxfish._stability_figures import stability_map_figure
+from jaxfish._stability_reports import amplitude_scaling, non_hurwitz_study, theta_positive_study
 
 FREQS = np.array([0.1, 0.25, 0.55, 0.95, 1.45, 1.85, 2.05])
 

@@ -12,7 +12,10 @@ import sys
 import numpy as np
 import pytest
 
+import jaxfish as jf
 from jaxfish import _stability_commands as sc
+from jaxfish._jsonout import clean
+from jaxfish._stability_reports import check_report
 from jaxfish._worst_case import check_point, default_point
 
 
@@ -69,6 +72,7 @@ def _fake_phases(monkeypatch, calls):
         kwargs["callback"](0, 1, 0.5)
         return {"check": {"ratio": 1.0, "rate_l": 0.35, "success": True}, "history": [[0.5]]}
 
+    monkeypatch.setattr("jaxfish._stability_reports.search_report", lambda found, settings: found)
     monkeypatch.setattr(sc, "_map_section", fake_map)
     monkeypatch.setattr(sc, "_mc_section", fake_mc)
     monkeypatch.setattr(
@@ -158,14 +162,24 @@ def test_check_point_flags_a_solve_out_of_steps():
     """The failure of `jaxfish stability --n 64`: the check's solve ran out of steps and
     raised. Now it is flagged, with NaN rates, and the shorter horizons are kept."""
     point = dict(default_point(), freq_hz=0.3)
-    rep = check_point(point, t1=2.0, max_steps=20, extensions=1)
-    assert rep["success"] is False and "max_steps" in rep["error"]
-    assert math.isnan(rep["rate_l"]) and math.isnan(rep["ratio"]) and rep["meets"] is False
+    check = check_point(point, t1=2.0, max_steps=20, extensions=1)
+    assert not bool(check.success) and int(check.status) == jf.SweepStatus.MAX_STEPS
+    assert np.isnan(check.rate_l) and np.isnan(check.ratio) and not bool(check.meets)
+    assert check.horizon_status.tolist() == [jf.SweepStatus.MAX_STEPS]
+    # The command's report words the flag (and stays strict JSON).
+    rep = check_report(check)
+    assert rep["success"] is False and "max_steps=20" in rep["error"]
     assert rep["history"][0]["success"] is False
+    _strict(json.dumps(clean(rep), allow_nan=False))
     # the same point with enough steps is measured (and lambda is the spectral abscissa).
     ok = check_point(point, t1=2.0, max_steps=100_000, extensions=0)
-    assert ok["success"] is True and ok["error"] is None and math.isfinite(ok["rate_l"])
-    assert ok["lam"] == pytest.approx(rep["lam"], rel=1e-12)
+    assert bool(ok.success) and int(ok.status) == jf.SweepStatus.OK
+    assert check_report(ok)["error"] is None and np.isfinite(ok.rate_l)
+    model = jf.TrackingModel()
+    assert float(ok.lam) == pytest.approx(
+        -float(jf.spectral_abscissa(model, 2 * np.pi * 0.3)), rel=1e-12
+    )
+    assert float(ok.lam) == pytest.approx(float(check.lam), rel=1e-12)
 
 
 @pytest.mark.slow
