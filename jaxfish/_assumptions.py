@@ -109,6 +109,17 @@ def identifier_floquet_rate(
         )
         for m in (identifier, stimulus)
     ]
-    phi, log_scale, period = (np.asarray(v) for v in _floquet_program(pieces, rtol, atol)(*flat))
+    program, size = _floquet_program(pieces, rtol, atol), flat[0].gamma.shape[0]
+    parts = []
+    # Fixed blocks (the last padded by repeating a sample): one compiled program serves a
+    # single point, a study of four and a Monte Carlo run of any size alike.
+    for i in range(0, max(size, 1), _BLOCK):
+        take = np.minimum(np.arange(i, i + _BLOCK), max(size - 1, 0))
+        block = [jax.tree_util.tree_map(lambda x: x[take], m) for m in flat]
+        parts.append([np.asarray(v) for v in program(*block)])
+    phi, log_scale, period = (np.concatenate(v)[:size] for v in zip(*parts))
     rho = np.abs(np.linalg.eigvals(phi)).max(axis=-1)
     return (-(np.log(rho) + log_scale) / period).reshape(shape)
+
+
+_BLOCK = 64

@@ -211,22 +211,25 @@ def _simulate_chunk(s, idx, program, size):
     return {k: np.asarray(v)[: idx.size] for k, v in out.items()}
 
 
-def _run(s, idx_all, program, size, store, progress, desc):
-    """Simulate the samples `idx_all` in chunks of `size` (resuming from `store`); the
-    series come back in the order of `idx_all`."""
+def _run(s, lam, idx_all, program, size, store, progress, desc, measure):
+    """Simulate and measure the samples `idx_all` in chunks of `size` (resuming from
+    `store`); the measurements come back in the order of `idx_all`. A chunk is stored
+    measured, not as its series: a few columns per sample instead of thousands, so
+    writing and resuming cost little."""
     chunks = [idx_all[i : i + size] for i in range(0, idx_all.size, size)]
-    series = {}
+    measured = {}
     for i, idx in enumerate(_bar(chunks, progress, desc)):
         part = store.load(i) if store is not None and store.has(i) else None
         if part is None:
-            part = _simulate_chunk(s, idx, program, size)
+            series = _simulate_chunk(s, idx, program, size)
+            part = measure({k: v[idx] for k, v in s.items()}, lam[idx], series)
             if store is not None:
                 store.save(i, idx, part)
         for k, v in part.items():
-            series.setdefault(k, np.zeros((idx_all.size,) + v.shape[1:], v.dtype))[
+            measured.setdefault(k, np.zeros((idx_all.size,) + v.shape[1:], v.dtype))[
                 i * size : i * size + idx.size
             ] = v
-    return series
+    return measured
 
 
 def monte_carlo_stability(
@@ -297,7 +300,7 @@ def monte_carlo_stability(
     lam = -np.asarray(spectral_abscissa_batched(model, TWO_PI * s["freq_hz"]))
     size = -(-chunk_size // len(devices)) * len(devices)
     fingerprint = [
-        "monte_carlo_stability",
+        "monte_carlo_stability (measured chunks)",
         np.asarray(jax.random.key_data(_check_key(key))),
         n,
         repr(sorted(check_ranges(ranges).items())),
@@ -306,9 +309,10 @@ def monte_carlo_stability(
         atol,
         max_steps,
         size,
+        floor,
+        start_fraction,
         *(s[k] for k in sorted(s)),
     ]
-    fit = dict(floor=floor, start_fraction=start_fraction)
 
     def run(idx, duration, sub, desc):
         num_ts = int(round(sample_hz * duration)) + 1
@@ -319,16 +323,18 @@ def monte_carlo_stability(
             if out is None
             else SweepStore(pathlib.Path(out) / sub, fingerprint + [duration, idx])
         )
+        ts = np.linspace(0.0, duration, num_ts)
+        measure = functools.partial(
+            measure_rates, ts=ts, floor=floor, start_fraction=start_fraction
+        )
         # A short run (the extended pass) gets a chunk no larger than it needs.
         run_size = min(size, -(-idx.size // len(devices)) * len(devices))
-        series = _run(s, idx, program, run_size, store, progress, desc)
-        return series, np.linspace(0.0, duration, num_ts)
+        return _run(s, lam, idx, program, run_size, store, progress, desc, measure)
 
     # Chunks of similar cost: the step count grows about linearly with the frequency.
     order = np.argsort(s["freq_hz"], kind="stable")
-    series, ts = run(order, t1, "main", "jaxfish monte carlo")
-    series = {k: v[np.argsort(order)] for k, v in series.items()}
-    m = measure_rates(s, lam, series, ts, **fit)
+    m = run(order, t1, "rates", "jaxfish monte carlo")
+    m = {k: v[np.argsort(order)] for k, v in m.items()}
     m["t1_used"] = np.full(n, float(t1))
     for k in BASE_KEYS:  # the measurement within t1 itself, before any longer run
         m[k + "_base"] = m[k].copy()
@@ -337,18 +343,14 @@ def monte_carlo_stability(
         if not slow.size:
             break
         duration = t1 * extend**p
-        long_series, long_ts = run(
-            slow,
-            duration,
-            "extended" + ("" if p == 1 else f"-{p}"),
-            f"jaxfish monte carlo ({duration:g} s)",
+        longer = run(
+            slow, duration, f"rates-{duration:g}s", f"jaxfish monte carlo ({duration:g} s)"
         )
-        sub = {k: v[slow] for k, v in s.items()}
-        for k, v in measure_rates(sub, lam[slow], long_series, long_ts, **fit).items():
+        for k, v in longer.items():
             m[k][slow] = v
         m["t1_used"][slow] = duration
     m["nu_floquet"] = identifier_floquet_rate(ident, stim)
-    return MonteCarloResult.build(s, m, series, ts, threshold)
+    return MonteCarloResult.build(s, m, threshold)
 
 
 def _check_settings(n, chunk_size, extend, extensions, **positive):

@@ -95,7 +95,7 @@ def _fits(ts, values, floors, start_fraction):
     return out[:, 0], out[:, 1], out[:, 2], out[:, 3].astype(bool)
 
 
-def measure_rates(s, lam, series, ts, *, floor, start_fraction) -> dict[str, np.ndarray]:
+def measure_rates(s, lam, series, *, ts, floor, start_fraction) -> dict[str, np.ndarray]:
     """Fit `nu` and the `|l|` rate of every sample (rows of `series`, sampled at `ts`)."""
     n = lam.shape[0]
     w0 = TWO_PI * s["freq_hz"]
@@ -152,19 +152,18 @@ class MonteCarloResult(eqx.Module):
     their windows `nu_t0, nu_t1, l_t0, l_t1` and `*_clean` flags, `predicted =
     min(lam, nu)`, `ratio = rate_l / predicted`, `hurwitz`, `finite`, `meets`,
     `counterexample`, `x_growth` (slope of log|x| over the second half), and
-    `convergence_time`, `theta_hat_max`, `num_steps`. `series`: `id_err`, `l_norm`,
-    `x_norm` sampled at `ts`. Failed samples have `finite = False` and are excluded
+    `convergence_time`, `theta_hat_max`, `num_steps`. (The simulated series are
+    measured chunk by chunk and not kept: `jf.simulate` one sample to see them.) Failed
+    samples have `finite = False` and are excluded
     from every fraction and statistic (listed in `summary()["failed"]`).
     """
 
     params: dict[str, Array]
     metrics: dict[str, Array]
-    series: dict[str, Array]
-    ts: Float[Array, " T"]
     threshold: Float[Array, ""]
 
     @classmethod
-    def build(cls, s, m, series, ts, threshold) -> MonteCarloResult:
+    def build(cls, s, m, threshold) -> MonteCarloResult:
         """Derive `predicted`, `ratio`, `meets`, `counterexample` from the fitted rates."""
         m = dict(m)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -182,8 +181,6 @@ class MonteCarloResult(eqx.Module):
         return cls(
             params={k: jnp.asarray(v) for k, v in s.items()},
             metrics={k: jnp.asarray(np.asarray(v)) for k, v in m.items()},
-            series={k: jnp.asarray(series[k]) for k in ("id_err", "l_norm", "x_norm")},
-            ts=jnp.asarray(ts),
             threshold=jnp.asarray(float(threshold)),
         )
 

@@ -31,7 +31,13 @@ def add_stability_parser(subparsers) -> None:
     s.add_argument(
         "--search-starts", type=int, default=4, help="worst-case search starts (0 skips the search)"
     )
-    s.add_argument("--search-steps", type=int, default=30, help="Adam steps per start")
+    s.add_argument("--search-steps", type=int, default=30, help="Adam steps per start (at most)")
+    s.add_argument(
+        "--search-patience",
+        type=int,
+        default=6,
+        help="stop a search once no start improved by 0.1%% for this many steps (0: never)",
+    )
     s.add_argument(
         "--no-assumptions", action="store_true", help="skip the assumption-failure measurements"
     )
@@ -166,6 +172,7 @@ def _search_section(args, res) -> dict:
             found = worst_case_search(
                 key=jax.random.key(args.seed + 1),
                 steps=args.search_steps,
+                patience=args.search_patience or None,
                 t1=args.t1,
                 callback=progress,
                 **kwargs,
@@ -231,7 +238,13 @@ def _guarded(phase: str, fn, *args):
 
 
 def _check_args(args) -> None:
-    for name, least in (("n", 1), ("chunk_size", 1), ("map_size", 2), ("search_starts", 0)):
+    for name, least in (
+        ("n", 1),
+        ("chunk_size", 1),
+        ("map_size", 2),
+        ("search_starts", 0),
+        ("search_patience", 0),
+    ):
         value = getattr(args, name)
         if not isinstance(value, int) or value < least:
             raise ValueError(

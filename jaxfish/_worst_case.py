@@ -42,6 +42,8 @@ from ._monte_carlo import (
     DEFAULT_RANGES,
     TWO_PI,
     _check_key,
+    _chunk_program,
+    _simulate_chunk,
     check_ranges,
     complete_sample,
     sample_modules,
@@ -122,7 +124,13 @@ def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1
     return -jnp.sum(w * (t - tm) * (y - ym)) / jnp.sum(w * (t - tm) ** 2)
 
 
+OBJECTIVES = ("rate", "ratio", "convergence_time")
+
+
 def _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band):
+    """The surrogate of objective number `objective` (an index into `OBJECTIVES`, traced:
+    one compiled program serves every objective; `lax.switch` evaluates and
+    differentiates only the chosen one, so another's NaN cannot leak into its gradient)."""
     s = complete_sample(c)
     model, ident, stim = sample_modules(s)
     w0 = TWO_PI * s["freq_hz"]
@@ -138,36 +146,42 @@ def _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band):
         atol=atol,
         max_steps=max_steps,
     )
-    if objective == "convergence_time":
+    sig = series_of_trajectory(traj, stim)
+    lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(model, w0)).real)
+    # Outside the Hurwitz region Prop. 2 says nothing (and |l| grows): keep lambda > 0.02.
+    penalty = 100.0 * jax.nn.relu(0.02 - lam)
+
+    def rate():
+        return window_rate(ts, sig["l_norm"], floor) + penalty
+
+    def ratio():
+        nu = window_rate(ts, sig["id_err"], floor * (1.0 + w0**2))
+        return window_rate(ts, sig["l_norm"], floor) / jnp.minimum(lam, nu) + penalty
+
+    def convergence_time():
         rel = jnp.abs(traj.omega_hat - w0) / w0
         outside = jax.nn.sigmoid((rel - band) / (0.25 * band))
         return -jnp.sum(0.5 * (outside[1:] + outside[:-1]) * jnp.diff(ts))
-    sig = series_of_trajectory(traj, stim)
-    lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(model, w0)).real)
-    rate = window_rate(ts, sig["l_norm"], floor)
-    # Outside the Hurwitz region Prop. 2 says nothing (and |l| grows): keep lambda > 0.02.
-    penalty = 100.0 * jax.nn.relu(0.02 - lam)
-    if objective == "rate":
-        return rate + penalty
-    nu = window_rate(ts, sig["id_err"], floor * (1.0 + w0**2))
-    return rate / jnp.minimum(lam, nu) + penalty
+
+    return jax.lax.switch(objective, (rate, ratio, convergence_time))
 
 
 @functools.cache
-def _grad_program(devices, names, objective, t1, num_ts, rtol, atol, max_steps, floor, band):
+def _grad_program(devices, names, t1, num_ts, rtol, atol, max_steps, floor, band):
     ts = jnp.linspace(0.0, t1, num_ts)
 
-    def loss(u, lo, hi, fixed):
+    def loss(u, lo, hi, fixed, objective):
         c = dict(fixed)
         c.update({k: lo[i] + (hi[i] - lo[i]) * jax.nn.sigmoid(u[i]) for i, k in enumerate(names)})
         return _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band)
 
-    def batch(u, lo, hi, fixed):
-        return jax.vmap(jax.value_and_grad(loss), in_axes=(0, None, None, 0))(u, lo, hi, fixed)
+    def batch(u, lo, hi, fixed, objective):
+        grad = jax.vmap(jax.value_and_grad(loss), in_axes=(0, None, None, 0, None))
+        return grad(u, lo, hi, fixed, objective)
 
     compiled = jax.jit(batch)
 
-    def run(u, lo, hi, fixed):
+    def run(u, lo, hi, fixed, objective):
         # One call per device, dispatched asynchronously so the devices run in parallel
         # (shard_map does not compose with diffrax's checkpointed backward loop here).
         parts = np.split(np.asarray(u), len(devices))
@@ -175,8 +189,9 @@ def _grad_program(devices, names, objective, t1, num_ts, rtol, atol, max_steps, 
             {k: v[j] for k, v in fixed.items()}
             for j in np.array_split(np.arange(len(u)), len(devices))
         ]
+        index = np.int32(OBJECTIVES.index(objective))
         outs = [
-            compiled(*jax.device_put((p, lo, hi, f), d))
+            compiled(*jax.device_put((p, lo, hi, f, index), d))
             for p, f, d in zip(parts, fixed_parts, devices)
         ]
         return tuple(np.concatenate([np.asarray(o[i]) for o in outs]) for i in range(2))
@@ -202,6 +217,8 @@ def worst_case_search(
     floor: float = 1e-10,
     band: float = 0.02,
     devices=None,
+    patience: int | None = None,
+    min_improvement: float = 1e-3,
     callback=None,
 ) -> WorstCaseResult:
     """Adam through the simulation from seeded points of the box, then the best point
@@ -222,6 +239,9 @@ def worst_case_search(
     - `t1`, `sample_hz`, `rtol`, `atol`, `max_steps`, `floor`, `band`: the simulation
       and measurement settings, as in `monte_carlo_stability`.
     - `devices`: devices to spread the starts over (default: all local devices).
+    - `patience`, `min_improvement`: stop early once no start has lowered its best
+      surrogate by more than the fraction `min_improvement` for `patience` steps in a
+      row (`None`: always run `steps` steps). `history` then holds the steps run.
     - `callback`: called as `callback(step, steps, best)` after every Adam step with the
       best surrogate value so far (e.g. to show progress); `None` for none.
 
@@ -230,7 +250,7 @@ def worst_case_search(
     A `WorstCaseResult`: every start's initial and best point and surrogate, the loss
     history, the best point and its `check` (a `PointCheck`).
     """
-    if objective not in ("rate", "ratio", "convergence_time"):
+    if objective not in OBJECTIVES:
         raise ValueError(
             f"objective must be 'rate', 'ratio' or 'convergence_time', got {objective!r}"
         )
@@ -257,6 +277,9 @@ def worst_case_search(
     check_int("max_steps", max_steps, 1)
     if init is not None and (isinstance(init, (str, dict)) or len(init) == 0):
         raise ValueError("init must be a non-empty list of coordinate dicts (or None)")
+    if patience is not None:
+        check_int("patience", patience, 1)
+    check_positive("min_improvement", min_improvement)
     if callback is not None and not callable(callback):
         raise TypeError(f"callback must be callable or None, got {type(callback).__name__}")
     lo = jnp.array([box[k][0] for k in names])
@@ -283,7 +306,6 @@ def worst_case_search(
     program = _grad_program(
         devices,
         names,
-        objective,
         float(t1),
         int(round(sample_hz * t1)) + 1,
         float(rtol),
@@ -292,8 +314,12 @@ def worst_case_search(
         float(floor),
         float(band),
     )
-    best = _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, callback)
-    return _result(names, lo, hi, points[:n_starts], *best, objective, settings)
+    program = functools.partial(program, objective=objective)
+    stop = (patience, float(min_improvement))
+    best = _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, stop, callback)
+    # The check measures as the Monte Carlo does (its step budget, its compiled program).
+    check = {k: settings[k] for k in ("t1", "sample_hz", "rtol", "atol", "floor")}
+    return _result(names, lo, hi, points[:n_starts], *best, objective, check, devices)
 
 
 def _starting_points(names, box, starts, init, *, key) -> list[dict]:
@@ -311,8 +337,11 @@ def _starting_points(names, box, starts, init, *, key) -> list[dict]:
     ]
 
 
-def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, callback=None):
-    """Adam on all starts at once (elementwise, so each start has its own optimiser)."""
+def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, stop, callback=None):
+    """Adam on all starts at once (elementwise, so each start has its own optimiser),
+    stopped early when `stop = (patience, min_improvement)` says it has converged."""
+    patience, min_improvement = stop
+    stalled = 0
     opt = optax.adam(learning_rate)
     state = opt.init(u)
     size = u.shape[0]
@@ -322,11 +351,18 @@ def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, callback=No
         loss, grad = program(u, lo, hi, fixed)
         history.append(loss[:n_starts].tolist())
         better = np.isfinite(loss) & (loss < best_loss)
+        # Relative to |best|: the surrogates are rates and ratios of order 0.01-1.
+        gained = better[:n_starts] & (
+            best_loss[:n_starts] - loss[:n_starts] > min_improvement * np.abs(loss[:n_starts])
+        )
+        stalled = 0 if (gained.any() or step == 0) else stalled + 1
         best_loss = np.where(better, loss, best_loss)
         best_u = np.where(better[:, None], np.asarray(u), best_u)
         best_step = np.where(better, step, best_step)
         if callback is not None:
             callback(step, steps, float(np.min(best_loss[:n_starts])))
+        if patience is not None and stalled >= patience:
+            break
         if step < steps:
             # optax mixes its int32 step count with floats, which strict promotion rejects.
             with jax.numpy_dtype_promotion("standard"):
@@ -393,59 +429,54 @@ def check_point(
     atol=1e-12,
     max_steps=400_000,
     floor=1e-10,
-    band=0.02,
     extend=4.0,
     extensions: int = 2,
+    chunk_size: int = 64,
+    devices=None,
 ) -> PointCheck:
     """Simulate box point `c` directly and measure it as a Monte Carlo sample (again over
     `t1 extend^k`, k <= `extensions`, while a fit window is not clean, as the Monte Carlo
     does).
 
-    `max_steps` is the solver's step budget for `t1` and grows with the horizon, as in
-    the Monte Carlo. A solve that still runs out of steps (or a candidate whose loop
-    diverges) is flagged, not raised: `status` says which, `success` is False and the
-    rates measured from it are NaN; the last clean horizon's values are kept if there is
-    one.
+    The solve is the Monte Carlo's own compiled program (`chunk_size` lanes over
+    `devices`, the point repeated), so with the same settings the two measure alike and
+    compile once. `max_steps` is the solver's step budget for `t1` and grows with the
+    horizon, as in the Monte Carlo. A solve that still runs out of steps (or a candidate
+    whose loop diverges) is flagged, not raised: `status` says which, `success` is False
+    and the rates measured from it are NaN; the last clean horizon's values are kept if
+    there is one. `convergence_time` is the Monte Carlo's (2% band).
 
     **Returns:**
 
     A `PointCheck`.
     """
-    s = complete_sample({k: jnp.asarray(v) for k, v in c.items()})
-    model, ident, stim = sample_modules(s)
+    check_int("chunk_size", chunk_size, 1)
+    devices = check_devices(devices)
+    size = -(-chunk_size // len(devices)) * len(devices)
+    s1 = complete_sample({k: jnp.asarray(v, dtype=float) for k, v in c.items()})
+    s = {k: np.asarray(v)[None] for k, v in s1.items()}  # one row, repeated to `size`
+    model, ident, stim = sample_modules(s1)
     w0 = TWO_PI * c["freq_hz"]
     lam = -float(spectral_abscissa_batched(model, w0))
     nan = float("nan")
-    rows, status, traj, measured = [], SweepStatus.OK, None, None
+    rows, status, last, measured = [], SweepStatus.OK, None, None
     for k in range(extensions + 1):
         duration = t1 * extend**k
-        ts = np.linspace(0.0, duration, int(round(sample_hz * duration)) + 1)
+        num_ts = int(round(sample_hz * duration)) + 1
+        ts = np.linspace(0.0, duration, num_ts)
         steps = int(max_steps * extend**k)  # the step count grows with the duration
-        try:
-            traj_k = simulate(
-                model,
-                ident,
-                stim,
-                t1=duration,
-                ts=ts,
-                theta0=s["theta0"],
-                r_hat0=s["r_hat0"],
-                rtol=rtol,
-                atol=atol,
-                max_steps=steps,
-            )
-        except RuntimeError:  # out of steps: flag it, keep the shorter horizons
+        program = _chunk_program(devices, float(duration), num_ts, float(rtol), float(atol), steps)
+        sig = _simulate_chunk(s, np.zeros(1, int), program, size)
+        if not bool(sig["success"][0]):  # out of steps: flag it, keep the shorter horizons
             status = SweepStatus.MAX_STEPS
-            rows.append((duration, steps, status, nan, nan, nan, False))
-            break
-        sig = {k2: np.asarray(v) for k2, v in series_of_trajectory(traj_k, stim).items()}
-        if not (np.all(np.isfinite(sig["l_norm"])) and np.all(np.isfinite(sig["id_err"]))):
+        elif not (np.all(np.isfinite(sig["l_norm"])) and np.all(np.isfinite(sig["id_err"]))):
             status = SweepStatus.NONFINITE
+        if status != SweepStatus.OK:
             rows.append((duration, steps, status, nan, nan, nan, False))
             break
-        traj = traj_k
-        nu, nu0, nu1, nu_clean = fit_decay_rate(ts, sig["id_err"], floor=floor * (1 + w0**2))
-        rate, l0, l1, l_clean = fit_decay_rate(ts, sig["l_norm"], floor=floor)
+        last = sig
+        nu, nu0, nu1, nu_clean = fit_decay_rate(ts, sig["id_err"][0], floor=floor * (1 + w0**2))
+        rate, l0, l1, l_clean = fit_decay_rate(ts, sig["l_norm"][0], floor=floor)
         measured = (duration, nu, nu0, nu1, nu_clean, rate, l0, l1, l_clean)
         clean = bool(nu_clean and l_clean)
         rows.append((duration, steps, SweepStatus.OK, nu, rate, rate / min(lam, nu), clean))
@@ -471,9 +502,9 @@ def check_point(
         rtol=jnp.asarray(float(rtol)),
         status=jnp.asarray(int(status)),
         success=jnp.asarray(status == SweepStatus.OK),
-        convergence_time=jnp.asarray(nan if traj is None else float(traj.convergence_time(band))),
-        theta_hat_max=jnp.asarray(nan if traj is None else float(jnp.max(traj.theta_hat))),
-        num_steps=jnp.asarray(-1 if traj is None else int(traj.num_steps)),
+        convergence_time=jnp.asarray(nan if last is None else float(last["convergence_time"][0])),
+        theta_hat_max=jnp.asarray(nan if last is None else float(last["theta_hat_max"][0])),
+        num_steps=jnp.asarray(-1 if last is None else int(last["num_steps"][0])),
         horizons=jnp.asarray(cols[0], dtype=float),
         horizon_max_steps=jnp.asarray(cols[1], dtype=int),
         horizon_status=jnp.asarray([int(v) for v in cols[2]], dtype=int),
@@ -527,7 +558,9 @@ class WorstCaseResult(eqx.Module):
         return self.params[self.best_start]
 
 
-def _result(names, lo, hi, bases, best_u, best_loss, best_step, history, objective, settings):
+def _result(
+    names, lo, hi, bases, best_u, best_loss, best_step, history, objective, settings, devices
+):
     i = int(np.argmin(best_loss))
     points = [_point(names, lo, hi, u, b) for u, b in zip(best_u, bases)]
     found = points[i]
@@ -543,7 +576,7 @@ def _result(names, lo, hi, bases, best_u, best_loss, best_step, history, objecti
         best_start=jnp.asarray(i),
         at_box_face=jnp.asarray(np.abs(np.asarray(best_u[i], dtype=float)) > 4.0),
         point={k: jnp.asarray(float(v)) for k, v in found.items()},
-        check=check_point(found, **settings),
+        check=check_point(found, **settings, devices=devices),
         names=tuple(names),
         objective=objective,
     )

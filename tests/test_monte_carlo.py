@@ -17,6 +17,7 @@ from jaxfish._monte_carlo import (
     monte_carlo_stability,
     sample_modules,
     sample_parameters,
+    series_of,
 )
 from jaxfish._monte_carlo_result import fit_decay_rate, two_mode_rate
 from jaxfish._stability_figures import convergence_figure, rate_scatter_figure
@@ -64,11 +65,25 @@ def test_fit_decay_rate_on_known_signals():
 
 def test_window_rate_in_jax_matches_numpy(mc):
     res = mc
-    ts = np.asarray(res.ts)
+    ts = np.linspace(0.0, RUN["t1"], int(20 * RUN["t1"]) + 1)
     w0 = np.asarray(res.metrics["omega0"])
-    for i in range(RUN["n"]):
+    for i in range(3):
+        s = {k: np.asarray(v)[i] for k, v in res.params.items()}
+        model, ident, stim = sample_modules(s)
+        series = series_of(
+            model,
+            ident,
+            stim,
+            s["theta0"],
+            s["r_hat0"],
+            ts=ts,
+            t1=RUN["t1"],
+            rtol=1e-10,
+            atol=1e-12,
+            max_steps=400_000,
+        )
         for name, floor in (("l_norm", 1e-10), ("id_err", 1e-10 * (1 + w0[i] ** 2))):
-            v = np.asarray(res.series[name][i])
+            v = np.asarray(series[name])
             ref = fit_decay_rate(ts, v, floor=floor)[0]
             assert_allclose(window_rate(ts, v, floor), ref, rtol=1e-9, atol=1e-12)
 
@@ -207,7 +222,7 @@ def test_monte_carlo_matches_direct_simulation_and_floquet(mc):
 
 
 def test_monte_carlo_resumes_from_out(mc, mc_out, monkeypatch):
-    assert any((mc_out / "main").glob("chunk-*.parquet"))
+    assert any((mc_out / "rates").glob("chunk-*.parquet"))
 
     def boom(*args, **kwargs):
         raise AssertionError("a finished chunk was recomputed")
