@@ -3,6 +3,7 @@
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import assert_allclose
@@ -270,3 +271,30 @@ def test_worst_case_search_improves_and_is_checked():
     for j, k in enumerate(found.names):
         assert float(found.point[k]) == float(found.best_params[j])
     json.dumps(search_report(found, {}))
+
+
+def test_adam_stops_early_once_no_start_improves():
+    """Patience: a surrogate that stops improving ends the search `patience` steps later;
+    without patience every step runs (a python loop over a quadratic is the reference)."""
+    from jaxfish._worst_case import _adam
+
+    target = np.array([0.3, -0.2])
+
+    def program(u, lo, hi, fixed):
+        u = np.asarray(u)
+        # Improves until u reaches the plateau |u - target| < 0.5, then is flat there.
+        d = np.maximum(np.sum((u - target) ** 2, axis=1), 0.25)
+        return d, np.where(d[:, None] > 0.25, 2 * (u - target), 0.0)
+
+    u0 = jnp.asarray(np.array([[3.0, 3.0], [-3.0, 2.0]]))
+    args = (program, u0, None, None, None, 40, 0.2, 2)
+    _, best, _, history = _adam(*args, (None, 1e-3))
+    assert len(history) == 41
+    _, best_early, step, early = _adam(*args, (3, 1e-3))
+    k = len(early)
+    assert k < 41 and early == history[:k]  # the same path, cut short
+    assert_allclose(best_early, np.min(history[:k], axis=0), rtol=0, atol=0)
+    # Stopped because the last 3 steps gained less than 0.1% on every start's best.
+    runs = np.minimum.accumulate(np.asarray(history[:k]), axis=0)
+    assert np.all(runs[-4] - runs[-1] <= 1e-3 * 3 * np.abs(runs[-1]))
+    assert np.any(runs[-5] - runs[-4] > 1e-3 * np.abs(runs[-4]))
