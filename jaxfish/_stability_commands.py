@@ -35,8 +35,9 @@ def add_stability_parser(subparsers) -> None:
     s.add_argument(
         "--search-patience",
         type=int,
-        default=6,
-        help="stop a search once no start improved by 0.1%% for this many steps (0: never)",
+        default=0,
+        help="stop a search once no start improved by 0.1%% for this many steps "
+        "(0, the default: run every step; the thinnest-margin search improves late)",
     )
     s.add_argument(
         "--no-assumptions", action="store_true", help="skip the assumption-failure measurements"
