@@ -26,49 +26,77 @@ from __future__ import annotations
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jaxtyping import Array, Bool, Float, Int
 
 from ._assumptions import identifier_floquet_rate
 from ._frequency import closed_loop_matrix
+from ._identifier import AdaptiveIdentifier
+from ._lanes import SweepStatus
+from ._model import TrackingModel
 from ._monte_carlo import (
+    DEFAULT_RANGES,
     TWO_PI,
     _check_key,
+    _chunk_program,
+    _simulate_chunk,
     check_ranges,
     complete_sample,
     sample_modules,
     series_of_trajectory,
 )
 from ._monte_carlo_result import fit_decay_rate
-from ._simulate import simulate
+from ._simulate import DEFAULT_THETA0, simulate
 from ._stability import check_devices, spectral_abscissa_batched
+from ._stimulus import Sine
 from ._validation import check_int, check_positive
 
 SEARCH_NAMES = ("k1", "k2", "k3", "k4", "zeta", "tau", "gamma", "freq_hz", "amplitude", "theta0")
-# Coordinates not searched: the jaxfish defaults (Am = [[-4, 1], [-4, -4]], Q = I).
-FIXED = dict(
-    k1=3.037,
-    k2=1.395,
-    k3=2.297,
-    k4=2.0,
-    zeta=0.1,
-    tau=0.0918,
-    gamma=200.0,
-    am_a=4.0,
-    am_b=4.0,
-    am_c=4.0,
-    q_diag=float(np.sqrt(0.9)),
-    q_offdiag=0.0,
-    q_eps=0.1,
-    freq_hz=0.55,
-    amplitude=1.0,
-    phase=0.3,
-    theta0=-((TWO_PI * 0.1) ** 2),
-    u1=1.0,
-    u2=-1.0,
-)
+# Where the unsearched coordinates sit that no module default fixes: the identifier's
+# tuning frequency, a phase and an r_hat0 offset away from the degenerate zero.
+_SEARCH_FREQ_HZ, _SEARCH_PHASE, _SEARCH_U = 0.55, 0.3, (1.0, -1.0)
+
+
+@functools.cache
+def _default_point() -> tuple[tuple[str, float], ...]:
+    # Read from the modules themselves, so a changed default changes the search with it
+    # (computed on first use: import must not create arrays before the user configures JAX).
+    model, ident = TrackingModel(), AdaptiveIdentifier()
+    am = np.asarray(ident.Am, dtype=float)
+    if am[0, 1] != 1.0:
+        raise ValueError(f"the search box needs Am[0, 1] = 1, the default Am is {am.tolist()}")
+    q_eps = DEFAULT_RANGES["q_eps"][0]
+    low = np.linalg.cholesky(np.asarray(ident.Q, dtype=float) - q_eps * np.eye(2))
+    if not np.isclose(low[0, 0], low[1, 1], rtol=1e-12, atol=0):
+        raise ValueError("the search box needs Q - q_eps I with equal Cholesky diagonals")
+    point = {k: float(getattr(model, k)) for k in ("k1", "k2", "k3", "k4", "zeta", "tau")}
+    point.update(
+        gamma=float(ident.gamma),
+        am_a=float(-am[0, 0]),
+        am_b=float(-am[1, 0]),
+        am_c=float(-am[1, 1]),
+        q_diag=float(low[0, 0]),
+        q_offdiag=float(low[1, 0]),
+        q_eps=q_eps,
+        freq_hz=_SEARCH_FREQ_HZ,
+        amplitude=float(Sine(_SEARCH_FREQ_HZ).amplitude),
+        phase=_SEARCH_PHASE,
+        theta0=float(DEFAULT_THETA0),
+        u1=_SEARCH_U[0],
+        u2=_SEARCH_U[1],
+    )
+    return tuple(point.items())
+
+
+def default_point() -> dict[str, float]:
+    """The box point of the jaxfish defaults (`TrackingModel()`, `AdaptiveIdentifier()`,
+    `Sine`'s amplitude, `simulate`'s theta0) at 0.55 Hz: the coordinates a search keeps
+    fixed."""
+    return dict(_default_point())
 
 
 def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1e3, min_points=20):
@@ -96,7 +124,13 @@ def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1
     return -jnp.sum(w * (t - tm) * (y - ym)) / jnp.sum(w * (t - tm) ** 2)
 
 
+OBJECTIVES = ("rate", "ratio", "convergence_time")
+
+
 def _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band):
+    """The surrogate of objective number `objective` (an index into `OBJECTIVES`, traced:
+    one compiled program serves every objective; `lax.switch` evaluates and
+    differentiates only the chosen one, so another's NaN cannot leak into its gradient)."""
     s = complete_sample(c)
     model, ident, stim = sample_modules(s)
     w0 = TWO_PI * s["freq_hz"]
@@ -112,36 +146,42 @@ def _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band):
         atol=atol,
         max_steps=max_steps,
     )
-    if objective == "convergence_time":
+    sig = series_of_trajectory(traj, stim)
+    lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(model, w0)).real)
+    # Outside the Hurwitz region Prop. 2 says nothing (and |l| grows): keep lambda > 0.02.
+    penalty = 100.0 * jax.nn.relu(0.02 - lam)
+
+    def rate():
+        return window_rate(ts, sig["l_norm"], floor) + penalty
+
+    def ratio():
+        nu = window_rate(ts, sig["id_err"], floor * (1.0 + w0**2))
+        return window_rate(ts, sig["l_norm"], floor) / jnp.minimum(lam, nu) + penalty
+
+    def convergence_time():
         rel = jnp.abs(traj.omega_hat - w0) / w0
         outside = jax.nn.sigmoid((rel - band) / (0.25 * band))
         return -jnp.sum(0.5 * (outside[1:] + outside[:-1]) * jnp.diff(ts))
-    sig = series_of_trajectory(traj, stim)
-    lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(model, w0)).real)
-    rate = window_rate(ts, sig["l_norm"], floor)
-    # Outside the Hurwitz region Prop. 2 says nothing (and |l| grows): keep lambda > 0.02.
-    penalty = 100.0 * jax.nn.relu(0.02 - lam)
-    if objective == "rate":
-        return rate + penalty
-    nu = window_rate(ts, sig["id_err"], floor * (1.0 + w0**2))
-    return rate / jnp.minimum(lam, nu) + penalty
+
+    return jax.lax.switch(objective, (rate, ratio, convergence_time))
 
 
 @functools.cache
-def _grad_program(devices, names, objective, t1, num_ts, rtol, atol, max_steps, floor, band):
+def _grad_program(devices, names, t1, num_ts, rtol, atol, max_steps, floor, band):
     ts = jnp.linspace(0.0, t1, num_ts)
 
-    def loss(u, lo, hi, fixed):
+    def loss(u, lo, hi, fixed, objective):
         c = dict(fixed)
         c.update({k: lo[i] + (hi[i] - lo[i]) * jax.nn.sigmoid(u[i]) for i, k in enumerate(names)})
         return _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band)
 
-    def batch(u, lo, hi, fixed):
-        return jax.vmap(jax.value_and_grad(loss), in_axes=(0, None, None, 0))(u, lo, hi, fixed)
+    def batch(u, lo, hi, fixed, objective):
+        grad = jax.vmap(jax.value_and_grad(loss), in_axes=(0, None, None, 0, None))
+        return grad(u, lo, hi, fixed, objective)
 
     compiled = jax.jit(batch)
 
-    def run(u, lo, hi, fixed):
+    def run(u, lo, hi, fixed, objective):
         # One call per device, dispatched asynchronously so the devices run in parallel
         # (shard_map does not compose with diffrax's checkpointed backward loop here).
         parts = np.split(np.asarray(u), len(devices))
@@ -149,8 +189,9 @@ def _grad_program(devices, names, objective, t1, num_ts, rtol, atol, max_steps, 
             {k: v[j] for k, v in fixed.items()}
             for j in np.array_split(np.arange(len(u)), len(devices))
         ]
+        index = np.int32(OBJECTIVES.index(objective))
         outs = [
-            compiled(*jax.device_put((p, lo, hi, f), d))
+            compiled(*jax.device_put((p, lo, hi, f, index), d))
             for p, f, d in zip(parts, fixed_parts, devices)
         ]
         return tuple(np.concatenate([np.asarray(o[i]) for o in outs]) for i in range(2))
@@ -159,8 +200,8 @@ def _grad_program(devices, names, objective, t1, num_ts, rtol, atol, max_steps, 
 
 
 def worst_case_search(
-    key,
     *,
+    key,
     objective: str = "rate",
     names: tuple[str, ...] = SEARCH_NAMES,
     ranges: dict | None = None,
@@ -176,19 +217,21 @@ def worst_case_search(
     floor: float = 1e-10,
     band: float = 0.02,
     devices=None,
+    patience: int | None = None,
+    min_improvement: float = 1e-3,
     callback=None,
-) -> dict:
-    """Adam through the simulation from seeded points of the box; returns a JSON-able
-    report with the best point and its direct-simulation check.
+) -> WorstCaseResult:
+    """Adam through the simulation from seeded points of the box, then the best point
+    found checked by a direct simulation.
 
     **Arguments:**
 
-    - `key`: JAX PRNG key for the random starting points (required).
+    - `key`: JAX PRNG key for the random starting points (keyword-only, required).
     - `objective`: `"rate"` (minimise the `|l|` decay rate), `"ratio"` (minimise it over
       `min(lambda, nu)`) or `"convergence_time"` (maximise the smoothed time outside the
       2% band). All keep `lambda >= 0.02` by a penalty.
     - `names`: box coordinates searched (keys of `DEFAULT_RANGES`); the others keep
-      `FIXED` (the jaxfish defaults). `ranges`: overrides of the box.
+      `default_point()` (the jaxfish defaults). `ranges`: overrides of the box.
     - `starts`: random starts, uniform in the inner 90% of the box; `init`: instead, a
       list of coordinate dicts (e.g. Monte Carlo samples' `row(i)`), whose unsearched
       coordinates are also kept.
@@ -196,16 +239,18 @@ def worst_case_search(
     - `t1`, `sample_hz`, `rtol`, `atol`, `max_steps`, `floor`, `band`: the simulation
       and measurement settings, as in `monte_carlo_stability`.
     - `devices`: devices to spread the starts over (default: all local devices).
+    - `patience`, `min_improvement`: stop early once no start has lowered its best
+      surrogate by more than the fraction `min_improvement` for `patience` steps in a
+      row (`None`: always run `steps` steps). `history` then holds the steps run.
     - `callback`: called as `callback(step, steps, best)` after every Adam step with the
       best surrogate value so far (e.g. to show progress); `None` for none.
 
     **Returns:**
 
-    A dict: `best` (parameters, surrogate value, start and step found), `starts` (each
-    start's initial and best values), `history` (loss per step and start) and `check`
-    (the best point simulated directly and measured as a Monte Carlo sample).
+    A `WorstCaseResult`: every start's initial and best point and surrogate, the loss
+    history, the best point and its `check` (a `PointCheck`).
     """
-    if objective not in ("rate", "ratio", "convergence_time"):
+    if objective not in OBJECTIVES:
         raise ValueError(
             f"objective must be 'rate', 'ratio' or 'convergence_time', got {objective!r}"
         )
@@ -232,16 +277,19 @@ def worst_case_search(
     check_int("max_steps", max_steps, 1)
     if init is not None and (isinstance(init, (str, dict)) or len(init) == 0):
         raise ValueError("init must be a non-empty list of coordinate dicts (or None)")
+    if patience is not None:
+        check_int("patience", patience, 1)
+    check_positive("min_improvement", min_improvement)
     if callback is not None and not callable(callback):
         raise TypeError(f"callback must be callable or None, got {type(callback).__name__}")
     lo = jnp.array([box[k][0] for k in names])
     hi = jnp.array([box[k][1] for k in names])
-    points = _starting_points(key, names, box, starts, init)
+    points = _starting_points(names, box, starts, init, key=key)
     n_starts = len(points)
     devices = check_devices(devices)
     size = -(-n_starts // len(devices)) * len(devices)
     points += [points[-1]] * (size - n_starts)
-    fixed = {k: jnp.asarray([p[k] for p in points]) for k in FIXED}
+    fixed = {k: jnp.asarray([p[k] for p in points]) for k in default_point()}
     frac = np.array(
         [[(p[k] - box[k][0]) / (box[k][1] - box[k][0]) for k in names] for p in points]
     ).clip(0.02, 0.98)
@@ -258,7 +306,6 @@ def worst_case_search(
     program = _grad_program(
         devices,
         names,
-        objective,
         float(t1),
         int(round(sample_hz * t1)) + 1,
         float(rtol),
@@ -267,24 +314,34 @@ def worst_case_search(
         float(floor),
         float(band),
     )
-    best = _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, callback)
-    return _report(names, lo, hi, points[:n_starts], *best, objective, settings)
+    program = functools.partial(program, objective=objective)
+    stop = (patience, float(min_improvement))
+    best = _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, stop, callback)
+    # The check measures as the Monte Carlo does (its step budget, its compiled program).
+    check = {k: settings[k] for k in ("t1", "sample_hz", "rtol", "atol", "floor")}
+    return _result(names, lo, hi, points[:n_starts], *best, objective, check, devices)
 
 
-def _starting_points(key, names, box, starts, init) -> list[dict]:
+def _starting_points(names, box, starts, init, *, key) -> list[dict]:
     if init is not None:
-        return [{k: float(np.asarray(p[k])) for k in FIXED} for p in init]
+        return [{k: float(np.asarray(p[k])) for k in default_point()} for p in init]
     frac = np.asarray(
         jax.random.uniform(_check_key(key), (starts, len(names)), minval=0.05, maxval=0.95)
     )
     return [
-        {**FIXED, **{k: box[k][0] + (box[k][1] - box[k][0]) * f[i] for i, k in enumerate(names)}}
+        {
+            **default_point(),
+            **{k: box[k][0] + (box[k][1] - box[k][0]) * f[i] for i, k in enumerate(names)},
+        }
         for f in frac
     ]
 
 
-def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, callback=None):
-    """Adam on all starts at once (elementwise, so each start has its own optimiser)."""
+def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, stop, callback=None):
+    """Adam on all starts at once (elementwise, so each start has its own optimiser),
+    stopped early when `stop = (patience, min_improvement)` says it has converged."""
+    patience, min_improvement = stop
+    stalled = 0
     opt = optax.adam(learning_rate)
     state = opt.init(u)
     size = u.shape[0]
@@ -294,11 +351,18 @@ def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, callback=No
         loss, grad = program(u, lo, hi, fixed)
         history.append(loss[:n_starts].tolist())
         better = np.isfinite(loss) & (loss < best_loss)
+        # Relative to |best|: the surrogates are rates and ratios of order 0.01-1.
+        gained = better[:n_starts] & (
+            best_loss[:n_starts] - loss[:n_starts] > min_improvement * np.abs(loss[:n_starts])
+        )
+        stalled = 0 if (gained.any() or step == 0) else stalled + 1
         best_loss = np.where(better, loss, best_loss)
         best_u = np.where(better[:, None], np.asarray(u), best_u)
         best_step = np.where(better, step, best_step)
         if callback is not None:
             callback(step, steps, float(np.min(best_loss[:n_starts])))
+        if patience is not None and stalled >= patience:
+            break
         if step < steps:
             # optax mixes its int32 step count with floats, which strict promotion rejects.
             with jax.numpy_dtype_promotion("standard"):
@@ -314,6 +378,48 @@ def _point(names, lo, hi, u, base) -> dict:
     return c
 
 
+class PointCheck(eqx.Module):
+    """One box point simulated directly and measured as a Monte Carlo sample
+    (`check_point`).
+
+    Scalars: `lam` (= -spectral abscissa), `nu` and `rate_l` (fitted rates, 1/s),
+    `predicted = min(lam, nu)`, `ratio = rate_l / predicted`, `meets` (`rate_l >= 0.9
+    predicted`), `nu_floquet` (the exact identifier rate; NaN if its solve failed),
+    `nu_window`, `l_window` (fit windows, s), `clean` (both windows clean), `t1_used`
+    (the horizon measured), `rtol`, `status` (a `jf.SweepStatus` code: `OK`,
+    `MAX_STEPS` or `NONFINITE`), `success` (`status == OK`), `convergence_time`,
+    `theta_hat_max`, `num_steps` (-1 if nothing was measured). Per horizon tried
+    (leading axis H): `horizons` (s), `horizon_max_steps`, `horizon_status`, and
+    `horizon_nu`, `horizon_rate_l`, `horizon_ratio`, `horizon_clean` (NaN/False where
+    the solve failed).
+    """
+
+    lam: Float[Array, ""]
+    nu: Float[Array, ""]
+    rate_l: Float[Array, ""]
+    predicted: Float[Array, ""]
+    ratio: Float[Array, ""]
+    meets: Bool[Array, ""]
+    nu_floquet: Float[Array, ""]
+    nu_window: Float[Array, " 2"]
+    l_window: Float[Array, " 2"]
+    clean: Bool[Array, ""]
+    t1_used: Float[Array, ""]
+    rtol: Float[Array, ""]
+    status: Int[Array, ""]
+    success: Bool[Array, ""]
+    convergence_time: Float[Array, ""]
+    theta_hat_max: Float[Array, ""]
+    num_steps: Int[Array, ""]
+    horizons: Float[Array, " H"]
+    horizon_max_steps: Int[Array, " H"]
+    horizon_status: Int[Array, " H"]
+    horizon_nu: Float[Array, " H"]
+    horizon_rate_l: Float[Array, " H"]
+    horizon_ratio: Float[Array, " H"]
+    horizon_clean: Bool[Array, " H"]
+
+
 def check_point(
     c: dict,
     *,
@@ -323,98 +429,89 @@ def check_point(
     atol=1e-12,
     max_steps=400_000,
     floor=1e-10,
-    band=0.02,
     extend=4.0,
     extensions: int = 2,
-) -> dict:
+    chunk_size: int = 64,
+    devices=None,
+) -> PointCheck:
     """Simulate box point `c` directly and measure it as a Monte Carlo sample (again over
     `t1 extend^k`, k <= `extensions`, while a fit window is not clean, as the Monte Carlo
-    does); `history` lists the measurement at every horizon tried.
+    does).
 
-    `max_steps` is the solver's step budget for `t1` and grows with the horizon, as in
-    the Monte Carlo. A solve that still runs out of steps (or a candidate whose loop
-    diverges) is flagged, not raised: `success` is False, `error` says why and the rates
-    measured from it are NaN; the last clean horizon's values are kept if there is one.
+    The solve is the Monte Carlo's own compiled program (`chunk_size` lanes over
+    `devices`, the point repeated), so with the same settings the two measure alike and
+    compile once. `max_steps` is the solver's step budget for `t1` and grows with the
+    horizon, as in the Monte Carlo. A solve that still runs out of steps (or a candidate
+    whose loop diverges) is flagged, not raised: `status` says which, `success` is False
+    and the rates measured from it are NaN; the last clean horizon's values are kept if
+    there is one. `convergence_time` is the Monte Carlo's (2% band).
+
+    **Returns:**
+
+    A `PointCheck`.
     """
-    s = complete_sample({k: jnp.asarray(v) for k, v in c.items()})
-    model, ident, stim = sample_modules(s)
+    check_int("chunk_size", chunk_size, 1)
+    devices = check_devices(devices)
+    size = -(-chunk_size // len(devices)) * len(devices)
+    s1 = complete_sample({k: jnp.asarray(v, dtype=float) for k, v in c.items()})
+    s = {k: np.asarray(v)[None] for k, v in s1.items()}  # one row, repeated to `size`
+    model, ident, stim = sample_modules(s1)
     w0 = TWO_PI * c["freq_hz"]
     lam = -float(spectral_abscissa_batched(model, w0))
-    history, error, traj, measured = [], None, None, None
+    nan = float("nan")
+    rows, status, last, measured = [], SweepStatus.OK, None, None
     for k in range(extensions + 1):
         duration = t1 * extend**k
-        ts = np.linspace(0.0, duration, int(round(sample_hz * duration)) + 1)
+        num_ts = int(round(sample_hz * duration)) + 1
+        ts = np.linspace(0.0, duration, num_ts)
         steps = int(max_steps * extend**k)  # the step count grows with the duration
-        try:
-            traj_k = simulate(
-                model,
-                ident,
-                stim,
-                t1=duration,
-                ts=ts,
-                theta0=s["theta0"],
-                r_hat0=s["r_hat0"],
-                rtol=rtol,
-                atol=atol,
-                max_steps=steps,
-            )
-        except RuntimeError as err:  # out of steps: flag it, keep the shorter horizons
-            error = f"t1={duration:g} s: {err}"
-            history.append(dict(t1=duration, success=False, error=str(err)))
+        program = _chunk_program(devices, float(duration), num_ts, float(rtol), float(atol), steps)
+        sig = _simulate_chunk(s, np.zeros(1, int), program, size)
+        if not bool(sig["success"][0]):  # out of steps: flag it, keep the shorter horizons
+            status = SweepStatus.MAX_STEPS
+        elif not (np.all(np.isfinite(sig["l_norm"])) and np.all(np.isfinite(sig["id_err"]))):
+            status = SweepStatus.NONFINITE
+        if status != SweepStatus.OK:
+            rows.append((duration, steps, status, nan, nan, nan, False))
             break
-        sig = {k2: np.asarray(v) for k2, v in series_of_trajectory(traj_k, stim).items()}
-        if not (np.all(np.isfinite(sig["l_norm"])) and np.all(np.isfinite(sig["id_err"]))):
-            error = f"t1={duration:g} s: the simulated signals are not finite (diverged)"
-            history.append(dict(t1=duration, success=False, error=error))
-            break
-        traj = traj_k
-        nu, nu0, nu1, nu_clean = fit_decay_rate(ts, sig["id_err"], floor=floor * (1 + w0**2))
-        rate, l0, l1, l_clean = fit_decay_rate(ts, sig["l_norm"], floor=floor)
+        last = sig
+        nu, nu0, nu1, nu_clean = fit_decay_rate(ts, sig["id_err"][0], floor=floor * (1 + w0**2))
+        rate, l0, l1, l_clean = fit_decay_rate(ts, sig["l_norm"][0], floor=floor)
         measured = (duration, nu, nu0, nu1, nu_clean, rate, l0, l1, l_clean)
-        history.append(
-            dict(
-                t1=duration,
-                success=True,
-                nu=nu,
-                rate_l=rate,
-                ratio=rate / min(lam, nu),
-                clean=bool(nu_clean and l_clean),
-            )
-        )
-        if (nu_clean and l_clean) or extend <= 1:
+        clean = bool(nu_clean and l_clean)
+        rows.append((duration, steps, SweepStatus.OK, nu, rate, rate / min(lam, nu), clean))
+        if clean or extend <= 1:
             break
-    nan = float("nan")
     duration, nu, nu0, nu1, nu_clean, rate, l0, l1, l_clean = measured or (
-        nan,
-        nan,
-        nan,
-        nan,
-        False,
-        nan,
-        nan,
-        nan,
-        False,
+        (nan,) * 4 + (False,) + (nan,) * 3 + (False,)
     )
     predicted = min(lam, nu) if measured else nan
-    return dict(
-        lam=lam,
-        nu=nu,
-        rate_l=rate,
-        predicted=predicted,
-        ratio=rate / predicted if measured else nan,
-        meets=bool(measured and rate >= 0.9 * predicted),
-        nu_floquet=_floquet_or_nan(ident, stim),
-        nu_window=[nu0, nu1],
-        l_window=[l0, l1],
-        clean=bool(nu_clean and l_clean),
-        t1_used=duration,
-        rtol=rtol,
-        success=error is None,
-        error=error,
-        convergence_time=nan if traj is None else float(traj.convergence_time(band)),
-        theta_hat_max=nan if traj is None else float(jnp.max(traj.theta_hat)),
-        num_steps=-1 if traj is None else int(traj.num_steps),
-        history=history,
+    cols = list(zip(*rows))
+    return PointCheck(
+        lam=jnp.asarray(lam),
+        nu=jnp.asarray(nu),
+        rate_l=jnp.asarray(rate),
+        predicted=jnp.asarray(predicted),
+        ratio=jnp.asarray(rate / predicted if measured else nan),
+        meets=jnp.asarray(bool(measured and rate >= 0.9 * predicted)),
+        nu_floquet=jnp.asarray(_floquet_or_nan(ident, stim)),
+        nu_window=jnp.asarray([nu0, nu1]),
+        l_window=jnp.asarray([l0, l1]),
+        clean=jnp.asarray(bool(nu_clean and l_clean)),
+        t1_used=jnp.asarray(duration),
+        rtol=jnp.asarray(float(rtol)),
+        status=jnp.asarray(int(status)),
+        success=jnp.asarray(status == SweepStatus.OK),
+        convergence_time=jnp.asarray(nan if last is None else float(last["convergence_time"][0])),
+        theta_hat_max=jnp.asarray(nan if last is None else float(last["theta_hat_max"][0])),
+        num_steps=jnp.asarray(-1 if last is None else int(last["num_steps"][0])),
+        horizons=jnp.asarray(cols[0], dtype=float),
+        horizon_max_steps=jnp.asarray(cols[1], dtype=int),
+        horizon_status=jnp.asarray([int(v) for v in cols[2]], dtype=int),
+        horizon_nu=jnp.asarray(cols[3], dtype=float),
+        horizon_rate_l=jnp.asarray(cols[4], dtype=float),
+        horizon_ratio=jnp.asarray(cols[5], dtype=float),
+        horizon_clean=jnp.asarray(cols[6], dtype=bool),
     )
 
 
@@ -425,32 +522,61 @@ def _floquet_or_nan(ident, stim) -> float:
         return float("nan")
 
 
-def _report(names, lo, hi, bases, best_u, best_loss, best_step, history, objective, settings):
+class WorstCaseResult(eqx.Module):
+    """What `worst_case_search` found (S starts, D searched coordinates, K = steps + 1
+    evaluations).
+
+    - `names`, `objective`: the searched coordinates (order of the D axes) and the loss.
+    - `lo`, `hi` (D,): the box.
+    - `initial_params`, `params` (S, D): each start's point and its best point.
+    - `initial_loss`, `best_loss` (S,): the surrogate there; `best_step` (S,): the Adam
+      step of the best point; `history` (K, S): the surrogate at every step.
+    - `best_start`: the start with the lowest surrogate; `at_box_face` (D,): which of its
+      coordinates ended on a face of the box (sigmoid argument beyond +-4).
+    - `point`: the best point with every coordinate (also the unsearched ones).
+    - `check`: that point simulated directly (`PointCheck`).
+    """
+
+    lo: Float[Array, " D"]
+    hi: Float[Array, " D"]
+    initial_params: Float[Array, "S D"]
+    params: Float[Array, "S D"]
+    initial_loss: Float[Array, " S"]
+    best_loss: Float[Array, " S"]
+    best_step: Int[Array, " S"]
+    history: Float[Array, "K S"]
+    best_start: Int[Array, ""]
+    at_box_face: Bool[Array, " D"]
+    point: dict[str, Float[Array, ""]]
+    check: PointCheck
+    names: tuple[str, ...] = eqx.field(static=True)
+    objective: str = eqx.field(static=True)
+
+    @property
+    def best_params(self) -> Float[Array, " D"]:
+        """The searched coordinates of the best point (order of `names`)."""
+        return self.params[self.best_start]
+
+
+def _result(
+    names, lo, hi, bases, best_u, best_loss, best_step, history, objective, settings, devices
+):
     i = int(np.argmin(best_loss))
     points = [_point(names, lo, hi, u, b) for u, b in zip(best_u, bases)]
     found = points[i]
-    start_values = history[0]
-    return {
-        "objective": objective,
-        "names": list(names),
-        "settings": settings,
-        "best": {
-            "start": i,
-            "step": int(best_step[i]),
-            "surrogate": float(best_loss[i]),
-            "params": {k: found[k] for k in names},
-            "at_box_face": [k for j, k in enumerate(names) if abs(float(best_u[i][j])) > 4.0],
-        },
-        "starts": [
-            {
-                "initial_surrogate": float(v0),
-                "best_surrogate": float(b),
-                "initial_params": {k: b0[k] for k in names},
-                "params": {k: p[k] for k in names},
-            }
-            for v0, b, p, b0 in zip(start_values, best_loss, points, bases)
-        ],
-        "history": history,
-        "check": check_point(found, **settings),
-        "params_all": found,
-    }
+    return WorstCaseResult(
+        lo=jnp.asarray(lo),
+        hi=jnp.asarray(hi),
+        initial_params=jnp.asarray([[b[k] for k in names] for b in bases]),
+        params=jnp.asarray([[p[k] for k in names] for p in points]),
+        initial_loss=jnp.asarray(history[0], dtype=float),
+        best_loss=jnp.asarray(best_loss, dtype=float),
+        best_step=jnp.asarray(best_step, dtype=int),
+        history=jnp.asarray(history, dtype=float),
+        best_start=jnp.asarray(i),
+        at_box_face=jnp.asarray(np.abs(np.asarray(best_u[i], dtype=float)) > 4.0),
+        point={k: jnp.asarray(float(v)) for k, v in found.items()},
+        check=check_point(found, **settings, devices=devices),
+        names=tuple(names),
+        objective=objective,
+    )

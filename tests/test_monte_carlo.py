@@ -3,6 +3,7 @@
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import assert_allclose
@@ -17,9 +18,11 @@ from jaxfish._monte_carlo import (
     monte_carlo_stability,
     sample_modules,
     sample_parameters,
+    series_of,
 )
 from jaxfish._monte_carlo_result import fit_decay_rate, two_mode_rate
 from jaxfish._stability_figures import convergence_figure, rate_scatter_figure
+from jaxfish._stability_reports import counterexample_reports, search_report
 from jaxfish._worst_case import window_rate, worst_case_search
 
 RUN = dict(
@@ -40,7 +43,7 @@ def mc_out(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def mc(mc_out):
-    return monte_carlo_stability(jax.random.key(7), out=str(mc_out), **RUN)
+    return monte_carlo_stability(key=jax.random.key(7), out=str(mc_out), **RUN)
 
 
 def test_fit_decay_rate_on_known_signals():
@@ -63,18 +66,32 @@ def test_fit_decay_rate_on_known_signals():
 
 def test_window_rate_in_jax_matches_numpy(mc):
     res = mc
-    ts = np.asarray(res.ts)
+    ts = np.linspace(0.0, RUN["t1"], int(20 * RUN["t1"]) + 1)
     w0 = np.asarray(res.metrics["omega0"])
-    for i in range(RUN["n"]):
+    for i in range(3):
+        s = {k: np.asarray(v)[i] for k, v in res.params.items()}
+        model, ident, stim = sample_modules(s)
+        series = series_of(
+            model,
+            ident,
+            stim,
+            s["theta0"],
+            s["r_hat0"],
+            ts=ts,
+            t1=RUN["t1"],
+            rtol=1e-10,
+            atol=1e-12,
+            max_steps=400_000,
+        )
         for name, floor in (("l_norm", 1e-10), ("id_err", 1e-10 * (1 + w0[i] ** 2))):
-            v = np.asarray(res.series[name][i])
+            v = np.asarray(series[name])
             ref = fit_decay_rate(ts, v, floor=floor)[0]
             assert_allclose(window_rate(ts, v, floor), ref, rtol=1e-9, atol=1e-12)
 
 
 def test_sampling_is_reproducible_prefix_stable_and_in_range():
     key = jax.random.key(3)
-    a, b = sample_parameters(key, 64), sample_parameters(key, 300)
+    a, b = sample_parameters(64, key=key), sample_parameters(300, key=key)
     for k in a:
         assert_allclose(a[k], b[k][:64], rtol=0, atol=0, err_msg=k)
     # Sample i is drawn from fold_in(key, i) split once per quantity, independently.
@@ -83,7 +100,7 @@ def test_sampling_is_reproducible_prefix_stable_and_in_range():
     lo, hi = DEFAULT_RANGES["k4"]
     k4 = jax.random.uniform(keys[names.index("k4")], (), minval=lo, maxval=hi)
     assert_allclose(b["k4"][280], k4, rtol=0, atol=0)
-    c = sample_parameters(jax.random.key(4), 64)
+    c = sample_parameters(64, key=jax.random.key(4))
     assert not np.allclose(a["k4"], c["k4"])
     for k, (lo, hi) in DEFAULT_RANGES.items():
         if k in b:
@@ -122,7 +139,19 @@ def test_monte_carlo_rejects_bad_input(kwargs, err, match):
     args = dict(key=jax.random.key(0), n=4, progress=False)
     args.update(kwargs)
     with pytest.raises(err, match=match):
-        monte_carlo_stability(args.pop("key"), args.pop("n"), **args)
+        monte_carlo_stability(**args)
+
+
+def test_keys_are_keyword_only_and_required():
+    # A positional key would silently become `n` or a range: refused by the signature.
+    with pytest.raises(TypeError):
+        monte_carlo_stability(jax.random.key(0), 4, progress=False)  # type: ignore[misc]
+    with pytest.raises(TypeError, match="key"):
+        monte_carlo_stability(4, progress=False)  # type: ignore[call-arg]
+    with pytest.raises(TypeError):
+        worst_case_search(jax.random.key(0), steps=1)  # type: ignore[misc]
+    with pytest.raises(TypeError, match="key"):
+        worst_case_search(steps=1)  # type: ignore[call-arg]
 
 
 def test_floquet_rate_matches_scipy_monodromy():
@@ -187,21 +216,24 @@ def test_monte_carlo_matches_direct_simulation_and_floquet(mc):
     summary = res.summary()
     assert summary["n"] == RUN["n"] and summary["failed"] == []
     assert summary["fraction_meeting"] == np.mean(m["meets"][m["hurwitz"]])
-    json.dumps(res.counterexamples())
+    assert res.counterexamples().tolist() == np.flatnonzero(m["counterexample"]).tolist()
+    reports = counterexample_reports(res) + counterexample_reports(res, before_extension=True)
+    assert all(r["reason"] for r in reports)
+    json.dumps(reports)
 
 
 def test_monte_carlo_resumes_from_out(mc, mc_out, monkeypatch):
-    assert any((mc_out / "main").glob("chunk-*.parquet"))
+    assert any((mc_out / "rates").glob("chunk-*.parquet"))
 
     def boom(*args, **kwargs):
         raise AssertionError("a finished chunk was recomputed")
 
     monkeypatch.setattr(_monte_carlo, "_simulate_chunk", boom)
-    again = monte_carlo_stability(jax.random.key(7), out=str(mc_out), **RUN)
+    again = monte_carlo_stability(key=jax.random.key(7), out=str(mc_out), **RUN)
     for k in ("rate_l", "nu", "lam", "convergence_time", "t1_used"):
         assert_allclose(again.metrics[k], mc.metrics[k], rtol=0, atol=0, err_msg=k)
     with pytest.raises(ValueError, match="different"):
-        monte_carlo_stability(jax.random.key(8), out=str(mc_out), **RUN)
+        monte_carlo_stability(key=jax.random.key(8), out=str(mc_out), **RUN)
 
 
 def test_monte_carlo_figures_and_csv(mc, tmp_path):
@@ -218,20 +250,51 @@ def test_monte_carlo_figures_and_csv(mc, tmp_path):
 
 @pytest.mark.slow
 def test_worst_case_search_improves_and_is_checked():
-    rep = worst_case_search(
-        jax.random.key(2),
+    found = worst_case_search(
+        key=jax.random.key(2),
         objective="rate",
         starts=2,
         steps=4,
         t1=30.0,
         names=("k4", "zeta", "gamma", "amplitude"),
     )
-    best = rep["best"]
-    assert best["surrogate"] <= min(s["initial_surrogate"] for s in rep["starts"])
+    i = int(found.best_start)
+    assert float(found.best_loss[i]) <= float(np.min(found.initial_loss))
+    assert found.history.shape == (5, 2) and found.params.shape == (2, 4)
     # The surrogate is the Monte Carlo measurement: the direct check reproduces it (unless
     # the check needed a longer run for a clean window).
-    first = rep["check"]["history"][0]
-    assert first["t1"] == 30.0 and rep["check"]["lam"] > 0.02  # no penalty in the surrogate
-    assert_allclose(first["rate_l"], best["surrogate"], rtol=1e-6, atol=0)
-    assert np.isfinite(rep["check"]["ratio"])
-    json.dumps(rep)
+    check = found.check
+    assert float(check.horizons[0]) == 30.0 and float(check.lam) > 0.02  # no penalty
+    assert_allclose(check.horizon_rate_l[0], found.best_loss[i], rtol=1e-6, atol=0)
+    assert np.isfinite(check.ratio)
+    # The best point's searched coordinates are the ones the check simulated.
+    for j, k in enumerate(found.names):
+        assert float(found.point[k]) == float(found.best_params[j])
+    json.dumps(search_report(found, {}))
+
+
+def test_adam_stops_early_once_no_start_improves():
+    """Patience: a surrogate that stops improving ends the search `patience` steps later;
+    without patience every step runs (a python loop over a quadratic is the reference)."""
+    from jaxfish._worst_case import _adam
+
+    target = np.array([0.3, -0.2])
+
+    def program(u, lo, hi, fixed):
+        u = np.asarray(u)
+        # Improves until u reaches the plateau |u - target| < 0.5, then is flat there.
+        d = np.maximum(np.sum((u - target) ** 2, axis=1), 0.25)
+        return d, np.where(d[:, None] > 0.25, 2 * (u - target), 0.0)
+
+    u0 = jnp.asarray(np.array([[3.0, 3.0], [-3.0, 2.0]]))
+    args = (program, u0, None, None, None, 40, 0.2, 2)
+    _, best, _, history = _adam(*args, (None, 1e-3))
+    assert len(history) == 41
+    _, best_early, step, early = _adam(*args, (3, 1e-3))
+    k = len(early)
+    assert k < 41 and early == history[:k]  # the same path, cut short
+    assert_allclose(best_early, np.min(history[:k], axis=0), rtol=0, atol=0)
+    # Stopped because the last 3 steps gained less than 0.1% on every start's best.
+    runs = np.minimum.accumulate(np.asarray(history[:k]), axis=0)
+    assert np.all(runs[-4] - runs[-1] <= 1e-3 * 3 * np.abs(runs[-1]))
+    assert np.any(runs[-5] - runs[-4] > 1e-3 * np.abs(runs[-4]))
