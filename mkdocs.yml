@@ -74,6 +74,7 @@ nav:
       - examples/stability.md
       - examples/sum-of-sines.md
   - cli.md
+  - extending.md
   - API:
       - api/model.md
       - api/simulate.md

@@ -49,6 +49,10 @@ from ._identifier_only import (
     IdentifierTrajectory as IdentifierTrajectory,
     simulate_identifier as simulate_identifier,
 )
+from ._interfaces import (
+    AbstractIdentifier as AbstractIdentifier,
+    AbstractInternalModel as AbstractInternalModel,
+)
 from ._lanes import SweepStatus as SweepStatus
 from ._limbs import (
     LIMBS_FREQ_HZ as LIMBS_FREQ_HZ,
@@ -62,7 +66,7 @@ from ._loewner import (
     LoewnerStatus as LoewnerStatus,
     loewner as loewner,
 )
-from ._model import TrackingModel as TrackingModel
+from ._model import Loop as Loop, TrackingModel as TrackingModel
 from ._monte_carlo import (
     MONTE_CARLO_RANGES as MONTE_CARLO_RANGES,
     monte_carlo_stability as monte_carlo_stability,

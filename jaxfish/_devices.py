@@ -31,8 +31,8 @@ _LANE_BLOCK = 64
 
 def _initial_states(model, identifier, stimulus, theta0, r_hat0):
     def one(m, i, s, th, rh):
-        zeros = jnp.zeros(m.num_states, th.dtype)
-        return jnp.stack(initial_state(m, i, s, th, rh, zeros, zeros))
+        # The loop's states start at zero; their number depends on the identifier.
+        return jnp.stack(initial_state(m, i, s, th, rh))
 
     return jax.vmap(one)(model, identifier, stimulus, theta0, r_hat0)
 

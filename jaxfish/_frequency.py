@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Complex, Float
 
 from ._batching import batch_shape, broadcast_module
-from ._blocks import as_complex
 from ._model import TrackingModel
 from ._types import ArrayInput
 from ._validation import as_float_array, check_finite, check_nonnegative, check_positive
@@ -50,6 +47,13 @@ def frequency_response(model: TrackingModel, freq_hz: ArrayInput) -> Complex[Arr
     the response there is exactly 1 (the internal-model principle), not `inf / inf`.
     """
     _check_model(model)
+    loop = model.loop()
+    if loop.num_frequencies != 1:
+        raise ValueError(
+            f"model's internal_model has {loop.num_frequencies} frequencies: "
+            "frequency_response tunes one oscillator to each frequency; use "
+            "model.loop().closed_loop_response(s, omegas) for a loop of several"
+        )
     freq_hz = as_float_array("freq_hz")(freq_hz)
     if freq_hz.size == 0:
         raise ValueError("freq_hz must not be empty")
@@ -57,48 +61,51 @@ def frequency_response(model: TrackingModel, freq_hz: ArrayInput) -> Complex[Arr
     _check_batch(model, "freq_hz", freq_hz)
     w = 2.0 * jnp.pi * jnp.asarray(freq_hz, dtype=model.k1.dtype)
     s = jax.lax.complex(jnp.zeros_like(w), w)
-    # L / (1 + L) as one ratio of polynomials, N / (D + N): with zeta = 0 the oscillator's
-    # denominator vanishes at s = j w, where L itself is inf and L / (1 + L) would be NaN.
-    cast = functools.partial(as_complex, like=s)
-    k1, k2, k3, k4, zeta = (cast(getattr(model, f)) for f in ("k1", "k2", "k3", "k4", "zeta"))
-    wc = cast(w)
-    n1, d1 = k1 * s + k2, s * (s + k3)
-    # Without an oscillator (k4 = 0) its vanishing denominator is no pole of L: drop it.
-    d2 = jnp.where(k4 == 0, jnp.ones_like(s), s * s + 2.0 * zeta * wc * s + wc * wc)
-    n_pade, d_pade = model.delay.polynomials()
-    np_s = sum(cast(c) * s**k for k, c in enumerate(n_pade))
-    dp_s = sum(cast(c) * s**k for k, c in enumerate(d_pade))
-    num = (n1 * d2 + k4 * d1) * np_s
-    return num / (d1 * d2 * dp_s + num)
+    # From the blocks' numerators and denominators as N / (D + N): with zeta = 0 the
+    # oscillator's denominator vanishes at s = j w, where L itself is inf.
+    return loop.closed_loop_response(s, w)
 
 
-def _over_batch(fn, model: TrackingModel, omega):
-    """Apply the one-system `fn(model, omega)` over the broadcast batch of model and omega."""
+def _over_batch(fn, model: TrackingModel, omega, n: int):
+    """Apply the one-system `fn(model, omega)` over the broadcast batch of model and omega
+    (`omega` has a last axis of `n` frequencies when `n > 1`)."""
     omega = jnp.asarray(omega)
-    shape = jnp.broadcast_shapes(batch_shape(model), omega.shape)
+    core = () if n == 1 else (n,)
+    omega_batch = omega.shape[: omega.ndim - len(core)]
+    shape = jnp.broadcast_shapes(batch_shape(model), omega_batch)
     if not shape:
         return fn(model, omega)
     flat_model = jax.tree_util.tree_map(
         lambda x: x.reshape((-1,) + x.shape[len(shape) :]), broadcast_module(model, shape)
     )
-    out = jax.vmap(fn)(flat_model, jnp.broadcast_to(omega, shape).reshape(-1))
+    flat_omega = jnp.broadcast_to(omega, shape + core).reshape((-1, *core))
+    out = jax.vmap(fn)(flat_model, flat_omega)
     return out.reshape(shape + out.shape[1:])
 
 
 def closed_loop_matrix(model: TrackingModel, omega: ArrayInput) -> Float[Array, "... n n"]:
-    """`A_c + D F - B C` with the oscillator at `omega` (rad/s); batched over broadcast axes."""
+    """`A_c + D F - B C` of `model.loop()` with the internal model at `omega` (rad/s);
+    batched over broadcast axes. For a model whose `internal_model` has `n > 1`
+    frequencies, `omega` has a last axis of length `n`."""
     _check_model(model)
     omega = as_float_array("omega")(omega)
     check_nonnegative("omega", omega)
-    _check_batch(model, "omega", omega)
-    return _over_batch(lambda m, w: m.closed_loop_matrix(w), model, omega)
+    n = model.loop().num_frequencies
+    if n > 1 and omega.shape[-1:] != (n,):
+        raise ValueError(
+            f"omega must have a last axis of {n} frequencies (the model's internal_model "
+            f"has {n}), got shape {omega.shape}"
+        )
+    _check_batch(model, "omega", omega[..., 0] if n > 1 else omega)
+    return _over_batch(lambda m, w: m.closed_loop_matrix(w), model, omega, n)
 
 
 def spectral_abscissa(model: TrackingModel, omega: ArrayInput) -> Float[Array, ...]:
     """Largest real part of the eigenvalues of `closed_loop_matrix(model, omega)`.
 
     Negative means the ideal loop is Hurwitz (the assumption of the paper's Prop. 2);
-    `-spectral_abscissa` is the decay rate `lambda` of its slowest mode.
+    `-spectral_abscissa` is the decay rate `lambda` of its slowest mode. `omega` as in
+    `closed_loop_matrix`.
     """
     mats = closed_loop_matrix(model, omega)
     check_finite("model", mats)

@@ -7,13 +7,10 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._multisine import MultiSineIdentifier
-from ._normalized import NormalizedIdentifier
+from ._interfaces import AbstractIdentifier
 from ._stimulus import AbstractStimulus
-from ._system import saved_states
+from ._system import saved_states, stack_omegas
 from ._validation import check_finite, check_positive, is_concrete
-
-IDENTIFIERS = (NormalizedIdentifier, MultiSineIdentifier)
 
 
 class IdentifierTrajectory(eqx.Module):
@@ -52,14 +49,14 @@ class IdentifierTrajectory(eqx.Module):
 @eqx.filter_jit
 def _solve(identifier, stimulus, y0, t1, ts, rtol, atol, max_steps):
     k = stimulus.num_states
-    P = identifier.P if isinstance(identifier, NormalizedIdentifier) else None
+    cache = identifier.precompute()
 
     def field(t, y, args):
         del t, args  # autonomous: the refuge comes from its exosystem states
         parts = tuple(y[i] for i in range(y.shape[0]))
         s, w = parts[:k], parts[k:]
         r = stimulus.output(s)
-        return jnp.stack(stimulus.derivative(s) + identifier.state_derivative(w, r, P))
+        return jnp.stack(stimulus.derivative(s) + identifier.state_derivative(w, r, cache))
 
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
@@ -78,7 +75,8 @@ def _solve(identifier, stimulus, y0, t1, ts, rtol, atol, max_steps):
     s = tuple(ys[:, i] for i in range(k))
     w = tuple(ys[:, i] for i in range(k, ys.shape[1]))
     r = jnp.stack(stimulus.output(s), -1)
-    return r, ys[:, k:], identifier.state_omega(w), sol.stats["num_steps"], ok
+    omega_hat = stack_omegas(identifier.omegas(w))
+    return r, ys[:, k:], omega_hat, sol.stats["num_steps"], ok
 
 
 def simulate_identifier(
@@ -96,12 +94,12 @@ def simulate_identifier(
 
     **Arguments:**
 
-    - `identifier`: a `jf.NormalizedIdentifier` or `jf.MultiSineIdentifier`.
+    - `identifier`: any identifier (`jf.AdaptiveIdentifier`, `jf.MultiSineIdentifier`, ...).
     - `stimulus`: a `jf.Sine` or `jf.SumOfSines` (unbatched).
     - `t1`: final time (s, > 0).
     - `ts`: sample times (increasing, within `[0, t1]`); default 20 per second.
     - `initial`: the identifier's initial state tuple; default
-      `identifier.initial_state(r(0))`.
+      `identifier.initial_state(r(0), identifier.default_theta0(), (0, 0))`.
     - `rtol`, `atol`: step-size controller tolerances.
     - `max_steps`: solver step limit.
 
@@ -110,10 +108,10 @@ def simulate_identifier(
     An `IdentifierTrajectory`. A failed solve raises `RuntimeError` when called
     directly; under a transformation it is flagged by `success` and NaN samples.
     """
-    if not isinstance(identifier, IDENTIFIERS):
+    if not isinstance(identifier, AbstractIdentifier):
         raise TypeError(
-            "identifier must be a jf.NormalizedIdentifier or jf.MultiSineIdentifier, "
-            f"got {type(identifier).__name__}"
+            f"identifier must be an identifier (e.g. jf.AdaptiveIdentifier), got "
+            f"{type(identifier).__name__}"
         )
     if not isinstance(stimulus, AbstractStimulus):
         raise TypeError(f"stimulus must be a jf.AbstractStimulus, got {type(stimulus).__name__}")
@@ -133,7 +131,9 @@ def simulate_identifier(
         raise ValueError("ts must be strictly increasing within [0, t1]")
     s0 = stimulus.initial_state()
     if initial is None:
-        initial = identifier.initial_state(stimulus.output(s0))
+        r0 = stimulus.output(s0)
+        zero = jnp.zeros_like(r0[0])
+        initial = identifier.initial_state(r0, identifier.default_theta0(), (zero, zero))
     initial = tuple(jnp.asarray(v, float) for v in initial)
     if len(initial) != identifier.num_states or any(v.shape != () for v in initial):
         raise ValueError(

@@ -13,11 +13,20 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._batching import require_single
 from ._config import require_dtype
-from ._identifier import AdaptiveIdentifier
+from ._identifier import DEFAULT_THETA0
+from ._interfaces import AbstractIdentifier
 from ._model import TrackingModel
 from ._steady_state import phasor, steady_window
 from ._stimulus import AbstractStimulus
-from ._system import array_vector_field, initial_state, observe, saved_states
+from ._system import (
+    array_vector_field,
+    check_composition,
+    ideal_omegas,
+    initial_state,
+    observe,
+    saved_states,
+    stack_omegas,
+)
 from ._validation import (
     check_int,
     check_positive_scalar,
@@ -26,7 +35,8 @@ from ._validation import (
     is_concrete,
 )
 
-DEFAULT_THETA0 = -((2.0 * np.pi * 0.1) ** 2)
+# Re-exported: the sweep and older callers import the default from here.
+DEFAULT_THETA0 = DEFAULT_THETA0
 # The default `ts` holds 100 samples per second up to this many samples, then spreads them
 # evenly: a long run with the default saving stays within tens of megabytes.
 DEFAULT_MAX_SAMPLES = 100_001
@@ -50,23 +60,28 @@ def _unknown(what: str, why: str) -> None:
 class Trajectory(eqx.Module):
     """Signals of one simulated trajectory, sampled at `ts` (time axis first).
 
-    `r`, `r_hat` are `(n, 2)`; `x`, `x_ideal` are `(n, 6)`; the rest `(n,)`.
-    `omega_ref` is the stimulus frequency of the ideal loop (rad/s); `num_steps` the
-    solver's step count; `success` whether the solver finished.
+    `r`, `r_hat` are `(n, 2)`; `x`, `x_ideal` are `(n, s)` (the loop's states, 6 for the
+    paper's model); `omega_hat` is `(n,)` for an identifier of one frequency and
+    `(n, k)`, ascending, for `k` frequencies; `identifier_state` is the identifier's
+    whole state `(n, m)` (the order of its `initial_state`); the rest `(n,)`. `r_hat` and
+    `theta_hat` are NaN for an identifier without those states (`jf.MultiSineIdentifier`).
+    `omega_ref` holds the frequencies of the ideal loop (rad/s; shape `()` or `(k,)`);
+    `num_steps` the solver's step count; `success` whether the solver finished.
     """
 
     ts: Float[Array, " n"]
     r: Float[Array, "n 2"]
     r_hat: Float[Array, "n 2"]
     theta_hat: Float[Array, " n"]
-    omega_hat: Float[Array, " n"]
+    omega_hat: Float[Array, "n ..."]
+    identifier_state: Float[Array, "n m"]
     x: Float[Array, "n s"]
     x_ideal: Float[Array, "n s"]
     y: Float[Array, " n"]
     y_ideal: Float[Array, " n"]
     e: Float[Array, " n"]
     e_ideal: Float[Array, " n"]
-    omega_ref: Float[Array, ""]
+    omega_ref: Float[Array, " *k"]
     num_steps: Int[Array, ""]
     success: Bool[Array, ""]
 
@@ -77,7 +92,7 @@ class Trajectory(eqx.Module):
 
     def convergence_time(self, band: float = 0.02) -> Float[Array, ""]:
         """First sample time from which `|omega_hat - omega_ref| <= band * omega_ref` holds
-        to the end.
+        to the end (for every estimate, with several frequencies).
 
         **Arguments:**
 
@@ -94,11 +109,14 @@ class Trajectory(eqx.Module):
         if is_concrete(band) and not 0 < float(band) < 1:
             raise ValueError(f"band must be in (0, 1), got {band!r}")
         outside = jnp.abs(self.omega_hat - self.omega_ref) > band * self.omega_ref
+        if outside.ndim > 1:
+            outside = jnp.any(outside, axis=-1)
         idx = jnp.arange(self.ts.shape[0])
         last_out = jnp.max(jnp.where(outside, idx, -1))
         n = self.ts.shape[0]
         t_in = self.ts[jnp.clip(last_out + 1, 0, n - 1)]
-        too_short = (last_out < n - 1) & (self.ts[-1] - t_in < 2 * jnp.pi / self.omega_ref)
+        slowest = 2 * jnp.pi / jnp.min(self.omega_ref)
+        too_short = (last_out < n - 1) & (self.ts[-1] - t_in < slowest)
         unknown = too_short | ~self.success
         if is_concrete(unknown) and bool(unknown):
             _unknown(
@@ -124,10 +142,16 @@ class Trajectory(eqx.Module):
         warning, if the solve failed, if not one whole stimulus period fits in the last
         `fraction` of the run, or if the samples are coarser than
         `MIN_SAMPLES_PER_PERIOD` per period: a transient or aliased fit is not a steady state.
+        With several ideal-loop frequencies there is no single-frequency gain: `ValueError`.
         """
         check_scalar("fraction", fraction)
         if is_concrete(fraction) and not 0 < float(fraction) <= 1:
             raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
+        if jnp.ndim(self.omega_ref) != 0:
+            raise ValueError(
+                "steady_state is the response at one frequency; this trajectory's ideal loop "
+                f"is tuned to {jnp.shape(self.omega_ref)[0]} frequencies"
+            )
         period = 2 * jnp.pi / self.omega_ref
         span = self.ts[-1] - self.ts[0]
         short = fraction * span < period
@@ -167,11 +191,40 @@ def _cast(tree, dtype):
 def _check_types(model, identifier, stimulus):
     for name, value, cls in (
         ("model", model, TrackingModel),
-        ("identifier", identifier, AdaptiveIdentifier),
+        ("identifier", identifier, AbstractIdentifier),
         ("stimulus", stimulus, AbstractStimulus),
     ):
         if not isinstance(value, cls):
             raise TypeError(f"{name} must be a jf.{cls.__name__}, got {type(value).__name__}")
+
+
+def resolve_theta0(identifier, theta0, batch: tuple[int, ...] = ()):
+    """`theta0` checked against the identifier's `theta0_shape` (with optional leading
+    `batch` axes allowed), `None` -> the identifier's default; `r_hat0` is checked by
+    `check_r_hat0`."""
+    if theta0 is None:
+        theta0 = identifier.default_theta0()
+    if isinstance(theta0, (str, bytes, bool, np.bool_)):
+        raise TypeError(f"theta0 must be a real number or array, got {theta0!r}")
+    check_real("theta0", theta0)
+    shape = tuple(jnp.shape(theta0))
+    core = tuple(identifier.theta0_shape)
+    lead = len(shape) - len(core)
+    if lead < 0 or shape[lead:] != core or (lead and shape[:lead] != batch):
+        want = f"{core}" + (f" or {batch + core}" if batch else "")
+        raise ValueError(
+            f"theta0 must have shape {want} for {type(identifier).__name__}, got {shape}"
+        )
+    return theta0
+
+
+def check_r_hat0(identifier, r_hat0) -> None:
+    """A nonzero `r_hat0` for an identifier that has no state estimate is refused."""
+    if not identifier.uses_r_hat0 and r_hat0 is not None and np.any(np.asarray(r_hat0) != 0):
+        raise ValueError(
+            f"r_hat0 is not used by {type(identifier).__name__} (it has no state estimate): "
+            "leave it at zeros"
+        )
 
 
 def default_ts(t1) -> Array:
@@ -233,7 +286,7 @@ def make_controller(solver, stepsize_controller, rtol, atol, dt0):
 
 
 @eqx.filter_jit
-def _solve(model, identifier, stimulus, y0, t1, ts, solver, controller, dt0, max_steps, adjoint):
+def _solve(loop, identifier, stimulus, y0, t1, ts, solver, controller, dt0, max_steps, adjoint):
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(array_vector_field),
         solver,
@@ -241,7 +294,7 @@ def _solve(model, identifier, stimulus, y0, t1, ts, solver, controller, dt0, max
         t1=t1,
         dt0=dt0,
         y0=y0,
-        args=(model, identifier, stimulus, identifier.P),
+        args=(loop, identifier, stimulus, identifier.precompute()),
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=controller,
         max_steps=max_steps,
@@ -249,7 +302,7 @@ def _solve(model, identifier, stimulus, y0, t1, ts, solver, controller, dt0, max
         throw=False,
     )
     sig = observe(
-        model, identifier, stimulus, tuple(saved_states(sol)[:, i] for i in range(y0.shape[0]))
+        loop, identifier, stimulus, tuple(saved_states(sol)[:, i] for i in range(y0.shape[0]))
     )
     ok = sol.result == diffrax.RESULTS.successful
     return sig, sol.stats["num_steps"], ok
@@ -257,12 +310,12 @@ def _solve(model, identifier, stimulus, y0, t1, ts, solver, controller, dt0, max
 
 def simulate(
     model: TrackingModel,
-    identifier: AdaptiveIdentifier,
+    identifier: AbstractIdentifier,
     stimulus: AbstractStimulus,
     *,
     t1,
     ts=None,
-    theta0=DEFAULT_THETA0,
+    theta0=None,
     r_hat0=(0.0, 0.0),
     x0=None,
     x_ideal0=None,
@@ -280,12 +333,18 @@ def simulate(
     **Arguments:**
 
     - `model`, `identifier`, `stimulus`: one system each (for a batch use `jf.sweep`,
-      or `jax.vmap` over this function).
+      or `jax.vmap` over this function). Any identifier (`jf.AdaptiveIdentifier`, with
+      or without `normalized`, `jf.MultiSineIdentifier`, ...): with `n` frequencies the
+      loop is `model.loop(n)`, and for `n > 1` the stimulus must have `n` components
+      (the ideal loop is tuned to them, sorted).
     - `t1`: end time in seconds.
     - `ts`: sample times in `[0, t1]`, at most `MAX_SAMPLES`; default 100 per second,
       both ends included, at most `DEFAULT_MAX_SAMPLES` (evenly spread beyond).
-    - `theta0`: initial `theta_hat` (default `-(2 pi 0.1)^2`, i.e. 0.1 Hz).
-    - `r_hat0`: initial state estimate; `x0`, `x_ideal0`: initial loop states (zeros).
+    - `theta0`: the identifier's initial parameter, read by its `initial_state`; `None`
+      is its default (`jf.AdaptiveIdentifier`: `theta_hat(0) = -(2 pi 0.1)^2`, i.e.
+      0.1 Hz; `jf.MultiSineIdentifier`: the initial frequency guesses in Hz, `(n,)`).
+    - `r_hat0`: initial state estimate (must be zeros for an identifier without one);
+      `x0`, `x_ideal0`: initial loop states (zeros), `loop.num_states` entries.
     - `rtol`, `atol`: tolerances of the default adaptive controller (finite, > 0); `atol`
       is relative to the stimulus amplitude (`atol * max |A_k|`), since every state scales
       with it: a refuge measured in mm or in km is solved alike.
@@ -313,8 +372,10 @@ def simulate(
         check_real("ts", ts)
         ts = jnp.asarray(ts)
     _check_ts(ts, t1)
-    check_scalar("theta0", theta0)
-    n = model.num_states
+    loop = check_composition(model, identifier, stimulus)
+    theta0 = resolve_theta0(identifier, theta0)
+    check_r_hat0(identifier, r_hat0)
+    n = loop.num_states
     y0_parts = (
         _vector("r_hat0", r_hat0, 2, dtype),
         _vector("x0", x0, n, dtype),
@@ -322,16 +383,16 @@ def simulate(
     )
     solver = diffrax.Tsit5() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    model, identifier, stimulus = _cast((model, identifier, stimulus), dtype)
+    loop, identifier, stimulus = _cast((loop, identifier, stimulus), dtype)
     # The states are proportional to the stimulus amplitude: an absolute tolerance of the
     # amplitude's size keeps a tiny refuge from being solved by rtol alone (or not at all).
     scale = jnp.max(jnp.abs(stimulus.components()[1]))
     controller = make_controller(solver, stepsize_controller, rtol, atol * scale, dt0)
     theta0 = jnp.asarray(theta0, dtype)
-    y0 = jnp.stack(initial_state(model, identifier, stimulus, theta0, *y0_parts))
+    y0 = jnp.stack(initial_state(loop, identifier, stimulus, theta0, *y0_parts))
     t1 = jnp.asarray(t1, dtype)
     sig, steps, ok = _solve(
-        model,
+        loop,
         identifier,
         stimulus,
         y0,
@@ -348,6 +409,5 @@ def simulate(
             f"the ODE solve did not finish ({int(steps)} steps; max_steps={max_steps}): "
             "raise max_steps or loosen rtol/atol"
         )
-    return Trajectory(
-        ts=ts.astype(dtype), omega_ref=stimulus.ideal_omega, num_steps=steps, success=ok, **sig
-    )
+    omega_ref = stack_omegas(ideal_omegas(stimulus, loop.num_frequencies))
+    return Trajectory(ts=ts.astype(dtype), omega_ref=omega_ref, num_steps=steps, success=ok, **sig)

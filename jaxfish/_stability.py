@@ -42,33 +42,25 @@ from ._validation import (
 _MODEL_FIELDS = ("k1", "k2", "k3", "k4", "zeta", "tau")
 
 
-def _polymul(a, b):
-    out = [0.0] * (len(a) + len(b) - 1)
-    for i, x in enumerate(a):
-        for j, y in enumerate(b):
-            out[i + j] = out[i + j] + x * y
-    return out
-
-
-def _polyadd(a, b):
-    n = max(len(a), len(b))
-    return [sum(p[k] for p in (a, b) if k < len(p)) for k in range(n)]
+def _refuse_internal_model(model: TrackingModel) -> None:
+    """The maps' axes are `TrackingModel` fields and the one-oscillator frequency: an
+    explicit `internal_model` (whose fields are no axes) is refused, not ignored."""
+    if model.internal_model is not None:
+        raise ValueError(
+            "model has an explicit internal_model: the batched abscissa and stability maps "
+            "are over the TrackingModel fields (k4, zeta) of the one-oscillator loop; use "
+            "jf.spectral_abscissa(model, omega) for a model with its own internal model"
+        )
 
 
 def characteristic_polynomial(model: TrackingModel, omega) -> Float[Array, "... m"]:
     """Coefficients of `det(sI - closed_loop_matrix(model, omega))`, lowest power first.
 
-    The polynomial is monic of degree `model.num_states`; the fields of `model` and
-    `omega` (rad/s) broadcast against each other (no vmap: everything is elementwise).
+    The polynomial is monic of degree `model.num_states`, formed from the blocks of
+    `model.loop()` (`Loop.characteristic_polynomial`); the fields of `model` and `omega`
+    (rad/s) broadcast against each other (no vmap: everything is elementwise).
     """
-    w = jnp.asarray(omega, dtype=model.k1.dtype)
-    zero, one = jnp.zeros_like(model.k3), jnp.ones_like(model.k3)
-    n1, d1 = [model.k2, model.k1], [zero, model.k3, one]
-    n2, d2 = [model.k4], [w * w, 2.0 * model.zeta * w, one]
-    n_pade, d_pade = model.delay.polynomials()
-    loop = _polymul(_polyadd(_polymul(n1, d2), _polymul(n2, d1)), n_pade)
-    coeffs = _polyadd(_polymul(_polymul(d1, d2), d_pade), loop)
-    return jnp.stack(jnp.broadcast_arrays(*coeffs), axis=-1)
+    return model.loop().characteristic_polynomial(jnp.asarray(omega, dtype=model.k1.dtype))
 
 
 def polynomial_roots(
@@ -184,6 +176,7 @@ def spectral_abscissa_batched(
     """
     if not isinstance(model, TrackingModel):
         raise TypeError(f"model must be a jf.TrackingModel, got {type(model).__name__}")
+    _refuse_internal_model(model)
     omega = as_float_array("omega")(omega)
     check_nonnegative("omega", omega)
     if method not in ("roots", "eigvals"):
@@ -227,7 +220,7 @@ def check_devices(devices) -> tuple:
 
 def _take_flat(model, shape, idx):
     fields = {f: jnp.broadcast_to(getattr(model, f), shape).reshape(-1)[idx] for f in _MODEL_FIELDS}
-    return TrackingModel(**fields, pade_order=model.pade_order)
+    return TrackingModel(*(fields[f] for f in _MODEL_FIELDS), pade_order=model.pade_order)
 
 
 class StabilityMap(eqx.Module):
@@ -284,6 +277,7 @@ def stability_map(
     model = TrackingModel() if model is None else model
     if not isinstance(model, TrackingModel):
         raise TypeError(f"model must be a jf.TrackingModel, got {type(model).__name__}")
+    _refuse_internal_model(model)
     if not axes:
         raise ValueError("stability_map needs at least one axis, e.g. k4=..., zeta=...")
     values = {}
@@ -305,7 +299,9 @@ def stability_map(
         )
     check_positive("freq_hz", freq)
     fields = {f: values.get(f, getattr(model, f)) for f in _MODEL_FIELDS}
-    grid_model = TrackingModel(**fields, pade_order=model.pade_order)  # validates the values
+    grid_model = TrackingModel(
+        *(fields[f] for f in _MODEL_FIELDS), pade_order=model.pade_order
+    )  # validates the values
     absc = spectral_abscissa_batched(
         grid_model, 2.0 * np.pi * freq, method=method, chunk_size=chunk_size, devices=devices
     )

@@ -18,6 +18,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from ._interfaces import core_ndim
 from ._validation import (
     as_float_array,
     check_broadcast,
@@ -140,10 +141,10 @@ class SumOfSines(AbstractStimulus):
       amplitude (the first such if tied).
     """
 
-    freqs_hz: Float[Array, " K"]
-    amplitudes: Float[Array, " K"]
-    phases: Float[Array, " K"]
-    ideal_freq_hz: Float[Array, ""]
+    freqs_hz: Float[Array, "*#batch K"] = eqx.field(metadata=core_ndim(1))
+    amplitudes: Float[Array, "*#batch K"] = eqx.field(metadata=core_ndim(1))
+    phases: Float[Array, "*#batch K"] = eqx.field(metadata=core_ndim(1))
+    ideal_freq_hz: Float[Array, "*#batch"]
 
     def __init__(self, freqs_hz, amplitudes, phases=None, ideal_freq_hz=None):
         self.freqs_hz = as_float_array("freqs_hz")(freqs_hz)

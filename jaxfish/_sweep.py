@@ -14,13 +14,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._batching import batch_shape, broadcast_module
+from ._batching import array_fields, batch_shape, broadcast_module
 from ._config import require_dtype
 from ._devices import ShardedRunner
 from ._lanes import SweepStatus
-from ._simulate import DEFAULT_THETA0, _check_types
+from ._simulate import _check_types, check_r_hat0, resolve_theta0
 from ._sweep_kernel import SweepSettings
 from ._sweep_store import SweepStore, flat_columns
+from ._system import check_composition
 from ._types import ArrayInput
 from ._validation import check_devices, check_int, is_concrete
 
@@ -34,14 +35,19 @@ class SweepResult(eqx.Module):
 
     **Fields:**
 
-    - `x_final`, `x_ideal_final` (N, 6), `theta_hat_final` (N,), `r_hat_final` (N, 2):
-      the states at `t1`; `l_final = |x - x_ideal|` at `t1`.
+    - `x_final`, `x_ideal_final` (N, s) (the loop's states, 6 for the paper's model),
+      `theta_hat_final` (N,), `r_hat_final` (N, 2): the states at `t1` (the last two NaN
+      for an identifier without them, e.g. `jf.MultiSineIdentifier`);
+      `omega_hat_final`: the frequency estimates at `t1` (rad/s), (N,) for one frequency,
+      (N, n) ascending for n; `l_final = |x - x_ideal|` at `t1`.
     - `gain`, `phase_deg` (and `*_ideal`): the steady-state response of `y` (`y_ideal`)
       to `r1`, from exact quadratures over the last whole stimulus periods (single-sine
       stimuli; NaN otherwise); `rms_error` (`rms_error_ideal`): the RMS of `e`
       (`e_ideal`) over the same window.
     - `convergence_time`: the end of the first solver step from which `omega_hat` stays
-      within `band` of the stimulus frequency (inf if it is outside at `t1`).
+      within `band` of the stimulus frequency (inf if it is outside at `t1`); with n
+      frequencies, from which every estimate stays within `band` of its ideal-loop
+      frequency (the stimulus's components, sorted).
     - `ideal_abscissa`: the spectral abscissa of the ideal loop at the stimulus frequency
       (`jf.spectral_abscissa(model, w0)`); >= 0 means the model itself is unstable there.
     - `status`: a `jf.SweepStatus` code per trajectory (0 `OK`, 1 `NONFINITE`,
@@ -61,6 +67,7 @@ class SweepResult(eqx.Module):
     x_ideal_final: Float[Array, "N n"]
     theta_hat_final: Float[Array, " N"]
     r_hat_final: Float[Array, "N 2"]
+    omega_hat_final: Float[Array, "N ..."]
     l_final: Float[Array, " N"]
     gain: Float[Array, " N"]
     phase_deg: Float[Array, " N"]
@@ -119,7 +126,9 @@ def result_fields() -> tuple[str, ...]:
 
 
 def _batch_size(model, identifier, stimulus, theta0) -> int:
-    shapes = [batch_shape(m) for m in (model, identifier, stimulus)] + [np.shape(theta0)]
+    core = len(identifier.theta0_shape)
+    theta0_batch = np.shape(theta0)[: np.ndim(theta0) - core]
+    shapes = [batch_shape(m) for m in (model, identifier, stimulus)] + [theta0_batch]
     names = ("model", "identifier", "stimulus", "theta0")
     for name, shape in zip(names, shapes):
         if len(shape) > 1:
@@ -161,18 +170,15 @@ def _to_host(tree, dtype):
 
 
 def _input_columns(modules, theta0, r_hat0, n) -> dict[str, np.ndarray]:
-    """Every array field of the (broadcast) modules by its name, leading axis N, plus
-    `theta0` and `r_hat0`."""
+    """Every array field of the (broadcast) modules by its name (a sub-module's as
+    `outer.inner`), leading axis N, plus `theta0` and `r_hat0`."""
     out = {}
     for module in modules:
-        for f in dataclasses.fields(module):
-            value = getattr(module, f.name)
-            if f.metadata.get("static", False) or not eqx.is_array(value):
-                continue
+        for field, value, _ in array_fields(module):
             value = np.asarray(value)
             if value.shape[:1] != (n,):
                 value = np.broadcast_to(value, (n, *value.shape))
-            name = f.name if f.name not in out else f"{type(module).__name__}.{f.name}"
+            name = field if field not in out else f"{type(module).__name__}.{field}"
             out[name] = value
     out["theta0"], out["r_hat0"] = theta0, r_hat0
     return out
@@ -297,7 +303,7 @@ def sweep(
     stimulus,
     *,
     t1: ArrayInput,
-    theta0=DEFAULT_THETA0,
+    theta0=None,
     r_hat0=(0.0, 0.0),
     out=None,
     chunk_size: int | None = None,
@@ -323,10 +329,16 @@ def sweep(
     **Arguments:**
 
     - `model`, `identifier`, `stimulus`: modules whose fields carry a leading batch axis
-      N (unbatched ones are broadcast); N = 0 is an error.
+      N (unbatched ones are broadcast); N = 0 is an error. Any identifier: with n
+      frequencies the loop is `model.loop(n)` and the stimulus must have n components
+      (a `jf.SumOfSines` with `freqs_hz` of shape (N, n) batches them).
     - `t1`: duration (s) of every trajectory; `window_fraction * t1` must hold at least
       one period of every stimulus.
-    - `theta0`: initial `theta_hat`, shape () or (N,); `r_hat0`: shape (2,) or (N, 2).
+    - `theta0`: the identifier's initial parameter (`None`: its default): for
+      `jf.AdaptiveIdentifier` the initial `theta_hat`, shape () or (N,) (default
+      `-(2 pi 0.1)^2`); for `jf.MultiSineIdentifier(n)` the initial frequency guesses in
+      Hz, shape (n,) or (N, n). `r_hat0`: shape (2,) or (N, 2) (zeros for an identifier
+      without a state estimate).
     - `out`: a directory (str or path); each finished chunk is written there atomically
       as a Parquet file, and a rerun with the same inputs and numerical settings resumes,
       recomputing only the rows not on disk, whatever `chunk_size`, `devices` or `sort`
@@ -383,16 +395,20 @@ def sweep(
         raise ValueError(
             f"rtol must be >= 4 eps of {dtype} ({4 * np.finfo(dtype).eps:.3g}), got {rtol}"
         )
-    theta0 = _real_array("theta0", theta0)
+    check_composition(model, identifier, stimulus)
+    theta0_core = tuple(identifier.theta0_shape)
+    theta0 = _real_array("theta0", identifier.default_theta0() if theta0 is None else theta0)
     r_hat0 = _real_array("r_hat0", r_hat0)
+    check_r_hat0(identifier, r_hat0)
     n = _batch_size(model, identifier, stimulus, theta0)
+    resolve_theta0(identifier, theta0, (n,))
     if r_hat0.shape not in ((2,), (n, 2)):
         raise ValueError(f"r_hat0 must have shape (2,) or (N, 2) = ({n}, 2), got {r_hat0.shape}")
     model, identifier, stimulus = (
         broadcast_module(m, (n,)) for m in _to_host((model, identifier, stimulus), dtype)
     )
     _check_window(stimulus, t1, window_fraction)
-    theta0 = np.broadcast_to(theta0.astype(dtype), (n,))
+    theta0 = np.broadcast_to(theta0.astype(dtype), (n, *theta0_core))
     r_hat0 = np.broadcast_to(r_hat0.astype(dtype), (n, 2))
     settings = SweepSettings(
         *(

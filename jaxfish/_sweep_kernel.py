@@ -15,6 +15,7 @@ same.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import equinox as eqx
@@ -26,7 +27,7 @@ from jaxtyping import Array, Float
 from ._lanes import SweepStatus, as_lanes, integrate
 from ._steady_state import steady_window
 from ._stimulus import Sine
-from ._system import layout_of, vector_field
+from ._system import ideal_omegas, layout_of, stack_omegas, vector_field
 
 NUM_QUADRATURES = 6  # see `_quadrature_rates`
 
@@ -51,12 +52,12 @@ class SweepSettings(eqx.Module):
 
 def _quadrature_rates(y, args):
     """Integrands of the window quadratures (single-sine stimulus), elementwise."""
-    model, identifier, stimulus, _ = args
-    s, r_hat, _, x, x_ideal = layout_of(model, stimulus).split(y)
+    loop, identifier, stimulus, _ = args
+    s, w, x, x_ideal = layout_of(loop, identifier, stimulus).split(y)
     r = stimulus.output(s)
-    y_fish, y_ideal = model.output(x), model.output(x_ideal)
+    y_fish, y_ideal = loop.output(x), loop.output(x_ideal)
     r1, c1 = r[0], r[1] / stimulus.ideal_omega  # A sin, A cos of the stimulus phase
-    e, e_ideal = r_hat[0] - y_fish, r1 - y_ideal
+    e, e_ideal = identifier.reference(w, r) - y_fish, r1 - y_ideal
     return y_fish * r1, y_fish * c1, y_ideal * r1, y_ideal * c1, e * e, e_ideal * e_ideal
 
 
@@ -66,10 +67,12 @@ def _augmented_field(y_aug, args):
 
 
 def _outside_band(y, args, band):
-    model, identifier, stimulus, _ = args
-    theta_hat = layout_of(model, stimulus).split(y)[2]
-    w0 = stimulus.ideal_omega
-    return jnp.abs(identifier.omega(theta_hat) - w0) > band * w0
+    """Whether any estimate is outside `band` (relative) of its ideal-loop frequency."""
+    loop, identifier, stimulus, _ = args
+    w = layout_of(loop, identifier, stimulus).split(y)[1]
+    pairs = zip(identifier.omegas(w), ideal_omegas(stimulus, loop.num_frequencies))
+    outside = [jnp.abs(est - w0) > band * w0 for est, w0 in pairs]
+    return functools.reduce(jnp.logical_or, outside)
 
 
 def _convergence_observer(args, band, n):
@@ -116,9 +119,10 @@ def _divergence_bound(stimulus, y0, relative):
     return relative * jnp.maximum(scale, 1.0)
 
 
-def ideal_loop_matrices(model, stimulus):
-    """Each lane's ideal closed-loop matrix at its stimulus frequency, `(N, n, n)`."""
-    return jax.vmap(lambda m, w: m.closed_loop_matrix(w))(model, stimulus.ideal_omega)
+def ideal_loop_matrices(loop, stimulus):
+    """Each lane's ideal closed-loop matrix at its stimulus frequencies, `(N, n, n)`."""
+    w = stack_omegas(ideal_omegas(stimulus, loop.num_frequencies))
+    return jax.vmap(lambda m, w: m.closed_loop_matrix(w))(loop, w)
 
 
 def finalize(out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -146,7 +150,8 @@ def finalize(out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[str, Array]:
     """Metrics for one chunk of lanes; modules and `y0` carry a leading lane axis."""
     n_lanes, n = y0.shape
-    args = (model, identifier, stimulus, identifier.P)
+    loop = model.loop(identifier.num_frequencies)
+    args = (loop, identifier, stimulus, identifier.precompute())
     t1 = jnp.full((n_lanes,), settings.t1, y0.dtype)
     settings = jax.tree_util.tree_map(lambda x: x.astype(y0.dtype), settings)
     single = isinstance(stimulus, Sine)
@@ -193,26 +198,28 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
     )
     y_final = jnp.stack(second.y[:n], axis=1)
     q = jnp.stack(second.y[n:])
-    out = _final_metrics(model, identifier, stimulus, y_final, q, t1 - t_w, single)
+    out = _final_metrics(loop, identifier, stimulus, y_final, q, t1 - t_w, single)
     out.update(
         convergence_time=second.observed,
         num_steps=second.num_steps,
         num_rejected=second.num_rejected,
     )
     out.update(
-        status=_undefined_metrics_fail(out, second.status, single),
-        ideal_loop_matrix=ideal_loop_matrices(model, stimulus),
+        status=_undefined_metrics_fail(out, second.status, single, identifier),
+        ideal_loop_matrix=ideal_loop_matrices(loop, stimulus),
     )
     return out
 
 
-def _undefined_metrics_fail(out, status, single):
+def _undefined_metrics_fail(out, status, single, identifier):
     """A lane that finished but whose metrics are not all finite (e.g. the window's
     quadratures underflowed for a tiny amplitude) is `NONFINITE`, not `OK` with a NaN or
     inf beside numbers. Gain and phase count for single sines only (NaN by design
-    otherwise); `convergence_time` is inf by definition when `omega_hat` is outside its
-    band at `t1`."""
+    otherwise), `theta_hat_final` / `r_hat_final` for identifiers that have them;
+    `convergence_time` is inf by definition when `omega_hat` is outside its band at
+    `t1`."""
     skip = {"convergence_time"} | (set() if single else set(_GAIN_PHASE))
+    skip |= set(_ESTIMATES) - set(_estimates_of(identifier))
     finite = jnp.ones(status.shape, bool)
     for key, v in out.items():
         if key not in skip and jnp.issubdtype(v.dtype, jnp.floating):
@@ -229,14 +236,28 @@ def _amplitude_scale(stimulus):
     return jnp.max(jnp.abs(a), axis=-1)
 
 
-def _final_metrics(model, identifier, stimulus, y_final, q, window, single):
-    _, r_hat, theta_hat, x, x_ideal = layout_of(model, stimulus).split(as_lanes(y_final))
-    r_hat, x, x_ideal = (jnp.stack(v, axis=1) for v in (r_hat, x, x_ideal))
+# The final estimates an identifier may have, by the names of its observables.
+_ESTIMATES = {"theta_hat_final": "theta_hat", "r_hat_final": "r_hat"}
+
+
+def _estimates_of(identifier) -> tuple[str, ...]:
+    state = tuple(jnp.zeros(()) for _ in range(identifier.num_states))
+    named = identifier.observables(state)
+    return tuple(k for k, v in _ESTIMATES.items() if v in named)
+
+
+def _final_metrics(loop, identifier, stimulus, y_final, q, window, single):
+    _, w, x, x_ideal = layout_of(loop, identifier, stimulus).split(as_lanes(y_final))
+    x, x_ideal = (jnp.stack(v, axis=1) for v in (x, x_ideal))
+    named = identifier.observables(w)
+    nan = jnp.full_like(w[0], jnp.nan)
     out = dict(
         x_final=x,
         x_ideal_final=x_ideal,
-        theta_hat_final=theta_hat,
-        r_hat_final=r_hat,
+        # NaN for an identifier without these states (by design, not a failure).
+        theta_hat_final=named.get("theta_hat", nan),
+        r_hat_final=jnp.stack(named.get("r_hat", (nan, nan)), axis=1),
+        omega_hat_final=stack_omegas(identifier.omegas(w)),
         l_final=jnp.linalg.norm(x - x_ideal, axis=1),
     )
     amplitude = stimulus.amplitude if single else jnp.ones_like(window)

@@ -1,12 +1,16 @@
 """The full adaptive-IMP system: exosystem, identifier, and the loop with estimates beside
 the ideal loop.
 
-The state is a flat tuple of arrays, `[s (2K), r_hat (2), theta_hat, x (n), x_ideal (n)]`
-with `K` stimulus components and `n = model.num_states` (6 for the paper's second-order
-Pade delay), 17 entries for a single sine. Every operation is elementwise, so the same
-function is the vector field of one trajectory (scalar entries, used by `simulate`
-through diffrax) and of a batch of lanes (`(N,)` entries and fields with a leading
-axis N, used by `sweep`), where XLA fuses it across the batch.
+The state is a flat tuple of arrays, `[s (2K), w (m), x (n), x_ideal (n)]` with `K`
+stimulus components, `m = identifier.num_states` (3 for the paper's identifier:
+`r_hat1, r_hat2, theta_hat`) and `n = loop.num_states` (6 for one oscillator and the
+paper's second-order Pade delay), 17 entries for a single sine and the paper's model.
+The vector field only talks to the blocks' interfaces (`AbstractStimulus`,
+`AbstractIdentifier`, `Loop`), so every member of the family runs through it. Every
+operation is elementwise, so the same function is the vector field of one trajectory
+(scalar entries, used by `simulate` through diffrax) and of a batch of lanes (`(N,)`
+entries and fields with a leading axis N, used by `sweep`), where XLA fuses it across
+the batch.
 """
 
 from __future__ import annotations
@@ -16,62 +20,94 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._model import TrackingModel
+from ._interfaces import AbstractIdentifier
+from ._model import Loop, TrackingModel
 from ._stimulus import AbstractStimulus
 
 State = tuple[Array, ...]
 
 
 class Layout(eqx.Module):
-    """Positions in the flat state for `k` stimulus components and an `n`-state loop."""
+    """Positions in the flat state for `k` stimulus components, an `m`-state identifier
+    and an `n`-state loop."""
 
     k: int = eqx.field(static=True)
+    m: int = eqx.field(static=True)
     n: int = eqx.field(static=True)
 
     @property
     def size(self) -> int:
-        return 2 * self.k + 3 + 2 * self.n
+        return 2 * self.k + self.m + 2 * self.n
 
     def split(self, y: State):
-        """`(s, r_hat, theta_hat, x, x_ideal)`, tuples except the scalar `theta_hat`."""
+        """`(s, w, x, x_ideal)`, each a tuple."""
         i = 2 * self.k
-        return (
-            tuple(y[:i]),
-            tuple(y[i : i + 2]),
-            y[i + 2],
-            tuple(y[i + 3 : i + 3 + self.n]),
-            tuple(y[i + 3 + self.n :]),
+        j = i + self.m
+        return tuple(y[:i]), tuple(y[i:j]), tuple(y[j : j + self.n]), tuple(y[j + self.n :])
+
+    def join(self, s, w, x, x_ideal) -> State:
+        return tuple(s) + tuple(w) + tuple(x) + tuple(x_ideal)
+
+
+def layout_of(loop: Loop, identifier: AbstractIdentifier, stimulus: AbstractStimulus) -> Layout:
+    return Layout(stimulus.num_components, identifier.num_states, loop.num_states)
+
+
+def check_composition(model: TrackingModel, identifier, stimulus) -> Loop:
+    """The loop for `identifier` (host-side checks naming the arguments): the model's
+    internal model must have the identifier's number of frequencies, and for `n > 1`
+    the stimulus must have exactly `n` components (the ideal loop is tuned to them)."""
+    n = identifier.num_frequencies
+    loop = model.loop(n)
+    if n > 1 and stimulus.num_components != n:
+        raise ValueError(
+            f"the identifier ({type(identifier).__name__}) estimates {n} frequencies but "
+            f"the stimulus ({type(stimulus).__name__}) has {stimulus.num_components} "
+            "components: the ideal loop is tuned to the stimulus's frequencies, so they "
+            "must be equal"
         )
-
-    def join(self, s, r_hat, theta_hat, x, x_ideal) -> State:
-        return tuple(s) + tuple(r_hat) + (theta_hat,) + tuple(x) + tuple(x_ideal)
+    return loop
 
 
-def layout_of(model: TrackingModel, stimulus: AbstractStimulus) -> Layout:
-    return Layout(stimulus.num_components, model.num_states)
+def ideal_omegas(stimulus: AbstractStimulus, n: int) -> State:
+    """The ideal loop's frequencies (rad/s): `stimulus.ideal_omega` for one oscillator,
+    the stimulus's `n` component frequencies in ascending order for `n > 1`."""
+    if n == 1:
+        return (stimulus.ideal_omega,)
+    w = jnp.sort(stimulus.components()[0], axis=-1)
+    return tuple(w[..., i] for i in range(n))
 
 
-def initial_state(model, identifier, stimulus, theta0, r_hat0, x0, x_ideal0) -> State:
-    """The initial state; `theta0` is projected onto the identifier's floor. `r_hat0`,
-    `x0`, `x_ideal0` are sequences of entries."""
-    theta0 = identifier.project(jnp.asarray(theta0))
-    return layout_of(model, stimulus).join(stimulus.initial_state(), r_hat0, theta0, x0, x_ideal0)
+def initial_state(model, identifier, stimulus, theta0, r_hat0, x0=None, x_ideal0=None) -> State:
+    """The initial state. `theta0`, `r_hat0` as the identifier reads them (see its
+    `initial_state`); `x0`, `x_ideal0` are sequences of loop-state entries (default
+    zeros)."""
+    loop = model if isinstance(model, Loop) else model.loop(identifier.num_frequencies)
+    s0 = stimulus.initial_state()
+    dtype = jnp.result_type(s0[0])
+    zeros = tuple(jnp.zeros_like(s0[0]) for _ in range(loop.num_states))
+    x0 = zeros if x0 is None else tuple(x0[i] for i in range(len(x0)))
+    x_ideal0 = zeros if x_ideal0 is None else tuple(x_ideal0[i] for i in range(len(x_ideal0)))
+    for name, v in (("x0", x0), ("x_ideal0", x_ideal0)):
+        if len(v) != loop.num_states:
+            raise ValueError(f"{name} must have {loop.num_states} entries, got {len(v)}")
+    r_hat0 = tuple(jnp.asarray(r_hat0[i], dtype) for i in range(2))
+    w0 = identifier.initial_state(stimulus.output(s0), jnp.asarray(theta0, dtype), r_hat0)
+    return layout_of(loop, identifier, stimulus).join(s0, w0, x0, x_ideal0)
 
 
 def vector_field(y: State, args) -> State:
-    """`dy/dt` of the whole system; `args = (model, identifier, stimulus, P)`."""
-    model, identifier, stimulus, P = args
-    lay = layout_of(model, stimulus)
-    s, r_hat, theta_hat, x, x_ideal = lay.split(y)
+    """`dy/dt` of the whole system; `args = (loop, identifier, stimulus, cache)` with
+    `cache = identifier.precompute()`."""
+    loop, identifier, stimulus, cache = args
+    lay = layout_of(loop, identifier, stimulus)
+    s, w, x, x_ideal = lay.split(y)
     r = stimulus.output(s)
-    dr_hat, dtheta = identifier.derivative(r_hat, theta_hat, r, P)
-    omega_hat = identifier.omega(theta_hat)
     return lay.join(
         stimulus.derivative(s),
-        dr_hat,
-        dtheta,
-        model.derivative(x, r_hat[0], omega_hat),
-        model.derivative(x_ideal, r[0], stimulus.ideal_omega),
+        identifier.state_derivative(w, r, cache),
+        loop.derivative(x, identifier.reference(w, r), identifier.omegas(w)),
+        loop.derivative(x_ideal, r[0], ideal_omegas(stimulus, loop.num_frequencies)),
     )
 
 
@@ -81,21 +117,31 @@ def array_vector_field(t, y: Array, args) -> Array:
     return jnp.stack(vector_field(tuple(y[i] for i in range(y.shape[0])), args))
 
 
-def observe(model: TrackingModel, identifier, stimulus, y: State) -> dict:
-    """Named signals of a state (tuples stacked on the last axis)."""
-    s, r_hat, theta_hat, x, x_ideal = layout_of(model, stimulus).split(y)
+def stack_omegas(omegas: State) -> Array:
+    """Frequencies as one array: the array itself for one, last axis `n` for `n > 1`."""
+    return omegas[0] if len(omegas) == 1 else jnp.stack(omegas, -1)
+
+
+def observe(loop: Loop, identifier, stimulus, y: State) -> dict:
+    """Named signals of a state (tuples stacked on the last axis). `r_hat` and
+    `theta_hat` are NaN for an identifier that has no such state."""
+    s, w, x, x_ideal = layout_of(loop, identifier, stimulus).split(y)
     r = stimulus.output(s)
-    y_fish, y_ideal = model.output(x), model.output(x_ideal)
+    y_fish, y_ideal = loop.output(x), loop.output(x_ideal)
+    named = identifier.observables(w)
+    nan = jnp.full_like(r[0], jnp.nan)
+    r_hat = named.get("r_hat", (nan, nan))
     return dict(
         r=jnp.stack(r, -1),
         r_hat=jnp.stack(r_hat, -1),
-        theta_hat=theta_hat,
-        omega_hat=identifier.omega(theta_hat),
+        theta_hat=named.get("theta_hat", nan),
+        omega_hat=stack_omegas(identifier.omegas(w)),
+        identifier_state=jnp.stack(w, -1),
         x=jnp.stack(x, -1),
         x_ideal=jnp.stack(x_ideal, -1),
         y=y_fish,
         y_ideal=y_ideal,
-        e=r_hat[0] - y_fish,
+        e=identifier.reference(w, r) - y_fish,
         e_ideal=r[0] - y_ideal,
     )
 

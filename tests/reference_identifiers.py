@@ -160,3 +160,141 @@ def lock_time(t, omega_hat, omega_ref, band):
     if idx.size == 0:
         return float(t[0])
     return np.inf if idx[-1] == len(t) - 1 else float(t[idx[-1] + 1])
+
+
+def full_loop_trajectory(
+    identifier,
+    freqs_hz,
+    amplitudes,
+    t_eval,
+    *,
+    phases=None,
+    loop=None,
+    theta0=None,
+    r_hat0=(0.0, 0.0),
+    rtol=1e-10,
+    atol=1e-12,
+    **identifier_options,
+):
+    """The whole adaptive loop beside its ideal loop, in plain numpy: `identifier` is
+    ``"paper"``, ``"normalized"`` (the laws of ``normalized_trajectory``) or
+    ``"multisine"`` (the law of ``multisine_trajectory``). The loop is the paper's
+    pathway ``(k1 s + k2) / (s^2 + k3 s)`` plus ``n`` oscillators
+    ``k4 / (s^2 + 2 zeta w_i s + w_i^2)`` in parallel and the second-order Pade delay
+    ``(1 - tau s / 2 + (tau s)^2 / 12) / (1 + tau s / 2 + (tau s)^2 / 12)``, written
+    out as ODEs here; the adaptive loop tracks ``r_hat1`` (paper, normalized) or ``r1``
+    (multisine) with the estimated frequencies, the ideal loop tracks ``r1`` with the
+    stimulus's frequencies (sorted; for one oscillator the first component's).
+
+    Returns a dict of ``t``, ``omega_hat`` (T,) or (T, n), ``x``, ``x_ideal`` (T, 4 + 2n)
+    in the order ``[z11, z12, (z_i, dz_i) per oscillator, v1, v2]``.
+    """
+    loop = dict(k1=3.037, k2=1.395, k3=2.297, k4=2.0, zeta=0.1, tau=0.0918) | (loop or {})
+    k1, k2, k3, k4, zeta, tau = (loop[k] for k in ("k1", "k2", "k3", "k4", "zeta", "tau"))
+    f = np.atleast_1d(np.asarray(freqs_hz, float))
+    multi = identifier == "multisine"
+    n = f.size if multi else 1
+    ideal = np.sort(2 * np.pi * f) if multi else 2 * np.pi * f[:1]
+    nx = 4 + 2 * n
+
+    def loop_rhs(x, ref, omegas):
+        u = k2 * x[0] + k1 * x[1] + k4 * np.sum(x[2 : 2 + 2 * n : 2])
+        # Pade(2) in observable form: v'' + (6/tau) v' + (12/tau^2) v = u / tau^2 and
+        # y = u - 12 tau v' (its numerator minus the unit feedthrough).
+        v1, v2 = x[2 + 2 * n], x[3 + 2 * n]
+        y = u - 12.0 * tau * v2
+        e = ref - y
+        dx = np.empty(nx)
+        dx[0], dx[1] = x[1], -k3 * x[1] + e
+        for i, w in enumerate(omegas):
+            zi, dzi = x[2 + 2 * i], x[3 + 2 * i]
+            dx[2 + 2 * i], dx[3 + 2 * i] = dzi, -(w * w) * zi - 2 * zeta * w * dzi + e
+        dx[2 + 2 * n] = v2
+        dx[3 + 2 * n] = (u - 12.0 * v1 - 6.0 * tau * v2) / tau**2
+        return dx
+
+    if multi:
+        opts = dict(filter_rate=2.0, forgetting=0.2, p0=100.0, floor=1e-24) | identifier_options
+        lam = np.poly(-opts["filter_rate"] * np.ones(2 * n))[::-1]
+        c = lam[: 2 * n]
+        freqs0 = 0.1 * np.arange(1, n + 1) if theta0 is None else np.asarray(theta0, float)
+        a0 = np.poly(-((2.0 * np.pi * freqs0) ** 2))[::-1][:n]
+        w0 = np.concatenate([np.zeros(2 * n), a0, (opts["p0"] * np.eye(n)).ravel()])
+
+        def ident_rhs(t, w, r):
+            xi, a, cov = w[: 2 * n], w[2 * n : 3 * n], w[3 * n :].reshape(n, n)
+            cov = 0.5 * (cov + cov.T)
+            z = r[0] - c @ xi
+            phi = -xi[0::2]
+            m2 = opts["floor"] + phi @ phi + z * z
+            eps = (z - a @ phi) / m2
+            dcov = opts["forgetting"] * cov - np.outer(cov @ phi, cov @ phi) / m2
+            return np.concatenate([np.append(xi[1:], z), cov @ phi * eps, dcov.ravel()])
+
+        def estimates(w):
+            return multisine_frequencies(w[2 * n : 3 * n])
+
+        def reference(w, r):
+            return r[0]
+    else:
+        norm = identifier == "normalized"
+        opts = (
+            dict(
+                Am=((-4.0, 1.0), (-4.0, -4.0)),
+                Q=((1.0, 0.0), (0.0, 1.0)),
+                gamma=1000.0 if norm else 200.0,
+                lambda_m=1.0,
+                floor=1e-12,
+            )
+            | identifier_options
+        )
+        Am, Q = np.asarray(opts["Am"], float), np.asarray(opts["Q"], float)
+        P = scipy.linalg.solve_continuous_lyapunov(Am.T, -Q)
+        mt = np.array([[0.0, 1.0], [0.0, 0.0]])
+        r0 = refuge(0.0, f, amplitudes, phases)
+        th0 = DEFAULT_THETA0 if theta0 is None else float(theta0)
+        w0 = np.concatenate([np.asarray(r_hat0, float), [th0, r0 @ r0 + opts["floor"]]])
+
+        def ident_rhs(t, w, r):
+            r_hat, theta, m = w[:2], w[2], w[3]
+            e = r_hat - r
+            dr_hat = mt @ r_hat + theta * np.array([0.0, r[0]]) + (Am - mt) @ e
+            dtheta = -opts["gamma"] * e @ P @ np.array([0.0, r[0]])
+            if norm:
+                dtheta = dtheta / m
+            dm = -opts["lambda_m"] * (m - r @ r - opts["floor"])
+            return np.concatenate([dr_hat, [dtheta, dm]])
+
+        def estimates(w):
+            return np.array([np.sqrt(max(-w[2], 0.0))])
+
+        def reference(w, r):
+            return w[0]
+
+    nw = w0.size
+
+    def rhs(t, y):
+        w, x, xi = y[:nw], y[nw : nw + nx], y[nw + nx :]
+        r = refuge(t, f, amplitudes, phases)
+        return np.concatenate(
+            [
+                ident_rhs(t, w, r),
+                loop_rhs(x, reference(w, r), estimates(w)),
+                loop_rhs(xi, r[0], ideal),
+            ]
+        )
+
+    y0 = np.concatenate([w0, np.zeros(2 * nx)])
+    t_eval = np.asarray(t_eval, float)
+    sol = solve_ivp(
+        rhs, (0.0, t_eval[-1]), y0, method="DOP853", rtol=rtol, atol=atol, t_eval=t_eval
+    )
+    if not sol.success:
+        raise RuntimeError(sol.message)
+    om = np.array([estimates(w) for w in sol.y[:nw].T])
+    return {
+        "t": t_eval,
+        "omega_hat": om if multi else om[:, 0],
+        "x": sol.y[nw : nw + nx].T,
+        "x_ideal": sol.y[nw + nx :].T,
+    }

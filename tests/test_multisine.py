@@ -147,10 +147,10 @@ def test_identifier_bad_inputs_name_the_argument(kwargs, err, name):
 
 def test_bad_initial_guesses_and_oscillator_inputs():
     ident = jf.MultiSineIdentifier(2)
-    with pytest.raises(ValueError, match="freqs0_hz"):
-        ident.initial_state((0.0, 1.0), freqs0_hz=(0.1,))
-    with pytest.raises(ValueError, match="freqs0_hz"):
-        ident.initial_state((0.0, 1.0), freqs0_hz=(0.1, -0.2))
+    with pytest.raises(ValueError, match="theta0"):
+        ident.initial_state((0.0, 1.0), theta0=(0.1,))
+    with pytest.raises(ValueError, match="theta0"):
+        ident.initial_state((0.0, 1.0), theta0=(0.1, -0.2))
     with pytest.raises(ValueError, match="omegas"):
         ident.coefficients([1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="a_hat"):

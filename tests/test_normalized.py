@@ -111,9 +111,9 @@ def test_derivative_is_elementwise_over_lanes():
     key = np.random.default_rng(0)
     r_hat, r = key.normal(size=(2, 5)), key.normal(size=(2, 5))
     theta, m = key.normal(size=5), key.uniform(0.5, 2.0, size=5)
-    batch = ident.derivative(tuple(r_hat), theta, m, tuple(r), ident.P)
+    batch = ident.derivative(tuple(r_hat), theta, tuple(r), ident.P, m)
     for i in range(5):
-        one = ident.derivative(tuple(r_hat[:, i]), theta[i], m[i], tuple(r[:, i]), ident.P)
+        one = ident.derivative(tuple(r_hat[:, i]), theta[i], tuple(r[:, i]), ident.P, m[i])
         assert_allclose(
             jnp.stack(jax.tree.leaves(batch))[:, i], jax.tree.leaves(one), rtol=1e-14, atol=0
         )
@@ -124,7 +124,7 @@ def test_derivative_is_the_paper_law_divided_by_m():
     paper = jf.AdaptiveIdentifier(gamma=1000.0, omega_min=0.5)
     r_hat, r = (0.3, -0.7), (1.1, 0.4)
     for theta in (-3.0, -0.2):
-        (dr, dth, dm) = ident.derivative(r_hat, theta, 2.5, r, ident.P)
+        (dr, dth, dm) = ident.derivative(r_hat, theta, r, ident.P, 2.5)
         (dr_p, dth_p) = paper.derivative(r_hat, theta, r, paper.P)
         assert_allclose(jnp.stack(dr), jnp.stack(dr_p), rtol=1e-14, atol=0)
         assert_allclose(dth, dth_p / 2.5, rtol=1e-14, atol=0)
@@ -151,7 +151,7 @@ def test_bad_fields_name_the_argument(kwargs, name):
 def test_bad_simulator_inputs_name_the_argument():
     ident, stim = jf.NormalizedIdentifier(), jf.Sine(F0)
     with pytest.raises(TypeError, match="identifier"):
-        jf.simulate_identifier(jf.AdaptiveIdentifier(), stim, 1.0)
+        jf.simulate_identifier(jf.TrackingModel(), stim, 1.0)
     with pytest.raises(TypeError, match="stimulus"):
         jf.simulate_identifier(ident, "sine", 1.0)
     with pytest.raises(ValueError, match="t1"):
