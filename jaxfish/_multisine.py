@@ -54,6 +54,33 @@ def polynomial_roots(a: Float[ArrayLike, "*b n"]) -> Complex[Array, "*b n"]:
     return jnp.linalg.eigvals(companion).astype(cdt)
 
 
+def cubic_root_real_parts(a: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 3"]:
+    """Real parts of the roots of `p^3 + a_2 p^2 + a_1 p + a_0` in closed form (the
+    trigonometric solution for three real roots, Cardano's otherwise), elementwise and
+    branch-free: it runs in every stage of a lane batch, where a per-lane LAPACK
+    eigenvalue call would dominate the cost."""
+    a = jnp.asarray(a)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    shift = a2 / 3.0
+    # Depressed cubic t^3 + p t + q = 0 with p = t + shift.
+    p = a1 - a2 * shift
+    q = (2.0 * a2 * a2 * a2 / 27.0) - a1 * shift + a0
+    disc = 0.25 * q * q + p * p * p / 27.0
+    three_real = disc <= 0
+    # Three real roots: t_k = 2 rho cos((phi - 2 pi k) / 3), rho = sqrt(-p / 3).
+    rho = _safe_sqrt(jnp.where(three_real, -p / 3.0, 0.0))
+    rho3 = rho * rho * rho
+    cos_arg = jnp.where(rho3 > 0, -0.5 * q / jnp.where(rho3 > 0, rho3, 1.0), 1.0)
+    phi = jnp.arccos(jnp.clip(cos_arg, -1.0, 1.0))
+    trig = [2.0 * rho * jnp.cos((phi - 2.0 * np.pi * k) / 3.0) for k in range(3)]
+    # One real root t0 = cbrt(-q/2 + sqrt(disc)) + cbrt(-q/2 - sqrt(disc)) and a complex
+    # pair with real part -t0 / 2.
+    root = _safe_sqrt(jnp.where(three_real, 0.0, disc))
+    t0 = jnp.cbrt(-0.5 * q + root) + jnp.cbrt(-0.5 * q - root)
+    cardano = [t0, -0.5 * t0, -0.5 * t0]
+    return jnp.stack([jnp.where(three_real, t, c) - shift for t, c in zip(trig, cardano)], -1)
+
+
 class MultiSineIdentifier(AbstractIdentifier):
     """Adaptive estimator of the `n` frequencies of `r1(t) = sum_i A_i sin(w_i t + phi_i)`.
 
@@ -82,7 +109,8 @@ class MultiSineIdentifier(AbstractIdentifier):
     exciting, `P` stays bounded and `a_hat` converges exponentially to `a` (at a rate
     set by `forgetting`). The frequency estimates are `sqrt(-Re p_i)` over the roots
     `p_i` of `p^n + a_hat_{n-1} p^{n-1} + ... + a_hat_0` (the roots in `s^2`), clipped at
-    0 (a root with `Re p > 0` has no real frequency), sorted ascending.
+    0 (a root with `Re p > 0` has no real frequency), sorted ascending (closed forms for
+    `n <= 3`, the companion matrix's eigenvalues above).
 
     **State** (a flat tuple, `2n + n + n (n + 1) / 2` entries): the filter states
     `xi_0..xi_{2n-1}` (initially 0), `a_hat_0..a_hat_{n-1}` (initially the polynomial of
@@ -143,8 +171,8 @@ class MultiSineIdentifier(AbstractIdentifier):
         estimates `a_hat` (a tuple of `n` arrays or an array with last axis `n`)."""
         a = jnp.stack(a_hat, -1) if isinstance(a_hat, (tuple, list)) else jnp.asarray(a_hat)
         check_core_shape("a_hat", a, (self.n,))
-        roots = polynomial_roots(a)
-        return jnp.sort(_safe_sqrt(jnp.maximum(-roots.real, 0.0)), axis=-1)
+        re = cubic_root_real_parts(a) if self.n == 3 else polynomial_roots(a).real
+        return jnp.sort(_safe_sqrt(jnp.maximum(-re, 0.0)), axis=-1)
 
     def derivative(self, xi, a_hat, cov, r):
         """`(dxi/dt, da_hat/dt, dcov/dt)`, elementwise on the tuples `xi` (2n), `a_hat`

@@ -81,7 +81,9 @@ def test_normalized_loop_matches_scipy_reference():
 def test_normalized_loop_is_amplitude_invariant_and_locks_by_25_s():
     om = np.stack([np.asarray(_normalized(a).omega_hat) for a in (0.01, 1.0, 100.0)])
     hi, lo = om.max(0), om.min(0)
-    assert np.max((hi - lo) / hi) < 0.05
+    # Where every run has omega_hat = 0 (theta_hat > 0 in the transient) they agree.
+    spread = np.where(hi > 0, (hi - lo) / np.where(hi > 0, hi, 1.0), 0.0)
+    assert np.max(spread) < 0.05
     assert float(_normalized(1.0).convergence_time(0.02)) <= 2.5
     # The paper's law, for contrast, is not: the same run at 0.1 and 1.0 differs.
     paper = [
