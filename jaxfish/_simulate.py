@@ -220,7 +220,9 @@ def resolve_theta0(identifier, theta0, batch: tuple[int, ...] = ()):
 
 def check_r_hat0(identifier, r_hat0) -> None:
     """A nonzero `r_hat0` for an identifier that has no state estimate is refused."""
-    if not identifier.uses_r_hat0 and r_hat0 is not None and np.any(np.asarray(r_hat0) != 0):
+    if identifier.uses_r_hat0 or r_hat0 is None or not is_concrete(r_hat0):
+        return
+    if np.any(np.asarray(r_hat0) != 0):
         raise ValueError(
             f"r_hat0 is not used by {type(identifier).__name__} (it has no state estimate): "
             "leave it at zeros"
