@@ -92,7 +92,7 @@ def _args():
         (dict(t1=1.0, ts=[0.0, 2.0]), ValueError, "within"),
         (dict(t1=1.0, ts=np.zeros((2, 2))), ValueError, "ts must be a non-empty 1-D"),
         (dict(t1=1.0, theta0=NAN), ValueError, "theta0 must be finite"),
-        (dict(t1=1.0, theta0=[1.0, 2.0]), ValueError, "theta0 must be a scalar"),
+        (dict(t1=1.0, theta0=[1.0, 2.0]), ValueError, r"theta0 must have shape \(\)"),
         (dict(t1=1.0, r_hat0=(0.0, 0.0, 0.0)), ValueError, r"r_hat0 must have shape \(2,\)"),
         (dict(t1=1.0, x0=np.ones(5)), ValueError, r"x0 must have shape \(6,\)"),
         (dict(t1=1.0, r_hat0=(NAN, 0.0)), ValueError, "r_hat0 must be finite"),
