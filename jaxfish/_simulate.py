@@ -207,7 +207,8 @@ def resolve_theta0(identifier, theta0, batch: tuple[int, ...] = ()):
     if isinstance(theta0, (str, bytes, bool, np.bool_)):
         raise TypeError(f"theta0 must be a real number or array, got {theta0!r}")
     check_real("theta0", theta0)
-    shape = tuple(jnp.shape(theta0))
+    # numpy's shape for lists and numbers; a tracer (vmap over simulate) has its own.
+    shape = tuple(np.shape(theta0) if is_concrete(theta0) else theta0.shape)
     core = tuple(identifier.theta0_shape)
     lead = len(shape) - len(core)
     if lead < 0 or shape[lead:] != core or (lead and shape[:lead] != batch):
