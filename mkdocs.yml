@@ -75,6 +75,7 @@ nav:
       - examples/sum-of-sines.md
       - examples/compare.md
   - cli.md
+  - extending.md
   - API:
       - api/model.md
       - api/simulate.md
