@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -66,6 +67,20 @@ def _expand(mask, like):
     return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
 
 
+def adam_update(
+    optimiser: optax.GradientTransformation, z: Float[Array, "*B P"], state, grad
+) -> tuple[Float[Array, "*B P"], Any]:
+    """One Adam update of `z` (every optimiser of jaxfish steps through here: the fits'
+    `adam` scan and the worst-case search's host loop). A non-finite gradient entry is taken
+    as 0, so one bad iterate does not poison Adam's moments."""
+    grad = jnp.asarray(grad)
+    # optax mixes its int32 step count with floats, which strict promotion would reject.
+    with jax.numpy_dtype_promotion("standard"):
+        updates, state = optimiser.update(jnp.where(jnp.isfinite(grad), grad, 0.0), state)
+    # optax types apply_updates' result as a generic pytree; z is an array.
+    return jnp.asarray(optax.apply_updates(z, updates)), state
+
+
 def adam(
     value_and_grad: Callable, z0: Float[Array, "*B P"], learning_rate, steps: int
 ) -> Float[Array, "*B P"]:
@@ -84,11 +99,8 @@ def adam(
         c, g = value_and_grad(z)
         better = c < c_best  # False for NaN
         z_best, c_best = jnp.where(_expand(better, z), z, z_best), jnp.where(better, c, c_best)
-        # optax mixes its int32 step count with floats, which strict promotion would reject.
-        with jax.numpy_dtype_promotion("standard"):
-            updates, state = optimiser.update(jnp.where(jnp.isfinite(g), g, 0.0), state)
-        # optax types apply_updates' result as a generic pytree; z is an array.
-        return (jnp.asarray(optax.apply_updates(z, updates)), state, z_best, c_best), None
+        z, state = adam_update(optimiser, z, state, g)
+        return (z, state, z_best, c_best), None
 
     init = (z0, optimiser.init(z0), z0, jnp.full(z0.shape[:-1], jnp.inf, z0.dtype))
     (_, _, z_best, _), _ = jax.lax.scan(step, init, length=steps)

@@ -26,11 +26,9 @@ from ._model import TrackingModel
 from ._monte_carlo_result import BASE_KEYS, MonteCarloResult, measure_rates
 from ._simulate import simulate
 from ._stability import check_devices, spectral_abscissa_batched
-from ._stimulus import Sine
+from ._stimulus import TWO_PI, Sine
 from ._sweep_store import SweepStore
 from ._validation import as_float_array, check_int
-
-TWO_PI = 2.0 * np.pi
 
 # Uniform sampling ranges (lo, hi); lo == hi fixes a value. Am = [[-am_a, 1], [-am_b, -am_c]]
 # (Hurwitz: trace < 0 and det = am_a am_c + am_b > 0); Q = L L^T + q_eps I with L lower

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-TWO_PI = 2.0 * np.pi
+from ._stimulus import TWO_PI
+
 # Measurements also kept as `<key>_base`: as fitted within the base t1, before longer runs.
 BASE_KEYS = (
     "rate_l",

@@ -27,7 +27,8 @@ from ._validation import (
     is_concrete,
 )
 
-_TWO_PI = 2.0 * jnp.pi
+# Frequencies are given in Hz at the interface and used in rad/s inside.
+TWO_PI = 2.0 * jnp.pi
 
 
 class AbstractStimulus(eqx.Module):
@@ -118,14 +119,14 @@ class Sine(AbstractStimulus):
 
     def components(self):
         return (
-            (_TWO_PI * self.freq_hz)[..., None],
+            (TWO_PI * self.freq_hz)[..., None],
             self.amplitude[..., None],
             self.phase[..., None],
         )
 
     @property
     def ideal_omega(self):
-        return _TWO_PI * self.freq_hz
+        return TWO_PI * self.freq_hz
 
 
 class SumOfSines(AbstractStimulus):
@@ -184,8 +185,8 @@ class SumOfSines(AbstractStimulus):
         )
 
     def components(self):
-        return _TWO_PI * self.freqs_hz, self.amplitudes, self.phases
+        return TWO_PI * self.freqs_hz, self.amplitudes, self.phases
 
     @property
     def ideal_omega(self):
-        return _TWO_PI * self.ideal_freq_hz
+        return TWO_PI * self.ideal_freq_hz

@@ -37,10 +37,10 @@ from ._assumptions import identifier_floquet_rate
 from ._frequency import closed_loop_matrix
 from ._identifier import AdaptiveIdentifier
 from ._lanes import SweepStatus
+from ._lsq import adam_update
 from ._model import TrackingModel
 from ._monte_carlo import (
     DEFAULT_RANGES,
-    TWO_PI,
     _check_key,
     _chunk_program,
     _simulate_chunk,
@@ -52,7 +52,7 @@ from ._monte_carlo import (
 from ._monte_carlo_result import fit_decay_rate
 from ._simulate import DEFAULT_THETA0, simulate
 from ._stability import check_devices, spectral_abscissa_batched
-from ._stimulus import Sine
+from ._stimulus import TWO_PI, Sine
 from ._validation import check_int, check_positive
 
 SEARCH_NAMES = ("k1", "k2", "k3", "k4", "zeta", "tau", "gamma", "freq_hz", "amplitude", "theta0")
@@ -364,10 +364,7 @@ def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, stop, callb
         if patience is not None and stalled >= patience:
             break
         if step < steps:
-            # optax mixes its int32 step count with floats, which strict promotion rejects.
-            with jax.numpy_dtype_promotion("standard"):
-                updates, state = opt.update(jnp.nan_to_num(jnp.asarray(grad)), state)
-                u = optax.apply_updates(u, updates)
+            u, state = adam_update(opt, u, state, grad)
     return best_u[:n_starts], best_loss[:n_starts], best_step[:n_starts], history
 
 
