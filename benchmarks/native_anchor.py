@@ -10,7 +10,7 @@ The workload is that of `sweep_throughput.py` (`baselines.sample_problem`: N tra
 of 30 s, 17 states, float64, random stable gains and identifiers, 0.1-2.05 Hz). The anchor
 is a C kernel generated from `native/anchor.c.in` and compiled here at run time
 (`gcc -O3 -march=native -fopenmp`, into a temporary directory, loaded with ctypes; `$CC`
-overrides the compiler). It runs jaxfish's own per-lane algorithm (`jaxfish/_lanes.py`:
+overrides the compiler). It runs jaxfish's own per-lane algorithm (`jaxfish/_sweep/runge_kutta.py`:
 explicit FSAL Runge-Kutta, diffrax's RMS error norm, I-controller with safety 0.9 and
 factors in [0.2, 10], Hairer's initial step, last step landing on `t1`), with one
 trajectory per SIMD lane (8 float64 lanes with AVX-512, 4 with AVX, 2 otherwise), each with
@@ -19,7 +19,7 @@ and OpenMP threads over the cores. The tableaus are diffrax's (`diffrax.Tsit5.ta
 `diffrax.Dopri8.tableau`), written into the C source as exact hex floats.
 
 Before timing, the C vector field is checked against `jaxfish._system.vector_field` on
-random states, and each C kernel against `jaxfish._lanes.integrate` (the sweep's engine)
+random states, and each C kernel against `jaxfish._sweep.runge_kutta.integrate` (the sweep's engine)
 with the same tableau on a few lanes (final states and step counts). Each method then
 runs at the cheapest tolerance whose final loop state `x` is within 1e-6 of the reference
 on all N (the criterion and reference of `sweep_throughput.py`), and is timed warm (minimum
@@ -68,7 +68,7 @@ N_CONST = 18  # columns of baselines._constants
 
 class LaneStatus(enum.IntEnum):
     """Per-trajectory outcome of the C kernel (the codes of `anchor.c.in` and of
-    `jaxfish/_lanes.py`)."""
+    `jaxfish/_sweep/runge_kutta.py`)."""
 
     RUNNING = 0
     DONE = 1
@@ -357,24 +357,24 @@ def check_field(kernel: NativeKernel, p: dict, seed: int = 1) -> float:
 
 
 def check_algorithm(kernel: NativeKernel, p: dict, tol: float) -> dict:
-    """The C kernel against `jaxfish._lanes.integrate` (the sweep's engine) with the same
-    method on the same problem: max |y_final difference| and how many lanes took a
+    """The C kernel against `jaxfish._sweep.runge_kutta.integrate` (the sweep's engine) with
+    the same method on the same problem: max |y_final difference| and how many lanes took a
     different step count. The tableaus are checked equal first."""
     import jax.numpy as jnp
 
-    from jaxfish import _lanes
+    from jaxfish._sweep import runge_kutta
     from jaxfish._system import vector_field
 
     name = kernel.tableau.name
-    engine = _lanes.tableau_of(name)
+    engine = runge_kutta.tableau_of(name)
     if engine.a != kernel.tableau.a or engine.b_error != kernel.tableau.b_error:
         raise AssertionError(f"{name}: the anchor's tableau is not the engine's")
     args, _ = _jaxfish_args(p)
     y0 = bl.initial_state(p)
     n = y0.shape[0]
-    res = _lanes.integrate(
+    res = runge_kutta.integrate(
         vector_field,
-        _lanes.as_lanes(jnp.asarray(y0)),
+        runge_kutta.as_lanes(jnp.asarray(y0)),
         args,
         jnp.zeros(n),
         jnp.full(n, bl.T_FINAL),
@@ -388,7 +388,7 @@ def check_algorithm(kernel: NativeKernel, p: dict, tol: float) -> dict:
     return {
         "lanes": n,
         "tol": tol,
-        "jaxfish_all_done": bool(np.all(np.asarray(res.status) == _lanes.SweepStatus.OK)),
+        "jaxfish_all_done": bool(np.all(np.asarray(res.status) == runge_kutta.SweepStatus.OK)),
         "max_abs_diff": float(np.max(np.abs(got - ref))),
         "lanes_with_other_step_count": int(np.sum(steps != np.asarray(res.num_steps))),
         "mean_steps_native": float(steps.mean()),
@@ -564,7 +564,8 @@ def main(argv=None) -> dict:
         for m, k in kernels.items():
             checks[f"{m} vs jaxfish lanes"] = c = check_algorithm(k, small, 1e-8)
             log(
-                f"check {m} vs jaxfish._lanes.integrate on {c['lanes']} lanes at 1e-8: max "
+                f"check {m} vs jaxfish._sweep.runge_kutta.integrate on {c['lanes']} lanes "
+                "at 1e-8: max "
                 f"|y diff| {c['max_abs_diff']:.1e}, {c['lanes_with_other_step_count']} lanes "
                 f"with another step count (mean {c['mean_steps_native']:.1f} vs "
                 f"{c['mean_steps_jaxfish_lanes']:.1f})"

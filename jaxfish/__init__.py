@@ -15,10 +15,17 @@ try:
 except _NotFound:  # pragma: no cover - running from a source tree that is not installed
     __version__ = "0+unknown"
 
-from ._assumptions import identifier_floquet_rate as identifier_floquet_rate
 from ._blocks import DampedOscillator as DampedOscillator, SecondOrderPathway as SecondOrderPathway
-from ._bode_data import BodeData as BodeData, load_bode_csv as load_bode_csv
-from ._compare import (
+from ._config import configure as configure
+from ._data.bode_csv import BodeData as BodeData, load_bode_csv as load_bode_csv
+from ._data.limbs import (
+    LIMBS_FREQ_HZ as LIMBS_FREQ_HZ,
+    LimbsBatch as LimbsBatch,
+    LimbsRecord as LimbsRecord,
+    load_limbs as load_limbs,
+    stack_limbs as stack_limbs,
+)
+from ._fit.compare import (
     COMPARE_MODELS as COMPARE_MODELS,
     ComparisonData as ComparisonData,
     ModelComparison as ModelComparison,
@@ -26,19 +33,19 @@ from ._compare import (
     compare_models as compare_models,
     comparison_data as comparison_data,
 )
-from ._config import configure as configure
-from ._fit_imp import (
+from ._fit.diagnostics import FitStatus as FitStatus, open_loop_uncertainty as open_loop_uncertainty
+from ._fit.imp import (
     IMP_VARIANTS as IMP_VARIANTS,
     ImpFit as ImpFit,
     bootstrap_imp as bootstrap_imp,
     fit_imp as fit_imp,
 )
-from ._fit_open_loop import (
+from ._fit.open_loop import (
     OpenLoopFit as OpenLoopFit,
     fit_open_loop as fit_open_loop,
     open_loop_response as open_loop_response,
 )
-from ._fit_time import (
+from ._fit.time_domain import (
     TimeDomainFit as TimeDomainFit,
     bootstrap_time_domain as bootstrap_time_domain,
     fit_time_domain as fit_time_domain,
@@ -50,24 +57,10 @@ from ._frequency import (
     frequency_response as frequency_response,
     spectral_abscissa as spectral_abscissa,
 )
-from ._gauss_newton import FitStatus as FitStatus, open_loop_uncertainty as open_loop_uncertainty
-from ._grid import Grid as Grid, grid as grid
 from ._identifier import AdaptiveIdentifier as AdaptiveIdentifier
-from ._identifier_only import (
-    IdentifierTrajectory as IdentifierTrajectory,
-    simulate_identifier as simulate_identifier,
-)
 from ._interfaces import (
     AbstractIdentifier as AbstractIdentifier,
     AbstractInternalModel as AbstractInternalModel,
-)
-from ._lanes import SweepStatus as SweepStatus
-from ._limbs import (
-    LIMBS_FREQ_HZ as LIMBS_FREQ_HZ,
-    LimbsBatch as LimbsBatch,
-    LimbsRecord as LimbsRecord,
-    load_limbs as load_limbs,
-    stack_limbs as stack_limbs,
 )
 from ._loewner import (
     LoewnerModel as LoewnerModel,
@@ -75,14 +68,6 @@ from ._loewner import (
     loewner as loewner,
 )
 from ._model import Loop as Loop, TrackingModel as TrackingModel
-from ._monte_carlo import (
-    MONTE_CARLO_RANGES as MONTE_CARLO_RANGES,
-    monte_carlo_stability as monte_carlo_stability,
-)
-from ._monte_carlo_result import (
-    MonteCarloResult as MonteCarloResult,
-    fit_decay_rate as fit_decay_rate,
-)
 from ._multisine import (
     MultiOscillator as MultiOscillator,
     MultiSineIdentifier as MultiSineIdentifier,
@@ -90,10 +75,28 @@ from ._multisine import (
 from ._normalized import NormalizedIdentifier as NormalizedIdentifier
 from ._pade import PadeDelay as PadeDelay
 from ._simulate import SolverError as SolverError, Trajectory as Trajectory, simulate as simulate
-from ._stability import (
+from ._simulate_identifier import (
+    IdentifierTrajectory as IdentifierTrajectory,
+    simulate_identifier as simulate_identifier,
+)
+from ._stability.floquet import identifier_floquet_rate as identifier_floquet_rate
+from ._stability.maps import (
     StabilityMap as StabilityMap,
     spectral_abscissa_batched as spectral_abscissa_batched,
     stability_map as stability_map,
+)
+from ._stability.monte_carlo import (
+    MONTE_CARLO_RANGES as MONTE_CARLO_RANGES,
+    monte_carlo_stability as monte_carlo_stability,
+)
+from ._stability.monte_carlo_result import (
+    MonteCarloResult as MonteCarloResult,
+    fit_decay_rate as fit_decay_rate,
+)
+from ._stability.worst_case import (
+    PointCheck as PointCheck,
+    WorstCaseResult as WorstCaseResult,
+    worst_case_search as worst_case_search,
 )
 from ._stimulus import AbstractStimulus as AbstractStimulus, Sine as Sine, SumOfSines as SumOfSines
 from ._sum_of_sines import (
@@ -105,9 +108,6 @@ from ._sum_of_sines import (
     spectral_response as spectral_response,
     sum_of_sines_response as sum_of_sines_response,
 )
-from ._sweep import SweepResult as SweepResult, sweep as sweep
-from ._worst_case import (
-    PointCheck as PointCheck,
-    WorstCaseResult as WorstCaseResult,
-    worst_case_search as worst_case_search,
-)
+from ._sweep.grid import Grid as Grid, grid as grid
+from ._sweep.runge_kutta import SweepStatus as SweepStatus
+from ._sweep.sweep import SweepResult as SweepResult, sweep as sweep

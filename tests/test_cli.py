@@ -74,7 +74,7 @@ def test_sweep_json_and_out(tmp_path):
 
 @pytest.mark.parametrize("out", ["/proc/x", "/proc/x/y"])
 def test_sweep_unwritable_out_names_the_option(out, capsys):
-    from jaxfish._cli import main
+    from jaxfish._cli.main import main
 
     argv = ["sweep", "--grid", "freq_hz=0.5", "--t1", "5", "--out", out, "--json"]
     assert main(argv, configure_jax=False) == 2
@@ -84,7 +84,7 @@ def test_sweep_unwritable_out_names_the_option(out, capsys):
 
 
 def test_output_dir_refuses_a_read_only_directory(tmp_path):
-    from jaxfish._cliutil import output_dir
+    from jaxfish._cli.options import output_dir
 
     if os.geteuid() == 0:
         target = "/proc/jaxfish-test"  # root passes permission bits: use a virtual FS
@@ -100,8 +100,8 @@ def test_output_dir_refuses_a_read_only_directory(tmp_path):
 def test_every_option_says_what_it_means_and_its_default():
     import argparse
 
-    from jaxfish._cli import _parser
-    from jaxfish._cliutil import Parser
+    from jaxfish._cli.main import _parser
+    from jaxfish._cli.options import Parser
 
     parser = _parser()
     assert set(parser.commands) == {

@@ -12,7 +12,7 @@ import scipy.io
 from conftest import assert_allclose
 
 import jaxfish as jf
-from jaxfish._cli import main
+from jaxfish._cli.main import main
 
 
 def _numpy_half(trials, shuttle, freq_hz):

@@ -1,12 +1,12 @@
-"""`jaxfish fit` (`_fit_commands`): JSON-able results, PNGs, clear errors for bad data."""
+"""`jaxfish fit` (`jaxfish/_cli/fit.py`): JSON-able results, PNGs, clear errors for bad data."""
 
 import json
 import pathlib
 
 import pytest
 
-from jaxfish._cliutil import Parser
-from jaxfish._fit_commands import add_fit_parser
+from jaxfish._cli.fit import add_fit_parser
+from jaxfish._cli.options import Parser
 
 GOOD = "freq_hz,gain,phase_deg\n0.1,0.9,-10\n0.5,0.8,-40\n"
 

@@ -1,4 +1,4 @@
-"""The least-squares engine (`_lsq.least_squares`) against scipy and a plain Python loop."""
+"""The least-squares engine (`jaxfish/_fit/engine.py`) against scipy and a plain Python loop."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ import pytest
 import scipy.optimize
 
 import jaxfish as jf
-from jaxfish._lsq import INITIAL_DAMPING, least_squares, levenberg_marquardt
+from jaxfish._fit.engine import INITIAL_DAMPING, least_squares, levenberg_marquardt
 
 T = np.linspace(0.0, 3.0, 15)
 

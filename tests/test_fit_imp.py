@@ -2,7 +2,7 @@
 bootstrap, the open-loop uncertainty, `load_bode_csv` and bad input.
 
 References independent of the fitter: the closed loop is rewritten here in numpy (Pade delay
-written out), the Jacobian's null vectors are derived by hand (see `_fit_imp`'s module note),
+written out), the Jacobian's null vectors are derived by hand (see the note of `_fit/imp.py`),
 and ranks and condition numbers are recomputed with numpy's SVD.
 """
 
@@ -12,11 +12,11 @@ import pytest
 from conftest import assert_allclose
 
 import jaxfish as jf
-from jaxfish._bode_data import BodeData, load_bode_csv
-from jaxfish._fit_imp import bootstrap_imp, fit_imp
-from jaxfish._fit_open_loop import fit_open_loop
-from jaxfish._gauss_newton import RANK_RTOL, open_loop_uncertainty
-from jaxfish._limbs import LIMBS_FREQ_HZ, load_limbs
+from jaxfish._data.bode_csv import BodeData, load_bode_csv
+from jaxfish._data.limbs import LIMBS_FREQ_HZ, load_limbs
+from jaxfish._fit.diagnostics import RANK_RTOL, open_loop_uncertainty
+from jaxfish._fit.imp import bootstrap_imp, fit_imp
+from jaxfish._fit.open_loop import fit_open_loop
 
 FREQ = LIMBS_FREQ_HZ
 SHARED = np.array([3.037, 1.395, 2.297, 0.0918])

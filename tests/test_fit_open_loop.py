@@ -13,7 +13,7 @@ import scipy.optimize
 from conftest import assert_allclose
 
 import jaxfish as jf
-from jaxfish._gauss_newton import RANK_RTOL
+from jaxfish._fit.diagnostics import RANK_RTOL
 
 FREQ_HZ = 0.05 * np.array([2, 3, 5, 7, 11, 13, 19, 23, 29, 31, 37, 41], dtype=np.float64)
 TRUE = np.array(
@@ -122,7 +122,7 @@ def test_phase_wrapping_needs_the_spread_of_starts():
 @pytest.mark.parametrize("upper", [np.inf, 5.0])
 def test_internal_jacobian_matches_autodiff(upper):
     """The fitter's hand-written Jacobian against jax.jacfwd of its own residuals."""
-    from jaxfish._fit_open_loop import _residuals_and_jacobian, _to_params
+    from jaxfish._fit.open_loop import _residuals_and_jacobian, _to_params
 
     w = jnp.asarray(2 * np.pi * FREQ_HZ)
     cp = noisy(np_open_loop(TRUE[2], FREQ_HZ), 0.3, seed=3)

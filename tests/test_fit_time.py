@@ -14,14 +14,14 @@ import pytest
 from conftest import assert_allclose
 
 import jaxfish as jf
-from jaxfish._fit_open_loop import fit_open_loop
-from jaxfish._fit_time import (
+from jaxfish._data.limbs import load_limbs
+from jaxfish._fit.open_loop import fit_open_loop
+from jaxfish._fit.time_domain import (
     bootstrap_time_domain,
     fit_time_domain,
     record_trials,
     time_domain_cost,
 )
-from jaxfish._limbs import load_limbs
 
 FS, S, TRIALS = 25.0, 500, 5
 FREQS = 0.05 * np.array([2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41])
@@ -262,7 +262,7 @@ def test_bad_options():
 @pytest.mark.parametrize("osc", [None, 2 * np.pi * 0.55])
 def test_loop_system_is_the_closed_loop(osc):
     """`C (sI - A_cl)^-1 B` of the assembled loop against the numpy closed loop."""
-    from jaxfish._time_model import loop_system
+    from jaxfish._fit.time_model import loop_system
 
     p = np.array([3.037, 1.395, 2.297, 0.0918, 2.0, 0.1])
     p = p if osc is not None else p[:4]

@@ -1,7 +1,7 @@
 """Hostile inputs and faults, across the API and the command line.
 
 Each case asserts the error type (or the exit status) and that the message names the
-offending argument, option or file. Command-line cases run `jaxfish._cli.main` in-process
+offending argument, option or file. Command-line cases run `jaxfish._cli.main.main` in-process
 (one line on stderr, status 2, no traceback); a few run `python -m jaxfish` as a user would.
 """
 
@@ -18,8 +18,8 @@ import pytest
 import scipy.io
 
 import jaxfish as jf
-from jaxfish._cli import main
-from jaxfish._jsonout import clean, dumps
+from jaxfish._cli.json_output import clean, dumps
+from jaxfish._cli.main import main
 from jaxfish._simulate import DEFAULT_MAX_SAMPLES, MAX_SAMPLES, SolverError, default_ts
 
 NAN, INF = float("nan"), float("inf")
@@ -405,7 +405,7 @@ def test_cli_debug_shows_the_traceback_and_interrupt_is_130(capsys, monkeypatch)
     assert "Traceback" in err and err.strip().splitlines()[-1].startswith(
         "jaxfish stability: error:"
     )
-    from jaxfish import _commands
+    from jaxfish._cli import simulate_sweep as _commands
 
     def interrupted(args):
         raise KeyboardInterrupt
@@ -416,7 +416,7 @@ def test_cli_debug_shows_the_traceback_and_interrupt_is_130(capsys, monkeypatch)
 
 def test_cli_a_bug_keeps_its_traceback(monkeypatch):
     """An exception that is not a user error propagates (Python prints it, exit 1)."""
-    from jaxfish import _commands
+    from jaxfish._cli import simulate_sweep as _commands
 
     def broken(args):
         raise KeyError("internal")
@@ -506,7 +506,7 @@ def test_subprocess_version_and_help_without_matplotlib():
     proc = _jaxfish("--version")
     assert proc.returncode == 0 and proc.stdout.strip() == f"jaxfish {jf.__version__}"
     code = (
-        "import sys\nfrom jaxfish._cli import main\n"
+        "import sys\nfrom jaxfish._cli.main import main\n"
         "for cmd in ([], ['simulate'], ['sweep'], ['fit'], ['sumofsines'], ['stability'],"
         " ['reproduce']):\n"
         "    try:\n        main([*cmd, '--help'])\n    except SystemExit:\n        pass\n"

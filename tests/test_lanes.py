@@ -1,4 +1,4 @@
-"""The lane integrator (`jaxfish._lanes`) tested as an integrator.
+"""The lane integrator (`jaxfish._sweep.runge_kutta`) tested as an integrator.
 
 References are independent of the module: exact solutions (`cos`, `scipy.linalg.expm`),
 a NumPy Runge-Kutta loop, and `diffrax.diffeqsolve` for the step counts.
@@ -13,7 +13,7 @@ import scipy.linalg
 from conftest import assert_allclose
 from scipy.integrate import solve_ivp
 
-from jaxfish._lanes import Quadratures, SweepStatus, integrate, rk_step, tableau_of
+from jaxfish._sweep.runge_kutta import Quadratures, SweepStatus, integrate, rk_step, tableau_of
 
 # The integrator's lane codes are the sweep's.
 DONE, MAX_STEPS, NONFINITE = SweepStatus.OK, SweepStatus.MAX_STEPS, SweepStatus.NONFINITE

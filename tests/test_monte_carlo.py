@@ -11,19 +11,19 @@ from reference import reference_P
 from scipy.integrate import solve_ivp
 
 import jaxfish as jf
-from jaxfish import _monte_carlo
-from jaxfish._assumptions import identifier_floquet_rate
-from jaxfish._monte_carlo import (
+from jaxfish._cli.stability_figures import convergence_figure, rate_scatter_figure
+from jaxfish._cli.stability_reports import counterexample_reports, search_report
+from jaxfish._stability import monte_carlo as _monte_carlo
+from jaxfish._stability.floquet import identifier_floquet_rate
+from jaxfish._stability.monte_carlo import (
     DEFAULT_RANGES,
     monte_carlo_stability,
     sample_modules,
     sample_parameters,
     series_of,
 )
-from jaxfish._monte_carlo_result import fit_decay_rate, two_mode_rate
-from jaxfish._stability_figures import convergence_figure, rate_scatter_figure
-from jaxfish._stability_reports import counterexample_reports, search_report
-from jaxfish._worst_case import window_rate, worst_case_search
+from jaxfish._stability.monte_carlo_result import fit_decay_rate, two_mode_rate
+from jaxfish._stability.worst_case import window_rate, worst_case_search
 
 RUN = dict(
     n=8,
@@ -276,7 +276,7 @@ def test_worst_case_search_improves_and_is_checked():
 def test_adam_stops_early_once_no_start_improves():
     """Patience: a surrogate that stops improving ends the search `patience` steps later;
     without patience every step runs (a python loop over a quadratic is the reference)."""
-    from jaxfish._worst_case import _adam
+    from jaxfish._stability.worst_case import _adam
 
     target = np.array([0.3, -0.2])
 

@@ -10,16 +10,20 @@ from helpers import default_params, log_linear_rate
 from reference import reference_closed_loop_matrix
 
 import jaxfish as jf
-from jaxfish._assumptions import identifier_floquet_rate
-from jaxfish._monte_carlo_result import fit_decay_rate
-from jaxfish._stability import (
+from jaxfish._cli.stability_figures import stability_map_figure
+from jaxfish._cli.stability_reports import (
+    amplitude_scaling,
+    non_hurwitz_study,
+    theta_positive_study,
+)
+from jaxfish._stability.floquet import identifier_floquet_rate
+from jaxfish._stability.maps import (
     characteristic_polynomial,
     polynomial_roots,
     spectral_abscissa_batched,
     stability_map,
 )
-from jaxfish._stability_figures import stability_map_figure
-from jaxfish._stability_reports import amplitude_scaling, non_hurwitz_study, theta_positive_study
+from jaxfish._stability.monte_carlo_result import fit_decay_rate
 
 FREQS = np.array([0.1, 0.25, 0.55, 0.95, 1.45, 1.85, 2.05])
 
@@ -249,7 +253,7 @@ def test_near_resonance_lambda_nu_is_where_the_rate_claim_is_thinnest():
     # The worst case found by `worst_case_search(objective="ratio")` from the Monte Carlo's
     # lowest-ratio samples (rounded): slowest loop mode and slowest identifier Floquet
     # exponent are both real and close, lambda = 1.310, nu = 1.224.
-    from jaxfish._monte_carlo import complete_sample, sample_modules, series_of
+    from jaxfish._stability.monte_carlo import complete_sample, sample_modules, series_of
 
     c = dict(
         k1=2.72194,

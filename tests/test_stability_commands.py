@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 import jaxfish as jf
-from jaxfish import _stability_commands as sc
-from jaxfish._jsonout import clean
-from jaxfish._stability_reports import check_report
-from jaxfish._worst_case import check_point, default_point
+from jaxfish._cli import stability as sc
+from jaxfish._cli.json_output import clean
+from jaxfish._cli.stability_reports import check_report
+from jaxfish._stability.worst_case import check_point, default_point
 
 
 def _args(tmp_path, **kw):
@@ -73,11 +73,13 @@ def _fake_phases(monkeypatch, calls):
         kwargs["callback"](0, 1, 0.5)
         return {"check": {"ratio": 1.0, "rate_l": 0.35, "success": True}, "history": [[0.5]]}
 
-    monkeypatch.setattr("jaxfish._stability_reports.search_report", lambda found, settings: found)
+    monkeypatch.setattr(
+        "jaxfish._cli.stability_reports.search_report", lambda found, settings: found
+    )
     monkeypatch.setattr(sc, "_map_section", fake_map)
     monkeypatch.setattr(sc, "_mc_section", fake_mc)
     monkeypatch.setattr(
-        "jaxfish._worst_case.worst_case_search", lambda *, key, **kw: fake_search(**kw)
+        "jaxfish._stability.worst_case.worst_case_search", lambda *, key, **kw: fake_search(**kw)
     )
 
 
@@ -109,10 +111,10 @@ def test_a_failed_phase_is_reported_and_the_rest_still_runs(tmp_path, monkeypatc
     elif failing == "mc":
         monkeypatch.setattr(sc, "_mc_section", boom)
     elif failing == "search":
-        monkeypatch.setattr("jaxfish._worst_case.worst_case_search", boom)
+        monkeypatch.setattr("jaxfish._stability.worst_case.worst_case_search", boom)
     else:  # the search returns, but its check is flagged as failed
         monkeypatch.setattr(
-            "jaxfish._worst_case.worst_case_search",
+            "jaxfish._stability.worst_case.worst_case_search",
             lambda *, key, **kw: {
                 "check": {"ratio": math.nan, "rate_l": math.nan, "success": False},
                 "history": [[math.nan]],
@@ -206,7 +208,7 @@ def test_default_point_is_the_modules_defaults():
     import jax.numpy as jnp
 
     import jaxfish as jf
-    from jaxfish._monte_carlo import complete_sample, sample_modules
+    from jaxfish._stability.monte_carlo import complete_sample, sample_modules
 
     point = default_point()
     model, ident, stim = sample_modules(

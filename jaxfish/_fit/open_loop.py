@@ -1,7 +1,7 @@
 """Batched fit of the second-order open loop `(k1 s + k2) / (s (s + k3)) exp(-tau s)`.
 
 Every (dataset, start) pair is an independent 4-parameter problem; all of them run in one
-jit-compiled program of the least-squares engine (`_lsq.least_squares`): Adam from a
+jit-compiled program of the least-squares engine (`engine.least_squares`): Adam from a
 deterministic set of starts, then a short Levenberg-Marquardt polish, then the best start per
 dataset is kept.
 """
@@ -16,10 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Complex, Float, Int
 
-from ._gauss_newton import FitStatus, derived_stderr, require_precision
-from ._lsq import least_squares
-from ._types import ArrayInput
-from ._validation import as_float_array, check_finite, check_int, check_positive, is_concrete
+from .._types import ArrayInput
+from .._validation import as_float_array, check_finite, check_int, check_positive, is_concrete
+from .diagnostics import FitStatus, derived_stderr, require_precision
+from .engine import least_squares
 
 __all__ = ["OpenLoopFit", "fit_open_loop", "open_loop_response"]
 

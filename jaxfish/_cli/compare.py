@@ -7,8 +7,14 @@ import time
 
 import numpy as np
 
-from ._cliutil import DATA_ENV, data_path, log, number, output_dir
-from ._compare import COMPARE_MODELS, LIMBS_FISH, ModelComparison, compare_models, comparison_data
+from .._fit.compare import (
+    COMPARE_MODELS,
+    LIMBS_FISH,
+    ModelComparison,
+    compare_models,
+    comparison_data,
+)
+from .options import DATA_ENV, data_path, log, number, output_dir
 
 
 def add_compare_parser(sub) -> None:
@@ -102,7 +108,7 @@ def _summary(values) -> dict:
 
 
 def comparison_json(result: ModelComparison) -> dict:
-    """The `models` object of the command's JSON (strict JSON is made by `_jsonout`)."""
+    """The `models` object of the command's JSON (strict JSON is made by `json_output.py`)."""
     out: dict = {}
     method = dict(result.method)
     lux = np.asarray(result.lux)

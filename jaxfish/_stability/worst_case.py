@@ -33,13 +33,17 @@ import numpy as np
 import optax
 from jaxtyping import Array, Bool, Float, Int
 
-from ._assumptions import identifier_floquet_rate
-from ._frequency import closed_loop_matrix
-from ._identifier import AdaptiveIdentifier
-from ._lanes import SweepStatus
-from ._lsq import adam_update
-from ._model import TrackingModel
-from ._monte_carlo import (
+from .._fit.engine import adam_update
+from .._frequency import closed_loop_matrix
+from .._identifier import AdaptiveIdentifier
+from .._model import TrackingModel
+from .._simulate import DEFAULT_THETA0, simulate
+from .._stimulus import TWO_PI, Sine
+from .._sweep.runge_kutta import SweepStatus
+from .._validation import check_int, check_positive
+from .floquet import identifier_floquet_rate
+from .maps import check_devices, spectral_abscissa_batched
+from .monte_carlo import (
     DEFAULT_RANGES,
     _check_key,
     _chunk_program,
@@ -49,11 +53,7 @@ from ._monte_carlo import (
     sample_modules,
     series_of_trajectory,
 )
-from ._monte_carlo_result import fit_decay_rate
-from ._simulate import DEFAULT_THETA0, simulate
-from ._stability import check_devices, spectral_abscissa_batched
-from ._stimulus import TWO_PI, Sine
-from ._validation import check_int, check_positive
+from .monte_carlo_result import fit_decay_rate
 
 SEARCH_NAMES = ("k1", "k2", "k3", "k4", "zeta", "tau", "gamma", "freq_hz", "amplitude", "theta0")
 # Where the unsearched coordinates sit that no module default fixes: the identifier's

@@ -14,16 +14,16 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._batching import array_fields, batch_shape, broadcast_module
-from ._config import require_dtype
-from ._devices import ShardedRunner
-from ._lanes import SweepStatus
-from ._simulate import _check_types, check_r_hat0, resolve_theta0
-from ._sweep_kernel import SweepSettings
-from ._sweep_store import SweepStore, flat_columns
-from ._system import check_composition
-from ._types import ArrayInput
-from ._validation import check_devices, check_int, is_concrete
+from .._batching import array_fields, batch_shape, broadcast_module
+from .._config import require_dtype
+from .._simulate import _check_types, check_r_hat0, resolve_theta0
+from .._system import check_composition
+from .._types import ArrayInput
+from .._validation import check_devices, check_int, is_concrete
+from .devices import ShardedRunner
+from .kernel import SweepSettings
+from .runge_kutta import SweepStatus
+from .store import SweepStore, flat_columns
 
 _METHODS = ("tsit5", "dopri5", "dopri8", "rk4")
 # Means in `summary()`, over the OK trajectories only.

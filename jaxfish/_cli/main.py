@@ -14,13 +14,14 @@ import time
 import traceback
 import warnings
 
-from . import __version__, _commands
-from ._cliutil import Parser, number, one_line
-from ._compare_commands import add_compare_parser
-from ._fit_commands import add_fit_parser
-from ._jsonout import write as write_json
-from ._sos_commands import add_sos_parser
-from ._stability_commands import add_stability_parser
+from .. import __version__
+from . import simulate_sweep
+from .compare import add_compare_parser
+from .fit import add_fit_parser
+from .json_output import write as write_json
+from .options import Parser, number, one_line
+from .stability import add_stability_parser
+from .sum_of_sines import add_sos_parser
 
 
 def _parser() -> Parser:
@@ -79,7 +80,7 @@ def _parser() -> Parser:
         help="solver step limit",
     )
     s.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    s.set_defaults(run=_commands.simulate_command)
+    s.set_defaults(run=simulate_sweep.simulate_command)
 
     w = sub.add_parser(
         "sweep",
@@ -115,7 +116,7 @@ def _parser() -> Parser:
         help="directory for resumable Parquet results (default: none, results in memory)",
     )
     w.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    w.set_defaults(run=_commands.sweep_command)
+    w.set_defaults(run=simulate_sweep.sweep_command)
 
     add_sos_parser(sub)
     add_fit_parser(sub)
@@ -134,7 +135,7 @@ def _parser() -> Parser:
         help="output directory for the PNG figures",
     )
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    r.set_defaults(run=_commands.reproduce_command)
+    r.set_defaults(run=simulate_sweep.reproduce_command)
     p.commands = dict(sub.choices)
     return p
 
@@ -152,11 +153,11 @@ def main(argv: list[str] | None = None, *, configure_jax: bool = True) -> int:
     try:
         if configure_jax:
             # The command line is a program of its own: it chooses JAX's settings.
-            from ._config import configure
+            from .._config import configure
 
             configure()
         if not args.no_cache:
-            from ._cache import enable_compilation_cache
+            from .compilation_cache import enable_compilation_cache
 
             try:
                 enable_compilation_cache()
@@ -188,7 +189,7 @@ def main(argv: list[str] | None = None, *, configure_jax: bool = True) -> int:
         print(f"jaxfish {args.command}: interrupted", file=sys.stderr)
         return 130
     except RuntimeError as err:
-        from ._simulate import SolverError
+        from .._simulate import SolverError
 
         if isinstance(err, SolverError):
             return _fail(args, prefix, err, 1)

@@ -1,5 +1,5 @@
-"""Least-squares machinery shared by the IMP and time-domain fits (JAX): identifiability and
-uncertainty from the residual Jacobian (the minimiser is `_lsq.least_squares`).
+"""Diagnostics of every least-squares fit (JAX): fit status, identifiability and uncertainty
+from the residual Jacobian (the minimiser is `engine.least_squares`).
 
 Everything works on one problem and runs under `jit`/`vmap`: singular values, numerical rank
 and condition number of the Jacobian, the Gauss-Newton covariance `sigma^2 (J^T J)^+` (a
@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._config import require_x64 as require_x64
-from ._types import AnyArray
+from .._config import require_x64 as require_x64
+from .._types import AnyArray
 
 #: Singular values below `RANK_RTOL * s_max` count as zero (the fits' Jacobians are taken in
 #: logarithmic or similarly scaled parameters, so this compares relative sensitivities): a
@@ -183,7 +183,7 @@ def open_loop_uncertainty(fit, freq_hz, cp) -> tuple[Float[Array, "*N 4"], Float
     `(stderr, cov)` of shapes (N, 4) and (N, 4, 4) (no N for one dataset); `inf` entries mark
     parameters the data do not determine.
     """
-    from ._fit_open_loop import OpenLoopFit
+    from .open_loop import OpenLoopFit
 
     if not isinstance(fit, OpenLoopFit):
         raise TypeError(f"fit must be a jf.OpenLoopFit, got {type(fit).__name__}")
@@ -201,7 +201,7 @@ def open_loop_uncertainty(fit, freq_hz, cp) -> tuple[Float[Array, "*N 4"], Float
 
 @jax.jit
 def _open_loop_uncertainty(params, cp, w):
-    from ._fit_open_loop import _response
+    from .open_loop import _response
 
     def one(p, data):
         def res(q):

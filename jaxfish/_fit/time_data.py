@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._limbs import LimbsRecord
-from ._time_model import periodic_spline
-from ._validation import check_positive, is_concrete
+from .._data.limbs import LimbsRecord
+from .._validation import check_positive, is_concrete
+from .time_model import periodic_spline
 
 _MIN_SAMPLES = 8
 

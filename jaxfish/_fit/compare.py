@@ -38,17 +38,16 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Complex, Float, Int
 
-from ._fit_open_loop import fit_open_loop
-from ._frequency import frequency_response
-from ._identifier import AdaptiveIdentifier
-from ._limbs import LimbsRecord, load_limbs
-from ._loewner import loewner
-from ._model import TrackingModel
-from ._multisine import MultiSineIdentifier
-from ._normalized import NormalizedIdentifier
-from ._simulate import Trajectory
-from ._stimulus import SumOfSines
-from ._sum_of_sines import (
+from .._data.limbs import LimbsRecord, load_limbs
+from .._frequency import frequency_response
+from .._identifier import AdaptiveIdentifier
+from .._loewner import loewner
+from .._model import TrackingModel
+from .._multisine import MultiSineIdentifier
+from .._normalized import NormalizedIdentifier
+from .._simulate import Trajectory
+from .._stimulus import SumOfSines
+from .._sum_of_sines import (
     LIMBS_STIMULUS_HZ,
     fit_sum_of_sines,
     load_shuttle,
@@ -56,7 +55,8 @@ from ._sum_of_sines import (
     spectral_response,
     sum_of_sines_response,
 )
-from ._validation import check_finite, check_int, check_positive
+from .._validation import check_finite, check_int, check_positive
+from .open_loop import fit_open_loop
 
 __all__ = [
     "COMPARE_MODELS",

@@ -23,8 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from ._sweep_kernel import SweepSettings, finalize, run_chunk
-from ._system import initial_state
+from .._system import initial_state
+from .kernel import SweepSettings, finalize, run_chunk
 
 # Lanes per device are padded to a multiple of this: whole unrolled AVX-512 loop bodies,
 # so a lane's arithmetic does not depend on where in the array it sits.
@@ -102,7 +102,7 @@ class ShardedRunner:
 
     def run(self, lanes, size: int | None = None) -> dict[str, np.ndarray]:
         """Results for `lanes = (model, identifier, stimulus, theta0, r_hat0)` (leading
-        lane axis), in order, finalized (`_sweep_kernel.finalize`).
+        lane axis), in order, finalized (`kernel.finalize`).
 
         Lanes are padded (by repeating the last) to `size` and to whole blocks of
         `_LANE_BLOCK` per device, and dealt round-robin to the devices so that each gets

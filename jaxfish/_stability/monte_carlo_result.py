@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._stimulus import TWO_PI
+from .._stimulus import TWO_PI
 
 # Measurements also kept as `<key>_base`: as fitted within the base t1, before longer runs.
 BASE_KEYS = (

@@ -1,6 +1,6 @@
 """Time-domain fit of the tracking loop to raw trials (fish_x driven by refuge_x).
 
-The loss differentiates through `diffrax.diffeqsolve` (see `_time_model`): Adam steps with
+The loss differentiates through `diffrax.diffeqsolve` (see `time_model.py`): Adam steps with
 reverse-mode gradients through the checkpointed adjoint (`RecursiveCheckpointAdjoint`), then a
 Levenberg-Marquardt polish whose residual Jacobian is taken in forward mode
 (`diffrax.ForwardMode`, a handful of tangents for 4-6 parameters). All trials of all datasets
@@ -18,12 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._gauss_newton import FitStatus, derived_stderr, fit_status, require_x64
-from ._lsq import least_squares
-from ._time_data import TrialData, prepare_trials, record_trials
-from ._time_model import OSCILLATOR_NAMES, PATHWAY_NAMES, loop_system, periodic_response
-from ._types import ArrayInput
-from ._validation import check_int, check_positive
+from .._types import ArrayInput
+from .._validation import check_int, check_positive
+from .diagnostics import FitStatus, derived_stderr, fit_status, require_x64
+from .engine import least_squares
+from .time_data import TrialData, prepare_trials, record_trials
+from .time_model import OSCILLATOR_NAMES, PATHWAY_NAMES, loop_system, periodic_response
 
 __all__ = [
     "TimeDomainFit",
@@ -60,7 +60,7 @@ class TimeDomainFit(eqx.Module):
     - `identifiable`, `jacobian_rank`, `condition_number`: (N,) of the residual Jacobian in
         the log parameters (see [`jaxfish.OpenLoopFit`][]).
     - `at_bound`: (N, P) parameters at the edge of the log parametrisation (0 or infinity
-        for the data: the rule of `jaxfish._gauss_newton.at_bound`); their `stderr` is inf.
+        for the data: the rule of `jaxfish._fit.diagnostics.at_bound`); their `stderr` is inf.
     - `n_samples`: (N,) valid (non-NaN) samples used.
     - `names`, `oscillator_hz`, `steps`, `polish_steps`, `substeps`: static configuration.
     """

@@ -30,14 +30,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._bode_data import BodeData, load_bode_csv
-from ._fit_open_loop import _halton
-from ._frequency import frequency_response
-from ._gauss_newton import FitStatus, derived_stderr, require_x64
-from ._lsq import least_squares
-from ._model import TrackingModel
-from ._pade import PadeDelay
-from ._validation import check_int, check_positive
+from .._data.bode_csv import BodeData, load_bode_csv
+from .._frequency import frequency_response
+from .._model import TrackingModel
+from .._pade import PadeDelay
+from .._validation import check_int, check_positive
+from .diagnostics import FitStatus, derived_stderr, require_x64
+from .engine import least_squares
+from .open_loop import _halton
 
 __all__ = ["BodeData", "ImpFit", "bootstrap_imp", "fit_imp", "load_bode_csv", "IMP_VARIANTS"]
 

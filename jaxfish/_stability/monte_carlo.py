@@ -2,7 +2,7 @@
 
 Each sample draws gains, identifier settings, a single-sine stimulus and initial
 conditions from a box; `lambda = -spectral_abscissa` comes from the characteristic
-polynomial (`_stability`), the trajectory from `jf.simulate` (vmapped over a chunk and
+polynomial (`maps.py`), the trajectory from `jf.simulate` (vmapped over a chunk and
 sharded over the CPU devices), and the exponential rates of the identifier error
 `|(r_hat - r, theta_hat - theta)|` (`nu`) and of `|l(t)|` from log-linear least squares
 over a window where the decay is clean (`fit_decay_rate`). Prop. 2 predicts that
@@ -20,15 +20,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
-from ._assumptions import identifier_floquet_rate
-from ._identifier import AdaptiveIdentifier, safe_sqrt
-from ._model import TrackingModel
-from ._monte_carlo_result import BASE_KEYS, MonteCarloResult, measure_rates
-from ._simulate import simulate
-from ._stability import check_devices, spectral_abscissa_batched
-from ._stimulus import TWO_PI, Sine
-from ._sweep_store import SweepStore
-from ._validation import as_float_array, check_int
+from .._identifier import AdaptiveIdentifier, safe_sqrt
+from .._model import TrackingModel
+from .._simulate import simulate
+from .._stimulus import TWO_PI, Sine
+from .._sweep.store import SweepStore
+from .._validation import as_float_array, check_int
+from .floquet import identifier_floquet_rate
+from .maps import check_devices, spectral_abscissa_batched
+from .monte_carlo_result import BASE_KEYS, MonteCarloResult, measure_rates
 
 # Uniform sampling ranges (lo, hi); lo == hi fixes a value. Am = [[-am_a, 1], [-am_b, -am_c]]
 # (Hurwitz: trace < 0 and det = am_a am_c + am_b > 0); Q = L L^T + q_eps I with L lower

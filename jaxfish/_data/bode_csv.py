@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._limbs import LimbsBatch, LimbsRecord
-from ._validation import as_float_array, check_finite, check_positive, is_concrete
+from .._validation import as_float_array, check_finite, check_positive, is_concrete
+from .limbs import LimbsBatch, LimbsRecord
 
 __all__ = ["BodeData", "load_bode_csv"]
 

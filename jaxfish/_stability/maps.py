@@ -27,10 +27,10 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 from jaxtyping import Array, Bool, Complex, Float
 
-from ._frequency import closed_loop_matrix
-from ._model import TrackingModel
-from ._types import AnyArray
-from ._validation import (
+from .._frequency import closed_loop_matrix
+from .._model import TrackingModel
+from .._types import AnyArray
+from .._validation import (
     as_float_array,
     check_devices as validate_devices,
     check_finite,

@@ -126,7 +126,7 @@ class SweepStore:
                     f"{', ...' if len(others) > 3 else ''}) and holds no sweep; use a new or "
                     "empty directory"
                 )
-            from . import __version__
+            from .. import __version__
 
             # Written whole under a temporary name, then linked into place: os.link fails
             # if the manifest exists (exclusive, as O_EXCL), and a kill leaves either a

@@ -1,4 +1,4 @@
-"""Implementations of the command-line commands (each returns a JSON-able dict)."""
+"""`jaxfish simulate`, `sweep` and `reproduce` (each returns a JSON-able dict)."""
 
 from __future__ import annotations
 
@@ -6,14 +6,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._cliutil import log, output_dir
-from ._figures import bode_figure, identifier_figure
-from ._frequency import frequency_response, spectral_abscissa
-from ._identifier import AdaptiveIdentifier
-from ._model import TrackingModel
-from ._simulate import DEFAULT_THETA0, simulate
-from ._stimulus import Sine
-from ._validation import check_int, check_real
+from .._frequency import frequency_response, spectral_abscissa
+from .._identifier import AdaptiveIdentifier
+from .._model import TrackingModel
+from .._simulate import DEFAULT_THETA0, simulate
+from .._stimulus import Sine
+from .._validation import check_int, check_real
+from .figures import bode_figure, identifier_figure
+from .options import log, output_dir
 
 BODE_FREQS_HZ = (0.1, 0.25, 0.55, 0.95, 1.45, 2.05)
 
@@ -77,8 +77,8 @@ def parse_axis(spec: str) -> tuple[str, np.ndarray]:
 def sweep_command(args) -> dict:
     import time
 
-    from ._grid import grid
-    from ._sweep import sweep
+    from .._sweep.grid import grid
+    from .._sweep.sweep import sweep
 
     axes = {}
     for spec in args.grid:
@@ -129,7 +129,7 @@ def sweep_command(args) -> dict:
 
 def _bode_points(model, ident, freqs_hz, t1):
     """Steady-state gain/phase of the adaptive loop simulated at each frequency (a sweep)."""
-    from ._sweep import sweep
+    from .._sweep.sweep import sweep
 
     res = sweep(
         model, ident, Sine(jnp.asarray(freqs_hz)), t1=t1, rtol=1e-9, atol=1e-9, progress=False

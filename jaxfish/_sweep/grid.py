@@ -8,11 +8,11 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._identifier import AdaptiveIdentifier
-from ._model import TrackingModel
-from ._simulate import DEFAULT_THETA0
-from ._stimulus import Sine
-from ._validation import check_real
+from .._identifier import AdaptiveIdentifier
+from .._model import TrackingModel
+from .._simulate import DEFAULT_THETA0
+from .._stimulus import Sine
+from .._validation import check_real
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,7 +9,7 @@ import pathlib
 import sys
 import tempfile
 
-from ._validation import check_int, check_nonnegative, check_positive, check_real
+from .._validation import check_int, check_nonnegative, check_positive, check_real
 
 DATA_ENV = "JAXFISH_DATA"
 

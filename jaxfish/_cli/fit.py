@@ -8,17 +8,17 @@ import warnings
 
 import numpy as np
 
-from ._bode_data import BodeData, load_bode_csv
-from ._cliutil import DATA_ENV, data_path, log, number, output_dir
-from ._figures import bode_figure
-from ._fit_imp import IMP_VARIANTS, fit_imp
-from ._fit_open_loop import fit_open_loop, open_loop_response
-from ._fit_time import fit_time_domain, record_trials, time_domain_cost
-from ._gauss_newton import FitStatus, open_loop_uncertainty
-from ._jsonout import clean
-from ._limbs import load_limbs
-from ._model import TrackingModel
-from ._validation import check_nonnegative
+from .._data.bode_csv import BodeData, load_bode_csv
+from .._data.limbs import load_limbs
+from .._fit.diagnostics import FitStatus, open_loop_uncertainty
+from .._fit.imp import IMP_VARIANTS, fit_imp
+from .._fit.open_loop import fit_open_loop, open_loop_response
+from .._fit.time_domain import fit_time_domain, record_trials, time_domain_cost
+from .._model import TrackingModel
+from .._validation import check_nonnegative
+from .figures import bode_figure
+from .json_output import clean
+from .options import DATA_ENV, data_path, log, number, output_dir
 
 _DENSE_HZ = np.geomspace(0.05, 3.0, 200)
 _SHARED = ("k1", "k2", "k3", "tau")

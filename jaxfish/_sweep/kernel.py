@@ -1,6 +1,6 @@
 """The per-chunk computation of a sweep: integrate every lane and reduce it to metrics.
 
-Each lane runs from 0 to `t1` with its own adaptive steps (`_lanes.integrate`), landing
+Each lane runs from 0 to `t1` with its own adaptive steps (`runge_kutta.integrate`), landing
 a step on `t_w`, the start of the steady-state window `[t_w, t1]`, which holds a whole
 number of stimulus periods. In the window the state is augmented with quadratures of `y r1`,
 `y r2/w0` and `e^2` (and the same for the ideal loop), so that gain, phase and RMS error
@@ -23,10 +23,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._lanes import Quadratures, SweepStatus, as_lanes, integrate
-from ._steady_state import steady_window
-from ._stimulus import Sine
-from ._system import ideal_omegas, layout_of, stack_omegas, vector_field
+from .._steady_state import steady_window
+from .._stimulus import Sine
+from .._system import ideal_omegas, layout_of, stack_omegas, vector_field
+from .runge_kutta import Quadratures, SweepStatus, as_lanes, integrate
 
 NUM_QUADRATURES = 6  # see `_quadrature_rates`
 

@@ -15,15 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._cliutil import DATA_ENV, data_path, log, number, output_dir
-from ._figures import bode_figure, sos_identifier_figure
-from ._fit_open_loop import fit_open_loop
-from ._frequency import frequency_response
-from ._identifier import AdaptiveIdentifier
-from ._limbs import load_limbs
-from ._model import TrackingModel
-from ._simulate import Trajectory
-from ._sum_of_sines import (
+from .._data.limbs import load_limbs
+from .._fit.open_loop import fit_open_loop
+from .._frequency import frequency_response
+from .._identifier import AdaptiveIdentifier
+from .._model import TrackingModel
+from .._simulate import Trajectory
+from .._sum_of_sines import (
     LIMBS_STIMULUS_HZ,
     fit_sum_of_sines,
     limbs_stimulus,
@@ -31,7 +29,9 @@ from ._sum_of_sines import (
     log_complex_cost,
     sum_of_sines_response,
 )
-from ._validation import check_positive
+from .._validation import check_positive
+from .figures import bode_figure, sos_identifier_figure
+from .options import DATA_ENV, data_path, log, number, output_dir
 
 
 def add_sos_parser(sub) -> None:

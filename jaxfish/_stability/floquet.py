@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._batching import batch_shape, broadcast_module
-from ._identifier import AdaptiveIdentifier
-from ._stimulus import Sine
-from ._system import saved_states
-from ._validation import as_float_array, check_int, check_positive
+from .._batching import batch_shape, broadcast_module
+from .._identifier import AdaptiveIdentifier
+from .._stimulus import Sine
+from .._system import saved_states
+from .._validation import as_float_array, check_int, check_positive
 
 
 def _error_matrix(t, ident, stim, P):

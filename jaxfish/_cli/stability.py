@@ -12,8 +12,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from ._cliutil import log
-from ._jsonout import clean, dumps
+from .json_output import clean, dumps
+from .options import log
 
 MAP_FREQS_HZ = (0.1, 0.25, 0.55, 0.95, 1.45, 1.85, 2.05)
 
@@ -54,9 +54,9 @@ def add_stability_parser(subparsers) -> None:
 
 
 def _map_section(out: pathlib.Path, size: int) -> dict:
-    from ._model import TrackingModel
-    from ._stability import stability_map
-    from ._stability_figures import stability_map_figure
+    from .._model import TrackingModel
+    from .._stability.maps import stability_map
+    from .stability_figures import stability_map_figure
 
     freq_hz, k4, zeta = (
         np.array(MAP_FREQS_HZ),
@@ -108,9 +108,9 @@ def _map_section(out: pathlib.Path, size: int) -> dict:
 
 
 def _mc_section(args, out: pathlib.Path):
-    from ._monte_carlo import monte_carlo_stability
-    from ._stability_figures import convergence_figure, rate_scatter_figure
-    from ._stability_reports import counterexample_reports
+    from .._stability.monte_carlo import monte_carlo_stability
+    from .stability_figures import convergence_figure, rate_scatter_figure
+    from .stability_reports import counterexample_reports
 
     t = time.perf_counter()
     res = monte_carlo_stability(
@@ -143,8 +143,8 @@ def _search_section(args, res) -> dict:
     """Two searches: the slowest |l| decay in the box from random starts, and the thinnest
     Prop. 2 margin (ratio) refined from the Monte Carlo's lowest-ratio samples. Each search
     is its own sub-phase: a failure in one is reported and the other still runs."""
-    from ._stability_reports import search_report
-    from ._worst_case import worst_case_search
+    from .._stability.worst_case import worst_case_search
+    from .stability_reports import search_report
 
     out = {}
     if res is None:
@@ -210,7 +210,7 @@ def _nanmin(values) -> float | None:
 
 
 def _assumption_section() -> dict:
-    from ._stability_reports import amplitude_scaling, non_hurwitz_study, theta_positive_study
+    from .stability_reports import amplitude_scaling, non_hurwitz_study, theta_positive_study
 
     studies = (
         ("theta_hat_positive", theta_positive_study),

@@ -25,9 +25,9 @@ import numpy as np
 import scipy.interpolate
 from jaxtyping import Array, Float
 
-from ._model import TrackingModel
-from ._system import saved_states
-from ._types import AnyArray
+from .._model import TrackingModel
+from .._system import saved_states
+from .._types import AnyArray
 
 PATHWAY_NAMES = ("k1", "k2", "k3", "tau")
 OSCILLATOR_NAMES = PATHWAY_NAMES + ("k4", "zeta")

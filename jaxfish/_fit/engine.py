@@ -32,9 +32,9 @@ import optax
 from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Bool, Float, Int
 
-from ._gauss_newton import at_bound, covariance, fit_status, residual_variance, summarise
-from ._types import AnyArray
-from ._validation import check_int
+from .._types import AnyArray
+from .._validation import check_int
+from .diagnostics import at_bound, covariance, fit_status, residual_variance, summarise
 
 #: Initial damping, and the range the damping is kept in.
 INITIAL_DAMPING = 1e-3
@@ -149,12 +149,12 @@ class LeastSquaresResult(eqx.Module):
     - `start_index`: (N,) which start won.
     - `grad_norm`: (N,) `|2 J^T r|`.
     - `singular_values` (N, P), `rank` (N,), `condition_number` (N,): of `jacobian`
-        (`jaxfish._gauss_newton.summarise`).
+        (`jaxfish._fit.diagnostics.summarise`).
     - `sigma2`: (N,) residual variance `cost / (n_residuals - rank)`, or 1 with
         `absolute_sigma`.
     - `covariance`: (N, P, P) `sigma2 (J^T J)^+`; `null_space`: (N, P, P) the orthonormal
         projector on the Jacobian's null space (for `derived_stderr`).
-    - `at_bound`: (N, P) `jaxfish._gauss_newton.at_bound`.
+    - `at_bound`: (N, P) `jaxfish._fit.diagnostics.at_bound`.
     - `status`: (N,) the [`jaxfish.FitStatus`][] code (without a stability test).
     """
 

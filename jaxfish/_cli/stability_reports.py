@@ -9,15 +9,20 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from ._assumptions import identifier_floquet_rate
-from ._identifier import AdaptiveIdentifier
-from ._lanes import SweepStatus
-from ._model import TrackingModel
-from ._monte_carlo_result import BASE_KEYS, MonteCarloResult, fit_decay_rate, two_mode_rate
-from ._simulate import DEFAULT_THETA0, simulate
-from ._stability import spectral_abscissa_batched
-from ._stimulus import Sine
-from ._worst_case import PointCheck, WorstCaseResult
+from .._identifier import AdaptiveIdentifier
+from .._model import TrackingModel
+from .._simulate import DEFAULT_THETA0, simulate
+from .._stability.floquet import identifier_floquet_rate
+from .._stability.maps import spectral_abscissa_batched
+from .._stability.monte_carlo_result import (
+    BASE_KEYS,
+    MonteCarloResult,
+    fit_decay_rate,
+    two_mode_rate,
+)
+from .._stability.worst_case import PointCheck, WorstCaseResult
+from .._stimulus import Sine
+from .._sweep.runge_kutta import SweepStatus
 
 
 def explain(row: dict, threshold: float) -> str:

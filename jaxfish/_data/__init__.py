@@ -1,0 +1,1 @@
+"""Readers of the fish data formats (LIMBS `.mat` files, Bode CSV tables)."""

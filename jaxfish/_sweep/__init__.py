@@ -1,0 +1,1 @@
+"""The batched sweep: grid, lane Runge-Kutta integrator, per-chunk kernel, devices, store."""
