@@ -338,8 +338,8 @@ def simulate(
     - `model`, `identifier`, `stimulus`: one system each (for a batch use `jf.sweep`,
       or `jax.vmap` over this function). Any identifier (`jf.AdaptiveIdentifier`, with
       or without `normalized`, `jf.MultiSineIdentifier`, ...): with `n` frequencies the
-      loop is `model.loop(n)`, and for `n > 1` the stimulus must have `n` components
-      (the ideal loop is tuned to them, sorted).
+      loop is `model.loop(n)`, and for `n > 1` the stimulus must have at least `n`
+      components (the ideal loop is tuned to the `n` of largest amplitude, sorted).
     - `t1`: end time in seconds.
     - `ts`: sample times in `[0, t1]`, at most `MAX_SAMPLES`; default 100 per second,
       both ends included, at most `DEFAULT_MAX_SAMPLES` (evenly spread beyond).

@@ -56,25 +56,29 @@ def layout_of(loop: Loop, identifier: AbstractIdentifier, stimulus: AbstractStim
 def check_composition(model: TrackingModel, identifier, stimulus) -> Loop:
     """The loop for `identifier` (host-side checks naming the arguments): the model's
     internal model must have the identifier's number of frequencies, and for `n > 1`
-    the stimulus must have exactly `n` components (the ideal loop is tuned to them)."""
+    the stimulus must have at least `n` components (the ideal loop is tuned to the `n`
+    largest, `ideal_omegas`)."""
     n = identifier.num_frequencies
     loop = model.loop(n)
-    if n > 1 and stimulus.num_components != n:
+    if n > 1 and stimulus.num_components < n:
         raise ValueError(
             f"the identifier ({type(identifier).__name__}) estimates {n} frequencies but "
             f"the stimulus ({type(stimulus).__name__}) has {stimulus.num_components} "
-            "components: the ideal loop is tuned to the stimulus's frequencies, so they "
-            "must be equal"
+            "components: the ideal loop is tuned to the stimulus's n largest components, "
+            "so it needs at least n"
         )
     return loop
 
 
 def ideal_omegas(stimulus: AbstractStimulus, n: int) -> State:
-    """The ideal loop's frequencies (rad/s): `stimulus.ideal_omega` for one oscillator,
-    the stimulus's `n` component frequencies in ascending order for `n > 1`."""
+    """The ideal loop's frequencies (rad/s): `stimulus.ideal_omega` for one oscillator; for
+    `n > 1` the frequencies of the stimulus's `n` components of largest amplitude (the
+    first such if tied; all of them when it has exactly `n`), in ascending order."""
     if n == 1:
         return (stimulus.ideal_omega,)
-    w = jnp.sort(stimulus.components()[0], axis=-1)
+    w, a, _ = stimulus.components()
+    largest = jnp.argsort(-jnp.abs(a), axis=-1, stable=True)[..., :n]
+    w = jnp.sort(jnp.take_along_axis(w, largest, axis=-1), axis=-1)
     return tuple(w[..., i] for i in range(n))
 
 

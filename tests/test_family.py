@@ -208,3 +208,15 @@ def test_sweep_runs_the_n_frequency_member_like_simulate():
     assert {"theta0_0", "theta0_1", "omega_hat_final_1"} <= set(frame.columns)
     with pytest.raises(ValueError, match="theta0"):
         jf.sweep(jf.TrackingModel(), ident, stim, t1=60.0, progress=False, theta0=0.1)
+
+
+def test_ideal_loop_of_n_estimates_takes_the_n_largest_components():
+    # Three components, two estimated: the ideal loop is tuned to the two of largest
+    # amplitude (0.3 and 0.9 Hz, not the weak 0.5 Hz one), in ascending order.
+    stim = jf.SumOfSines((0.9, 0.5, 0.3), (1.0, 0.05, 0.8))
+    traj = jf.simulate(jf.TrackingModel(), jf.MultiSineIdentifier(n=2), stim, t1=1.0)
+    assert_allclose(traj.omega_ref, 2 * np.pi * np.array([0.3, 0.9]), rtol=1e-15, atol=0)
+    # As many components as estimates: all of them, sorted.
+    stim2 = jf.SumOfSines((0.9, 0.3), (0.1, 1.0))
+    traj2 = jf.simulate(jf.TrackingModel(), jf.MultiSineIdentifier(n=2), stim2, t1=1.0)
+    assert_allclose(traj2.omega_ref, 2 * np.pi * np.array([0.3, 0.9]), rtol=1e-15, atol=0)

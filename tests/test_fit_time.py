@@ -272,3 +272,33 @@ def test_loop_system_is_the_closed_loop(osc):
     f = np.array([0.1, 0.55, 1.3, 2.05])
     h = [c @ np.linalg.solve(2j * np.pi * fi * np.eye(a.shape[0]) - a, b) for fi in f]
     assert_allclose(np.array(h), np_closed_loop(p, f, osc), rtol=1e-12, atol=1e-14)
+
+
+def test_pade_order_reaches_the_time_domain_loop():
+    """Order 3: the loop's closed-loop transfer function against one built from scipy's own
+    Pade approximant of exp(-tau s) (coefficients from the Taylor series, not jaxfish's),
+    and the option is validated and recorded."""
+    from math import factorial
+
+    from scipy.interpolate import pade
+
+    from jaxfish._fit.time_model import loop_system
+
+    p = np.array([3.037, 1.395, 2.297, 0.0918])
+    a, b, c = (np.asarray(x) for x in loop_system(jnp.asarray(p), None, 3))
+    assert a.shape == (5, 5)
+    k1, k2, k3, tau = p
+    num, den = pade([(-tau) ** k / factorial(k) for k in range(7)], 3)
+    f = np.array([0.1, 0.55, 1.3, 2.05])
+    s = 2j * np.pi * f
+    loop = (k1 * s + k2) / (s * (s + k3)) * num(s) / den(s)
+    h = [c @ np.linalg.solve(si * np.eye(5) - a, b) for si in s]
+    assert_allclose(np.array(h), loop / (1 + loop), rtol=1e-10, atol=1e-12)
+    fish, refuge = synthetic(TRUE, 0.0, 0)
+    with pytest.raises(ValueError, match="pade_order"):
+        jf.fit_time_domain(fish, refuge, pade_order=0)
+    with pytest.raises(ValueError, match="pade_order"):
+        time_domain_cost(TRUE, fish, refuge, pade_order=0)
+    c2 = time_domain_cost(TRUE, fish, refuge)
+    c3 = time_domain_cost(TRUE, fish, refuge, pade_order=3)
+    assert np.isfinite(c3) and c3 != c2  # the data were made with order 2

@@ -44,7 +44,6 @@ from .._identifier import AdaptiveIdentifier
 from .._loewner import loewner
 from .._model import TrackingModel
 from .._multisine import MultiSineIdentifier
-from .._normalized import NormalizedIdentifier
 from .._simulate import Trajectory
 from .._stimulus import SumOfSines
 from .._sum_of_sines import (
@@ -290,11 +289,7 @@ def _identifier(name: str):
     if name == "imp":
         return AdaptiveIdentifier()
     if name == "imp_normalized":
-        try:
-            return AdaptiveIdentifier(normalized=True)  # pyright: ignore[reportCallIssue]
-        except TypeError:
-            # TODO: drop once AdaptiveIdentifier(normalized=True) is merged (same law).
-            return NormalizedIdentifier()
+        return AdaptiveIdentifier(normalized=True)
     return MultiSineIdentifier(n=3)
 
 

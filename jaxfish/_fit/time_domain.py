@@ -62,7 +62,8 @@ class TimeDomainFit(eqx.Module):
     - `at_bound`: (N, P) parameters at the edge of the log parametrisation (0 or infinity
         for the data: the rule of `jaxfish._fit.diagnostics.at_bound`); their `stderr` is inf.
     - `n_samples`: (N,) valid (non-NaN) samples used.
-    - `names`, `oscillator_hz`, `steps`, `polish_steps`, `substeps`: static configuration.
+    - `names`, `oscillator_hz`, `steps`, `polish_steps`, `substeps`, `pade_order`: static
+      configuration.
     """
 
     params: Float[Array, "*N P"]
@@ -83,6 +84,7 @@ class TimeDomainFit(eqx.Module):
     steps: int = eqx.field(static=True)
     polish_steps: int = eqx.field(static=True)
     substeps: int = eqx.field(static=True)
+    pade_order: int = eqx.field(default=2, static=True)
 
     def as_dict(self) -> dict[str, Array]:
         """`{name: params[..., i]}`."""
@@ -101,6 +103,7 @@ def fit_time_domain(
     learning_rate: float = 0.05,
     substeps: int = 2,
     gtol: float = 1e-6,
+    pade_order: int = 2,
 ) -> TimeDomainFit:
     """Fit the loop to raw trials by differentiating through the diffrax simulation.
 
@@ -124,6 +127,7 @@ def fit_time_domain(
         adjoint), then Levenberg-Marquardt steps (forward-mode Jacobian).
     - `substeps`: fixed Tsit5 steps per sample interval (2: 1e-5 relative error at 25 Hz).
     - `gtol`: gradient tolerance for `converged`.
+    - `pade_order`: order of the delay's Pade approximation (default 2, the paper's).
 
     **Returns:**
 
@@ -134,6 +138,7 @@ def fit_time_domain(
     names = PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES
     z0 = _initial(init, len(names))
     _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz)
+    check_int("pade_order", pade_order, 1)
     omega = None if oscillator_hz is None else jnp.asarray(2 * np.pi * float(oscillator_hz))
     fit, (params, stderr, cov, abscissa) = _fit(
         z0,
@@ -144,6 +149,7 @@ def fit_time_domain(
         steps=steps,
         polish_steps=polish_steps,
         substeps=substeps,
+        pade_order=pade_order,
     )
     identifiable = fit.rank == len(names)
     grad_ok = fit.grad_norm <= gtol * (1 + fit.cost)
@@ -162,6 +168,7 @@ def fit_time_domain(
         steps=steps,
         polish_steps=polish_steps,
         substeps=substeps,
+        pade_order=pade_order,
     )
 
 
@@ -174,6 +181,7 @@ def time_domain_cost(
     oscillator_hz: float | None = None,
     substeps: int = 2,
     adjoint: diffrax.AbstractAdjoint | None = None,
+    pade_order: int = 2,
 ) -> Float[Array, ""]:
     """The cost [`jaxfish.fit_time_domain`][] minimises, at `params` (differentiable in `params`;
     the data must be concrete). `adjoint` defaults to `RecursiveCheckpointAdjoint` with one
@@ -183,19 +191,21 @@ def time_domain_cost(
         shape = np.shape(np.asarray(fish_x))
         raise ValueError(f"fish_x must have shape (trials, S) here, got {shape}")
     _check_options(0, 0, substeps, 1.0, 1.0, oscillator_hz)
+    check_int("pade_order", pade_order, 1)
     n = len(PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES)
     params = jnp.asarray(params)
     if jnp.shape(params) != (n,):
         raise ValueError(f"params must have shape ({n},), got {jnp.shape(params)}")
     check_positive("params", params)  # skipped for traced params, e.g. under jax.grad
     omega = None if oscillator_hz is None else 2 * jnp.pi * jnp.asarray(float(oscillator_hz))
-    return _cost(jnp.log(jnp.asarray(params))[None], data.arrays(), omega, substeps, adjoint)
+    z = jnp.log(jnp.asarray(params))[None]
+    return _cost(z, data.arrays(), omega, substeps, adjoint, pade_order)
 
 
 @eqx.filter_jit
-def _cost(z, data, omega, substeps, adjoint):
+def _cost(z, data, omega, substeps, adjoint, pade_order):
     # Compiled once per data shape (the arrays are arguments, not baked-in constants).
-    r = _residuals(z, data, omega, substeps, adjoint, clip=False)
+    r = _residuals(z, data, omega, substeps, adjoint, pade_order, clip=False)
     return jnp.sum(r**2)
 
 
@@ -222,12 +232,19 @@ def _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillato
         check_positive("oscillator_hz", oscillator_hz)
 
 
-def _residuals(z, data, omega, substeps, adjoint, clip=True):
+def _residuals(z, data, omega, substeps, adjoint, pade_order, clip=True):
     """(N, trials * S) residuals `(y - fish) / scale` (zero at NaN samples) for `z` (N, P)."""
     params = jnp.exp(jnp.clip(z, -_Z_CLIP, _Z_CLIP) if clip else z)
     ts, coeffs, fish, mask, scale = data
     y = periodic_response(
-        params, ts, coeffs, omega=omega, substeps=substeps, solver=diffrax.Tsit5(), adjoint=adjoint
+        params,
+        ts,
+        coeffs,
+        omega=omega,
+        substeps=substeps,
+        solver=diffrax.Tsit5(),
+        adjoint=adjoint,
+        pade_order=pade_order,
     )
     r = jnp.where(mask, (y - fish) / scale[:, None, None], 0.0)
     return r.reshape(r.shape[0], -1)
@@ -235,8 +252,8 @@ def _residuals(z, data, omega, substeps, adjoint, clip=True):
 
 def _batch_residuals(z, arrays, args, adjoint=None):
     """Residuals (N, 1, M) of the one start per dataset `z` (N, 1, P)."""
-    omega, substeps = args
-    return _residuals(z[:, 0], arrays, omega, substeps, adjoint)[:, None]
+    omega, substeps, pade_order = args
+    return _residuals(z[:, 0], arrays, omega, substeps, adjoint, pade_order)[:, None]
 
 
 def _forward_residuals(z, arrays, args):
@@ -258,7 +275,7 @@ def _costs_and_gradients(z, arrays, args):
 
 
 @eqx.filter_jit
-def _fit(z0, data: TrialData, omega, lr, gtol, *, steps, polish_steps, substeps):
+def _fit(z0, data: TrialData, omega, lr, gtol, *, steps, polish_steps, substeps, pade_order):
     """All N datasets at once, as one ODE on a (datasets, states, trials) array: the engine
     runs vectorised (no vmap around the solve), and one forward-mode pass with the same
     tangent for every dataset gives each dataset's Jacobian column."""
@@ -267,7 +284,7 @@ def _fit(z0, data: TrialData, omega, lr, gtol, *, steps, polish_steps, substeps)
         _forward_residuals,
         jnp.broadcast_to(z0, (n, 1) + z0.shape),
         data=data.arrays(),
-        args=(omega, substeps),
+        args=(omega, substeps, pade_order),
         vectorised=True,
         cost_and_gradient=_costs_and_gradients,
         steps=steps,
@@ -276,16 +293,15 @@ def _fit(z0, data: TrialData, omega, lr, gtol, *, steps, polish_steps, substeps)
         gtol=gtol,
         n_residuals=jnp.sum(data.mask, axis=(1, 2)),
     )
-    return fit, jax.vmap(functools.partial(_report, omega=omega))(
-        fit.z, fit.covariance, fit.null_space, fit.at_bound
-    )
+    report = functools.partial(_report, omega=omega, pade_order=pade_order)
+    return fit, jax.vmap(report)(fit.z, fit.covariance, fit.null_space, fit.at_bound)
 
 
-def _report(z, cov_z, null, bound, *, omega):
+def _report(z, cov_z, null, bound, *, omega, pade_order):
     """Parameters, their covariance and standard errors, and stability, of one dataset."""
     p = jnp.exp(jnp.clip(z, -_Z_CLIP, _Z_CLIP))
     cov = cov_z * jnp.outer(p, p)  # z = log p
-    acl, _, _ = loop_system(p, omega)
+    acl, _, _ = loop_system(p, omega, pade_order)
     abscissa = jnp.max(jnp.linalg.eigvals(acl).real)
     # The pseudo-inverse alone would give 0 along the null space: report those as inf.
     stderr = jnp.where(bound, jnp.inf, derived_stderr(jnp.diag(p), cov_z, null))

@@ -18,6 +18,8 @@ at rest would spoil the first 10 s.
 
 from __future__ import annotations
 
+import functools
+
 import diffrax
 import jax
 import jax.numpy as jnp
@@ -47,19 +49,21 @@ def periodic_spline(refuge_x: np.ndarray, sample_rate_hz: float) -> tuple[np.nda
     return ts, coeffs
 
 
-def loop_system(params: Float[AnyArray, " P"], omega: Float[AnyArray, ""] | None):
+def loop_system(
+    params: Float[AnyArray, " P"], omega: Float[AnyArray, ""] | None, pade_order: int = 2
+):
     """`(A_cl, B, C)` of the loop for `params` = (k1, k2, k3, tau[, k4, zeta]), assembled from
     the blocks' state spaces (pathway, oscillator if `omega` is given, Pade delay of
-    `TrackingModel`'s default order), states in the model's order.
+    order `pade_order`), states in the model's order.
 
     The controller blocks run in parallel on the error `e = ref - y` and sum to `u`; the
     delay maps `u` to `y = C_v v + feed u`. Without the oscillator its states are left out
     (with k4 = 0 they never reach the output)."""
-    model = TrackingModel(params[0], params[1], params[2], 0.0, 0.0, params[3])
+    model = TrackingModel(params[0], params[1], params[2], 0.0, 0.0, params[3], pade_order)
     blocks = [model.pathway.state_space()]
     if omega is not None:
         oscillator = TrackingModel(
-            params[0], params[1], params[2], params[4], params[5], params[3]
+            params[0], params[1], params[2], params[4], params[5], params[3], pade_order
         ).oscillator
         blocks.append(oscillator.state_space(omega))
     a_v, d_v, c_v, feed = model.delay.state_space()
@@ -119,16 +123,19 @@ def periodic_response(
     substeps: int,
     solver: diffrax.AbstractSolver,
     adjoint: diffrax.AbstractAdjoint | None,
+    pade_order: int = 2,
 ) -> Float[Array, "N trials knots-1"]:
     """Periodic steady-state fish position `y` at the S = knots - 1 sample times, for N
     parameter sets, each driving its own trials (`coeffs` (S, N, trials) from
     `periodic_spline`). `adjoint` None: `RecursiveCheckpointAdjoint` with one checkpoint
     per step."""
-    acl, b, c = jax.vmap(lambda p: loop_system(p, omega))(params)
+    acl, b, c = jax.vmap(lambda p: loop_system(p, omega, pade_order))(params)
     period = ts[-1] - ts[0]
     rest = _rest_solution(acl, b, ts, coeffs, substeps, solver, adjoint)  # (S+1, N, n, trials)
     eye = jnp.eye(acl.shape[-1], dtype=acl.dtype)
-    expm = jax.vmap(jax.scipy.linalg.expm)
+    # The Pade states are scaled by tau^n, so A_cl * period has a large norm for n >= 3:
+    # jax's default limit of 16 squarings would return NaN there.
+    expm = jax.vmap(functools.partial(jax.scipy.linalg.expm, max_squarings=48))
     # x_p makes x(0) = x(T): the periodic solution is the rest solution plus a free response.
     x_p = jnp.linalg.solve(eye - expm(acl * period), rest[-1])
     step = expm(acl * (ts[1] - ts[0]))
