@@ -36,7 +36,7 @@ from .._model import TrackingModel
 from .._pade import PadeDelay
 from .._validation import check_int, check_positive
 from .diagnostics import FitStatus, derived_stderr, require_x64
-from .engine import least_squares
+from .engine import check_options, least_squares
 from .open_loop import _halton
 
 __all__ = ["BodeData", "ImpFit", "bootstrap_imp", "fit_imp", "load_bode_csv", "IMP_VARIANTS"]
@@ -272,19 +272,18 @@ def _with_init(z0, init):
 def _check_options(variant, degree, zeta, n_starts, steps, polish_steps, learning_rate, gtol):
     if variant not in IMP_VARIANTS:
         raise ValueError(f"variant must be one of {IMP_VARIANTS}, got {variant!r}")
-    for name, value, least in (
-        ("degree", degree, 0),
-        ("n_starts", n_starts, 1),
-        ("steps", steps, 0),
-        ("polish_steps", polish_steps, 0),
-    ):
-        check_int(name, value, least)
+    check_int("degree", degree, 0)
+    check_options(
+        n_starts=n_starts,
+        steps=steps,
+        polish_steps=polish_steps,
+        learning_rate=learning_rate,
+        gtol=gtol,
+    )
     if zeta is not None:
         if np.ndim(zeta) != 0:
             raise ValueError(f"zeta must be a number or None, got {zeta!r}")
         check_positive("zeta", zeta)
-    check_positive("learning_rate", learning_rate)
-    check_positive("gtol", gtol)
 
 
 def _weights(data: BodeData, absolute_sigma: bool):

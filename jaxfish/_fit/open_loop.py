@@ -17,9 +17,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Complex, Float, Int
 
 from .._types import ArrayInput
-from .._validation import as_float_array, check_finite, check_int, check_positive, is_concrete
+from .._validation import as_float_array, check_finite, check_positive, is_concrete
 from .diagnostics import FitStatus, derived_stderr, require_precision
-from .engine import least_squares
+from .engine import check_options, least_squares
 
 __all__ = ["OpenLoopFit", "fit_open_loop", "open_loop_response"]
 
@@ -144,7 +144,13 @@ def fit_open_loop(
     An [`jaxfish.OpenLoopFit`][] whose fields have cp's batch shape (none for a 1-D `cp`).
     """
     freq_hz, cp, lower, upper = _check_inputs(freq_hz, cp, bounds)
-    _check_options(n_starts, steps, polish_steps, learning_rate, gtol)
+    check_options(
+        n_starts=n_starts,
+        steps=steps,
+        polish_steps=polish_steps,
+        learning_rate=learning_rate,
+        gtol=gtol,
+    )
     batched = cp.ndim == 2
     cp2 = cp if batched else cp[None]
     lr = jnp.asarray(learning_rate, dtype=freq_hz.dtype)
@@ -199,17 +205,6 @@ def _check_inputs(freq_hz, cp, bounds):
     if is_concrete(upper) and not (np.all(lower >= 0) and np.all(upper > lower)):
         raise ValueError(f"bounds must satisfy 0 <= lower < upper, got {bounds!r}")
     return freq_hz.astype(real), cp, lower, upper
-
-
-def _check_options(n_starts, steps, polish_steps, learning_rate, gtol):
-    for name, value, least in (
-        ("n_starts", n_starts, 1),
-        ("steps", steps, 0),
-        ("polish_steps", polish_steps, 0),
-    ):
-        check_int(name, value, least)
-    check_positive("learning_rate", learning_rate)
-    check_positive("gtol", gtol)
 
 
 @eqx.filter_jit

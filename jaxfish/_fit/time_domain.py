@@ -21,7 +21,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .._types import ArrayInput
 from .._validation import check_int, check_positive
 from .diagnostics import FitStatus, derived_stderr, fit_status, require_x64
-from .engine import least_squares
+from .engine import check_options, least_squares
 from .time_data import TrialData, prepare_trials, record_trials
 from .time_model import OSCILLATOR_NAMES, PATHWAY_NAMES, loop_system, periodic_response
 
@@ -218,14 +218,8 @@ def _initial(init, n):
 
 
 def _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz):
-    for name, value, least in (
-        ("steps", steps, 0),
-        ("polish_steps", polish_steps, 0),
-        ("substeps", substeps, 1),
-    ):
-        check_int(name, value, least)
-    check_positive("learning_rate", learning_rate)
-    check_positive("gtol", gtol)
+    check_options(steps=steps, polish_steps=polish_steps, learning_rate=learning_rate, gtol=gtol)
+    check_int("substeps", substeps, 1)
     if oscillator_hz is not None:
         if np.ndim(oscillator_hz) != 0:
             raise ValueError(f"oscillator_hz must be a number or None, got {oscillator_hz!r}")
