@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Complex, Float
 
-from ._simulate import DEFAULT_THETA0, Trajectory, simulate
+from ._simulate import Trajectory, simulate
 from ._stimulus import SumOfSines
 from ._validation import check_finite, check_positive
 
@@ -122,14 +122,15 @@ def sum_of_sines_response(
     t1: float = 40.0,
     window: float = 20.0,
     sample_rate: float = 25.0,
-    theta0=DEFAULT_THETA0,
+    theta0=None,
     **simulate_kw,
 ) -> dict[str, Float[Array, ...] | Trajectory]:
     """Per-frequency closed-loop response of the adaptive and the ideal loop to `stimulus`.
 
     Simulates `[0, t1]` and analyses the last `window` seconds sampled at `sample_rate`,
-    like the experiments (20 s at 25 Hz). Returns `freq_hz`, `response` (complex, `y` vs
-    `r1`), `response_ideal`, `gain`, `phase_deg` and the trajectory `traj` (at the samples).
+    like the experiments (20 s at 25 Hz). `theta0` is passed to `jf.simulate` (`None`: the
+    identifier's own default). Returns `freq_hz`, `response` (complex, `y` vs `r1`),
+    `response_ideal`, `gain`, `phase_deg` and the trajectory `traj` (at the samples).
     """
     if window > t1:
         raise ValueError(f"window ({window} s) must not exceed t1 ({t1} s)")
