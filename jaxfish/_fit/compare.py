@@ -437,9 +437,9 @@ def compare_models(
     of one `jax.vmap` of one compiled simulation, and a failed simulation is NaN and left
     out of the grid (warned about). `"loewner"` is [`jaxfish.loewner`][] (strictly proper)
     of the training closed loop with the order from the singular values at `data.noise`,
-    `2 * order` parameters. A model the installed jaxfish cannot simulate (an identifier
-    `jf.simulate` does not accept yet) is listed in `skipped` with the reason and warned
-    about, never given numbers.
+    `2 * order` parameters. A model whose simulation cannot run at all (e.g. a composition
+    `jf.simulate` refuses) is listed in `skipped` with the reason and warned about, never
+    given numbers.
     """
     if not isinstance(data, ComparisonData):
         raise TypeError(f"data must be a jf.ComparisonData, got {type(data).__name__}")
