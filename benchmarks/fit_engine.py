@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -168,22 +167,11 @@ def compare(old: dict, new: dict, batch) -> dict:
 
 
 def machine_info() -> dict:
-    import jax
-    import optax
+    """The machine and versions, as benchmarks/fit_open_loop.py reports them."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from fit_open_loop import machine_info as report
 
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": platform.python_version(),
-        "cpu_count": os.cpu_count(),
-        "jax_backend": jax.default_backend(),
-        "versions": {
-            "jax": jax.__version__,
-            "numpy": np.__version__,
-            "scipy": scipy.__version__,
-            "optax": optax.__version__,
-        },
-    }
+    return report()
 
 
 def run(data: Path, baseline: str, rounds: int, warm: int) -> dict:
