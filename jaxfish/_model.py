@@ -10,7 +10,7 @@ from jaxtyping import Array, ArrayLike, Complex, Float
 from ._blocks import DampedOscillator, SecondOrderPathway, polyadd, polymul, polyval
 from ._interfaces import AbstractInternalModel
 from ._multisine import MultiOscillator
-from ._pade import PadeDelay
+from ._pade import PadeDelay, check_order
 from ._validation import as_float_array, check_broadcast, check_int
 
 
@@ -183,7 +183,7 @@ class TrackingModel(eqx.Module):
     internal_model: AbstractInternalModel | None = None
 
     def __check_init__(self):
-        check_int("pade_order", self.pade_order, 1)
+        check_order("pade_order", self.pade_order)
         if self.internal_model is not None and not isinstance(
             self.internal_model, AbstractInternalModel
         ):

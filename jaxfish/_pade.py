@@ -13,6 +13,17 @@ from jaxtyping import Array, ArrayLike, Complex, Float
 from ._blocks import as_complex
 from ._validation import as_float_array, check_int, check_positive
 
+# Far beyond what float64 resolves: at order 10 the approximant already equals
+# exp(-tau s) to 1e-16 over the fish's band, and each order adds a state scaled by tau^n.
+MAX_ORDER = 16
+
+
+def check_order(name: str, value) -> None:
+    """A Pade order: an int in `[1, MAX_ORDER]` (errors name the argument)."""
+    check_int(name, value, 1)
+    if value > MAX_ORDER:
+        raise ValueError(f"{name} must be <= {MAX_ORDER}, got {value}")
+
 
 def pade_coefficients(order: int) -> tuple[list[float], list[float]]:
     """`(num, den)` of the order-`n` Pade approximant of `exp(-x)` in powers of `x`.
@@ -52,7 +63,7 @@ class PadeDelay(eqx.Module):
     order: int = eqx.field(default=2, static=True)
 
     def __check_init__(self):
-        check_int("order", self.order, 1)
+        check_order("order", self.order)
         check_positive("tau", self.tau)
 
     def polynomials(self) -> tuple[list[Array], list[Array]]:

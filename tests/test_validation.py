@@ -144,3 +144,27 @@ def test_checks_do_not_break_transformations():
             jax.grad(lambda t: jnp.abs(jf.frequency_response(jf.TrackingModel(tau=t), 0.55)))(0.1)
         )
     )
+
+
+def test_pade_order_has_an_upper_bound_everywhere_it_enters():
+    """A huge order is refused at once (it would otherwise spend ever longer on factorials)
+    wherever a Pade order is taken; the largest allowed order still builds."""
+    from jaxfish._pade import MAX_ORDER
+
+    fish = np.sin(np.linspace(0.0, 6.0, 2 * 50)).reshape(2, 50)
+    data = jf.BodeData([0.1, 0.2], [1.0, 1.0], [0.0, 0.0])
+    calls = {
+        "TrackingModel": lambda k: jf.TrackingModel(pade_order=k),
+        "PadeDelay": lambda k: jf.PadeDelay(0.1, k),
+        "fit_imp": lambda k: jf.fit_imp(data, pade_order=k),
+        "fit_time_domain": lambda k: jf.fit_time_domain(fish, fish, pade_order=k),
+        "time_domain_cost": lambda k: jf.time_domain_cost(
+            (3.0, 1.4, 2.3, 0.09), fish, fish, pade_order=k
+        ),
+    }
+    for where, call in calls.items():
+        with pytest.raises(ValueError, match=f"order must be <= {MAX_ORDER}"):
+            call(10**9)
+        with pytest.raises(ValueError, match=f"order must be <= {MAX_ORDER}"):
+            call(MAX_ORDER + 1)
+    assert jf.TrackingModel(pade_order=MAX_ORDER).num_states == 4 + MAX_ORDER

@@ -33,7 +33,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .._data.bode_csv import BodeData, load_bode_csv
 from .._frequency import frequency_response
 from .._model import TrackingModel
-from .._pade import PadeDelay
+from .._pade import PadeDelay, check_order
 from .._validation import check_int, check_positive
 from .diagnostics import FitStatus, derived_stderr, require_x64
 from .engine import check_options, least_squares
@@ -218,7 +218,7 @@ def fit_imp(
             f"data must be a jf.BodeData (see jf.load_bode_csv), got {type(data).__name__}"
         )
     _check_options(variant, degree, zeta, n_starts, steps, polish_steps, learning_rate, gtol)
-    check_int("pade_order", pade_order, 1)
+    check_order("pade_order", pade_order)
     require_x64("fit_imp (it computes in float64)")
     weights = _weights(data, absolute_sigma)
     freq = np.asarray(data.freq_hz, dtype=np.float64)

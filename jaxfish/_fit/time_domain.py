@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from .._pade import check_order
 from .._types import ArrayInput
 from .._validation import check_int, check_positive
 from .diagnostics import FitStatus, derived_stderr, fit_status, require_x64
@@ -138,7 +139,7 @@ def fit_time_domain(
     names = PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES
     z0 = _initial(init, len(names))
     _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz)
-    check_int("pade_order", pade_order, 1)
+    check_order("pade_order", pade_order)
     omega = None if oscillator_hz is None else jnp.asarray(2 * np.pi * float(oscillator_hz))
     fit, (params, stderr, cov, abscissa) = _fit(
         z0,
@@ -191,7 +192,7 @@ def time_domain_cost(
         shape = np.shape(np.asarray(fish_x))
         raise ValueError(f"fish_x must have shape (trials, S) here, got {shape}")
     _check_options(0, 0, substeps, 1.0, 1.0, oscillator_hz)
-    check_int("pade_order", pade_order, 1)
+    check_order("pade_order", pade_order)
     n = len(PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES)
     params = jnp.asarray(params)
     if jnp.shape(params) != (n,):
