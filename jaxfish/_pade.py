@@ -56,7 +56,7 @@ class PadeDelay(eqx.Module):
     **Arguments:**
 
     - `tau`: delay in seconds (> 0).
-    - `order`: Pade order `n >= 1` (static configuration). Default 2.
+    - `order`: Pade order `1 <= n <= MAX_ORDER` (16; static configuration). Default 2.
     """
 
     tau: Float[Array, "*#batch"] = eqx.field(converter=as_float_array("tau"))
