@@ -302,3 +302,67 @@ def test_pade_order_reaches_the_time_domain_loop():
     c2 = time_domain_cost(TRUE, fish, refuge)
     c3 = time_domain_cost(TRUE, fish, refuge, pade_order=3)
     assert np.isfinite(c3) and c3 != c2  # the data were made with order 2
+
+
+def np_closed_loop_multi(p, f, oscs):
+    """The numpy closed loop with `len(oscs)` oscillators k4 / (s^2 + 2 zeta w s + w^2)
+    (shared k4, zeta) frozen at `oscs` (rad/s), written out independently."""
+    k1, k2, k3, tau, k4, zeta = p
+    s = 2j * np.pi * np.asarray(f)
+    x = tau * s
+    c = (k1 * s + k2) / (s * (s + k3))
+    c = c + sum(k4 / (s * s + 2 * zeta * w * s + w**2) for w in oscs)
+    loop = c * (1 - x / 2 + x**2 / 12) / (1 + x / 2 + x**2 / 12)
+    return loop / (1 + loop)
+
+
+@pytest.mark.parametrize("oscs_hz", [(0.55,), (0.25, 0.85), (0.15, 0.55, 1.15)])
+def test_loop_system_with_n_frozen_oscillators(oscs_hz):
+    """`C (sI - A_cl)^-1 B` of the loop with the n-oscillator internal model against the
+    numpy closed loop; one frequency in a sequence is the paper's oscillator."""
+    from jaxfish._fit.time_model import loop_system
+
+    p = np.array([3.037, 1.395, 2.297, 0.0918, 2.0, 0.1])
+    oscs = 2 * np.pi * np.array(oscs_hz)
+    a, b, c = (np.asarray(x) for x in loop_system(jnp.asarray(p), jnp.asarray(oscs)))
+    assert a.shape == (4 + 2 * len(oscs),) * 2
+    f = np.array([0.1, 0.55, 1.3, 2.05])
+    h = [c @ np.linalg.solve(2j * np.pi * fi * np.eye(a.shape[0]) - a, b) for fi in f]
+    assert_allclose(np.array(h), np_closed_loop_multi(p, f, oscs), rtol=1e-11, atol=1e-13)
+
+
+def test_cost_with_oscillators_at_the_stimulus_frequencies():
+    """Data made by the numpy loop with oscillators frozen at three stimulus frequencies:
+    the time-domain cost is at the spline's floor for the true parameters and a sequence
+    `oscillator_hz`, and clearly not with the oscillators elsewhere or absent."""
+    oscs_hz = tuple(FREQS[[2, 6, 10]])
+    p = np.concatenate([TRUE, [1.5, 0.3]])
+    t = np.arange(S) / FS
+    h = np_closed_loop_multi(p, FREQS, 2 * np.pi * np.array(oscs_hz))
+    refuge = np.tile(sines(t), (TRIALS, 1))
+    fish = np.tile(sines(t, np.abs(h), np.angle(h)), (TRIALS, 1))
+    at = float(time_domain_cost(p, fish, refuge, oscillator_hz=list(oscs_hz)))
+    assert at < 1e-8
+    moved = float(time_domain_cost(p, fish, refuge, oscillator_hz=[v * 1.2 for v in oscs_hz]))
+    single = float(time_domain_cost(p, fish, refuge, oscillator_hz=oscs_hz[0]))
+    assert moved > 1e3 * at and single > 1e3 * at
+
+
+def test_sequence_oscillator_hz_is_checked_and_recorded():
+    fish, refuge = synthetic(TRUE, 0.0, 0)
+    p = np.concatenate([TRUE, [1.5, 0.3]])
+    for bad, error in (
+        ([], ValueError),
+        (np.array([[0.5, 0.6]]), ValueError),
+        ([0.5, -0.6], ValueError),
+        ([0.5, np.inf], ValueError),
+        (["0.5"], TypeError),
+        ("0.5", TypeError),
+        (True, TypeError),
+    ):
+        with pytest.raises(error, match="oscillator_hz"):
+            time_domain_cost(p, fish, refuge, oscillator_hz=bad)
+    fit = fit_time_domain(
+        fish, refuge, oscillator_hz=np.array([0.25, 0.85]), steps=1, polish_steps=1
+    )
+    assert fit.oscillator_hz == (0.25, 0.85) and fit.names[-2:] == ("k4", "zeta")

@@ -20,7 +20,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._pade import check_order
 from .._types import ArrayInput
-from .._validation import check_int, check_positive
+from .._validation import check_finite, check_int, check_positive
 from .diagnostics import FitStatus, derived_stderr, fit_status, require_x64
 from .engine import check_options, least_squares
 from .time_data import TrialData, prepare_trials, record_trials
@@ -81,7 +81,7 @@ class TimeDomainFit(eqx.Module):
     condition_number: Float[Array, "*N"]
     at_bound: Bool[Array, "*N P"]
     names: tuple[str, ...] = eqx.field(static=True)
-    oscillator_hz: float | None = eqx.field(static=True)
+    oscillator_hz: float | tuple[float, ...] | None = eqx.field(static=True)
     steps: int = eqx.field(static=True)
     polish_steps: int = eqx.field(static=True)
     substeps: int = eqx.field(static=True)
@@ -97,7 +97,7 @@ def fit_time_domain(
     refuge_x: ArrayInput,
     *,
     sample_rate_hz: float = 25.0,
-    oscillator_hz: float | None = None,
+    oscillator_hz: ArrayInput | None = None,
     init=None,
     steps: int = 40,
     polish_steps: int = 20,
@@ -122,7 +122,10 @@ def fit_time_domain(
     - `sample_rate_hz`: sampling rate (25 Hz for LIMBS).
     - `oscillator_hz`: `None` fits the second-order pathway + Pade delay (k1, k2, k3, tau; the
         identifier assumes a single sine, so the sum-of-sines trials are fitted without it);
-        a frequency in Hz fits the full loop with the oscillator frozen there (adds k4, zeta).
+        a frequency in Hz fits the full loop with the oscillator frozen there (adds k4, zeta);
+        a sequence of `n` frequencies fits the loop with the model's internal model of `n`
+        oscillators (`jf.MultiOscillator`, sharing k4 and zeta) frozen at them, e.g. at the
+        stimulus's own frequencies.
     - `init`: starting parameters (P,), default the generic `DEFAULT_INIT`.
     - `steps`, `polish_steps`, `learning_rate`: Adam steps (reverse mode, checkpointed
         adjoint), then Levenberg-Marquardt steps (forward-mode Jacobian).
@@ -136,11 +139,13 @@ def fit_time_domain(
     """
     data = prepare_trials(fish_x, refuge_x, sample_rate_hz)
     require_x64("fit_time_domain (it computes in float64)")
+    oscillator_hz = _check_options(
+        steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz
+    )
     names = PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES
     z0 = _initial(init, len(names))
-    _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz)
     check_order("pade_order", pade_order)
-    omega = None if oscillator_hz is None else jnp.asarray(2 * np.pi * float(oscillator_hz))
+    omega = _omega(oscillator_hz)
     fit, (params, stderr, cov, abscissa) = _fit(
         z0,
         data,
@@ -179,7 +184,7 @@ def time_domain_cost(
     refuge_x: ArrayInput,
     *,
     sample_rate_hz: float = 25.0,
-    oscillator_hz: float | None = None,
+    oscillator_hz: ArrayInput | None = None,
     substeps: int = 2,
     adjoint: diffrax.AbstractAdjoint | None = None,
     pade_order: int = 2,
@@ -191,14 +196,14 @@ def time_domain_cost(
     if data.batched:
         shape = np.shape(np.asarray(fish_x))
         raise ValueError(f"fish_x must have shape (trials, S) here, got {shape}")
-    _check_options(0, 0, substeps, 1.0, 1.0, oscillator_hz)
+    oscillator_hz = _check_options(0, 0, substeps, 1.0, 1.0, oscillator_hz)
     check_order("pade_order", pade_order)
     n = len(PATHWAY_NAMES if oscillator_hz is None else OSCILLATOR_NAMES)
     params = jnp.asarray(params)
     if jnp.shape(params) != (n,):
         raise ValueError(f"params must have shape ({n},), got {jnp.shape(params)}")
     check_positive("params", params)  # skipped for traced params, e.g. under jax.grad
-    omega = None if oscillator_hz is None else 2 * jnp.pi * jnp.asarray(float(oscillator_hz))
+    omega = _omega(oscillator_hz)
     z = jnp.log(jnp.asarray(params))[None]
     return _cost(z, data.arrays(), omega, substeps, adjoint, pade_order)
 
@@ -219,12 +224,34 @@ def _initial(init, n):
 
 
 def _check_options(steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz):
+    """The options checked; returns `oscillator_hz` as None, a float or a tuple of floats
+    (static configuration of the fit)."""
     check_options(steps=steps, polish_steps=polish_steps, learning_rate=learning_rate, gtol=gtol)
     check_int("substeps", substeps, 1)
-    if oscillator_hz is not None:
-        if np.ndim(oscillator_hz) != 0:
-            raise ValueError(f"oscillator_hz must be a number or None, got {oscillator_hz!r}")
-        check_positive("oscillator_hz", oscillator_hz)
+    if oscillator_hz is None:
+        return None
+    if isinstance(oscillator_hz, (str, bytes, bool)):
+        raise TypeError(
+            f"oscillator_hz must be a number, a sequence of numbers or None, got {oscillator_hz!r}"
+        )
+    value = np.asarray(oscillator_hz)
+    if value.dtype.kind not in "iuf":
+        raise TypeError(
+            f"oscillator_hz must be a number, a sequence of numbers or None, got {oscillator_hz!r}"
+        )
+    if value.ndim > 1 or value.size == 0:
+        raise ValueError(
+            "oscillator_hz must be a number or a non-empty 1-D sequence of frequencies (Hz), "
+            f"got shape {value.shape}"
+        )
+    check_finite("oscillator_hz", value.astype(float))
+    check_positive("oscillator_hz", value.astype(float))
+    return float(value) if value.ndim == 0 else tuple(float(v) for v in value)
+
+
+def _omega(oscillator_hz):
+    """The frozen internal model's frequencies in rad/s (scalar or (n,)), or None."""
+    return None if oscillator_hz is None else 2 * np.pi * jnp.asarray(oscillator_hz)
 
 
 def _residuals(z, data, omega, substeps, adjoint, pade_order, clip=True):

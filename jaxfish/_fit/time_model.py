@@ -50,22 +50,28 @@ def periodic_spline(refuge_x: np.ndarray, sample_rate_hz: float) -> tuple[np.nda
 
 
 def loop_system(
-    params: Float[AnyArray, " P"], omega: Float[AnyArray, ""] | None, pade_order: int = 2
+    params: Float[AnyArray, " P"], omega: Float[AnyArray, "*n"] | None, pade_order: int = 2
 ):
     """`(A_cl, B, C)` of the loop for `params` = (k1, k2, k3, tau[, k4, zeta]), assembled from
-    the blocks' state spaces (pathway, oscillator if `omega` is given, Pade delay of
-    order `pade_order`), states in the model's order.
+    the blocks' state spaces (pathway, the internal model if `omega` is given, Pade delay
+    of order `pade_order`), states in the model's order.
 
-    The controller blocks run in parallel on the error `e = ref - y` and sum to `u`; the
-    delay maps `u` to `y = C_v v + feed u`. Without the oscillator its states are left out
-    (with k4 = 0 they never reach the output)."""
+    `omega` (rad/s) is `None`, one frequency (the oscillator of the paper frozen there) or
+    an `(n,)` array: the model's internal model for `n` frequencies
+    (`TrackingModel.internal(n)`, n oscillators sharing k4 and zeta), frozen at them. The
+    controller blocks run in parallel on the error `e = ref - y` and sum to `u`; the
+    delay maps `u` to `y = C_v v + feed u`. Without the internal model its states are left
+    out (with k4 = 0 they never reach the output)."""
     model = TrackingModel(params[0], params[1], params[2], 0.0, 0.0, params[3], pade_order)
     blocks = [model.pathway.state_space()]
     if omega is not None:
-        oscillator = TrackingModel(
+        omega = jnp.asarray(omega)
+        n = 1 if omega.ndim == 0 else omega.shape[0]
+        omega = omega.reshape(()) if n == 1 else omega  # one frequency: the paper's oscillator
+        internal = TrackingModel(
             params[0], params[1], params[2], params[4], params[5], params[3], pade_order
-        ).oscillator
-        blocks.append(oscillator.state_space(omega))
+        ).internal(n)
+        blocks.append(internal.state_space(omega))
     a_v, d_v, c_v, feed = model.delay.state_space()
     a_p = jax.scipy.linalg.block_diag(*(a for a, _, _ in blocks))
     b_p = jnp.concatenate([b for _, b, _ in blocks])
