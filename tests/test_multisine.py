@@ -222,3 +222,21 @@ def test_derivative_is_elementwise_over_lanes():
         single = jf.MultiOscillator(3, k4=osc.k4[i], zeta=osc.zeta[i])
         want = np.stack(single.derivative(tuple(z[:, i]), r[0, i], w[i]))
         assert_allclose(got[:, i], want, rtol=1e-14, atol=1e-14)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_divergence_bound_covers_the_converged_coefficients(n):
+    """The sweep's divergence bound (relative factor 1) is at least the size of the states
+    an n-frequency identifier converges to: the coefficients of prod_i (p + w_i^2)
+    (numpy's `np.poly` of the roots -w_i^2), up to 8 Hz, where `w0^2` alone is not."""
+    from jaxfish._sweep.kernel import _divergence_bound
+
+    rng = np.random.default_rng(n)
+    f = np.sort(rng.uniform(2.0, 8.0, (16, n)), axis=-1)
+    stim = jf.SumOfSines(jnp.asarray(f), jnp.ones((16, n)))
+    y0 = jnp.zeros((16, 4))
+    bound = np.asarray(_divergence_bound(stim, y0, 1.0, n))
+    coefficients = np.array([np.abs(np.poly(-((2 * np.pi * row) ** 2))).max() for row in f])
+    assert np.all(bound >= coefficients)
+    if n == 3:
+        assert np.any(coefficients > 1e6 * (2 * np.pi * f.max(axis=-1)) ** 2)

@@ -103,12 +103,17 @@ def _window_metrics(q: Float[Array, "6 N"], window, amplitude):
 _GAIN_PHASE = ("gain", "phase_deg", "gain_ideal", "phase_deg_ideal")
 
 
-def _divergence_bound(stimulus, y0, relative):
+def _divergence_bound(stimulus, y0, relative, n_frequencies: int):
     """Per-lane bound on `max_i |y_i|`: `relative` times the lane's own scale, the
     largest of 1, the stimulus size `sum_k |A_k| (1 + w_k)` (its exosystem states are
-    `A sin` and `A w cos`), `w0^2` (the size of `theta_hat`) and `max_i |y0_i|`."""
+    `A sin` and `A w cos`), `prod_i (1 + w_i^2)` over the `n_frequencies` frequencies the
+    identifier estimates (it bounds every coefficient of `prod_i (p + w_i^2)`, the states
+    an n-frequency identifier converges to; `theta = -w0^2` for one) and `max_i |y0_i|`."""
     w, a, _ = stimulus.components()
-    scale = jnp.maximum(jnp.sum(jnp.abs(a) * (1.0 + w), axis=-1), stimulus.ideal_omega**2)
+    coefficients = functools.reduce(
+        jnp.multiply, [1.0 + v * v for v in ideal_omegas(stimulus, n_frequencies)]
+    )
+    scale = jnp.maximum(jnp.sum(jnp.abs(a) * (1.0 + w), axis=-1), coefficients)
     scale = jnp.maximum(scale, jnp.max(jnp.abs(y0), axis=1))
     return relative * jnp.maximum(scale, 1.0)
 
@@ -169,7 +174,9 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         atol=settings.atol * _amplitude_scale(stimulus),
         dt=settings.dt,
         max_steps=settings.max_steps,
-        bound=_divergence_bound(stimulus, y0, settings.divergence_bound),
+        bound=_divergence_bound(
+            stimulus, y0, settings.divergence_bound, identifier.num_frequencies
+        ),
         bound_states=n,  # the system's states, not the window's quadratures
         observe=observe_step,
         observed0=conv0,

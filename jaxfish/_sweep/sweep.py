@@ -367,7 +367,9 @@ def sweep(
       loop or ideal-loop state) exceeds `divergence_bound` times its scale after an
       accepted step is stopped there with status `DIVERGED`. The scale is the largest of
       1, `sum_k |A_k| (1 + w_k)` over the stimulus components (amplitude `A_k`,
-      frequency `w_k` in rad/s), `w0^2` and the largest initial state entry.
+      frequency `w_k` in rad/s), `prod_i (1 + w_i^2)` over the frequencies the
+      identifier estimates (the size of its coefficient states; `1 + w0^2` for one) and
+      the largest initial state entry.
     - `sort`: group trajectories of similar step counts (by stimulus frequency) into the
       same chunk, so no chunk waits for one hard trajectory; results keep input order.
     - `devices`: a non-empty sequence of devices to shard each chunk over (default
