@@ -73,10 +73,16 @@ def cubic_root_real_parts(a: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 3"]:
     cos_arg = jnp.where(rho3 > 0, -0.5 * q / jnp.where(rho3 > 0, rho3, 1.0), 1.0)
     phi = jnp.arccos(jnp.clip(cos_arg, -1.0, 1.0))
     trig = [2.0 * rho * jnp.cos((phi - 2.0 * np.pi * k) / 3.0) for k in range(3)]
-    # One real root t0 = cbrt(-q/2 + sqrt(disc)) + cbrt(-q/2 - sqrt(disc)) and a complex
-    # pair with real part -t0 / 2.
+    # One real root t0 = cbrt(u) + cbrt(v), u v = -p / 3, and a complex pair with real
+    # part -t0 / 2. With u the term of larger modulus, -q/2 - sign(q) sqrt(disc) (never 0
+    # when disc > 0), and v = -p / (3 cbrt(u))^3, neither cube root is taken at 0, whose
+    # derivative is infinite (it was for q = 0 or p = 0, where the roots are distinct).
+    # In the three-real-roots case this branch is unused: it gets a harmless u = 1, so its
+    # gradient, multiplied by zero, stays finite.
     root = _safe_sqrt(jnp.where(three_real, 0.0, disc))
-    t0 = jnp.cbrt(-0.5 * q + root) + jnp.cbrt(-0.5 * q - root)
+    u = -0.5 * q - jnp.where(q >= 0, root, -root)
+    cu = jnp.cbrt(jnp.where(three_real, 1.0, u))
+    t0 = cu - p / (3.0 * cu)
     cardano = [t0, -0.5 * t0, -0.5 * t0]
     return jnp.stack([jnp.where(three_real, t, c) - shift for t, c in zip(trig, cardano)], -1)
 

@@ -196,6 +196,11 @@ def test_omega_gradients_match_finite_differences():
         (2, np.array([9.0, 7.0])),
         (2, np.array([9.0, 1.0])),
         (3, np.array([5.0, 9.0, 6.0])),
+        # w^2 = 1, 2, 3: the depressed cubic has q = 0 (equally spaced roots), where the
+        # closed form once took a cube root at 0 and returned a NaN gradient.
+        (3, np.poly(-np.array([1.0, 2.0, 3.0]))[1:][::-1].copy()),
+        # p = 0: one real root and a complex pair (only one w > 0).
+        (3, np.array([2.0, 0.0, 0.0])),
     ):
         ident = jf.MultiSineIdentifier(n)
         f = lambda v: jnp.sum(ident.omega(v) * jnp.arange(1.0, n + 1.0))  # noqa: E731
