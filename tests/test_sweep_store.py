@@ -130,3 +130,29 @@ def test_two_sweeps_started_at_once_never_mix(tmp_path):
         err = outcome[1 - won[0]]
         assert isinstance(err, Exception) and str(out) in str(err)
         pd.testing.assert_frame_equal(_table(out), refs[won[0]])
+
+
+def test_collect_false_writes_the_same_table_and_resumes(tmp_path, clean):
+    """collect=False returns the path; the table on disk equals the collected result's
+    `to_dataframe()`; a resumed run (one chunk removed) recomputes only that chunk and the
+    table is unchanged."""
+    out = tmp_path / "flat"
+    got = jf.sweep(*_args(), out=out, collect=False, **KW)
+    assert got == out
+    expected = clean.to_dataframe()
+    table = _table(out)
+    pd.testing.assert_frame_equal(table[expected.columns], expected, check_dtype=False)
+    files = sorted(out.glob("chunk-*.parquet"))
+    files[1].unlink()
+    assert jf.sweep(*_args(), out=out, collect=False, **KW) == out
+    assert len(list(out.glob("chunk-*.parquet"))) == len(files)
+    pd.testing.assert_frame_equal(_table(out)[expected.columns], expected, check_dtype=False)
+    # A collecting rerun reads the same rows back.
+    _assert_same(jf.sweep(*_args(), out=out, **KW), clean)
+
+
+def test_collect_is_checked():
+    with pytest.raises(ValueError, match="collect=False needs out"):
+        jf.sweep(*_args(), collect=False, **KW)
+    with pytest.raises(TypeError, match="collect"):
+        jf.sweep(*_args(), collect=0, **KW)

@@ -250,11 +250,13 @@ class SweepStore:
             rejected.mkdir(exist_ok=True)
             os.replace(path, rejected / f"{path.name}.{os.getpid()}")
 
-    def finished(self, expect: dict | None = None):
+    def finished(self, expect: dict | None = None, rows: bool = True):
         """Every verified row on disk: `(indices, fields)`, fields keyed by name with a
-        leading row axis. A chunk file that fails verification (foreign, edited,
-        truncated, or holding rows another file already holds) is moved to `_rejected/`
-        with a warning. `expect` maps field names to `(trailing shape, dtype)`."""
+        leading row axis (`{}` with `rows=False`: the indices only, so that resuming a
+        sweep that keeps nothing in memory reads each file and drops it). A chunk file
+        that fails verification (foreign, edited, truncated, or holding rows another file
+        already holds) is moved to `_rejected/` with a warning. `expect` maps field names
+        to `(trailing shape, dtype)`."""
         indices, parts = [], []
         seen: set[int] = set()
         for path in sorted(self.path.glob(_CHUNK_GLOB)):
@@ -268,9 +270,11 @@ class SweepStore:
                 continue
             seen.update(index.tolist())
             indices.append(index)
-            parts.append(fields)
+            parts.append(fields if rows else {})
         if not parts:
             return np.zeros(0, np.int64), {}
+        if not rows:
+            return np.concatenate(indices), {}
         merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         return np.concatenate(indices), merged
 
@@ -320,12 +324,19 @@ def _checksum(columns: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+_DIGEST_BLOCK = 1 << 16
+
+
 def _digest(parts: list) -> str:
     h = hashlib.sha256()
     for p in parts:
         if isinstance(p, np.ndarray):
             h.update(str(p.dtype).encode() + str(p.shape).encode())
-            h.update(np.ascontiguousarray(p).tobytes())
+            # In blocks along the first axis: the same bytes as the whole array, without
+            # materialising a broadcast input of every trajectory at once.
+            rows = np.atleast_1d(p)  # C order: the bytes of consecutive first-axis blocks
+            for i in range(0, len(rows), _DIGEST_BLOCK):
+                h.update(np.ascontiguousarray(rows[i : i + _DIGEST_BLOCK]).tobytes())
         else:
             h.update(repr(p).encode())
     return h.hexdigest()

@@ -319,7 +319,8 @@ def sweep(
     sort: bool = True,
     devices=None,
     dtype=jnp.float64,
-) -> SweepResult:
+    collect: bool = True,
+) -> SweepResult | pathlib.Path:
     """Run a batch of trajectories and reduce each to per-trajectory metrics.
 
     `sweep` is a host-side driver (inputs go through numpy, chunks to disk) around a
@@ -350,6 +351,11 @@ def sweep(
       `out/_rejected/` with a warning and recomputed); the run holds a lock on `out`,
       and a second sweep into the same directory is refused (`RuntimeError` while the
       first runs, `ValueError` if its inputs differ from the finished one's).
+    - `collect`: gather the results in memory and return them (default). `False` (needs
+      `out`) keeps only the chunk in flight: each chunk goes to `out` and is dropped, no
+      per-trajectory result or input copy is held, so memory does not grow with N
+      beyond the inputs given and a few bytes of bookkeeping per trajectory (order,
+      done mask); the sweep then returns the path `out` (read it with pandas, as above).
     - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device.
     - `progress`: a progress bar on stderr.
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
@@ -381,7 +387,8 @@ def sweep(
 
     **Returns:**
 
-    A `SweepResult`, bitwise the same for any `chunk_size`, `devices` or `sort`.
+    A `SweepResult`, bitwise the same for any `chunk_size`, `devices` or `sort`; with
+    `collect=False`, the `pathlib.Path` of `out`, whose rows are those same results.
     """
     _check_types(model, identifier, stimulus)
     t1, rtol, atol, dt, max_steps, band, window_fraction, divergence_bound = _check_options(
@@ -389,8 +396,11 @@ def sweep(
     )
     _bool_option("progress", progress)
     _bool_option("sort", sort)
+    _bool_option("collect", collect)
     devices = check_devices(devices)
     out = _check_out(out)
+    if not collect and out is None:
+        raise ValueError("collect=False needs out=...: the results must go somewhere")
     dtype = require_dtype("dtype", dtype)
     if rtol < 4 * np.finfo(dtype).eps:
         # Below a few units of rounding no step can meet the tolerance (the lanes would
@@ -433,7 +443,7 @@ def sweep(
         fingerprint = _fingerprint_inputs((lanes, settings, str(dtype)))
         store = _open_store(out, fingerprint, n, runner.multiprocess)
     try:
-        fields = _finished_rows(store, runner, lanes, n)
+        fields = _finished_rows(store, runner, lanes, n, collect)
         todo = order[~fields.pop(".done")[order]] if fields else order
         chunks = [todo[i : i + chunk] for i in range(0, todo.size, chunk)]
         number = store.next_number() if store is not None and store.writer else 0
@@ -448,15 +458,19 @@ def sweep(
                     {key: part[key][rows] for key in result_fields()},
                     {key: v[idx[rows]] for key, v in inputs.items()},
                 )
-            for key, v in part.items():
-                if key not in fields:
-                    fields[key] = np.zeros((n, *v.shape[1:]), v.dtype)
-                fields[key][idx] = v
+            if collect:
+                for key, v in part.items():
+                    if key not in fields:
+                        fields[key] = np.zeros((n, *v.shape[1:]), v.dtype)
+                    fields[key][idx] = v
             bar.update(1)
         bar.close()
     finally:
         if store is not None:
             store.close()
+    if not collect:
+        assert out is not None  # checked where collect entered
+        return pathlib.Path(out)
     return SweepResult(
         **{k: jax.device_put(fields[k]) for k in result_fields()},
         inputs={k: jax.device_put(np.ascontiguousarray(v)) for k, v in inputs.items()},
@@ -491,19 +505,20 @@ def _open_store(out, fingerprint, n: int, multiprocess: bool) -> SweepStore:
     return store
 
 
-def _finished_rows(store, runner, lanes, n) -> dict[str, np.ndarray]:
-    """The rows already on disk, as full `(n, ...)` arrays plus the mask `".done"`; {}
-    without a store. Under jax.distributed process 0 reads and verifies them and sends
-    them to every process, so all enter the same sharded computations."""
+def _finished_rows(store, runner, lanes, n, collect=True) -> dict[str, np.ndarray]:
+    """The rows already on disk, as full `(n, ...)` arrays plus the mask `".done"` (the
+    mask alone when not `collect`); {} without a store. Under jax.distributed process 0
+    reads and verifies them and sends them to every process, so all enter the same
+    sharded computations."""
     if store is None:
         return {}
     spec = runner.output_spec(_take(lanes, np.arange(1)))
     spec = {k: spec[k] for k in result_fields()}
-    fields = {k: np.zeros((n, *s.shape[1:]), s.dtype) for k, s in spec.items()}
+    fields = {k: np.zeros((n, *s.shape[1:]), s.dtype) for k, s in spec.items()} if collect else {}
     done = np.zeros(n, bool)
     if store.writer:
         expect = {k: (tuple(s.shape[1:]), str(np.dtype(s.dtype))) for k, s in spec.items()}
-        index, rows = store.finished(expect)
+        index, rows = store.finished(expect, rows=collect)
         done[index] = True
         for k, v in rows.items():
             fields[k][index] = v
