@@ -17,53 +17,88 @@ def _check_model(model):
         raise TypeError(f"model must be a jf.TrackingModel, got {type(model).__name__}")
 
 
-def _check_batch(model, name, x):
-    """The model's batch shape and the shape of `x` must broadcast (`ValueError` naming `x`)."""
+def _check_batch(model, name, x, *others):
+    """The model's batch shape, the shape of `x` and the `others`' shapes must broadcast
+    (`ValueError` naming `x`)."""
     try:
-        jnp.broadcast_shapes(batch_shape(model), jnp.shape(x))
+        jnp.broadcast_shapes(batch_shape(model), *(jnp.shape(o) for o in others), jnp.shape(x))
     except ValueError:
         raise ValueError(
             f"{name} of shape {jnp.shape(x)} does not broadcast against the model's batch "
-            f"shape {batch_shape(model)}"
+            f"shape {batch_shape(model)}" + "".join(f" and shape {jnp.shape(o)}" for o in others)
         ) from None
 
 
-def frequency_response(model: TrackingModel, freq_hz: ArrayInput) -> Complex[Array, ...]:
+def _frequencies_hz(name, x):
+    """`x` (Hz) checked: real, non-empty, finite, > 0 (errors name `name`)."""
+    x = as_float_array(name)(x)
+    if x.size == 0:
+        raise ValueError(f"{name} must not be empty")
+    check_positive(name, x)
+    return x
+
+
+def frequency_response(
+    model: TrackingModel, freq_hz: ArrayInput, *, tuned_hz: ArrayInput | None = None
+) -> Complex[Array, ...]:
     """Closed-loop response `r1 -> y` of the ideal loop, `L / (1 + L)` at `s = j 2 pi f`.
 
-    At each frequency the oscillator is tuned to that frequency (as after the
-    identifier has converged) and the delay is the model's Pade approximation. The
-    model's fields broadcast against `freq_hz`.
+    The internal model is tuned to `tuned_hz`; by default (one frequency) to each
+    `freq_hz` itself, as after the identifier has converged on a single sine. The delay
+    is the model's Pade approximation. Every composition of `model.loop()` is handled
+    the same way (`Loop.closed_loop_response`).
 
     **Arguments:**
 
-    - `model`: a `jf.TrackingModel` (fields of any broadcastable batch shape).
-    - `freq_hz`: stimulus frequencies in Hz, > 0.
+    - `model`: a `jf.TrackingModel` (fields of any broadcastable batch shape, its
+      `internal_model` of any number `n` of frequencies).
+    - `freq_hz`: stimulus frequencies in Hz, > 0, where the response is evaluated.
+    - `tuned_hz`: the internal model's frequencies in Hz, > 0 (keyword-only). For
+      `n = 1`: `None` (default) tunes the oscillator to each `freq_hz`; an array gives
+      the detuned loop (oscillator at `tuned_hz`, response at `freq_hz`), broadcasting
+      against `freq_hz`. For `n > 1` it is required, with a last axis of `n` (one
+      frequency per oscillator) whose leading axes broadcast against `freq_hz`.
 
     **Returns:**
 
-    The complex response, shape the broadcast of the model's batch and `freq_hz`. An
-    undamped oscillator (`zeta = 0`) has an infinite loop gain at its own frequency, so
-    the response there is exactly 1 (the internal-model principle), not `inf / inf`.
+    The complex response, shape the broadcast of the model's batch, `freq_hz` and the
+    batch axes of `tuned_hz`. An undamped oscillator (`zeta = 0`) has an infinite loop
+    gain at its own frequency, so the response there is exactly 1 (the internal-model
+    principle), not `inf / inf`.
     """
     _check_model(model)
     loop = model.loop()
-    if loop.num_frequencies != 1:
+    n = loop.num_frequencies
+    freq_hz = _frequencies_hz("freq_hz", freq_hz)
+    dtype = model.k1.dtype
+    if tuned_hz is None:
+        if n != 1:
+            raise ValueError(
+                f"tuned_hz is required: the model's internal_model has {n} frequencies, "
+                f"so give tuned_hz with a last axis of {n} (the oscillators' frequencies "
+                "in Hz)"
+            )
+        _check_batch(model, "freq_hz", freq_hz)
+        w = 2.0 * jnp.pi * jnp.asarray(freq_hz, dtype=dtype)
+        s = jax.lax.complex(jnp.zeros_like(w), w)
+        # From the blocks' numerators and denominators as N / (D + N): with zeta = 0
+        # the oscillator's denominator vanishes at s = j w, where L itself is inf.
+        return loop.closed_loop_response(s, w)
+    tuned_hz = _frequencies_hz("tuned_hz", tuned_hz)
+    if n > 1 and tuned_hz.shape[-1:] != (n,):
         raise ValueError(
-            f"model's internal_model has {loop.num_frequencies} frequencies: "
-            "frequency_response tunes one oscillator to each frequency; use "
-            "model.loop().closed_loop_response(s, omegas) for a loop of several"
+            f"tuned_hz must have a last axis of {n} frequencies (the model's "
+            f"internal_model has {n}), got shape {tuned_hz.shape}"
         )
-    freq_hz = as_float_array("freq_hz")(freq_hz)
-    if freq_hz.size == 0:
-        raise ValueError("freq_hz must not be empty")
-    check_positive("freq_hz", freq_hz)
+    tuned_batch = tuned_hz if n == 1 else tuned_hz[..., 0]
     _check_batch(model, "freq_hz", freq_hz)
-    w = 2.0 * jnp.pi * jnp.asarray(freq_hz, dtype=model.k1.dtype)
+    _check_batch(model, "tuned_hz", tuned_batch, freq_hz)
+    w = 2.0 * jnp.pi * jnp.asarray(freq_hz, dtype=dtype)
     s = jax.lax.complex(jnp.zeros_like(w), w)
-    # From the blocks' numerators and denominators as N / (D + N): with zeta = 0 the
-    # oscillator's denominator vanishes at s = j w, where L itself is inf.
-    return loop.closed_loop_response(s, w)
+    # The same Hz -> rad/s conversion as `w`, so a tuned frequency equal to `freq_hz`
+    # gives the same number and an undamped oscillator's denominator exactly 0.
+    w_tuned = 2.0 * jnp.pi * jnp.asarray(tuned_hz, dtype=dtype)
+    return loop.closed_loop_response(s, w_tuned)
 
 
 def _over_batch(fn, model: TrackingModel, omega, n: int):

@@ -27,6 +27,7 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 from jaxtyping import Array, Bool, Complex, Float
 
+from .._batching import batch_shape, broadcast_module
 from .._frequency import closed_loop_matrix
 from .._model import TrackingModel
 from .._types import AnyArray
@@ -39,18 +40,11 @@ from .._validation import (
     check_positive,
 )
 
+# The TrackingModel fields a map may run over; `k4`, `zeta` only build the default
+# internal model, so they are axes only when the model has no explicit one.
+_PATHWAY_FIELDS = ("k1", "k2", "k3", "tau")
+_OSCILLATOR_FIELDS = ("k4", "zeta")
 _MODEL_FIELDS = ("k1", "k2", "k3", "k4", "zeta", "tau")
-
-
-def _refuse_internal_model(model: TrackingModel) -> None:
-    """The maps' axes are `TrackingModel` fields and the one-oscillator frequency: an
-    explicit `internal_model` (whose fields are no axes) is refused, not ignored."""
-    if model.internal_model is not None:
-        raise ValueError(
-            "model has an explicit internal_model: the batched abscissa and stability maps "
-            "are over the TrackingModel fields (k4, zeta) of the one-oscillator loop; use "
-            "jf.spectral_abscissa(model, omega) for a model with its own internal model"
-        )
 
 
 def characteristic_polynomial(model: TrackingModel, omega) -> Float[Array, "... m"]:
@@ -58,7 +52,8 @@ def characteristic_polynomial(model: TrackingModel, omega) -> Float[Array, "... 
 
     The polynomial is monic of degree `model.num_states`, formed from the blocks of
     `model.loop()` (`Loop.characteristic_polynomial`); the fields of `model` and `omega`
-    (rad/s) broadcast against each other (no vmap: everything is elementwise).
+    (rad/s; a last axis of `n` frequencies for an internal model of `n > 1`) broadcast
+    against each other (no vmap: everything is elementwise).
     """
     return model.loop().characteristic_polynomial(jnp.asarray(omega, dtype=model.k1.dtype))
 
@@ -140,12 +135,31 @@ def _abscissa_program(devices: tuple, chunk: int, max_iter: int):
     )
 
 
-def _flat_batch(model, omega):
-    omega = jnp.asarray(omega, dtype=model.k1.dtype)
-    shape = jnp.broadcast_shapes(
-        omega.shape, *(jnp.shape(getattr(model, f)) for f in _MODEL_FIELDS)
-    )
-    return shape, omega
+def _check_omega(model, omega) -> tuple[int, tuple[int, ...]]:
+    """`(n, shape)`: the model's number of frequencies and the broadcast batch shape of
+    the model and `omega` (whose last axis holds the `n` frequencies when `n > 1`)."""
+    n = model.loop().num_frequencies
+    if n > 1 and omega.shape[-1:] != (n,):
+        raise ValueError(
+            f"omega must have a last axis of {n} frequencies (the model's internal_model "
+            f"has {n}), got shape {omega.shape}"
+        )
+    omega_batch = omega.shape if n == 1 else omega.shape[:-1]
+    try:
+        shape = tuple(np.broadcast_shapes(batch_shape(model), omega_batch))
+    except ValueError:
+        raise ValueError(
+            f"omega of shape {omega.shape} does not broadcast against the model's batch "
+            f"shape {batch_shape(model)}"
+        ) from None
+    return n, shape
+
+
+def _take_flat(model, shape, idx):
+    """The systems at flat indices `idx` of `model` broadcast to `shape`: every array
+    field (the internal model's too) keeps its per-system axes (`core_ndim`)."""
+    wide = broadcast_module(model, shape)
+    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[len(shape) :])[idx], wide)
 
 
 def spectral_abscissa_batched(
@@ -159,10 +173,17 @@ def spectral_abscissa_batched(
 ) -> Float[Array, ...]:
     """`jf.spectral_abscissa(model, omega)` for large batches, fast.
 
+    Works for every composition of `model.loop()` (any internal model): the
+    characteristic polynomial comes from the loop's blocks
+    (`Loop.characteristic_polynomial`), the reference from `closed_loop_matrix`.
+
     **Arguments:**
 
-    - `model`: a `jf.TrackingModel` whose fields broadcast against `omega`.
-    - `omega`: oscillator frequency in rad/s (>= 0), any shape.
+    - `model`: a `jf.TrackingModel` (any `internal_model`) whose batch shape, the
+      internal model's batched fields included, broadcasts against `omega`.
+    - `omega`: the internal model's frequencies in rad/s (>= 0): any shape for one
+      frequency; for an internal model of `n > 1` frequencies a last axis of `n` (as
+      in `closed_loop_matrix`).
     - `method`: `"roots"` (characteristic polynomial + batched Aberth-Ehrlich, default)
       or `"eigvals"` (`closed_loop_matrix` + LAPACK per matrix, the reference).
     - `chunk_size`: polynomials per fused iteration (sized to stay in cache).
@@ -172,11 +193,11 @@ def spectral_abscissa_batched(
 
     **Returns:**
 
-    The largest real part of the eigenvalues, shape the broadcast batch shape.
+    The largest real part of the eigenvalues, shape the broadcast batch shape of the
+    model and `omega` (without the frequency axis of `n > 1`).
     """
     if not isinstance(model, TrackingModel):
         raise TypeError(f"model must be a jf.TrackingModel, got {type(model).__name__}")
-    _refuse_internal_model(model)
     omega = as_float_array("omega")(omega)
     check_nonnegative("omega", omega)
     if method not in ("roots", "eigvals"):
@@ -184,7 +205,8 @@ def spectral_abscissa_batched(
     check_int("chunk_size", chunk_size, 8)
     check_int("max_iter", max_iter, 1)
     devices = check_devices(devices)
-    shape, omega = _flat_batch(model, omega)
+    n_freq, shape = _check_omega(model, omega)
+    omega = jnp.asarray(omega, dtype=model.k1.dtype)
     if method == "eigvals":
         mats = closed_loop_matrix(model, omega)
         return jnp.max(jnp.linalg.eigvals(mats).real, axis=-1)
@@ -203,11 +225,9 @@ def spectral_abscissa_batched(
     if not ok.all():
         # Near-multiple roots converge only linearly: hand the few stragglers to LAPACK.
         bad = np.flatnonzero(~ok)
-        mats = np.asarray(
-            closed_loop_matrix(
-                _take_flat(model, shape, bad), jnp.broadcast_to(omega, shape).reshape(-1)[bad]
-            )
-        )
+        core = () if n_freq == 1 else (n_freq,)
+        flat_omega = jnp.broadcast_to(omega, shape + core).reshape((-1, *core))[bad]
+        mats = np.asarray(closed_loop_matrix(_take_flat(model, shape, bad), flat_omega))
         absc[bad] = np.linalg.eigvals(mats).real.max(axis=-1)
     return jnp.asarray(absc.reshape(shape))
 
@@ -218,17 +238,13 @@ def check_devices(devices) -> tuple:
     return tuple(jax.local_devices()) if checked is None else checked
 
 
-def _take_flat(model, shape, idx):
-    fields = {f: jnp.broadcast_to(getattr(model, f), shape).reshape(-1)[idx] for f in _MODEL_FIELDS}
-    return TrackingModel(*(fields[f] for f in _MODEL_FIELDS), pade_order=model.pade_order)
-
-
 class StabilityMap(eqx.Module):
     """The spectral abscissa of the ideal loop on a cartesian grid.
 
     `abscissa` has shape `tuple(len(v) for v in axes.values())` (axes in the order
     given); negative means Hurwitz (Prop. 2's assumption), `-abscissa` is `lambda`.
-    `names` are the axis names (fields of `TrackingModel`, or `freq_hz` in Hz).
+    `names` are the axis names (fields of `TrackingModel`, or the internal model's
+    frequencies in Hz: `freq_hz`, or `freq_hz_1, ..., freq_hz_n` for `n > 1`).
     """
 
     abscissa: Float[Array, ...]
@@ -252,6 +268,11 @@ class StabilityMap(eqx.Module):
         return path if path.endswith(".npz") else path + ".npz"
 
 
+def _frequency_axes(n: int) -> tuple[str, ...]:
+    """The frequency axes of a map of a loop of `n` frequencies (Hz)."""
+    return ("freq_hz",) if n == 1 else tuple(f"freq_hz_{i + 1}" for i in range(n))
+
+
 def stability_map(
     model: TrackingModel | None = None,
     *,
@@ -262,28 +283,58 @@ def stability_map(
 ) -> StabilityMap:
     """The spectral abscissa over the cartesian product of 1-D `axes`.
 
+    Works for every composition of `model.loop()`: the internal model is the model's
+    explicit `internal_model` if it has one (its own fields, e.g. per-oscillator gains,
+    are kept), else `jf.DampedOscillator(k4, zeta)`.
+
     **Arguments:**
 
-    - `model`: fields not on an axis keep this model's values (default `TrackingModel()`).
-    - `axes`: one or more named 1-D arrays, fields of `TrackingModel` (`k1, k2, k3, k4,
-      zeta, tau`) or `freq_hz` (the oscillator tuned to the stimulus, in Hz), e.g.
-      `stability_map(freq_hz=f, k4=k, zeta=z)` for a `(len(f), len(k), len(z))` map.
+    - `model`: a single `jf.TrackingModel` (no batch axes); fields not on an axis keep
+      its values (default `TrackingModel()`).
+    - `axes`: one or more named 1-D arrays, in the order of the map's axes:
+        - `TrackingModel` fields: `k1, k2, k3, tau` always; `k4, zeta` only for a model
+          without an explicit `internal_model` (with one the loop does not use them, so
+          an axis over them is refused).
+        - the internal model's frequencies in Hz (> 0), all required: `freq_hz` for
+          one frequency (the oscillator tuned to the stimulus), `freq_hz_1, ...,
+          freq_hz_n` (one per oscillator) for an internal model of `n > 1`.
+
+      E.g. `stability_map(freq_hz=f, k4=k, zeta=z)` for a `(len(f), len(k), len(z))`
+      map, or `stability_map(model, freq_hz_1=f1, freq_hz_2=f2)` for a model with
+      `internal_model=jf.MultiOscillator(2, ...)`.
     - `method`, `chunk_size`, `devices`: as in `spectral_abscissa_batched`.
 
     **Returns:**
 
-    A `StabilityMap`.
+    A `StabilityMap` whose `names` and `axes` are the given axes, in their order.
     """
     model = TrackingModel() if model is None else model
     if not isinstance(model, TrackingModel):
         raise TypeError(f"model must be a jf.TrackingModel, got {type(model).__name__}")
-    _refuse_internal_model(model)
+    if batch_shape(model):
+        raise ValueError(
+            f"model has batch shape {batch_shape(model)}: stability_map maps one system "
+            "over its axes; give the values to vary as axes"
+        )
+    explicit = model.internal_model is not None
+    n = model.loop().num_frequencies
+    freq_names = _frequency_axes(n)
+    fields = _PATHWAY_FIELDS if explicit else _MODEL_FIELDS
     if not axes:
         raise ValueError("stability_map needs at least one axis, e.g. k4=..., zeta=...")
     values = {}
     for i, (name, v) in enumerate(axes.items()):
-        if name not in _MODEL_FIELDS + ("freq_hz",):
-            raise ValueError(f"unknown axis {name!r}: use one of {_MODEL_FIELDS + ('freq_hz',)}")
+        if explicit and name in _OSCILLATOR_FIELDS:
+            raise ValueError(
+                f"axis {name!r}: the model has an explicit internal_model, which the loop "
+                f"uses instead of the TrackingModel field {name}; set the internal "
+                "model's own fields instead (one map per internal model)"
+            )
+        if name not in fields + freq_names:
+            hint = ""
+            if name.startswith("freq_hz"):
+                hint = f" (the model's internal model has {n} frequencies)"
+            raise ValueError(f"unknown axis {name!r}: use one of {fields + freq_names}{hint}")
         v = np.asarray(v, dtype=float)
         if v.ndim != 1 or v.size == 0:
             raise ValueError(f"axis {name!r} must be a non-empty 1-D array, got shape {v.shape}")
@@ -291,19 +342,27 @@ def stability_map(
         shape = [1] * len(axes)
         shape[i] = v.size
         values[name] = jnp.asarray(v.reshape(shape))
-    freq = values.pop("freq_hz", None)
-    if freq is None:
+    missing = [f for f in freq_names if f not in values]
+    if missing:
         raise ValueError(
-            "stability_map needs the stimulus frequency: give freq_hz=[...]"
-            " as an axis (one value for a single map)"
+            "stability_map needs the internal model's frequencies: give "
+            + ", ".join(f"{f}=[...]" for f in missing)
+            + " as an axis (one value for a single map)"
         )
-    check_positive("freq_hz", freq)
-    fields = {f: values.get(f, getattr(model, f)) for f in _MODEL_FIELDS}
+    freqs = [values.pop(f) for f in freq_names]
+    for name, f in zip(freq_names, freqs):
+        check_positive(name, f)
+    if n == 1:
+        omega = 2.0 * np.pi * freqs[0]
+    else:
+        omega = 2.0 * np.pi * jnp.stack(jnp.broadcast_arrays(*freqs), axis=-1)
     grid_model = TrackingModel(
-        *(fields[f] for f in _MODEL_FIELDS), pade_order=model.pade_order
+        *(values.get(f, getattr(model, f)) for f in _MODEL_FIELDS),
+        pade_order=model.pade_order,
+        internal_model=model.internal_model,
     )  # validates the values
     absc = spectral_abscissa_batched(
-        grid_model, 2.0 * np.pi * freq, method=method, chunk_size=chunk_size, devices=devices
+        grid_model, omega, method=method, chunk_size=chunk_size, devices=devices
     )
     full = tuple(np.asarray(v).size for v in axes.values())
     return StabilityMap(
