@@ -138,7 +138,7 @@ def _abscissa_program(devices: tuple, chunk: int, max_iter: int):
 def _check_omega(model, omega) -> tuple[int, tuple[int, ...]]:
     """`(n, shape)`: the model's number of frequencies and the broadcast batch shape of
     the model and `omega` (whose last axis holds the `n` frequencies when `n > 1`)."""
-    n = model.loop().num_frequencies
+    n = model.internal().num_frequencies
     if n > 1 and omega.shape[-1:] != (n,):
         raise ValueError(
             f"omega must have a last axis of {n} frequencies (the model's internal_model "
@@ -317,7 +317,7 @@ def stability_map(
             "over its axes; give the values to vary as axes"
         )
     explicit = model.internal_model is not None
-    n = model.loop().num_frequencies
+    n = model.internal().num_frequencies
     freq_names = _frequency_axes(n)
     fields = _PATHWAY_FIELDS if explicit else _MODEL_FIELDS
     if not axes:
