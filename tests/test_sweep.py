@@ -106,10 +106,16 @@ def test_chunks_devices_and_order_do_not_change_results(batch, result):
     variants = [
         jf.sweep(model, ident, stim, chunk_size=8, **kw),
         jf.sweep(model, ident, stim, chunk_size=6, sort=False, **kw),
-        jf.sweep(model, ident, stim, devices=jax.devices()[:1], **kw),
     ]
-    # Each lane runs the same vectorised arithmetic whatever its chunk, position or
-    # device, so the results are bitwise identical.
+    # Each lane runs the same vectorised arithmetic whatever its chunk or position, so
+    # the results are bitwise identical.
+    one_device = jf.sweep(model, ident, stim, devices=jax.devices()[:1], **kw)
+    # One device compiles without the SPMD partitioner (other fusions, other rounding in
+    # some lanes): the same statuses and, to within the tolerance, the same numbers.
+    np.testing.assert_array_equal(one_device.status, result.status)
+    for name in ("x_final", "theta_hat_final", "gain", "phase_deg"):
+        a, b = np.asarray(getattr(result, name)), np.asarray(getattr(one_device, name))
+        assert_allclose(b, a, rtol=1e-7, atol=1e-9, err_msg=name)
     for other in variants:
         for name in (
             "x_final",
@@ -230,3 +236,28 @@ def test_resume_after_sigkill_with_other_chunks_and_devices_is_bitwise_clean(tmp
     pd.testing.assert_frame_equal(table, fresh.to_dataframe())
     with pytest.raises(ValueError, match="different sweep"):
         jf.sweep(jf.TrackingModel(k4=3.0), *args[1:], out=out, **kw)
+
+
+_DEVICE_COUNTS = textwrap.dedent("""
+    import numpy as np, jax
+    jax.config.update("jax_num_cpu_devices", 4)
+    jax.config.update("jax_enable_x64", True)
+    import jaxfish as jf
+    args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.linspace(0.1, 2.05, 96)))
+    runs = [jf.sweep(*args, t1=20.0, progress=False, rtol=1e-10, atol=1e-10,
+                     devices=jax.devices()[:d]) for d in (2, 3, 4)]
+    for r in runs[1:]:
+        for name in ("x_final", "gain", "convergence_time", "num_steps", "status"):
+            np.testing.assert_array_equal(np.asarray(getattr(r, name)),
+                                          np.asarray(getattr(runs[0], name)), err_msg=name)
+    print("bitwise")
+""")
+
+
+def test_two_three_and_four_devices_are_bitwise_equal():
+    """The SPMD program of 2, 3 or 4 devices gives every lane the same arithmetic."""
+    done = subprocess.run(
+        [sys.executable, "-c", _DEVICE_COUNTS], capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().endswith("bitwise")

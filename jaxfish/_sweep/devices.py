@@ -3,10 +3,14 @@
 XLA runs each device's work on its own thread, so with `jax_num_cpu_devices` (or
 `--xla_force_host_platform_device_count`) set to the number of cores a chunk split over
 the devices keeps every core busy. Lanes never interact, so each device integrates its
-share with its own while loop and no collectives. Every device runs the *same*
-single-device program (dispatched asynchronously, one per device) rather than one SPMD
-program: that keeps each lane's arithmetic identical whatever the number of devices, so
-results are bitwise reproducible across device counts, chunk sizes and orderings.
+share with its own while loop and no collectives, all in one SPMD program (compiled
+once, whatever the number of devices). Results are bitwise reproducible across chunk
+sizes, orderings and any number of devices from two up: each lane's arithmetic is the
+same wherever it sits. A single device compiles the same program without XLA's SPMD
+partitioner, whose fusion choices differ, so some lanes round differently; after the
+adaptive step control that is a difference near the tolerance (about 1e-13 to 1e-10 of
+the states at rtol 1e-10), with the same statuses. One compiled program per device
+would make one device and many agree bitwise, at one compilation per device.
 
 Under `jax.distributed` (one process per host) the devices of every process share the
 work: each process builds the same chunk, runs the shares of its own devices, and all

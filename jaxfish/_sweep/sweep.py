@@ -387,7 +387,9 @@ def sweep(
 
     **Returns:**
 
-    A `SweepResult`, bitwise the same for any `chunk_size`, `devices` or `sort`; with
+    A `SweepResult`, bitwise the same for any `chunk_size` or `sort` and any set of two
+    or more `devices` (on one device: the same to within the solver's tolerance, see
+    `jaxfish/_sweep/devices.py`); with
     `collect=False`, the `pathlib.Path` of `out`, whose rows are those same results.
     """
     _check_types(model, identifier, stimulus)
