@@ -5,6 +5,7 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import numpy as np
 import pandas as pd
 
@@ -49,6 +50,8 @@ def test_two_processes_match_one_process(tmp_path):
     for p in procs:
         assert p.wait(timeout=600) == 0
     f = np.linspace(0.2, 2.0, 20)
+    # Each process compiles the program for its one local device, without XLA's SPMD
+    # partitioner, as a one-process run on one device does: bitwise equal to that.
     ref = jf.sweep(
         jf.TrackingModel(),
         jf.AdaptiveIdentifier(),
@@ -56,10 +59,10 @@ def test_two_processes_match_one_process(tmp_path):
         t1=15.0,
         chunk_size=16,
         progress=False,
+        devices=jax.devices()[:1],
     )
     for i in range(2):
         got = np.load(tmp_path / f"p{i}.npz")
-        # Same mesh size and lane placement as one process with two devices: bitwise equal.
         np.testing.assert_array_equal(got["x"], np.asarray(ref.x_final))
         np.testing.assert_array_equal(got["gain"], np.asarray(ref.gain))
         np.testing.assert_array_equal(got["steps"], np.asarray(ref.num_steps))
