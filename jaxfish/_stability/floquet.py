@@ -86,8 +86,9 @@ def identifier_floquet_rate(
 
     **Arguments:**
 
-    - `identifier`: a `jf.AdaptiveIdentifier` without projection floor (the projected
-      system is not linear).
+    - `identifier`: a `jf.AdaptiveIdentifier` of the paper's law (not `normalized`,
+      whose error system is scaled by the power state) without projection floor (the
+      projected system is not linear).
     - `stimulus`: a `jf.Sine` (the system has the stimulus period).
     - `pieces`, `rtol`, `atol`: the period is integrated in `pieces` renormalised parts.
 
@@ -97,6 +98,8 @@ def identifier_floquet_rate(
     """
     if not isinstance(identifier, AdaptiveIdentifier) or identifier.omega_min is not None:
         raise TypeError("identifier must be a jf.AdaptiveIdentifier without omega_min")
+    if identifier.normalized:  # its error system divides by the power state m(t)
+        raise ValueError("identifier must use the paper's law (normalized=False)")
     if not isinstance(stimulus, Sine):
         raise TypeError(f"stimulus must be a jf.Sine, got {type(stimulus).__name__}")
     check_int("pieces", pieces, 1)

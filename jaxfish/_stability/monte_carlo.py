@@ -14,13 +14,17 @@ from __future__ import annotations
 import functools
 import pathlib
 import sys
+import typing
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
+from .._batching import broadcast_module, require_single
 from .._identifier import AdaptiveIdentifier, safe_sqrt
+from .._interfaces import AbstractIdentifier
 from .._model import TrackingModel
 from .._simulate import simulate
 from .._stimulus import TWO_PI, Sine
@@ -61,14 +65,32 @@ _NONNEGATIVE = ("zeta", "am_b")
 _SCALARS = tuple(k for k in DEFAULT_RANGES if k != "r_hat0_offset")
 
 
+# The box coordinates that set fields of the templates (`model`, `identifier`): a
+# range of None drops one (the template's own value is used). Am and Q are built from
+# three coordinates each, so those are dropped (or kept) together.
+_MODEL_COORDS = ("k1", "k2", "k3", "k4", "zeta", "tau")
+_OSCILLATOR_COORDS = ("k4", "zeta")  # the default oscillator's; not an explicit internal model's
+_GROUPS = {"Am": ("am_a", "am_b", "am_c"), "Q": ("q_diag", "q_offdiag", "q_eps")}
+_DROPPABLE = _MODEL_COORDS + ("gamma",) + _GROUPS["Am"] + _GROUPS["Q"]
+
+
 def check_ranges(ranges: dict | None) -> dict[str, tuple[float, float]]:
-    """`DEFAULT_RANGES` updated by `ranges`, validated (ValueError naming the key)."""
+    """`DEFAULT_RANGES` updated by `ranges`, validated (ValueError naming the key); a
+    coordinate whose range is `None` is dropped (the template's value is used)."""
     if ranges is not None and not isinstance(ranges, dict):
         raise TypeError(f"ranges must be a dict of (lo, hi) pairs, got {type(ranges).__name__}")
-    out = dict(DEFAULT_RANGES)
+    out: dict = dict(DEFAULT_RANGES)
     for key, value in (ranges or {}).items():
         if key not in DEFAULT_RANGES:
             raise ValueError(f"unknown range {key!r}; known: {', '.join(DEFAULT_RANGES)}")
+        if value is None:
+            if key not in _DROPPABLE:
+                raise ValueError(
+                    f"ranges[{key!r}] = None: only the template coordinates "
+                    f"({', '.join(_DROPPABLE)}) can be dropped"
+                )
+            out[key] = None
+            continue
         try:
             lo, hi = (float(v) for v in value)
         except (TypeError, ValueError) as err:
@@ -79,7 +101,64 @@ def check_ranges(ranges: dict | None) -> dict[str, tuple[float, float]]:
             sign = "> 0" if key in _POSITIVE else ">= 0"
             raise ValueError(f"ranges[{key!r}] must be {sign}, got {value!r}")
         out[key] = (lo, hi)
-    return out
+    for field, group in _GROUPS.items():
+        dropped = [k for k in group if out[k] is None]
+        if dropped and len(dropped) < len(group):
+            raise ValueError(
+                f"ranges: {', '.join(group)} build {field} together; drop all three or none "
+                f"(dropped: {', '.join(dropped)})"
+            )
+    return {k: v for k, v in out.items() if v is not None}
+
+
+def check_templates(model, identifier, coords) -> tuple[TrackingModel, AbstractIdentifier]:
+    """The templates (`TrackingModel()` / `AdaptiveIdentifier()` for None), checked to be
+    one system each, of one frequency, and to have a field for every coordinate of
+    `coords` that sets one (ValueError naming the coordinate)."""
+    model = TrackingModel() if model is None else model
+    identifier = AdaptiveIdentifier() if identifier is None else identifier
+    if not isinstance(model, TrackingModel):
+        raise TypeError(f"model must be a jf.TrackingModel or None, got {type(model).__name__}")
+    if not isinstance(identifier, AbstractIdentifier):
+        raise TypeError(
+            f"identifier must be a jf.AbstractIdentifier or None, got {type(identifier).__name__}"
+        )
+    require_single("model", model)
+    require_single("identifier", identifier)
+    n = identifier.num_frequencies
+    if n != 1 or not identifier.uses_r_hat0:
+        raise ValueError(
+            f"identifier must estimate one sine with an (r_hat, theta_hat) estimate "
+            f"(jf.AdaptiveIdentifier, normalized or not), got {type(identifier).__name__} "
+            f"of {n} frequencies: Props. 1-2 and the identifier error nu = |(r_hat - r, "
+            "theta_hat - theta)| are defined against one sine"
+        )
+    model.internal(1)  # an explicit internal model must have one frequency (raises)
+    if model.internal_model is not None:
+        taken = [k for k in _OSCILLATOR_COORDS if k in coords]
+        if taken:
+            raise ValueError(
+                f"the model's explicit internal_model has no {' or '.join(taken)} "
+                f"(those are the default oscillator's): drop them from the box with "
+                f"ranges={{{', '.join(repr(k) + ': None' for k in taken)}}} (the internal "
+                "model's own fields are kept)"
+            )
+    for field, group in {"gamma": ("gamma",), **_GROUPS}.items():
+        if not any(k in coords for k in group):
+            continue
+        value = getattr(identifier, field, None)
+        if not (isinstance(value, jax.Array) and value.shape == _PAPER[field].shape):
+            raise ValueError(
+                f"the identifier {type(identifier).__name__} has no field {field} of shape "
+                f"{jnp.shape(_PAPER[field])} for the sampled {', '.join(group)}: drop "
+                f"{'them' if len(group) > 1 else 'it'} from the box with ranges="
+                f"{{{', '.join(repr(k) + ': None' for k in group)}}}"
+            )
+    return model, identifier
+
+
+# Field shapes of one system of the paper's identifier (read lazily: no arrays at import).
+_PAPER = {"gamma": np.zeros(()), "Am": np.zeros((2, 2)), "Q": np.zeros((2, 2))}
 
 
 def _check_key(key):
@@ -91,7 +170,8 @@ def _check_key(key):
 
 
 def sample_parameters(n: int, ranges: dict | None = None, *, key) -> dict[str, np.ndarray]:
-    """Draw `n` samples: scalars `(n,)`, `Am`, `Q` `(n, 2, 2)`, `r_hat0` `(n, 2)`.
+    """Draw `n` samples: scalars `(n,)`, `Am`, `Q` `(n, 2, 2)`, `r_hat0` `(n, 2)` (a
+    coordinate dropped by a `None` range is absent, and so are `Am` / `Q` then).
 
     Sample `i` uses `fold_in(key, i)`, split once per quantity, so it does not depend on
     `n` or on chunking: the first 1024 samples of a 4096-sample run are the 1024-run.
@@ -99,13 +179,14 @@ def sample_parameters(n: int, ranges: dict | None = None, *, key) -> dict[str, n
     key, ranges = _check_key(key), check_ranges(ranges)
     names = _SCALARS + ("u1", "u2")
     span = {**ranges, "u1": ranges["r_hat0_offset"], "u2": ranges["r_hat0_offset"]}
-    lo = jnp.array([span[k][0] for k in names])
-    hi = jnp.array([span[k][1] for k in names])
+    # A dropped coordinate is still drawn (and discarded): every other keeps its stream.
+    lo = jnp.array([span.get(k, (0.0, 0.0))[0] for k in names])
+    hi = jnp.array([span.get(k, (0.0, 0.0))[1] for k in names])
     # Fixed blocks of sample indices: one compiled program for every n.
     draws = np.concatenate(
         [np.asarray(_draw(key, jnp.arange(i, i + _BLOCK), lo, hi)) for i in range(0, n, _BLOCK)]
     )[:n]
-    s = {k: draws[:, j] for j, k in enumerate(names)}
+    s = {k: draws[:, j] for j, k in enumerate(names) if k in span}
     return {k: np.asarray(v) for k, v in complete_sample(s).items()}
 
 
@@ -126,28 +207,64 @@ def _draw(key, idx, lo, hi):
 
 def complete_sample(c: dict) -> dict:
     """Box coordinates -> also `Am`, `Q` (`(..., 2, 2)`) and `r_hat0` (`(..., 2)`), in jnp
-    (differentiable; `u1, u2` are the offsets of `r_hat0` from `r(0)` in amplitudes)."""
+    (differentiable; `u1, u2` are the offsets of `r_hat0` from `r(0)` in amplitudes).
+    `Am` / `Q` are built only when their coordinates are present (not dropped)."""
     c = dict(c)
-    one = jnp.ones_like(c["am_a"])
-    am = jnp.stack([jnp.stack([-c["am_a"], one], -1), jnp.stack([-c["am_b"], -c["am_c"]], -1)], -2)
-    low = jnp.stack(
-        [jnp.stack([c["q_diag"], 0 * one], -1), jnp.stack([c["q_offdiag"], c["q_diag"]], -1)], -2
-    )
-    q = low @ jnp.swapaxes(low, -1, -2) + c["q_eps"][..., None, None] * jnp.eye(2)
+    one = jnp.ones_like(c["freq_hz"])
+    if "am_a" in c:
+        am = jnp.stack(
+            [jnp.stack([-c["am_a"], one], -1), jnp.stack([-c["am_b"], -c["am_c"]], -1)], -2
+        )
+        c["Am"] = am
+    if "q_diag" in c:
+        low = jnp.stack(
+            [jnp.stack([c["q_diag"], 0 * one], -1), jnp.stack([c["q_offdiag"], c["q_diag"]], -1)],
+            -2,
+        )
+        q = low @ jnp.swapaxes(low, -1, -2) + c["q_eps"][..., None, None] * jnp.eye(2)
+        c["Q"] = 0.5 * (q + jnp.swapaxes(q, -1, -2))
     w0, a, phi = TWO_PI * c["freq_hz"], c["amplitude"], c["phase"]
-    r_hat0 = jnp.stack(
+    c["r_hat0"] = jnp.stack(
         [a * jnp.sin(phi) + a * c["u1"], a * w0 * jnp.cos(phi) + a * w0 * c["u2"]], -1
     )
-    return {**c, "Am": am, "Q": 0.5 * (q + jnp.swapaxes(q, -1, -2)), "r_hat0": r_hat0}
+    return c
 
 
-def sample_modules(s: dict):
-    """`(model, identifier, stimulus)` batched over the samples of `s` (leading axis)."""
-    k1, k2, k3, k4, zeta, tau = (jnp.asarray(s[k]) for k in ("k1", "k2", "k3", "k4", "zeta", "tau"))
-    model = TrackingModel(k1=k1, k2=k2, k3=k3, k4=k4, zeta=zeta, tau=tau)
-    ident = AdaptiveIdentifier(jnp.asarray(s["Am"]), jnp.asarray(s["Q"]), jnp.asarray(s["gamma"]))
+_M = typing.TypeVar("_M", bound=eqx.Module)
+
+
+def sample_modules(
+    s: dict,
+    *,
+    model: TrackingModel | None = None,
+    identifier: AbstractIdentifier | None = None,
+) -> tuple[TrackingModel, AbstractIdentifier, Sine]:
+    """`(model, identifier, stimulus)` batched over the samples of `s` (leading axis): the
+    templates (default `TrackingModel()`, `AdaptiveIdentifier()`) broadcast to the batch,
+    with each field that `s` samples (`k1`..`tau`, `gamma`, `Am`, `Q`) replaced, so their
+    static configuration (`pade_order`, `normalized`, ...) and unsampled fields are kept."""
+    coords = [k for k in _DROPPABLE if k in s]
+    model, identifier = check_templates(model, identifier, coords)
+    batch = jnp.shape(s["freq_hz"])
+    model = _with_fields(model, batch, {k: s[k] for k in _MODEL_COORDS if k in s})
+    identifier = _with_fields(identifier, batch, {k: s[k] for k in ("gamma", "Am", "Q") if k in s})
     stim = Sine(jnp.asarray(s["freq_hz"]), jnp.asarray(s["amplitude"]), jnp.asarray(s["phase"]))
-    return model, ident, stim
+    return model, identifier, stim
+
+
+def _with_fields(module: _M, batch, fields) -> _M:
+    module = typing.cast(_M, broadcast_module(module, tuple(batch)))
+    if fields:
+        names = tuple(fields)
+        module = eqx.tree_at(
+            lambda m: tuple(getattr(m, k) for k in names),
+            module,
+            tuple(jnp.asarray(fields[k], dtype=float) for k in names),
+        )
+    # tree_at bypasses __init__: rerun the template's checks on the concrete samples
+    # (e.g. a normalised identifier's lambda_m <= max_lambda_m for each sampled Am, Q).
+    module.__check_init__()  # pyright: ignore[reportAttributeAccessIssue]
+    return module
 
 
 def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_steps) -> dict:
@@ -200,16 +317,17 @@ def _chunk_program(
     return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
 
 
-def _simulate_chunk(s, idx, program, size):
-    """Simulate the samples `idx` (padded to `size` by repeating the last) -> numpy dict."""
+def _simulate_chunk(s, idx, program, size, sample=sample_modules):
+    """Simulate the samples `idx` (padded to `size` by repeating the last) -> numpy dict;
+    `sample` builds the modules of a dict of samples."""
     take = np.concatenate([idx, np.full(size - idx.size, idx[-1])])
     sub = {k: v[take] for k, v in s.items()}
-    model, ident, stim = sample_modules(sub)
+    model, ident, stim = sample(sub)
     out = program(model, ident, stim, jnp.asarray(sub["theta0"]), jnp.asarray(sub["r_hat0"]))
     return {k: np.asarray(v)[: idx.size] for k, v in out.items()}
 
 
-def _run(s, lam, idx_all, program, size, store, progress, desc, measure):
+def _run(s, lam, idx_all, program, size, store, progress, desc, measure, sample):
     """Simulate and measure the samples `idx_all` in chunks of `size` (resuming from
     `store`); the measurements come back in the order of `idx_all`. A chunk is stored
     measured, not as its series: a few columns per sample instead of thousands, so
@@ -219,7 +337,7 @@ def _run(s, lam, idx_all, program, size, store, progress, desc, measure):
     for i, idx in enumerate(_bar(chunks, progress, desc)):
         part = store.load(i) if store is not None and store.has(i) else None
         if part is None:
-            series = _simulate_chunk(s, idx, program, size)
+            series = _simulate_chunk(s, idx, program, size, sample)
             part = measure({k: v[idx] for k, v in s.items()}, lam[idx], series)
             if store is not None:
                 store.save(i, idx, part)
@@ -249,6 +367,8 @@ def monte_carlo_stability(
     out=None,
     progress: bool = True,
     devices=None,
+    model: TrackingModel | None = None,
+    identifier: AbstractIdentifier | None = None,
 ) -> MonteCarloResult:
     """Sample `n` random systems, simulate each, and test Prop. 2's rate `min(lambda, nu)`.
 
@@ -271,6 +391,17 @@ def monte_carlo_stability(
     - `out`: directory; each finished chunk is written there (Parquet) and a rerun with
       the same arguments resumes without recomputing it.
     - `progress`: a progress bar on stderr.
+    - `devices`: devices to shard the chunks over (default: all local devices).
+    - `model`, `identifier`: templates of the sampled systems (default `TrackingModel()`,
+      `AdaptiveIdentifier()`). Each sample is its template with the fields the box
+      samples (`k1`..`tau`, `gamma`, `Am`, `Q`) replaced, so the static configuration
+      (`pade_order`, `normalized=True`, ...) and the other fields (`lambda_m`, an explicit
+      `internal_model`) are kept. A coordinate the template has no field for is a
+      ValueError: drop it with `ranges={"k4": None, "zeta": None}` (for a model with an
+      explicit `internal_model`), and a range of `None` likewise keeps any template
+      field unsampled. The identifier must estimate one sine (`r_hat`, `theta_hat`):
+      `nu` and Props. 1-2 are defined against it. `nu_floquet` is NaN where the exact
+      Floquet rate does not apply (the normalised law, a projection floor).
 
     **Returns:**
 
@@ -293,15 +424,18 @@ def monte_carlo_stability(
     if not isinstance(progress, bool):
         raise TypeError(f"progress must be a bool, got {progress!r}")
     devices = check_devices(devices)
+    box = check_ranges(ranges)
+    template = check_templates(model, identifier, box)
     s = sample_parameters(n, ranges, key=_check_key(key))
-    model, ident, stim = sample_modules(s)
-    lam = -np.asarray(spectral_abscissa_batched(model, TWO_PI * s["freq_hz"]))
+    model_b, ident, stim = sample_modules(s, model=template[0], identifier=template[1])
+    lam = -np.asarray(spectral_abscissa_batched(model_b, TWO_PI * s["freq_hz"]))
     size = -(-chunk_size // len(devices)) * len(devices)
     fingerprint = [
         "monte_carlo_stability (measured chunks)",
         np.asarray(jax.random.key_data(_check_key(key))),
         n,
-        repr(sorted(check_ranges(ranges).items())),
+        repr(sorted(box.items())),
+        *template_fingerprint(*template),
         sample_hz,
         rtol,
         atol,
@@ -313,6 +447,7 @@ def monte_carlo_stability(
     ]
 
     def run(idx, duration, sub, desc):
+        sample = functools.partial(sample_modules, model=template[0], identifier=template[1])
         num_ts = int(round(sample_hz * duration)) + 1
         steps = int(max_steps * duration / t1)  # the step count grows with the duration
         program = _chunk_program(devices, float(duration), num_ts, float(rtol), float(atol), steps)
@@ -327,7 +462,7 @@ def monte_carlo_stability(
         )
         # A short run (the extended pass) gets a chunk no larger than it needs.
         run_size = min(size, -(-idx.size // len(devices)) * len(devices))
-        return _run(s, lam, idx, program, run_size, store, progress, desc, measure)
+        return _run(s, lam, idx, program, run_size, store, progress, desc, measure, sample)
 
     # Chunks of similar cost: the step count grows about linearly with the frequency.
     order = np.argsort(s["freq_hz"], kind="stable")
@@ -347,8 +482,26 @@ def monte_carlo_stability(
         for k, v in longer.items():
             m[k][slow] = v
         m["t1_used"][slow] = duration
-    m["nu_floquet"] = identifier_floquet_rate(ident, stim)
+    m["nu_floquet"] = floquet_rate_or_nan(ident, stim)
     return MonteCarloResult.build(s, m, threshold)
+
+
+def template_fingerprint(model, identifier) -> list:
+    """What identifies the templates for a resume: their tree structure (class, static
+    configuration such as `pade_order`, `normalized`) and every array field's value."""
+    out = []
+    for m in (model, identifier):
+        leaves, tree = jax.tree_util.tree_flatten(m)
+        out += [str(tree)] + [np.asarray(v) for v in leaves]
+    return out
+
+
+def floquet_rate_or_nan(ident, stim) -> np.ndarray:
+    """`identifier_floquet_rate`, or NaN where it does not apply (the normalised law's
+    error system is not the linear periodic one; a projection floor is not linear)."""
+    if not isinstance(ident, AdaptiveIdentifier) or ident.normalized or ident.omega_min is not None:
+        return np.full(jnp.shape(stim.freq_hz), np.nan)
+    return identifier_floquet_rate(ident, stim)
 
 
 def _check_settings(n, chunk_size, extend, extensions, **positive):

@@ -195,6 +195,7 @@ class MonteCarloResult(eqx.Module):
         clean = ok & self._np("nu_clean") & self._np("l_clean")
         n = int(fin.size)
         tc = self._np("convergence_time")[fin]
+        exact = self._np("ratio_exact")[ok]
         return {
             "n": n,
             "n_finite": int(fin.sum()),
@@ -205,10 +206,9 @@ class MonteCarloResult(eqx.Module):
             "fraction_meeting_of_all": float(meets.sum() / n),
             "threshold": float(self.threshold),
             "fraction_meeting_clean": float(meets[clean].mean()) if clean.any() else np.nan,
-            "fraction_meeting_exact_nu": float(
-                np.mean(self._np("ratio_exact")[ok] >= float(self.threshold))
-            )
-            if ok.any()
+            # NaN where the exact rate does not apply (nu_floquet NaN: normalised law).
+            "fraction_meeting_exact_nu": float(np.mean(exact >= float(self.threshold)))
+            if np.isfinite(exact).any()
             else np.nan,
             "n_counterexamples": int(self._np("counterexample").sum()),
             "n_counterexamples_before_extension": int(self._np("counterexample_base").sum())

@@ -25,6 +25,7 @@ checked by a direct simulation measured exactly like a Monte Carlo sample.
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -35,21 +36,23 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._fit.engine import adam_update
 from .._frequency import closed_loop_matrix
-from .._identifier import AdaptiveIdentifier
+from .._interfaces import AbstractIdentifier
 from .._model import TrackingModel
 from .._simulate import DEFAULT_THETA0, simulate
 from .._stimulus import TWO_PI, Sine
 from .._sweep.runge_kutta import SweepStatus
 from .._validation import check_int, check_positive
-from .floquet import identifier_floquet_rate
 from .maps import check_devices, spectral_abscissa_batched
 from .monte_carlo import (
+    _MODEL_COORDS,
     DEFAULT_RANGES,
     _check_key,
     _chunk_program,
     _simulate_chunk,
     check_ranges,
+    check_templates,
     complete_sample,
+    floquet_rate_or_nan,
     sample_modules,
     series_of_trajectory,
 )
@@ -61,27 +64,42 @@ SEARCH_NAMES = ("k1", "k2", "k3", "k4", "zeta", "tau", "gamma", "freq_hz", "ampl
 _SEARCH_FREQ_HZ, _SEARCH_PHASE, _SEARCH_U = 0.55, 0.3, (1.0, -1.0)
 
 
-@functools.cache
-def _default_point() -> tuple[tuple[str, float], ...]:
-    # Read from the modules themselves, so a changed default changes the search with it
-    # (computed on first use: import must not create arrays before the user configures JAX).
-    model, ident = TrackingModel(), AdaptiveIdentifier()
-    am = np.asarray(ident.Am, dtype=float)
-    if am[0, 1] != 1.0:
-        raise ValueError(f"the search box needs Am[0, 1] = 1, the default Am is {am.tolist()}")
-    q_eps = DEFAULT_RANGES["q_eps"][0]
-    low = np.linalg.cholesky(np.asarray(ident.Q, dtype=float) - q_eps * np.eye(2))
-    if not np.isclose(low[0, 0], low[1, 1], rtol=1e-12, atol=0):
-        raise ValueError("the search box needs Q - q_eps I with equal Cholesky diagonals")
-    point = {k: float(getattr(model, k)) for k in ("k1", "k2", "k3", "k4", "zeta", "tau")}
+def default_point(
+    model: TrackingModel | None = None,
+    identifier: AbstractIdentifier | None = None,
+    ranges: dict | None = None,
+) -> dict[str, float]:
+    """The box point of the templates (default `TrackingModel()`, `AdaptiveIdentifier()`),
+    `Sine`'s amplitude and `simulate`'s theta0 at 0.55 Hz: the coordinates a search keeps
+    fixed. Coordinates dropped by `ranges` (a `None` range) are left out: the template's
+    own field is used for them."""
+    box = check_ranges(ranges)
+    model, ident = check_templates(model, identifier, box)
+    point: dict[str, float] = {}
+    for k in _MODEL_COORDS:
+        if k in box:
+            point[k] = float(getattr(model, k))
+    if "gamma" in box:
+        point["gamma"] = float(ident.gamma)  # type: ignore[attr-defined]
+    if "am_a" in box:
+        am = np.asarray(ident.Am, dtype=float)  # type: ignore[attr-defined]
+        if am[0, 1] != 1.0:
+            raise ValueError(
+                f"the search box needs Am[0, 1] = 1, the identifier's Am is {am.tolist()} "
+                '(drop am_a, am_b, am_c with ranges={"am_a": None, ...} to keep it)'
+            )
+        point.update(am_a=float(-am[0, 0]), am_b=float(-am[1, 0]), am_c=float(-am[1, 1]))
+    if "q_diag" in box:
+        q_eps = DEFAULT_RANGES["q_eps"][0]
+        q = np.asarray(ident.Q, dtype=float)  # type: ignore[attr-defined]
+        low = np.linalg.cholesky(q - q_eps * np.eye(2))
+        if not np.isclose(low[0, 0], low[1, 1], rtol=1e-12, atol=0):
+            raise ValueError(
+                "the search box needs Q - q_eps I with equal Cholesky diagonals (drop "
+                'q_diag, q_offdiag, q_eps with ranges={"q_diag": None, ...} to keep Q)'
+            )
+        point.update(q_diag=float(low[0, 0]), q_offdiag=float(low[1, 0]), q_eps=q_eps)
     point.update(
-        gamma=float(ident.gamma),
-        am_a=float(-am[0, 0]),
-        am_b=float(-am[1, 0]),
-        am_c=float(-am[1, 1]),
-        q_diag=float(low[0, 0]),
-        q_offdiag=float(low[1, 0]),
-        q_eps=q_eps,
         freq_hz=_SEARCH_FREQ_HZ,
         amplitude=float(Sine(_SEARCH_FREQ_HZ).amplitude),
         phase=_SEARCH_PHASE,
@@ -89,14 +107,7 @@ def _default_point() -> tuple[tuple[str, float], ...]:
         u1=_SEARCH_U[0],
         u2=_SEARCH_U[1],
     )
-    return tuple(point.items())
-
-
-def default_point() -> dict[str, float]:
-    """The box point of the jaxfish defaults (`TrackingModel()`, `AdaptiveIdentifier()`,
-    `Sine`'s amplitude, `simulate`'s theta0) at 0.55 Hz: the coordinates a search keeps
-    fixed."""
-    return dict(_default_point())
+    return point
 
 
 def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1e3, min_points=20):
@@ -127,15 +138,15 @@ def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1
 OBJECTIVES = ("rate", "ratio", "convergence_time")
 
 
-def _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band):
+def _loss_one(c, objective, templates, ts, t1, rtol, atol, max_steps, floor, band):
     """The surrogate of objective number `objective` (an index into `OBJECTIVES`, traced:
     one compiled program serves every objective; `lax.switch` evaluates and
     differentiates only the chosen one, so another's NaN cannot leak into its gradient)."""
     s = complete_sample(c)
-    model, ident, stim = sample_modules(s)
+    loop, ident, stim = sample_modules(s, model=templates[0], identifier=templates[1])
     w0 = TWO_PI * s["freq_hz"]
     traj = simulate(
-        model,
+        loop,
         ident,
         stim,
         t1=t1,
@@ -147,7 +158,7 @@ def _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band):
         max_steps=max_steps,
     )
     sig = series_of_trajectory(traj, stim)
-    lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(model, w0)).real)
+    lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(loop, w0)).real)
     # Outside the Hurwitz region Prop. 2 says nothing (and |l| grows): keep lambda > 0.02.
     penalty = 100.0 * jax.nn.relu(0.02 - lam)
 
@@ -170,18 +181,18 @@ def _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band):
 def _grad_program(devices, names, t1, num_ts, rtol, atol, max_steps, floor, band):
     ts = jnp.linspace(0.0, t1, num_ts)
 
-    def loss(u, lo, hi, fixed, objective):
+    def loss(u, lo, hi, fixed, objective, templates):
         c = dict(fixed)
         c.update({k: lo[i] + (hi[i] - lo[i]) * jax.nn.sigmoid(u[i]) for i, k in enumerate(names)})
-        return _loss_one(c, objective, ts, t1, rtol, atol, max_steps, floor, band)
+        return _loss_one(c, objective, templates, ts, t1, rtol, atol, max_steps, floor, band)
 
-    def batch(u, lo, hi, fixed, objective):
-        grad = jax.vmap(jax.value_and_grad(loss), in_axes=(0, None, None, 0, None))
-        return grad(u, lo, hi, fixed, objective)
+    def batch(u, lo, hi, fixed, objective, templates):
+        grad = jax.vmap(jax.value_and_grad(loss), in_axes=(0, None, None, 0, None, None))
+        return grad(u, lo, hi, fixed, objective, templates)
 
     compiled = jax.jit(batch)
 
-    def run(u, lo, hi, fixed, objective):
+    def run(u, lo, hi, fixed, objective, templates):
         # One call per device, dispatched asynchronously so the devices run in parallel
         # (shard_map does not compose with diffrax's checkpointed backward loop here).
         parts = np.split(np.asarray(u), len(devices))
@@ -191,7 +202,7 @@ def _grad_program(devices, names, t1, num_ts, rtol, atol, max_steps, floor, band
         ]
         index = np.int32(OBJECTIVES.index(objective))
         outs = [
-            compiled(*jax.device_put((p, lo, hi, f, index), d))
+            compiled(*jax.device_put((p, lo, hi, f, index, templates), d))
             for p, f, d in zip(parts, fixed_parts, devices)
         ]
         return tuple(np.concatenate([np.asarray(o[i]) for o in outs]) for i in range(2))
@@ -203,7 +214,7 @@ def worst_case_search(
     *,
     key,
     objective: str = "rate",
-    names: tuple[str, ...] = SEARCH_NAMES,
+    names: tuple[str, ...] | None = None,
     ranges: dict | None = None,
     starts: int = 4,
     init: list[dict] | None = None,
@@ -220,6 +231,8 @@ def worst_case_search(
     patience: int | None = None,
     min_improvement: float = 1e-3,
     callback=None,
+    model: TrackingModel | None = None,
+    identifier: AbstractIdentifier | None = None,
 ) -> WorstCaseResult:
     """Adam through the simulation from seeded points of the box, then the best point
     found checked by a direct simulation.
@@ -230,8 +243,11 @@ def worst_case_search(
     - `objective`: `"rate"` (minimise the `|l|` decay rate), `"ratio"` (minimise it over
       `min(lambda, nu)`) or `"convergence_time"` (maximise the smoothed time outside the
       2% band). All keep `lambda >= 0.02` by a penalty.
-    - `names`: box coordinates searched (keys of `DEFAULT_RANGES`); the others keep
-      `default_point()` (the jaxfish defaults). `ranges`: overrides of the box.
+    - `names`: box coordinates searched (keys of `DEFAULT_RANGES`; default
+      `SEARCH_NAMES` less any the box drops); the others keep
+      `default_point(model, identifier, ranges)` (the templates' values). `ranges`:
+      overrides of the box (a `None` range drops a template coordinate, as in
+      `monte_carlo_stability`).
     - `starts`: random starts, uniform in the inner 90% of the box; `init`: instead, a
       list of coordinate dicts (e.g. Monte Carlo samples' `row(i)`), whose unsearched
       coordinates are also kept.
@@ -244,6 +260,8 @@ def worst_case_search(
       row (`None`: always run `steps` steps). `history` then holds the steps run.
     - `callback`: called as `callback(step, steps, best)` after every Adam step with the
       best surrogate value so far (e.g. to show progress); `None` for none.
+    - `model`, `identifier`: templates of the searched systems, as in
+      `monte_carlo_stability` (same rules, same errors); the check uses them too.
 
     **Returns:**
 
@@ -254,12 +272,14 @@ def worst_case_search(
         raise ValueError(
             f"objective must be 'rate', 'ratio' or 'convergence_time', got {objective!r}"
         )
-    box, names = check_ranges(ranges), tuple(names)
+    box = check_ranges(ranges)
+    templates = check_templates(model, identifier, box)
+    names = tuple(k for k in SEARCH_NAMES if k in box) if names is None else tuple(names)
     for k in names:
         if k not in box or k == "r_hat0_offset":
             raise ValueError(
-                f"cannot search {k!r}: use keys of DEFAULT_RANGES (not "
-                "r_hat0_offset, whose u1, u2 stay fixed)"
+                f"cannot search {k!r}: use keys of DEFAULT_RANGES the box keeps (not "
+                "r_hat0_offset, whose u1, u2 stay fixed, nor a dropped coordinate)"
             )
     for name, v in (("starts", starts), ("steps", steps)):
         if not (isinstance(v, int) and v >= 1):
@@ -284,12 +304,13 @@ def worst_case_search(
         raise TypeError(f"callback must be callable or None, got {type(callback).__name__}")
     lo = jnp.array([box[k][0] for k in names])
     hi = jnp.array([box[k][1] for k in names])
-    points = _starting_points(names, box, starts, init, key=key)
+    base = default_point(*templates, ranges)
+    points = _starting_points(names, box, starts, init, base, key=key)
     n_starts = len(points)
     devices = check_devices(devices)
     size = -(-n_starts // len(devices)) * len(devices)
     points += [points[-1]] * (size - n_starts)
-    fixed = {k: jnp.asarray([p[k] for p in points]) for k in default_point()}
+    fixed = {k: jnp.asarray([p[k] for p in points]) for k in base}
     frac = np.array(
         [[(p[k] - box[k][0]) / (box[k][1] - box[k][0]) for k in names] for p in points]
     ).clip(0.02, 0.98)
@@ -314,23 +335,27 @@ def worst_case_search(
         float(floor),
         float(band),
     )
-    program = functools.partial(program, objective=objective)
+    program = functools.partial(program, objective=objective, templates=templates)
     stop = (patience, float(min_improvement))
     best = _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, stop, callback)
     # The check measures as the Monte Carlo does (its step budget, its compiled program).
-    check = {k: settings[k] for k in ("t1", "sample_hz", "rtol", "atol", "floor")}
+    check: dict[str, Any] = {k: settings[k] for k in ("t1", "sample_hz", "rtol", "atol", "floor")}
+    check.update(model=templates[0], identifier=templates[1])
     return _result(names, lo, hi, points[:n_starts], *best, objective, check, devices)
 
 
-def _starting_points(names, box, starts, init, *, key) -> list[dict]:
+def _starting_points(names, box, starts, init, base, *, key) -> list[dict]:
     if init is not None:
-        return [{k: float(np.asarray(p[k])) for k in default_point()} for p in init]
+        missing = [k for k in base if any(k not in p for p in init)]
+        if missing:
+            raise ValueError(f"init: every point needs the coordinates {', '.join(missing)}")
+        return [{k: float(np.asarray(p[k])) for k in base} for p in init]
     frac = np.asarray(
         jax.random.uniform(_check_key(key), (starts, len(names)), minval=0.05, maxval=0.95)
     )
     return [
         {
-            **default_point(),
+            **base,
             **{k: box[k][0] + (box[k][1] - box[k][0]) * f[i] for i, k in enumerate(names)},
         }
         for f in frac
@@ -430,6 +455,8 @@ def check_point(
     extensions: int = 2,
     chunk_size: int = 64,
     devices=None,
+    model: TrackingModel | None = None,
+    identifier: AbstractIdentifier | None = None,
 ) -> PointCheck:
     """Simulate box point `c` directly and measure it as a Monte Carlo sample (again over
     `t1 extend^k`, k <= `extensions`, while a fit window is not clean, as the Monte Carlo
@@ -441,7 +468,9 @@ def check_point(
     horizon, as in the Monte Carlo. A solve that still runs out of steps (or a candidate
     whose loop diverges) is flagged, not raised: `status` says which, `success` is False
     and the rates measured from it are NaN; the last clean horizon's values are kept if
-    there is one. `convergence_time` is the Monte Carlo's (2% band).
+    there is one. `convergence_time` is the Monte Carlo's (2% band). `model`,
+    `identifier`: the templates `c` fills in, as in `monte_carlo_stability` (a
+    coordinate of `c` the template has no field for is a ValueError naming it).
 
     **Returns:**
 
@@ -452,9 +481,10 @@ def check_point(
     size = -(-chunk_size // len(devices)) * len(devices)
     s1 = complete_sample({k: jnp.asarray(v, dtype=float) for k, v in c.items()})
     s = {k: np.asarray(v)[None] for k, v in s1.items()}  # one row, repeated to `size`
-    model, ident, stim = sample_modules(s1)
+    sample = functools.partial(sample_modules, model=model, identifier=identifier)
+    loop, ident, stim = sample(s1)
     w0 = TWO_PI * c["freq_hz"]
-    lam = -float(spectral_abscissa_batched(model, w0))
+    lam = -float(spectral_abscissa_batched(loop, w0))
     nan = float("nan")
     rows, status, last, measured = [], SweepStatus.OK, None, None
     for k in range(extensions + 1):
@@ -463,7 +493,7 @@ def check_point(
         ts = np.linspace(0.0, duration, num_ts)
         steps = int(max_steps * extend**k)  # the step count grows with the duration
         program = _chunk_program(devices, float(duration), num_ts, float(rtol), float(atol), steps)
-        sig = _simulate_chunk(s, np.zeros(1, int), program, size)
+        sig = _simulate_chunk(s, np.zeros(1, int), program, size, sample)
         if not bool(sig["success"][0]):  # out of steps: flag it, keep the shorter horizons
             status = SweepStatus.MAX_STEPS
         elif not (np.all(np.isfinite(sig["l_norm"])) and np.all(np.isfinite(sig["id_err"]))):
@@ -514,7 +544,7 @@ def check_point(
 
 def _floquet_or_nan(ident, stim) -> float:
     try:
-        return float(identifier_floquet_rate(ident, stim))
+        return float(floquet_rate_or_nan(ident, stim))
     except RuntimeError:  # its solve ran out of steps: no rate, flagged by the NaN
         return float("nan")
 
