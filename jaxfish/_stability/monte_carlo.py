@@ -2,8 +2,8 @@
 
 Each sample draws gains, identifier settings, a single-sine stimulus and initial
 conditions from a box; `lambda = -spectral_abscissa` comes from the characteristic
-polynomial (`maps.py`), the trajectory from `jf.simulate` (vmapped over a chunk and
-sharded over the CPU devices), and the exponential rates of the identifier error
+polynomial (`maps.py`), the trajectory from `jf.simulate` with `diffrax.Dopri8` (vmapped
+over a chunk and sharded over the CPU devices), and the exponential rates of the identifier error
 `|(r_hat - r, theta_hat - theta)|` (`nu`) and of `|l(t)|` from log-linear least squares
 over a window where the decay is clean (`fit_decay_rate`). Prop. 2 predicts that
 `|l|` decays at least at `min(lambda, nu)`.
@@ -16,6 +16,7 @@ import pathlib
 import sys
 import typing
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -280,8 +281,18 @@ def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_ste
         rtol=rtol,
         atol=atol,
         max_steps=max_steps,
+        solver=make_solver(),
     )
     return series_of_trajectory(traj, stim)
+
+
+def make_solver() -> diffrax.AbstractSolver:
+    """The solver of every Monte Carlo, search and check solve (one choice, so that a
+    check measures as the Monte Carlo does): 8th order, because at the tight tolerances
+    the rate fits need it takes several times fewer steps than `simulate`'s Tsit5,
+    which more than pays for its stages (and the reverse pass of the search stores and
+    replays per step)."""
+    return diffrax.Dopri8()
 
 
 def series_of_trajectory(traj, stim) -> dict:
