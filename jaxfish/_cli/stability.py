@@ -16,6 +16,8 @@ from .json_output import clean, dumps
 from .options import log
 
 MAP_FREQS_HZ = (0.1, 0.25, 0.55, 0.95, 1.45, 1.85, 2.05)
+# Grid points checked against LAPACK (a uniform random subsample, drawn from --seed).
+MAP_REFERENCE_POINTS = 4096
 
 
 def add_stability_parser(subparsers) -> None:
@@ -53,7 +55,8 @@ def add_stability_parser(subparsers) -> None:
     s.set_defaults(run=stability_command)
 
 
-def _map_section(out: pathlib.Path, size: int) -> dict:
+def _map_section(out: pathlib.Path, size: int, seed: int = 0) -> dict:
+    from .._frequency import closed_loop_matrix
     from .._model import TrackingModel
     from .._stability.maps import stability_map
     from .stability_figures import stability_map_figure
@@ -74,13 +77,22 @@ def _map_section(out: pathlib.Path, size: int) -> dict:
         smap = stability_map(freq_hz=freq_hz, k4=k4, zeta=zeta)
         jax.block_until_ready(smap.abscissa)
         warm.append(time.perf_counter() - t)
-    # The reference: LAPACK on every matrix of the same grid.
-    log("  stability maps: the LAPACK reference on every matrix ...")
+    # The reference: LAPACK (numpy's eigvals of each closed-loop matrix, independent of
+    # the polynomial path) on a uniform random subsample of the grid's points: the
+    # roots path's error shows on any few thousand of them, and LAPACK over all of the
+    # grid cost most of this phase.
+    a = np.asarray(smap.abscissa)
+    picks = np.random.default_rng(seed).choice(
+        a.size, size=min(MAP_REFERENCE_POINTS, a.size), replace=False
+    )
+    log(f"  stability maps: the LAPACK reference on {picks.size} random grid points ...")
     t = time.perf_counter()
-    ref = stability_map(method="eigvals", freq_hz=freq_hz, k4=k4, zeta=zeta)
-    jax.block_until_ready(ref.abscissa)
+    i_f, i_k, i_z = np.unravel_index(picks, a.shape)
+    model = TrackingModel(k4=k4[i_k], zeta=zeta[i_z])
+    mats = np.asarray(closed_loop_matrix(model, 2.0 * np.pi * freq_hz[i_f]))
+    ref = np.max(np.linalg.eigvals(mats).real, axis=-1)
     lapack = time.perf_counter() - t
-    diff = np.abs(np.asarray(smap.abscissa) - np.asarray(ref.abscissa))
+    diff = np.abs(a.reshape(-1)[picks] - ref)
     data = smap.save(out / "stability_map_k4_zeta.npz")
     d = TrackingModel()
     fig = stability_map_figure(
@@ -91,13 +103,13 @@ def _map_section(out: pathlib.Path, size: int) -> dict:
         title="Ideal loop, default k1-k3, tau: dashed = Monte Carlo box, "
         "star = defaults, black = stability boundary",
     )
-    a = np.asarray(smap.abscissa)
     return {
         "shape": list(a.shape),
         "matrices": int(a.size),
         "first_call_s": round(first, 3),
         "warm_s": round(min(warm), 3),
         "lapack_eigvals_s": round(lapack, 3),
+        "lapack_reference_points": int(picks.size),
         "max_abs_diff_vs_eigvals": float(diff.max()),
         "hurwitz_fraction_per_freq": {
             str(f): float(np.mean(a[i] < 0)) for i, f in enumerate(MAP_FREQS_HZ)
@@ -275,7 +287,7 @@ def stability_command(args) -> dict:
     phases = 2 + (args.search_starts > 0) + (not args.no_assumptions)
     size = args.map_size
     log(f"[1/{phases}] stability maps: {len(MAP_FREQS_HZ)} x {size} x {size} ...")
-    result["stability_map"] = _guarded("stability maps", _map_section, out, size)
+    result["stability_map"] = _guarded("stability maps", _map_section, out, size, args.seed)
     save()
     log(f"[2/{phases}] Monte Carlo: {args.n} samples (seed {args.seed}) ...")
     mc = _guarded("Monte Carlo", _mc_section, args, out)
