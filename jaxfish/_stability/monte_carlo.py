@@ -443,6 +443,7 @@ def monte_carlo_stability(
     size = -(-chunk_size // len(devices)) * len(devices)
     fingerprint = [
         "monte_carlo_stability (measured chunks)",
+        type(make_solver()).__name__,
         np.asarray(jax.random.key_data(_check_key(key))),
         n,
         repr(sorted(box.items())),
@@ -462,6 +463,8 @@ def monte_carlo_stability(
         num_ts = int(round(sample_hz * duration)) + 1
         steps = int(max_steps * duration / t1)  # the step count grows with the duration
         program = _chunk_program(devices, float(duration), num_ts, float(rtol), float(atol), steps)
+        # A short run (the extended pass) gets a chunk no larger than it needs.
+        run_size = min(size, -(-idx.size // len(devices)) * len(devices))
         store = (
             None
             if out is None
@@ -471,8 +474,6 @@ def monte_carlo_stability(
         measure = functools.partial(
             measure_rates, ts=ts, floor=floor, start_fraction=start_fraction
         )
-        # A short run (the extended pass) gets a chunk no larger than it needs.
-        run_size = min(size, -(-idx.size // len(devices)) * len(devices))
         return _run(s, lam, idx, program, run_size, store, progress, desc, measure, sample)
 
     # Chunks of similar cost: the step count grows about linearly with the frequency.
