@@ -27,7 +27,6 @@ from __future__ import annotations
 import functools
 from typing import Any
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -138,10 +137,9 @@ def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1
 
 
 OBJECTIVES = ("rate", "ratio", "convergence_time")
-_SENSITIVITY = "reverse"
 
 
-def _loss_one(c, objective, templates, ts, t1, rtol, atol, max_steps, floor, band, adjoint):
+def _loss_one(c, objective, templates, ts, t1, rtol, atol, max_steps, floor, band):
     """The surrogate of objective number `objective` (an index into `OBJECTIVES`, traced:
     one compiled program serves every objective; `lax.switch` evaluates and
     differentiates only the chosen one, so another's NaN cannot leak into its gradient)."""
@@ -159,7 +157,6 @@ def _loss_one(c, objective, templates, ts, t1, rtol, atol, max_steps, floor, ban
         rtol=rtol,
         atol=atol,
         max_steps=max_steps,
-        adjoint=adjoint,
         solver=make_solver(),
     )
     sig = series_of_trajectory(traj, stim)
@@ -183,32 +180,16 @@ def _loss_one(c, objective, templates, ts, t1, rtol, atol, max_steps, floor, ban
 
 
 @functools.cache
-def _grad_program(devices, names, t1, num_ts, rtol, atol, max_steps, floor, band, mode):
+def _grad_program(devices, names, t1, num_ts, rtol, atol, max_steps, floor, band):
     ts = jnp.linspace(0.0, t1, num_ts)
-    adjoint = diffrax.ForwardMode() if mode == "forward" else None
 
     def loss(u, lo, hi, fixed, objective, templates):
         c = dict(fixed)
         c.update({k: lo[i] + (hi[i] - lo[i]) * jax.nn.sigmoid(u[i]) for i, k in enumerate(names)})
-        return _loss_one(
-            c, objective, templates, ts, t1, rtol, atol, max_steps, floor, band, adjoint
-        )
-
-    def value_and_grad(u, *args):
-        if mode == "reverse":
-            return jax.value_and_grad(loss)(u, *args)
-        # Forward mode: one solve carries the primal and all len(u) tangents (the
-        # tangents are vmapped, the primal is not, so it is computed once).
-        f = functools.partial(loss, *args[:0])
-
-        def jvp(t):
-            return jax.jvp(lambda v: f(v, *args), (u,), (t,))
-
-        vals, tans = jax.vmap(jvp)(jnp.eye(u.shape[0], dtype=u.dtype))
-        return vals[0], tans
+        return _loss_one(c, objective, templates, ts, t1, rtol, atol, max_steps, floor, band)
 
     def batch(u, lo, hi, fixed, objective, templates):
-        grad = jax.vmap(value_and_grad, in_axes=(0, None, None, 0, None, None))
+        grad = jax.vmap(jax.value_and_grad(loss), in_axes=(0, None, None, 0, None, None))
         return grad(u, lo, hi, fixed, objective, templates)
 
     compiled = jax.jit(batch)
@@ -355,7 +336,6 @@ def worst_case_search(
         int(max_steps),
         float(floor),
         float(band),
-        _SENSITIVITY,
     )
     program = functools.partial(program, objective=objective, templates=templates)
     stop = (patience, float(min_improvement))
