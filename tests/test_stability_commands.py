@@ -60,7 +60,7 @@ class _FakeResult:
 
 
 def _fake_phases(monkeypatch, calls):
-    def fake_map(out, size):
+    def fake_map(out, size, seed):
         calls.append("map")
         return {"shape": [7, size, size], "figure": str(out / "map.png"), "worst": math.nan}
 
