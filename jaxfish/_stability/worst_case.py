@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Bool, Float, Int
 
 from .._fit.engine import adam_update
@@ -193,21 +194,16 @@ def _grad_program(devices, names, t1, num_ts, rtol, atol, max_steps, floor, band
         return grad(u, lo, hi, fixed, objective, templates)
 
     compiled = jax.jit(batch)
+    lanes = NamedSharding(Mesh(np.array(devices), ("lanes",)), PartitionSpec("lanes"))
 
     def run(u, lo, hi, fixed, objective, templates):
-        # One call per device, dispatched asynchronously so the devices run in parallel
-        # (shard_map does not compose with diffrax's checkpointed backward loop here).
-        parts = np.split(np.asarray(u), len(devices))
-        fixed_parts = [
-            {k: v[j] for k, v in fixed.items()}
-            for j in np.array_split(np.arange(len(u)), len(devices))
-        ]
+        # One program over all devices, the starts sharded along its batch axis (XLA
+        # partitions it): one compilation instead of one per device (shard_map does not
+        # compose with diffrax's checkpointed backward loop here).
+        u, fixed = jax.device_put((u, fixed), lanes)
         index = np.int32(OBJECTIVES.index(objective))
-        outs = [
-            compiled(*jax.device_put((p, lo, hi, f, index, templates), d))
-            for p, f, d in zip(parts, fixed_parts, devices)
-        ]
-        return tuple(np.concatenate([np.asarray(o[i]) for o in outs]) for i in range(2))
+        out = compiled(u, lo, hi, fixed, index, templates)
+        return tuple(np.asarray(o) for o in out)
 
     return run
 
