@@ -3,10 +3,11 @@ guarantee is weakest: the slowest `|l|` decay, or the thinnest margin over its r
 
 The search runs over a box of the Monte Carlo coordinates (`DEFAULT_RANGES`), mapped from
 unconstrained `u` by `lo + (hi - lo) sigmoid(u)`, with optax Adam on a smooth surrogate
-differentiated through `jf.simulate` (reverse mode, `RecursiveCheckpointAdjoint`). The
-rates are least-squares slopes of the log envelope over the same window rule as
-`fit_decay_rate`, the window chosen on stop-gradient values (only the fitted values carry
-gradients); `lambda` comes from `eigvals` of the closed-loop matrix.
+differentiated through `jf.simulate` (`diffrax.Dopri8`, reverse mode,
+`RecursiveCheckpointAdjoint`). The rates are least-squares slopes of the log envelope
+over the same window rule as `fit_decay_rate`, the window chosen on stop-gradient values
+(only the fitted values carry gradients); `lambda` comes from `eigvals` of the
+closed-loop matrix.
 
 - `objective="rate"`: minimise the `|l|` rate (the convergence time of the loop is its
   inverse; the identifier's own convergence time is a threshold crossing, piecewise
@@ -18,8 +19,9 @@ gradients); `lambda` comes from `eigvals` of the closed-loop matrix.
   band, `int sigmoid((|omega_hat - w0| / w0 - band) / (band / 4)) dt`.
 
 All objectives keep `lambda >= 0.02` by a penalty (outside the Hurwitz set Prop. 2 says
-nothing). The starts run vmapped, one batch per CPU device; the best point found is then
-checked by a direct simulation measured exactly like a Monte Carlo sample.
+nothing). The starts run vmapped in one program sharded over the CPU devices; the best
+point found is then checked by a direct simulation measured exactly like a Monte Carlo
+sample.
 """
 
 from __future__ import annotations
