@@ -48,7 +48,7 @@ def _floquet_one(ident, stim, pieces, rtol, atol):
         phi, log_scale = carry
         sol = diffrax.diffeqsolve(
             term,
-            diffrax.Tsit5(),
+            diffrax.Dopri8(),  # 8th order: about half the time of Tsit5 at rtol 1e-11
             k * period / pieces,
             (k + 1) * period / pieces,
             period / (50 * pieces),
