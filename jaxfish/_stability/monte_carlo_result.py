@@ -148,7 +148,8 @@ class MonteCarloResult(eqx.Module):
     """Per-sample inputs and measurements of `monte_carlo_stability` (leading axis N).
 
     `params`: the sampled values (`k1`..`tau`, `gamma`, `Am`, `Q`, `freq_hz`,
-    `amplitude`, `phase`, `theta0`, `r_hat0`, and the box coordinates behind Am, Q).
+    `amplitude`, `phase`, `theta0`, `r_hat0`, and the box coordinates behind Am, Q; a
+    coordinate dropped by a `None` range is absent, its template's value was used).
     `metrics`: `lam` (= -spectral abscissa), `nu` and `rate_l` (fitted rates, 1/s) with
     their windows `nu_t0, nu_t1, l_t0, l_t1` and `*_clean` flags, `predicted =
     min(lam, nu)`, `ratio = rate_l / predicted`, `hurwitz`, `finite`, `meets`,
