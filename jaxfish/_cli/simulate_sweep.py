@@ -78,7 +78,7 @@ def sweep_command(args) -> dict:
     import time
 
     from .._sweep.grid import grid
-    from .._sweep.sweep import SweepResult, sweep
+    from .._sweep.sweep import sweep
 
     axes = {}
     for spec in args.grid:
@@ -109,7 +109,6 @@ def sweep_command(args) -> dict:
         out=args.out,
         progress=not args.json,
     )
-    assert isinstance(res, SweepResult)  # collected (collect=True, the default)
     jax.block_until_ready(res.x_final)
     elapsed = time.perf_counter() - start
     out = {

@@ -6,7 +6,7 @@ import dataclasses
 import os
 import pathlib
 import sys
-from typing import Any
+from typing import Any, Literal, overload
 
 import equinox as eqx
 import jax
@@ -295,6 +295,60 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
     if bound <= 0:
         raise ValueError(f"divergence_bound must be > 0, got {bound}")
     return t1, tol["rtol"], tol["atol"], dt, int(max_steps), band, fraction, bound
+
+
+@overload
+def sweep(
+    model,
+    identifier,
+    stimulus,
+    *,
+    t1: ArrayInput,
+    theta0=None,
+    r_hat0=(0.0, 0.0),
+    out=None,
+    chunk_size: int | None = None,
+    progress: bool = True,
+    method: str = "tsit5",
+    rtol: ArrayInput = 1e-7,
+    atol: ArrayInput = 1e-7,
+    dt: ArrayInput | None = None,
+    max_steps: int = 200_000,
+    band: ArrayInput = 0.02,
+    window_fraction: ArrayInput = 0.5,
+    divergence_bound: ArrayInput = 1e6,
+    sort: bool = True,
+    devices=None,
+    dtype=jnp.float64,
+    collect: Literal[True] = True,
+) -> SweepResult: ...
+
+
+@overload
+def sweep(
+    model,
+    identifier,
+    stimulus,
+    *,
+    t1: ArrayInput,
+    theta0=None,
+    r_hat0=(0.0, 0.0),
+    out=None,
+    chunk_size: int | None = None,
+    progress: bool = True,
+    method: str = "tsit5",
+    rtol: ArrayInput = 1e-7,
+    atol: ArrayInput = 1e-7,
+    dt: ArrayInput | None = None,
+    max_steps: int = 200_000,
+    band: ArrayInput = 0.02,
+    window_fraction: ArrayInput = 0.5,
+    divergence_bound: ArrayInput = 1e6,
+    sort: bool = True,
+    devices=None,
+    dtype=jnp.float64,
+    collect: Literal[False],
+) -> pathlib.Path: ...
 
 
 def sweep(
