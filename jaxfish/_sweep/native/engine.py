@@ -1,0 +1,241 @@
+"""`integrate` on the native kernel: the same lanes, results and statuses as
+`runge_kutta.integrate`, computed by C generated from the model's own functions.
+
+The lane functions (vector field, quadrature rates, observer) are traced on one lane and
+written in C (`codegen`); their state-independent parts run in JAX before the kernel,
+per lane (`vmap`), and reach it as residuals. The kernel (`build`) runs through
+`jax.pure_callback` on the host arrays of the chunk, one call per device's share.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..runge_kutta import LaneResult, Lanes, Quadratures, tableau_of
+from . import build, codegen
+
+# Fused multiply-adds in the generated C (faster; not bitwise XLA's rounding). The tests
+# turn them off to compare lane by lane with the XLA engine.
+CONTRACT = True
+
+
+class Fallback(Exception):
+    """The native engine cannot run this sweep (the reason is the message)."""
+
+
+def _known_leaves(tree, n_lanes: int):
+    """Array leaves of `tree` with their per-lane abstract values and vmap axes (a leaf
+    with a leading axis of `n_lanes` is per lane, any other is shared)."""
+    dynamic, static = eqx.partition(tree, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(dynamic)
+    axes, avals = [], []
+    for leaf in leaves:
+        batched = np.ndim(leaf) >= 1 and np.shape(leaf)[0] == n_lanes
+        axes.append(0 if batched else None)
+        shape = np.shape(leaf)[1:] if batched else np.shape(leaf)
+        avals.append(jax.ShapeDtypeStruct(shape, jnp.result_type(leaf)))
+
+    def rebuild(flat):
+        return eqx.combine(jax.tree_util.tree_unflatten(treedef, list(flat)), static)
+
+    return leaves, axes, avals, rebuild
+
+
+class Program(eqx.Module):
+    """What `prepare` returns: the kernel and the residuals' computation."""
+
+    kernel: Any = eqx.field(static=True)
+    generated: Any = eqx.field(static=True)
+    residuals: Callable = eqx.field(static=True)
+    axes: tuple = eqx.field(static=True)
+    ns: int = eqx.field(static=True)
+    nq: int = eqx.field(static=True)
+
+
+def prepare(
+    f: Callable[[Lanes, Any], Lanes],
+    y0: Lanes,
+    args: Any,
+    n_lanes: int,
+    *,
+    method: str,
+    observe: Callable | None = None,
+    observe_args: Any = None,
+    quadratures: Quadratures | None = None,
+    contract: bool | None = None,
+) -> Program:
+    """Generate and build the kernel for these lane functions; `Fallback` with the
+    reason if that is not possible (unsupported primitive, no compiler, fixed-step
+    method, a dtype other than float64)."""
+    tab = tableau_of(method)
+    if tab.b_error is None or not tab.fsal:
+        raise Fallback(f"method {method!r} (the native kernel runs the adaptive FSAL methods)")
+    if any(jnp.result_type(v) != jnp.float64 for v in y0):
+        raise Fallback("a state dtype other than float64")
+    ns = len(y0)
+    leaves, axes, avals, rebuild = _known_leaves((args, observe_args), n_lanes)
+    nk = len(leaves)
+
+    def field(*xs):
+        y, known = xs[:ns], xs[ns:]
+        return tuple(f(tuple(y), rebuild(known)[0]))
+
+    functions = [codegen.LaneFunction("field", field, ns)]
+    nq = 0
+    if quadratures is not None:
+        nq = quadratures.size
+        rates_fn = quadratures.rates
+
+        def rates(*xs):
+            y, known = xs[:ns], xs[ns:]
+            return tuple(rates_fn(tuple(y), rebuild(known)[0]))
+
+        functions.append(codegen.LaneFunction("rates", rates, ns))
+    if observe is not None:
+
+        def observer(*xs):
+            t, y, obs, known = xs[0], xs[1 : ns + 1], xs[ns + 1], xs[ns + 2 :]
+            return (observe(t, tuple(y), obs, rebuild(known)[1]),)
+
+        functions.append(codegen.LaneFunction("observe", observer, ns + 2))
+    assert len(avals) == nk
+    try:
+        gen, residuals = codegen.generate(functions, avals)
+    except codegen.Unsupported as err:
+        raise Fallback(f"code generation: {err}") from err
+    if gen.num_outputs.get("rates", 0) not in (0, nq) or gen.num_outputs["field"] != ns:
+        raise Fallback("the lane functions' outputs do not match the state")
+    if observe is not None and gen.num_outputs["observe"] != 1:
+        raise Fallback("the observer must return one float per lane")
+    source = build.c_source(gen, tab, ns, nq, observe is not None)
+    try:
+        kern = build.kernel(source, contract=CONTRACT if contract is None else contract)
+    except build.BuildError as err:
+        raise Fallback(str(err)) from err
+    return Program(kern, gen, residuals, tuple(axes), ns, nq)
+
+
+def _threads() -> int:
+    """OpenMP threads per call: the cores shared by the devices, each of which calls the
+    kernel on its own share at the same time."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, (cores or 1) // max(1, jax.local_device_count()))
+
+
+def integrate(
+    program: Program,
+    y0: Lanes,
+    args: Any,
+    t1,
+    *,
+    rtol,
+    atol,
+    max_steps: int,
+    observe_args: Any = None,
+    observed0=None,
+    bound=None,
+    quadratures: Quadratures | None = None,
+) -> LaneResult:
+    """`runge_kutta.integrate` from `t0 = 0` on the kernel of `program` (see `prepare`):
+    the same arguments, with the observer's arguments `observe_args` explicit."""
+    n_lanes = t1.shape[0]
+    dtype = jnp.float64
+    leaves, _, _, _ = _known_leaves((args, observe_args), n_lanes)
+    res = jax.vmap(program.residuals, in_axes=program.axes)(*leaves)
+    res = res.reshape(n_lanes, -1).astype(dtype)
+    y = jnp.stack([jnp.broadcast_to(v, (n_lanes,)) for v in y0], axis=1).astype(dtype)
+
+    def lane_vector(v, default):
+        v = default if v is None else v
+        return jnp.broadcast_to(jnp.asarray(v, dtype), (n_lanes,))
+
+    start = None if quadratures is None else quadratures.start
+    lane = jnp.stack(
+        [
+            lane_vector(t1, 0.0),
+            lane_vector(start, jnp.inf),
+            lane_vector(atol, 0.0),
+            lane_vector(bound, jnp.inf),
+            lane_vector(observed0, 0.0),
+        ],
+        axis=1,
+    )
+    kern = program.kernel
+    threads = _threads()
+
+    def host(y, res, lane, rtol):
+        out = kern.run(
+            np.asarray(y), np.asarray(res), np.asarray(lane), float(rtol), max_steps, threads
+        )
+        return tuple(np.asarray(v) for v in out)
+
+    na = program.ns + program.nq
+    shapes = (
+        jax.ShapeDtypeStruct((n_lanes, na), dtype),
+        jax.ShapeDtypeStruct((n_lanes,), dtype),
+        jax.ShapeDtypeStruct((n_lanes,), dtype),
+        *(jax.ShapeDtypeStruct((n_lanes,), jnp.int32) for _ in range(3)),
+    )
+    y_out, obs, t, status, nsteps, nrej = jax.pure_callback(
+        host, shapes, y, res, lane, jnp.asarray(rtol, dtype)
+    )
+    return LaneResult(
+        tuple(y_out[:, i] for i in range(na)),
+        obs if observed0 is not None else None,
+        t,
+        status,
+        nsteps,
+        nrej,
+    )
+
+
+def integrate_or_fallback(
+    f,
+    y0: Lanes,
+    args,
+    t1,
+    *,
+    method: str,
+    observe=None,
+    observe_args=None,
+    quadratures: Quadratures | None = None,
+    **kwargs,
+) -> LaneResult | None:
+    """`integrate` on a kernel built for these functions, or `None` after a warning
+    naming the reason when the native engine cannot run them (the caller then runs
+    `runge_kutta.integrate`)."""
+    try:
+        program = prepare(
+            f,
+            y0,
+            args,
+            t1.shape[0],
+            method=method,
+            observe=observe,
+            observe_args=observe_args,
+            quadratures=quadratures,
+        )
+    except Fallback as err:
+        warnings.warn(
+            f"jf.sweep: engine='native' is not available here, running engine='xla': {err}",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return None
+    return integrate(
+        program,
+        y0,
+        args,
+        t1,
+        observe_args=observe_args,
+        quadratures=quadratures,
+        **kwargs,
+    )

@@ -1,0 +1,235 @@
+"""The native engine: C generated from the model's jaxpr (`jaxfish/_sweep/native/`).
+
+The generated lane functions are checked against JAX's own evaluation of the same
+functions on random states, every member of the model family; the kernel against the
+XLA engine (`runge_kutta.integrate`, through `jf.sweep(engine="xla")`) lane by lane,
+including every failure status; and `jf.sweep(engine="native")` for invariance to the
+chunking and for its fallback to XLA.
+"""
+
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxfish as jf
+from jaxfish._batching import broadcast_module
+from jaxfish._sweep import kernel as K
+from jaxfish._sweep.native import build, engine
+from jaxfish._system import layout_of, vector_field
+
+pytestmark = pytest.mark.skipif(
+    shutil.which("gcc") is None and shutil.which("cc") is None, reason="no C compiler"
+)
+
+
+def _family(n_lanes: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    f = rng.uniform(0.2, 1.5, n_lanes)
+    ones = np.ones(n_lanes)
+    yield "adaptive", jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(f)
+    yield (
+        "normalized, pade 4",
+        jf.TrackingModel(pade_order=4),
+        jf.AdaptiveIdentifier(normalized=True),
+        jf.Sine(f, 2.0 * ones),
+    )
+    yield (
+        "multisine n=2",
+        jf.TrackingModel(),
+        jf.MultiSineIdentifier(n=2),
+        jf.SumOfSines(
+            np.stack([f, f + 0.4], 1),
+            np.array([1.0, 0.5]) * ones[:, None],
+            0.0 * ones[:, None] + np.zeros(2),
+        ),
+    )
+    yield (
+        "multisine n=3, pade 4",
+        jf.TrackingModel(pade_order=4),
+        jf.MultiSineIdentifier(n=3),
+        jf.SumOfSines(
+            np.stack([f, f + 0.4, f + 0.9], 1),
+            np.array([1.0, 0.5, 0.3]) * ones[:, None],
+            np.zeros((n_lanes, 3)),
+        ),
+    )
+
+
+def _args(model, identifier, stimulus, n_lanes):
+    model, identifier, stimulus = (
+        broadcast_module(m, (n_lanes,)) for m in (model, identifier, stimulus)
+    )
+    loop = model.loop(identifier.num_frequencies)
+    return (loop, identifier, stimulus, identifier.precompute())
+
+
+def _residuals(program, args, observe_args, n_lanes):
+    leaves, _, _, _ = engine._known_leaves((args, observe_args), n_lanes)
+    res = jax.vmap(program.residuals, in_axes=program.axes)(*leaves)
+    return np.asarray(res).reshape(n_lanes, -1)
+
+
+def _random_states(ns, n_lanes, seed):
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(n_lanes, ns)) * rng.choice([0.1, 1.0, 10.0], size=(n_lanes, ns))
+
+
+@pytest.mark.parametrize("member", range(4))
+def test_generated_functions_are_the_models_own(member):
+    """Field, quadrature rates and observer in C equal JAX's (eager, op by op, the same
+    rounding as C without FMA) on random states, to ~1e-15."""
+    n_lanes = 37
+    name, model, identifier, stimulus = list(_family(n_lanes))[member]
+    args = _args(model, identifier, stimulus, n_lanes)
+    ns = layout_of(*args[:3]).size
+    y0 = tuple(jnp.zeros(n_lanes) for _ in range(ns))
+    band = jnp.asarray(0.02)
+    quad = K.Quadratures(jnp.zeros(n_lanes), K._quadrature_rates, K.NUM_QUADRATURES)
+    program = engine.prepare(
+        vector_field, y0, args, n_lanes, method="dopri8", observe=K._observe_lane,
+        observe_args=(args, band), quadratures=quad, contract=False,
+    )  # fmt: skip
+    res = _residuals(program, args, (args, band), n_lanes)
+    y = _random_states(ns, n_lanes, 1)
+    lanes = tuple(jnp.asarray(y[:, i]) for i in range(ns))
+
+    def rel(got, ref):
+        return np.max(np.abs(got - ref) / (1e-300 + np.abs(ref)))
+
+    ref = np.stack([np.asarray(v) for v in vector_field(lanes, args)], 1)
+    assert rel(program.kernel.eval(0, y, res, ns), ref) < 1e-14, name
+    ref = np.stack([np.asarray(v) for v in K._quadrature_rates(lanes, args)], 1)
+    assert rel(program.kernel.eval(1, y, res, K.NUM_QUADRATURES), ref) < 1e-14, name
+    # The observer: inside and outside the band, converged or not yet.
+    rng = np.random.default_rng(2)
+    t = rng.uniform(0, 10, n_lanes)
+    t_conv = np.where(rng.uniform(size=n_lanes) < 0.5, np.inf, rng.uniform(0, 5, n_lanes))
+    ref = np.asarray(K._observe_lane(jnp.asarray(t), lanes, jnp.asarray(t_conv), (args, band)))
+    got = program.kernel.eval(2, np.column_stack([t, y, t_conv]), res, 1)[:, 0]
+    np.testing.assert_array_equal(got, ref)
+
+
+def test_unsupported_primitive_is_a_fallback():
+    def field(y, args):
+        return (jnp.round(y[0]).astype(jnp.int32).astype(y[0].dtype),)
+
+    with pytest.raises(engine.Fallback, match="convert_element_type|int"):
+        engine.prepare(field, (jnp.zeros(3),), (jnp.ones(3),), 3, method="tsit5")
+
+
+def test_integer_pow_sort_and_complex_rules():
+    """Rules the family does not all use, against JAX on random inputs."""
+
+    def field(y, args):
+        (a,) = args
+        # axis 0: the components (elementwise over lanes when batched)
+        s = jnp.sort(jnp.stack([y[0], y[1] * a, -y[0] * y[1]]), axis=0)
+        z = jnp.sqrt((y[0] - a).astype(jnp.complex128))
+        return (
+            y[0] ** 3 + y[1] ** -2,
+            s[0] - s[2] * s[1],
+            z.real * z.imag,
+            jnp.clip(y[1], -0.5, 0.5),
+        )
+
+    n = 64
+    a = jnp.asarray(np.random.default_rng(3).normal(size=n))
+    program = engine.prepare(field, (jnp.zeros(n),) * 4, (a,), n, method="tsit5", contract=False)
+    res = _residuals(program, (a,), None, n)
+    y = _random_states(4, n, 4)
+    ref = np.stack(
+        [np.asarray(v) for v in field(tuple(jnp.asarray(y[:, i]) for i in range(4)), (a,))], 1
+    )
+    got = program.kernel.eval(0, y, res, 4)
+    np.testing.assert_allclose(got, ref, rtol=1e-14, atol=1e-300)
+
+
+def _compare(res_x, res_n, rtol):
+    np.testing.assert_array_equal(np.asarray(res_n.status), np.asarray(res_x.status))
+    sx, sn = np.asarray(res_x.num_steps), np.asarray(res_n.num_steps)
+    # XLA contracts its fused loop to FMAs where LLVM chooses, so the two engines round
+    # differently; a lane's step count may then differ by a few near a rejection.
+    assert np.all(np.abs(sn - sx) <= 0.05 * sx + 2)
+    for key in ("x_final", "gain", "phase_deg", "rms_error", "omega_hat_final", "theta_hat_final"):
+        a, b = np.asarray(getattr(res_x, key)), np.asarray(getattr(res_n, key))
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=key)
+        np.testing.assert_allclose(b, a, rtol=rtol, atol=rtol, err_msg=key)
+
+
+@pytest.fixture(autouse=True)
+def _xla_rounding(monkeypatch):
+    monkeypatch.setattr(engine, "CONTRACT", False)
+
+
+def test_mixed_sweep_matches_the_xla_engine():
+    """Single sines and n = 2 sums of sines: the same statuses, metrics to 1e-6."""
+    n = 16
+    kw = dict(t1=20.0, method="dopri8", rtol=1e-10, atol=1e-10, progress=False)
+    for name, model, identifier, stimulus in list(_family(n, seed=5))[:3]:
+        res_x = jf.sweep(model, identifier, stimulus, **kw)
+        res_n = jf.sweep(model, identifier, stimulus, engine="native", **kw)
+        _compare(res_x, res_n, 1e-6)
+        # the convergence time is a step end: the same, or a neighbouring step's
+        cx, cn = np.asarray(res_x.convergence_time), np.asarray(res_n.convergence_time)
+        np.testing.assert_array_equal(np.isinf(cx), np.isinf(cn), err_msg=name)
+        fin = np.isfinite(cx)
+        np.testing.assert_allclose(cn[fin], cx[fin], rtol=0.05, err_msg=name)
+
+
+def test_every_failure_status_as_the_xla_engine():
+    from test_sweep_failures import EXPECTED, KW, _modules
+
+    res_n = jf.sweep(*_modules(), engine="native", chunk_size=4, **KW)
+    assert list(np.asarray(res_n.status)) == [int(s) for s in EXPECTED]
+    res_x = jf.sweep(*_modules(), chunk_size=4, **KW)
+    _compare(res_x, res_n, 1e-6)
+    assert int(res_n.num_steps[3]) == KW["max_steps"]
+
+
+def test_native_results_are_bitwise_invariant_to_chunking(monkeypatch):
+    monkeypatch.setattr(engine, "CONTRACT", True)  # the production build
+    n = 40
+    _, model, identifier, stimulus = next(_family(n, seed=7))
+    kw = dict(t1=20.0, method="tsit5", progress=False, engine="native")
+    a = jf.sweep(model, identifier, stimulus, chunk_size=8, **kw)
+    b = jf.sweep(model, identifier, stimulus, chunk_size=64, sort=False, **kw)
+    for key in K.__dict__.get("_GAIN_PHASE", ()) + ("x_final", "num_steps", "rms_error", "status"):
+        np.testing.assert_array_equal(np.asarray(getattr(a, key)), np.asarray(getattr(b, key)))
+
+
+def test_engine_is_validated():
+    with pytest.raises(ValueError, match="engine"):
+        jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(0.5), t1=10.0, engine="c")
+
+
+def test_fallbacks_warn_and_run_xla(monkeypatch):
+    stim = jf.Sine(np.array([0.5, 0.8]))
+    kw = dict(t1=12.0, progress=False)
+    with pytest.warns(RuntimeWarning, match="rk4"):
+        a = jf.sweep(
+            jf.TrackingModel(),
+            jf.AdaptiveIdentifier(),
+            stim,
+            method="rk4",
+            dt=0.01,
+            engine="native",
+            **kw,
+        )
+    b = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, method="rk4", dt=0.01, **kw)
+    np.testing.assert_array_equal(np.asarray(a.x_final), np.asarray(b.x_final))
+    monkeypatch.setattr(build, "_cache", {})
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        c = jf.sweep(
+            jf.TrackingModel(),
+            jf.AdaptiveIdentifier(),
+            stim,
+            max_steps=12345,
+            engine="native",
+            **kw,
+        )
+    d = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, max_steps=12345, **kw)
+    np.testing.assert_array_equal(np.asarray(c.x_final), np.asarray(d.x_final))
