@@ -16,6 +16,7 @@ same.
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -47,6 +48,7 @@ class SweepSettings(eqx.Module):
     divergence_bound: Float[Array, ""]
     method: str = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
+    engine: str = eqx.field(static=True, default="xla")
 
 
 def _quadrature_rates(y, args):
@@ -76,6 +78,12 @@ def _convergence_observer(args, band, n):
         return jnp.where(out, jnp.inf, jnp.where(jnp.isinf(t_conv), t, t_conv))
 
     return observe_step
+
+
+def _observe_lane(t, y, t_conv, observe_args):
+    """The observer with its arguments explicit, for the native engine's code generator."""
+    args, band = observe_args
+    return _convergence_observer(args, band, len(y))(t, y, t_conv)
 
 
 def _window_metrics(q: Float[Array, "6 N"], window, amplitude):
@@ -163,25 +171,37 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
     conv0 = jnp.where(_outside_band(lanes, args, settings.band), jnp.inf, 0.0).astype(y0.dtype)
     # One loop for the transient and the window: the quadratures start at t_w (one
     # compiled step instead of two; each lane lands a step on its t_w).
-    second = integrate(
-        vector_field,
-        lanes,
-        args,
-        jnp.zeros_like(t1),
-        t1,
-        method=settings.method,
+    common: dict[str, Any] = dict(
         rtol=settings.rtol,
         atol=settings.atol * _amplitude_scale(stimulus),
-        dt=settings.dt,
         max_steps=settings.max_steps,
         bound=_divergence_bound(
             stimulus, y0, settings.divergence_bound, identifier.num_frequencies
         ),
-        bound_states=n,  # the system's states, not the window's quadratures
-        observe=observe_step,
         observed0=conv0,
         quadratures=Quadratures(t_w, _quadrature_rates, NUM_QUADRATURES),
     )
+    second = None
+    if settings.engine == "native":
+        from .native.engine import integrate_or_fallback
+
+        second = integrate_or_fallback(
+            vector_field, lanes, args, t1, method=settings.method, observe=_observe_lane,
+            observe_args=(args, settings.band), **common,
+        )  # fmt: skip
+    if second is None:
+        second = integrate(
+            vector_field,
+            lanes,
+            args,
+            jnp.zeros_like(t1),
+            t1,
+            method=settings.method,
+            dt=settings.dt,
+            bound_states=n,  # the system's states, not the window's quadratures
+            observe=observe_step,
+            **common,
+        )
     y_final = jnp.stack(second.y[:n], axis=1)
     q = jnp.stack(second.y[n:])
     out = _final_metrics(loop, identifier, stimulus, y_final, q, t1 - t_w, single)

@@ -26,6 +26,7 @@ from .runge_kutta import SweepStatus
 from .store import SweepStore, flat_columns
 
 _METHODS = ("tsit5", "dopri5", "dopri8", "rk4")
+_ENGINES = ("xla", "native")
 # Means in `summary()`, over the OK trajectories only.
 _MEANS = ("l_final", "gain", "phase_deg", "rms_error", "convergence_time", "num_steps")
 
@@ -319,6 +320,7 @@ def sweep(
     sort: bool = True,
     devices=None,
     dtype=jnp.float64,
+    engine: str = "xla",
 ) -> SweepResult:
     """Run a batch of trajectories and reduce each to per-trajectory metrics.
 
@@ -378,6 +380,17 @@ def sweep(
       result and only process 0 writes to `out`).
     - `dtype`: float64 (default) or float32 (about twice as fast at equal tolerance, with
       a rounding floor on the results).
+    - `engine`: `"xla"` (default): every step is JAX, compiled by XLA. `"native"`: the
+      same per-lane algorithm (steps, controller, window quadratures, observer,
+      divergence bound, statuses) in a C kernel that is generated from the model's own
+      vector field, compiled with the system's C compiler (`$CC`, else `gcc` or `cc`)
+      on first use in a process, and run with one trajectory per SIMD lane; only the
+      state-independent parts of the model (computed by JAX) and the metrics stay in
+      JAX. Statuses are the same as with `"xla"` and metrics agree to rounding, not
+      bitwise; results are bitwise the same for any `chunk_size`, `devices` or `sort`.
+      It falls back to `"xla"` with a `RuntimeWarning` naming the reason when there is
+      no C compiler, when the model uses an operation the generator has no C for, with
+      `method="rk4"` or with float32.
 
     **Returns:**
 
@@ -390,6 +403,8 @@ def sweep(
     _bool_option("progress", progress)
     _bool_option("sort", sort)
     devices = check_devices(devices)
+    if not isinstance(engine, str) or engine not in _ENGINES:
+        raise ValueError(f"engine must be 'xla' or 'native', got {engine!r}")
     out = _check_out(out)
     dtype = require_dtype("dtype", dtype)
     if rtol < 4 * np.finfo(dtype).eps:
@@ -421,6 +436,7 @@ def sweep(
         divergence_bound=jnp.asarray(divergence_bound, dtype),
         method=method,
         max_steps=max_steps,
+        engine=engine,
     )
     lanes = (model, identifier, stimulus, theta0, r_hat0)
     inputs = _input_columns((model, identifier, stimulus), theta0, r_hat0, n)
