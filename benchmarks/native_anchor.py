@@ -333,7 +333,8 @@ class NativeKernel:
 
 def _jaxfish_args(p: dict):
     model, ident, stim, theta0 = st.jaxfish_modules(p)
-    return (model, ident, stim, ident.P), theta0
+    # The arguments run_chunk builds: the loop for one frequency and the identifier's cache.
+    return (model.loop(ident.num_frequencies), ident, stim, ident.precompute()), theta0
 
 
 def check_field(kernel: NativeKernel, p: dict, seed: int = 1) -> float:
@@ -435,33 +436,52 @@ def _row_flops(tab: Tableau, stats: dict) -> float:
     return flops_per_step(tab) * float(stats["num_steps"].sum()) + INITIAL_STEP_FLOPS * n
 
 
-def jaxfish_steps(p: dict, setting) -> np.ndarray:
+def _sweep(p: dict, setting, engine: str):
+    import jax
+
     import jaxfish as jf
 
     method, tol = setting
     model, ident, stim, theta0 = st.jaxfish_modules(p)
     res = jf.sweep(
         model, ident, stim, t1=bl.T_FINAL, theta0=theta0, progress=False, method=method,
-        rtol=tol, atol=tol,
+        rtol=tol, atol=tol, engine=engine,
     )  # fmt: skip
-    return np.asarray(res.num_steps)
+    return jax.block_until_ready(res)
 
 
-def jaxfish_compile_s(p: dict, setting) -> float:
+def jaxfish_steps(p: dict, setting, engine: str = "xla") -> np.ndarray:
+    return np.asarray(_sweep(p, setting, engine).num_steps)
+
+
+def jaxfish_native_final(p: dict, setting) -> np.ndarray:
+    """`st.jaxfish_final` with `engine="native"` (the C kernel generated from the model)."""
+    return np.asarray(_sweep(p, setting, "native").x_final, np.float64)
+
+
+def jaxfish_compile_s(p: dict, setting, engine: str = "xla") -> tuple[float, float]:
     """Compile time of jaxfish's sweep program for this workload's chunk shape: with JAX's
     caches cleared, the first call on one chunk (512 lanes, the shape every chunk of the
     full run has) minus a warm call on it. Includes tracing; no persistent cache is used
-    (the benchmark never turns it on)."""
+    (the benchmark never turns it on). With `engine="native"` the generated kernel's own
+    cache is cleared too, and the C compiler's share is returned second (0 for XLA)."""
     import jax
 
     sub = bl.subset_problem(p, np.arange(min(512, p["k1"].shape[0])))
     jax.clear_caches()
+    build_s = 0.0
+    if engine == "native":
+        from jaxfish._sweep.native import build
+
+        build._cache.clear()
     t0 = time.perf_counter()
-    st.jaxfish_final(sub, setting)
+    _sweep(sub, setting, engine)
     first = time.perf_counter() - t0
+    if engine == "native":
+        build_s = sum(k.build_s for k in build._cache.values())
     t0 = time.perf_counter()
-    st.jaxfish_final(sub, setting)
-    return max(first - (time.perf_counter() - t0), 0.0)
+    _sweep(sub, setting, engine)
+    return max(first - (time.perf_counter() - t0), 0.0), build_s
 
 
 def _table(results: dict, base: str | None) -> str:
@@ -515,6 +535,11 @@ def main(argv=None) -> dict:
         "--scalar", action="store_true", help="also time the kernels built with one lane"
     )
     ap.add_argument("--no-jaxfish", action="store_true", help="skip jaxfish's sweep")
+    ap.add_argument(
+        "--jaxfish-engines",
+        default="xla,native",
+        help="jaxfish sweep engines to time (default xla,native; see jf.sweep's engine)",
+    )
     ap.add_argument("--no-check", action="store_true", help="skip the checks against jaxfish")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     args = ap.parse_args(argv)
@@ -526,6 +551,8 @@ def main(argv=None) -> dict:
     if args.threads is not None and args.threads < 1:
         ap.error("--threads must be >= 1")
     methods = [m for m in args.methods.split(",") if m]
+    if not set(args.jaxfish_engines.split(",")) <= {"xla", "native"}:
+        ap.error("--jaxfish-engines must be a comma-separated subset of xla,native")
     import jaxfish
 
     jaxfish.configure()  # float64, one CPU device per core, XLA CPU tuning
@@ -580,8 +607,11 @@ def main(argv=None) -> dict:
             candidates[name] = (fn, list(NATIVE_TOLS))
             kernel_of[name] = k
     if not args.no_jaxfish:
-        for m in JAXFISH_METHODS:
-            candidates[f"jaxfish sweep ({m})"] = (st.jaxfish_final, [(m, t) for t in st.TOLS])
+        for engine in args.jaxfish_engines.split(","):
+            fn = st.jaxfish_final if engine == "xla" else jaxfish_native_final
+            for m in JAXFISH_METHODS:
+                name = f"jaxfish {'native' if engine == 'native' else 'sweep'} ({m})"
+                candidates[name] = (fn, [(m, t) for t in st.TOLS])
     log("accuracy matching (cheapest setting with max |x - ref| <= 1e-6 on all N):")
     results = st.choose_and_time(candidates, p, idx, ref, args.repeats, log)
     if args.rounds:
@@ -593,17 +623,18 @@ def main(argv=None) -> dict:
             m = k.tableau.name
             k.final(p, r["setting"], threads=threads)
             stats = k.last_stats
-            r["compile_s"] = k.build_s
+            r["compile_s"] = r["c_build_s"] = k.build_s
             r["first_call_s"] += k.build_s  # the build is this kernel's compile step
             r["flops_per_step"] = flops_per_step(k.tableau)
             r["threads"] = stats["threads"]
             r["failed"] = stats["num_failed"]
         else:
             m = r["setting"][0]
-            steps = jaxfish_steps(p, r["setting"])
+            engine = "native" if name.startswith("jaxfish native") else "xla"
+            steps = jaxfish_steps(p, r["setting"], engine)
             stats = {"num_steps": steps, "num_rejected": None}
             r["flops_per_step"] = flops_per_step(tableau(m))
-            r["compile_s"] = jaxfish_compile_s(p, r["setting"])
+            r["compile_s"], r["c_build_s"] = jaxfish_compile_s(p, r["setting"], engine)
         r["gflops"] = _row_flops(tableau(m), stats) / r["warm_min_s"] / 1e9
         r["mean_steps"] = float(stats["num_steps"].mean())
     # The anchor: the fastest native SIMD kernel (Dopri8 where it was built).
@@ -616,7 +647,8 @@ def main(argv=None) -> dict:
     for r in results.values():
         r["ratio_to_anchor"] = r["warm_min_s"] / results[base]["warm_min_s"] if base else None
         r["cpu_ratio_to_anchor"] = r["cpu_s"] / results[base]["cpu_s"] if base else None
-    jax_rows = [k for k in results if k.startswith("jaxfish")]
+    native_rows = [k for k in results if k.startswith("jaxfish native")]
+    jax_rows = [k for k in results if k.startswith("jaxfish sweep")]
     summary = {"anchor": base}
     if jax_rows:
         best = min(jax_rows, key=lambda k: results[k]["warm_min_s"])
@@ -626,6 +658,16 @@ def main(argv=None) -> dict:
             jaxfish_compile_s=results[best]["compile_s"],
             ratio_to_anchor=results[best]["ratio_to_anchor"],
             cpu_ratio_to_anchor=results[best]["cpu_ratio_to_anchor"],
+        )
+    if native_rows:
+        best = min(native_rows, key=lambda k: results[k]["warm_min_s"])
+        summary.update(
+            jaxfish_native=best,
+            jaxfish_native_warm_s=results[best]["warm_min_s"],
+            jaxfish_native_compile_s=results[best]["compile_s"],
+            jaxfish_native_c_build_s=results[best]["c_build_s"],
+            native_ratio_to_anchor=results[best]["ratio_to_anchor"],
+            native_cpu_ratio_to_anchor=results[best]["cpu_ratio_to_anchor"],
         )
     out = {
         "machine": machine(kernels),

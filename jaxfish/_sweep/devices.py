@@ -125,7 +125,9 @@ class ShardedRunner:
         dynamic, static = eqx.partition(self.settings, eqx.is_array)
         part = jax.device_put(part, jax.sharding.NamedSharding(mesh, _LANES))
         dynamic = jax.device_put(dynamic, jax.sharding.NamedSharding(mesh, _REPLICATED))
-        result = _run_sharded(mesh, static)(*part, dynamic)
+        # Waiting here releases the GIL, which the native engine's host callbacks need
+        # (converting a pending array to numpy may wait holding it).
+        result = jax.block_until_ready(_run_sharded(mesh, static)(*part, dynamic))
         local = {k: np.asarray(v) for k, v in result.items()}
         out = local
         if self.multiprocess:
