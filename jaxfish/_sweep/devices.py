@@ -76,6 +76,11 @@ class ShardedRunner:
         devices = default_devices() if devices is None else devices
         # Grouped by process, so the all-gather below returns shares in device order.
         self.devices = tuple(sorted(devices, key=lambda d: (d.process_index, d.id)))
+        if settings.engine == "native":
+            # One device per process: the kernel's own threads take the cores (host
+            # callbacks from several devices at once could deadlock XLA's CPU runtime).
+            first = {d.process_index: d for d in reversed(self.devices)}
+            self.devices = tuple(first[k] for k in sorted(first))
         self.settings = settings
         self.multiprocess = len({d.process_index for d in self.devices}) > 1
         me = jax.process_index()

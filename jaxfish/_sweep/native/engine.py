@@ -124,10 +124,10 @@ def prepare(
 
 
 def _threads() -> int:
-    """OpenMP threads per call: the cores shared by the devices, each of which calls the
-    kernel on its own share at the same time."""
+    """OpenMP threads per call: every core (the sweep runs the native engine on one
+    device per process)."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return max(1, (cores or 1) // max(1, jax.local_device_count()))
+    return max(1, cores or 1)
 
 
 def integrate(
