@@ -352,7 +352,8 @@ def sweep(
       `out/_rejected/` with a warning and recomputed); the run holds a lock on `out`,
       and a second sweep into the same directory is refused (`RuntimeError` while the
       first runs, `ValueError` if its inputs differ from the finished one's).
-    - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device.
+    - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device
+      (4096 with `engine="native"`).
     - `progress`: a progress bar on stderr.
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
       (default), `"dopri5"` or `"dopri8"` (diffrax's eighth-order tableau: fewer,
@@ -442,7 +443,8 @@ def sweep(
     inputs = _input_columns((model, identifier, stimulus), theta0, r_hat0, n)
     order = np.argsort(_difficulty(stimulus), kind="stable") if sort else np.arange(n)
     runner = ShardedRunner(settings, devices)
-    chunk = chunk_size or 256 * runner.num_devices
+    # The native kernel refills its SIMD lanes within a chunk: larger chunks, less JAX per lane.
+    chunk = chunk_size or (4096 if engine == "native" else 256 * runner.num_devices)
     store = None
     if out is not None:
         # Inputs and numerical settings only: chunking, devices and order change nothing.
