@@ -26,6 +26,7 @@ from .runge_kutta import SweepStatus
 from .store import SweepStore, flat_columns
 
 _METHODS = ("tsit5", "dopri5", "dopri8", "rk4")
+_ENGINES = ("xla", "native")
 # Means in `summary()`, over the OK trajectories only.
 _MEANS = ("l_final", "gain", "phase_deg", "rms_error", "convergence_time", "num_steps")
 
@@ -321,6 +322,7 @@ def sweep(
     devices=None,
     dtype=jnp.float64,
     collect: Literal[True] = True,
+    engine: str = "xla",
 ) -> SweepResult: ...
 
 
@@ -348,6 +350,7 @@ def sweep(
     devices=None,
     dtype=jnp.float64,
     collect: Literal[False],
+    engine: str = "xla",
 ) -> pathlib.Path: ...
 
 
@@ -374,6 +377,7 @@ def sweep(
     devices=None,
     dtype=jnp.float64,
     collect: bool = True,
+    engine: str = "xla",
 ) -> SweepResult | pathlib.Path:
     """Run a batch of trajectories and reduce each to per-trajectory metrics.
 
@@ -410,7 +414,8 @@ def sweep(
       per-trajectory result or input copy is held, so memory does not grow with N
       beyond the inputs given and a few bytes of bookkeeping per trajectory (order,
       done mask); the sweep then returns the path `out` (read it with pandas, as above).
-    - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device.
+    - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device
+      (4096 with `engine="native"`).
     - `progress`: a progress bar on stderr.
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
       (default), `"dopri5"` or `"dopri8"` (diffrax's eighth-order tableau: fewer,
@@ -438,6 +443,17 @@ def sweep(
       result and only process 0 writes to `out`).
     - `dtype`: float64 (default) or float32 (about twice as fast at equal tolerance, with
       a rounding floor on the results).
+    - `engine`: `"xla"` (default): every step is JAX, compiled by XLA. `"native"`: the
+      same per-lane algorithm (steps, controller, window quadratures, observer,
+      divergence bound, statuses) in a C kernel that is generated from the model's own
+      vector field, compiled with the system's C compiler (`$CC`, else `gcc` or `cc`)
+      on first use in a process, and run with one trajectory per SIMD lane; only the
+      state-independent parts of the model (computed by JAX) and the metrics stay in
+      JAX. Statuses are the same as with `"xla"` and metrics agree to rounding, not
+      bitwise; results are bitwise the same for any `chunk_size`, `devices` or `sort`.
+      It falls back to `"xla"` with a `RuntimeWarning` naming the reason when there is
+      no C compiler, when the model uses an operation the generator has no C for, with
+      `method="rk4"` or with float32.
 
     **Returns:**
 
@@ -454,6 +470,8 @@ def sweep(
     _bool_option("sort", sort)
     _bool_option("collect", collect)
     devices = check_devices(devices)
+    if not isinstance(engine, str) or engine not in _ENGINES:
+        raise ValueError(f"engine must be 'xla' or 'native', got {engine!r}")
     out = _check_out(out)
     if not collect and out is None:
         raise ValueError("collect=False needs out=...: the results must go somewhere")
@@ -487,12 +505,14 @@ def sweep(
         divergence_bound=jnp.asarray(divergence_bound, dtype),
         method=method,
         max_steps=max_steps,
+        engine=engine,
     )
     lanes = (model, identifier, stimulus, theta0, r_hat0)
     inputs = _input_columns((model, identifier, stimulus), theta0, r_hat0, n)
     order = np.argsort(_difficulty(stimulus), kind="stable") if sort else np.arange(n)
     runner = ShardedRunner(settings, devices)
-    chunk = chunk_size or 256 * runner.num_devices
+    # The native kernel refills its SIMD lanes within a chunk: larger chunks, less JAX per lane.
+    chunk = chunk_size or (4096 if engine == "native" else 256 * runner.num_devices)
     store = None
     if out is not None:
         # Inputs and numerical settings only: chunking, devices and order change nothing.
