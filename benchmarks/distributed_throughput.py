@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -113,15 +112,11 @@ def _read(out):
 
 
 def machine_info() -> dict:
-    import jax
+    """The machine and versions, as benchmarks/fit_open_loop.py reports them."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from fit_open_loop import machine_info as report
 
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": platform.python_version(),
-        "cpu_count": os.cpu_count(),
-        "versions": {"jax": jax.__version__, "numpy": np.__version__},
-    }
+    return report()
 
 
 def main(argv=None) -> dict:

@@ -60,6 +60,8 @@ sys.path.insert(0, str(HERE))
 import baselines as bl  # noqa: E402
 import sweep_throughput as st  # noqa: E402
 
+from jaxfish._sweep.native.build import cpu_flags  # noqa: E402
+
 TEMPLATE = HERE / "native" / "anchor.c.in"
 JAXFISH_METHODS = ("tsit5", "dopri8")
 NATIVE_TOLS = (1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10)
@@ -169,17 +171,6 @@ def c_source(tab: Tableau) -> str:
     ):
         src = src.replace(key, val)
     return src
-
-
-def cpu_flags() -> set[str]:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
 
 
 def compiler() -> str:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import shutil
 import subprocess
@@ -73,24 +72,11 @@ def worker(n: int, t1: float, chunk_size: int, collect: bool) -> dict:
 
 
 def machine_info() -> dict:
-    import diffrax
-    import equinox
-    import jax
-    import numpy as np
+    """The machine and versions, as benchmarks/fit_open_loop.py reports them."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from fit_open_loop import machine_info as report
 
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": platform.python_version(),
-        "cpu_count": os.cpu_count(),
-        "jax_backend": jax.default_backend(),
-        "versions": {
-            "jax": jax.__version__,
-            "diffrax": diffrax.__version__,
-            "equinox": equinox.__version__,
-            "numpy": np.__version__,
-        },
-    }
+    return report()
 
 
 def main(argv=None) -> dict:

@@ -85,7 +85,8 @@ def c_source(gen: Generated, tab: Tableau, ns: int, nq: int, observe: bool) -> s
     return src
 
 
-def _cpu_flags() -> set[str]:
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none)."""
     try:
         with open("/proc/cpuinfo") as fh:
             for line in fh:
@@ -126,7 +127,7 @@ class Kernel:
         if not contract:
             # XLA's rounding: no fused multiply-adds, pow correctly rounded.
             base += ["-ffp-contract=off", "-DJF_EXACT_POW"]
-        if "avx512f" in _cpu_flags():
+        if "avx512f" in cpu_flags():
             base.append("-mprefer-vector-width=512")  # GCC prefers 256-bit otherwise
         if lanes is not None:
             base.append(f"-DW={lanes}")
