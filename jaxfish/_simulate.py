@@ -57,6 +57,26 @@ def _unknown(what: str, why: str) -> None:
     )
 
 
+# The default band of `Trajectory.convergence_time` (relative half-width).
+CONVERGENCE_BAND = 0.02
+
+
+def convergence_time(ts, omega_hat, omega_ref, band) -> tuple[Array, Array]:
+    """`Trajectory.convergence_time` of the samples `omega_hat` (time axis first) at `ts`:
+    `(time, unknown)`, `unknown` where the estimate has been in the band for less than
+    one period of the slowest `omega_ref` at the end (the time is then not a result)."""
+    outside = jnp.abs(omega_hat - omega_ref) > band * omega_ref
+    if outside.ndim > 1:
+        outside = jnp.any(outside, axis=-1)
+    idx = jnp.arange(ts.shape[0])
+    last_out = jnp.max(jnp.where(outside, idx, -1))
+    n = ts.shape[0]
+    t_in = ts[jnp.clip(last_out + 1, 0, n - 1)]
+    slowest = 2 * jnp.pi / jnp.min(omega_ref)
+    too_short = (last_out < n - 1) & (ts[-1] - t_in < slowest)
+    return jnp.where(last_out == n - 1, jnp.inf, t_in), too_short
+
+
 class Trajectory(eqx.Module):
     """Signals of one simulated trajectory, sampled at `ts` (time axis first).
 
@@ -90,7 +110,7 @@ class Trajectory(eqx.Module):
         """`l = x - x_ideal`, the deviation from the loop with perfect information."""
         return self.x - self.x_ideal
 
-    def convergence_time(self, band: float = 0.02) -> Float[Array, ""]:
+    def convergence_time(self, band: float = CONVERGENCE_BAND) -> Float[Array, ""]:
         """First sample time from which `|omega_hat - omega_ref| <= band * omega_ref` holds
         to the end (for every estimate, with several frequencies).
 
@@ -108,16 +128,8 @@ class Trajectory(eqx.Module):
         check_scalar("band", band)
         if is_concrete(band) and not 0 < float(band) < 1:
             raise ValueError(f"band must be in (0, 1), got {band!r}")
-        outside = jnp.abs(self.omega_hat - self.omega_ref) > band * self.omega_ref
-        if outside.ndim > 1:
-            outside = jnp.any(outside, axis=-1)
-        idx = jnp.arange(self.ts.shape[0])
-        last_out = jnp.max(jnp.where(outside, idx, -1))
-        n = self.ts.shape[0]
-        t_in = self.ts[jnp.clip(last_out + 1, 0, n - 1)]
-        slowest = 2 * jnp.pi / jnp.min(self.omega_ref)
-        too_short = (last_out < n - 1) & (self.ts[-1] - t_in < slowest)
-        unknown = too_short | ~self.success
+        t, unknown = convergence_time(self.ts, self.omega_hat, self.omega_ref, band)
+        unknown = unknown | ~self.success
         if is_concrete(unknown) and bool(unknown):
             _unknown(
                 "convergence_time",
@@ -125,7 +137,6 @@ class Trajectory(eqx.Module):
                 if not bool(self.success)
                 else "omega_hat is in the band for less than one stimulus period at the end",
             )
-        t = jnp.where(last_out == n - 1, jnp.inf, t_in)
         return jnp.where(unknown, jnp.nan, t)
 
     def steady_state(self, fraction: float = 0.5) -> dict[str, Array]:

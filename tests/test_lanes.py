@@ -13,7 +13,15 @@ import scipy.linalg
 from conftest import assert_allclose
 from scipy.integrate import solve_ivp
 
-from jaxfish._sweep.runge_kutta import Quadratures, SweepStatus, integrate, rk_step, tableau_of
+from jaxfish._sweep.runge_kutta import (
+    Quadratures,
+    SweepStatus,
+    integrate,
+    integrate_sampled,
+    rk_step,
+    start_lanes,
+    tableau_of,
+)
 
 # The integrator's lane codes are the sweep's.
 DONE, MAX_STEPS, NONFINITE = SweepStatus.OK, SweepStatus.MAX_STEPS, SweepStatus.NONFINITE
@@ -769,3 +777,88 @@ def test_rk4_takes_span_over_dt_steps():
         dt=0.1,
     )
     assert int(res.num_steps[0]) == 10
+
+
+def _sampled(f, y0, args, ts, *, max_steps=100_000, rtol=1e-10, atol=1e-12, method="dopri8"):
+    n = y0[0].shape[0]
+    begin = start_lanes(
+        f,
+        y0,
+        args,
+        jnp.full((n,), ts[0]),
+        jnp.full((n,), ts[-1] - ts[0]),
+        method=method,
+        rtol=rtol,
+        atol=atol,
+    )
+    return integrate_sampled(
+        f,
+        begin,
+        args,
+        jnp.asarray(ts[1:]),
+        method=method,
+        rtol=rtol,
+        atol=atol,
+        max_steps=max_steps,
+    )
+
+
+def test_sampled_states_are_the_solution_at_every_sample():
+    """Against `expm`: every sample is the solution there (a step lands on each), and
+    splitting the samples over two calls (continuing the solve) is one call: the same
+    steps, the same values to rounding."""
+    a = _matrices(6)
+    y0 = np.random.default_rng(1).normal(size=(6, 3))
+    ts = np.linspace(0.0, 5.0, 41)
+    samples, end = jax.jit(_sampled, static_argnums=0)(linear, _lanes(y0), jnp.asarray(a), ts)
+    got = np.stack([np.asarray(v) for v in samples], axis=-1)  # (K, N, 3)
+    for k in (1, 17, 40):  # the samples are at ts[1:]
+        assert_allclose(got[k - 1], _expm_solution(a, y0, ts[k]), rtol=1e-8, atol=1e-9)
+    assert np.all(np.asarray(end.t) == ts[-1]) and np.all(np.asarray(end.status) == DONE)
+    # Two calls, continued from the first's end.
+    n = y0.shape[0]
+    begin = start_lanes(
+        linear, _lanes(y0), jnp.asarray(a), _full(n, 0.0), _full(n, 5.0),
+        method="dopri8", rtol=1e-10, atol=1e-12,
+    )  # fmt: skip
+    common = dict(method="dopri8", rtol=1e-10, atol=1e-12, max_steps=100_000)
+    first, mid = integrate_sampled(linear, begin, jnp.asarray(a), jnp.asarray(ts[1:21]), **common)
+    second, end2 = integrate_sampled(linear, mid, jnp.asarray(a), jnp.asarray(ts[21:]), **common)
+    both = np.concatenate([np.stack(first, -1), np.stack(second, -1)])
+    # Not bitwise: the programs differ (XLA fuses a scan of 20 and of 40 differently).
+    assert_allclose(both, got, rtol=1e-12, atol=1e-14)
+    assert np.array_equal(end2.num_steps, end.num_steps)
+
+
+def test_sampled_landing_costs_few_steps_and_keeps_the_step_size():
+    """Samples far apart cost no more steps than an unsampled solve; samples about one
+    natural step apart cost at most one extra step per sample (the step after a landing
+    continues from the step the controller had chosen, not the shortened one)."""
+    w = jnp.asarray(np.linspace(1.0, 3.0, 4))
+    y0 = (jnp.ones(4), jnp.zeros(4))
+    free = integrate(
+        oscillator, y0, w, _full(4, 0.0), _full(4, 20.0), method="dopri8", rtol=1e-10, atol=1e-12
+    )
+    _, coarse = _sampled(oscillator, y0, w, np.linspace(0.0, 20.0, 3))
+    free_steps = np.asarray(free.num_steps)
+    assert np.all(np.asarray(coarse.num_steps) <= free_steps + 3)
+    ts = np.linspace(0.0, 20.0, 201)
+    samples, fine = _sampled(oscillator, y0, w, ts)
+    assert np.all(np.asarray(fine.num_steps) <= free_steps + 200)
+    assert_allclose(np.asarray(samples[0]), np.cos(np.asarray(w) * ts[1:, None]), rtol=0, atol=1e-8)
+
+
+def test_sampled_failed_lane_stops_and_says_why():
+    """A lane out of its step budget stops there with `MAX_STEPS` (its later samples repeat
+    its last state); the other lanes are unaffected (bitwise)."""
+    w = jnp.asarray([1.0, 30.0])
+    y0 = (jnp.ones(2), jnp.zeros(2))
+    ts = np.linspace(0.0, 10.0, 11)
+    samples, end = _sampled(oscillator, y0, w, ts, max_steps=60)
+    assert list(np.asarray(end.status)) == [DONE, MAX_STEPS]
+    assert int(end.num_steps[1]) == 60 and float(end.t[1]) < 10.0
+    x = np.asarray(samples[0])
+    last = np.flatnonzero(np.diff(x[:, 1]) == 0)
+    assert last.size and np.all(x[last[0] :, 1] == x[-1, 1])
+    alone, _ = _sampled(oscillator, (jnp.ones(1), jnp.zeros(1)), w[:1], ts, max_steps=60)
+    assert np.array_equal(np.asarray(alone[0])[:, 0], x[:, 0])

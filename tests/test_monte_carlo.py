@@ -280,14 +280,14 @@ def test_adam_stops_early_once_no_start_improves():
 
     target = np.array([0.3, -0.2])
 
-    def program(u, lo, hi, fixed):
+    def evaluate(u):
         u = np.asarray(u)
         # Improves until u reaches the plateau |u - target| < 0.5, then is flat there.
         d = np.maximum(np.sum((u - target) ** 2, axis=1), 0.25)
         return d, np.where(d[:, None] > 0.25, 2 * (u - target), 0.0)
 
     u0 = jnp.asarray(np.array([[3.0, 3.0], [-3.0, 2.0]]))
-    args = (program, u0, None, None, None, 40, 0.2, 2)
+    args = (evaluate, u0, 40, 0.2)
     _, best, _, history = _adam(*args, (None, 1e-3))
     assert len(history) == 41
     _, best_early, step, early = _adam(*args, (3, 1e-3))
@@ -298,3 +298,54 @@ def test_adam_stops_early_once_no_start_improves():
     runs = np.minimum.accumulate(np.asarray(history[:k]), axis=0)
     assert np.all(runs[-4] - runs[-1] <= 1e-3 * 3 * np.abs(runs[-1]))
     assert np.any(runs[-5] - runs[-4] > 1e-3 * np.abs(runs[-4]))
+
+
+@pytest.mark.slow
+def test_search_gradient_is_reverse_mode_through_diffrax():
+    """The search's finite differences on the lane solve against `jax.grad` through
+    `jf.simulate` (diffrax's Dopri8, reverse mode) of the same surrogate, window held fixed
+    (`window_rate` chooses it on stop-gradient values): a different solver and a
+    different derivative."""
+    import diffrax
+
+    from jaxfish._frequency import closed_loop_matrix
+    from jaxfish._stability.monte_carlo import (
+        check_ranges,
+        check_templates,
+        complete_sample,
+        series_of_trajectory,
+    )
+    from jaxfish._stability.worst_case import _evaluator, default_point
+
+    names = ("k1", "k4", "zeta", "gamma", "freq_hz")
+    box = check_ranges(None)
+    lo = jnp.array([box[k][0] for k in names])
+    hi = jnp.array([box[k][1] for k in names])
+    base = default_point()
+    settings = dict(
+        t1=30.0, sample_hz=20.0, rtol=1e-10, atol=1e-12, max_steps=100_000, floor=1e-10, band=0.02
+    )
+    templates = check_templates(None, None, box)
+    u0 = np.array([[0.3, -0.2, 0.5, 0.1, -0.4]])
+    loss, grad = _evaluator(
+        names, lo, hi, [base], "rate", templates, settings, tuple(jax.devices()), 16
+    )(u0)
+    ts = jnp.linspace(0.0, 30.0, 601)
+
+    def reference(u):
+        c = {k: jnp.asarray(v) for k, v in base.items()}
+        c.update({k: lo[i] + (hi[i] - lo[i]) * jax.nn.sigmoid(u[i]) for i, k in enumerate(names)})
+        s = complete_sample(c)
+        model, ident, stim = sample_modules(s)
+        traj = jf.simulate(
+            model, ident, stim, t1=30.0, ts=ts, theta0=s["theta0"], r_hat0=s["r_hat0"],
+            rtol=1e-10, atol=1e-12, max_steps=100_000, solver=diffrax.Dopri8(),
+        )  # fmt: skip
+        w0 = 2 * jnp.pi * s["freq_hz"]
+        lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(model, w0)).real)
+        l_norm = series_of_trajectory(traj, stim)["l_norm"]
+        return window_rate(ts, l_norm, 1e-10) + 100.0 * jax.nn.relu(0.02 - lam)
+
+    value, ref = jax.jit(jax.value_and_grad(reference))(jnp.asarray(u0[0]))
+    assert_allclose(loss[0], value, rtol=1e-6, atol=0)
+    assert_allclose(grad[0], ref, rtol=1e-2, atol=1e-3 * float(jnp.max(jnp.abs(ref))))

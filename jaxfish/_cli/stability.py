@@ -188,6 +188,7 @@ def _search_section(args, res) -> dict:
                 patience=args.search_patience or None,
                 t1=args.t1,
                 callback=progress,
+                chunk_size=args.chunk_size,  # the Monte Carlo's compiled solve
                 **kwargs,
             )
             rep = search_report(found, _search_settings(worst_case_search, t1=args.t1))

@@ -2,11 +2,17 @@
 
 Each sample draws gains, identifier settings, a single-sine stimulus and initial
 conditions from a box; `lambda = -spectral_abscissa` comes from the characteristic
-polynomial (`maps.py`), the trajectory from `jf.simulate` with `diffrax.Dopri8` (vmapped
-over a chunk and sharded over the CPU devices), and the exponential rates of the identifier error
-`|(r_hat - r, theta_hat - theta)|` (`nu`) and of `|l(t)|` from log-linear least squares
-over a window where the decay is clean (`fit_decay_rate`). Prop. 2 predicts that
-`|l|` decays at least at `min(lambda, nu)`.
+polynomial (`maps.py`), the trajectory from the sweep's lane engine
+(`runge_kutta.integrate_sampled`: Dopri8, each sample its own step control, a step
+landing on every sample time; a chunk of samples per compiled call, sharded over the
+CPU devices, the same two compiled programs for every horizon), and the exponential
+rates of the identifier error `|(r_hat - r, theta_hat - theta)|` (`nu`) and of `|l(t)|`
+from log-linear least squares over a window where the decay is clean
+(`fit_decay_rate`). Prop. 2 predicts that `|l|` decays at least at `min(lambda, nu)`.
+
+The lane engine replaced `jf.simulate` under `jax.vmap` (diffrax's Dopri8 with dense
+output), which measured the same rates (to about 1e-7) at several times the cost;
+`series_of` still measures one sample that way, as a reference.
 """
 
 from __future__ import annotations
@@ -27,9 +33,11 @@ from .._batching import broadcast_module, require_single
 from .._identifier import AdaptiveIdentifier, safe_sqrt
 from .._interfaces import AbstractIdentifier
 from .._model import TrackingModel
-from .._simulate import simulate
+from .._simulate import CONVERGENCE_BAND, convergence_time, simulate
 from .._stimulus import TWO_PI, Sine
+from .._sweep.runge_kutta import SweepStatus, integrate_sampled, start_lanes
 from .._sweep.store import SweepStore
+from .._system import initial_state, observe, vector_field
 from .._validation import as_float_array, check_int
 from .floquet import identifier_floquet_rate
 from .maps import check_devices, spectral_abscissa_batched
@@ -269,7 +277,9 @@ def _with_fields(module: _M, batch, fields) -> _M:
 
 
 def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_steps) -> dict:
-    """One simulated sample reduced to the signals the rates need (sampled at `ts`)."""
+    """One sample simulated by `jf.simulate` (diffrax, `make_solver()`) and reduced to the
+    signals the rates need (sampled at `ts`): the direct measurement the lane solve of
+    the Monte Carlo is checked against."""
     traj = simulate(
         model,
         ident,
@@ -287,23 +297,31 @@ def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_ste
 
 
 def make_solver() -> diffrax.AbstractSolver:
-    """The solver of every Monte Carlo, search and check solve (one choice, so that a
-    check measures as the Monte Carlo does): 8th order, because at the tight tolerances
-    the rate fits need it takes several times fewer steps than `simulate`'s Tsit5,
-    which more than pays for its stages (and the reverse pass of the search stores and
-    replays per step)."""
+    """The diffrax solver of `series_of` (the lane solve runs the same tableau,
+    `LANE_METHOD`): 8th order, because at the tight tolerances the rate fits need it
+    takes several times fewer steps than `simulate`'s Tsit5, which more than pays for
+    its stages."""
     return diffrax.Dopri8()
+
+
+def pointwise_signals(r, r_hat, theta_hat, x, x_ideal, w0) -> dict:
+    """The identifier error `|(r_hat - r, theta_hat + w0^2)|` and `|l|`, `|x|` at each
+    sample (time on the axis before the states')."""
+    d_r = r_hat - r
+    # safe_sqrt: l(0) = 0, and the norm's gradient there must be finite.
+    return dict(
+        id_err=safe_sqrt(jnp.sum(d_r**2, -1) + (theta_hat + w0**2) ** 2),
+        l_norm=safe_sqrt(jnp.sum((x - x_ideal) ** 2, -1)),
+        x_norm=safe_sqrt(jnp.sum(x**2, -1)),
+    )
 
 
 def series_of_trajectory(traj, stim) -> dict:
     """The signals the rates need, from a simulated `traj` of the stimulus `stim`."""
-    w0 = stim.ideal_omega
-    d_r = traj.r_hat - traj.r
-    # safe_sqrt: l(0) = 0, and the norm's gradient there must be finite for the search.
     return dict(
-        id_err=safe_sqrt(jnp.sum(d_r**2, -1) + (traj.theta_hat + w0**2) ** 2),
-        l_norm=safe_sqrt(jnp.sum(traj.l**2, -1)),
-        x_norm=safe_sqrt(jnp.sum(traj.x**2, -1)),
+        **pointwise_signals(
+            traj.r, traj.r_hat, traj.theta_hat, traj.x, traj.x_ideal, stim.ideal_omega
+        ),
         convergence_time=traj.convergence_time(),
         theta_hat_max=jnp.max(traj.theta_hat),
         success=traj.success,
@@ -311,34 +329,124 @@ def series_of_trajectory(traj, stim) -> dict:
     )
 
 
-@functools.cache
-def _chunk_program(
-    devices: tuple, t1: float, num_ts: int, rtol: float, atol: float, max_steps: int
-):
-    ts = np.linspace(0.0, t1, num_ts)
+# `make_solver()`'s tableau in the lane engine: the Monte Carlo, its checks and the
+# search's solves (one choice, so that they measure alike).
+LANE_METHOD = "dopri8"
 
-    def run(model, ident, stim, theta0, r_hat0):
-        fn = functools.partial(series_of, ts=ts, t1=t1, rtol=rtol, atol=atol, max_steps=max_steps)
-        return jax.vmap(fn)(model, ident, stim, theta0, r_hat0)
+
+def _lane_system(model, ident, stim):
+    loop = model.loop(ident.num_frequencies)
+    return loop, (loop, ident, stim, ident.precompute())
+
+
+def _lane_signals(loop, ident, stim, y) -> dict:
+    """`pointwise_signals`, `omega_hat`, `theta_hat` of lane states `y` (each `(K, N)`,
+    time first so the `(N,)` module fields broadcast), returned lanes first `(N, K)`."""
+    sig = observe(loop, ident, stim, y)
+    w0 = stim.ideal_omega
+    out = pointwise_signals(sig["r"], sig["r_hat"], sig["theta_hat"], sig["x"], sig["x_ideal"], w0)
+    out.update(omega_hat=sig["omega_hat"], theta_hat=sig["theta_hat"])
+    return {k: jnp.swapaxes(v, 0, 1) for k, v in out.items()}
+
+
+def _amplitude_atol(stim, atol):
+    # `simulate`'s rule: the states scale with the amplitude, so does the tolerance.
+    return atol * jnp.max(jnp.abs(stim.components()[1]), axis=-1)
+
+
+@functools.cache
+def _chunk_program(devices: tuple, rtol: float, atol: float):
+    """The compiled lane solve of a chunk of samples, in two programs: `start` (initial
+    states, first step) and `advance` (through the next samples of `ts`, landing a step on
+    each), so every horizon reuses the same two (`_simulate_chunk` calls `advance` once
+    per segment of samples)."""
+
+    def start(model, ident, stim, theta0, r_hat0, span):
+        loop, args = _lane_system(model, ident, stim)
+        y0 = jax.vmap(initial_state)(loop, ident, stim, theta0, (r_hat0[:, 0], r_hat0[:, 1]))
+        begin = start_lanes(
+            vector_field,
+            tuple(y0),
+            args,
+            jnp.zeros_like(span),
+            span,
+            method=LANE_METHOD,
+            rtol=rtol,
+            atol=_amplitude_atol(stim, atol),
+        )
+        return begin, _lane_signals(loop, ident, stim, tuple(v[None] for v in begin.y))
+
+    def advance(model, ident, stim, begin, ts, max_steps):
+        loop, args = _lane_system(model, ident, stim)
+        samples, end = integrate_sampled(
+            vector_field,
+            begin,
+            args,
+            ts,
+            method=LANE_METHOD,
+            rtol=rtol,
+            atol=_amplitude_atol(stim, atol),
+            max_steps=max_steps,
+        )
+        return end, _lane_signals(loop, ident, stim, samples)
 
     if len(devices) == 1:
-        return jax.jit(run)
-    spec = PartitionSpec("lanes")
+        return jax.jit(start), jax.jit(advance)
+    lanes, shared = PartitionSpec("lanes"), PartitionSpec()
     mesh = Mesh(np.array(devices), ("lanes",))
-    return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+
+    def sharded(fn, in_specs):
+        return jax.jit(
+            jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=lanes, check_vma=False)
+        )
+
+    return (
+        sharded(start, lanes),
+        sharded(advance, (lanes, lanes, lanes, lanes, shared, shared)),
+    )
 
 
-def _simulate_chunk(s, idx, program, size, sample=sample_modules):
-    """Simulate the samples `idx` (padded to `size` by repeating the last) -> numpy dict;
-    `sample` builds the modules of a dict of samples."""
+@jax.jit
+def _reductions(ts, omega_hat, theta_hat, omega_ref, success):
+    """`Trajectory.convergence_time` (NaN where unknown or failed) and `max theta_hat`
+    of each lane's whole series."""
+    t, unknown = jax.vmap(convergence_time, (None, 0, 0, None))(
+        ts, omega_hat, omega_ref, CONVERGENCE_BAND
+    )
+    return jnp.where(unknown | ~success, jnp.nan, t), jnp.max(theta_hat, axis=1)
+
+
+def _simulate_chunk(s, idx, *, program, size, sample, ts, segment, max_steps):
+    """Simulate the samples `idx` (padded to `size` by repeating the last) at the times
+    `ts` (from 0), `segment` samples per call of the compiled `advance` -> numpy dict of
+    `series_of`'s signals and the `omega_hat` series; `sample` builds the modules of a
+    dict of samples."""
+    start, advance = program
     take = np.concatenate([idx, np.full(size - idx.size, idx[-1])])
     sub = {k: v[take] for k, v in s.items()}
     model, ident, stim = sample(sub)
-    out = program(model, ident, stim, jnp.asarray(sub["theta0"]), jnp.asarray(sub["r_hat0"]))
-    return {k: np.asarray(v)[: idx.size] for k, v in out.items()}
+    theta0, r_hat0 = jnp.asarray(sub["theta0"]), jnp.asarray(sub["r_hat0"])
+    state, first = start(model, ident, stim, theta0, r_hat0, jnp.full(size, ts[-1]))
+    parts = [first]
+    budget = jnp.asarray(max_steps, jnp.int32)
+    for j in range(1, ts.size, segment):
+        times = ts[j : j + segment]
+        # The last segment is padded with its last time: empty intervals take no step.
+        padded = np.concatenate([times, np.full(segment - times.size, times[-1])])
+        state, sig = advance(model, ident, stim, state, jnp.asarray(padded), budget)
+        parts.append({k: v[:, : times.size] for k, v in sig.items()})
+    series = {k: jnp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
+    success = state.status == int(SweepStatus.OK)
+    tc, theta_max = _reductions(
+        jnp.asarray(ts), series["omega_hat"], series.pop("theta_hat"), stim.ideal_omega, success
+    )
+    series.update(
+        convergence_time=tc, theta_hat_max=theta_max, success=success, num_steps=state.num_steps
+    )
+    return {k: np.asarray(v)[: idx.size] for k, v in series.items()}
 
 
-def _run(s, lam, idx_all, program, size, store, progress, desc, measure, sample):
+def _run(s, lam, idx_all, solve, size, store, progress, desc, measure, sample):
     """Simulate and measure the samples `idx_all` in chunks of `size` (resuming from
     `store`); the measurements come back in the order of `idx_all`. A chunk is stored
     measured, not as its series: a few columns per sample instead of thousands, so
@@ -348,7 +456,7 @@ def _run(s, lam, idx_all, program, size, store, progress, desc, measure, sample)
     for i, idx in enumerate(_bar(chunks, progress, desc)):
         part = store.load(i) if store is not None and store.has(i) else None
         if part is None:
-            series = _simulate_chunk(s, idx, program, size, sample)
+            series = solve(s, idx, size=size, sample=sample)
             part = measure({k: v[idx] for k, v in s.items()}, lam[idx], series)
             if store is not None:
                 store.save(i, idx, part)
@@ -443,7 +551,7 @@ def monte_carlo_stability(
     size = -(-chunk_size // len(devices)) * len(devices)
     fingerprint = [
         "monte_carlo_stability (measured chunks)",
-        type(make_solver()).__name__,
+        f"lane engine, {LANE_METHOD}, a step landing on every sample",
         np.asarray(jax.random.key_data(_check_key(key))),
         n,
         repr(sorted(box.items())),
@@ -460,21 +568,27 @@ def monte_carlo_stability(
 
     def run(idx, duration, sub, desc):
         sample = functools.partial(sample_modules, model=template[0], identifier=template[1])
-        num_ts = int(round(sample_hz * duration)) + 1
-        steps = int(max_steps * duration / t1)  # the step count grows with the duration
-        program = _chunk_program(devices, float(duration), num_ts, float(rtol), float(atol), steps)
-        # A short run (the extended pass) gets a chunk no larger than it needs.
-        run_size = min(size, -(-idx.size // len(devices)) * len(devices))
+        ts = np.linspace(0.0, duration, int(round(sample_hz * duration)) + 1)
+        # Every horizon runs the same compiled programs (the same chunk size, `t1`'s
+        # samples per call): a longer pass costs no compilation.
+        solve = functools.partial(
+            _simulate_chunk,
+            program=_chunk_program(devices, float(rtol), float(atol)),
+            ts=ts,
+            segment=segment,
+            max_steps=int(max_steps * duration / t1),  # the budget grows with the duration
+        )
         store = (
             None
             if out is None
             else SweepStore(pathlib.Path(out) / sub, fingerprint + [duration, idx])
         )
-        ts = np.linspace(0.0, duration, num_ts)
         measure = functools.partial(
             measure_rates, ts=ts, floor=floor, start_fraction=start_fraction
         )
-        return _run(s, lam, idx, program, run_size, store, progress, desc, measure, sample)
+        return _run(s, lam, idx, solve, size, store, progress, desc, measure, sample)
+
+    segment = int(round(sample_hz * t1))
 
     # Chunks of similar cost: the step count grows about linearly with the frequency.
     order = np.argsort(s["freq_hz"], kind="stable")

@@ -1,13 +1,17 @@
-"""`worst_case_search`: gradient descent through the simulation for where Prop. 2's
-guarantee is weakest: the slowest `|l|` decay, or the thinnest margin over its rate.
+"""`worst_case_search`: gradient descent on the Monte Carlo's own measurement, for where
+Prop. 2's guarantee is weakest: the slowest `|l|` decay, or the thinnest margin over its
+rate.
 
 The search runs over a box of the Monte Carlo coordinates (`DEFAULT_RANGES`), mapped from
-unconstrained `u` by `lo + (hi - lo) sigmoid(u)`, with optax Adam on a smooth surrogate
-differentiated through `jf.simulate` (`diffrax.Dopri8`, reverse mode,
-`RecursiveCheckpointAdjoint`). The rates are least-squares slopes of the log envelope
-over the same window rule as `fit_decay_rate`, the window chosen on stop-gradient values
-(only the fitted values carry gradients); `lambda` comes from `eigvals` of the
-closed-loop matrix.
+unconstrained `u` by `lo + (hi - lo) sigmoid(u)`, with optax Adam on a smooth surrogate.
+Each start and its forward finite-difference neighbours (one per searched coordinate,
+`FD_STEP` apart in `u`) are solved together as one chunk of Monte Carlo samples, by the
+Monte Carlo's compiled lane solve (the same measurement, no second program). The rates
+are least-squares slopes of the log envelope over the same window rule as
+`fit_decay_rate`, the window chosen on the start's own series and kept for its
+neighbours (so the gradient is that of the fitted values, as a derivative through the
+simulation with the window held fixed would be); `lambda` comes from the characteristic
+polynomial, as in the Monte Carlo.
 
 - `objective="rate"`: minimise the `|l|` rate (the convergence time of the loop is its
   inverse; the identifier's own convergence time is a threshold crossing, piecewise
@@ -19,9 +23,12 @@ closed-loop matrix.
   band, `int sigmoid((|omega_hat - w0| / w0 - band) / (band / 4)) dt`.
 
 All objectives keep `lambda >= 0.02` by a penalty (outside the Hurwitz set Prop. 2 says
-nothing). The starts run vmapped in one program sharded over the CPU devices; the best
-point found is then checked by a direct simulation measured exactly like a Monte Carlo
-sample.
+nothing). The best point found is then checked by a direct simulation measured exactly
+like a Monte Carlo sample.
+
+Reverse mode through `diffrax` (the earlier design) cost about 0.15 s per start and
+step here and compiled for 16-24 s; the finite differences on the lane solve cost a
+chunk of samples per step and no compilation of their own.
 """
 
 from __future__ import annotations
@@ -34,14 +41,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Bool, Float, Int
 
 from .._fit.engine import adam_update
-from .._frequency import closed_loop_matrix
 from .._interfaces import AbstractIdentifier
 from .._model import TrackingModel
-from .._simulate import DEFAULT_THETA0, simulate
+from .._simulate import DEFAULT_THETA0
 from .._stimulus import TWO_PI, Sine
 from .._sweep.runge_kutta import SweepStatus
 from .._validation import check_int, check_positive
@@ -56,9 +61,7 @@ from .monte_carlo import (
     check_templates,
     complete_sample,
     floquet_rate_or_nan,
-    make_solver,
     sample_modules,
-    series_of_trajectory,
 )
 from .monte_carlo_result import fit_decay_rate
 
@@ -114,11 +117,10 @@ def default_point(
     return point
 
 
-def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1e3, min_points=20):
-    """`fit_decay_rate`'s rate for a decaying `v`, in JAX: the window is chosen on
-    stop-gradient values, the slope is differentiable in `v`."""
-    env = jax.lax.cummax(v, reverse=True)
-    e0 = jax.lax.stop_gradient(env)
+def decay_window(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1e3, min_points=20):
+    """`fit_decay_rate`'s window of a decaying `v`, in JAX: a 0/1 weight per sample (on
+    stop-gradient values, so a slope over it is differentiable in `v`)."""
+    e0 = jax.lax.stop_gradient(jax.lax.cummax(v, reverse=True))
     vs = jax.lax.stop_gradient(v)
     idx = jnp.arange(v.shape[0])
     below = e0 <= start_fraction * jnp.max(vs)
@@ -132,82 +134,108 @@ def window_rate(t, v, floor, *, start_fraction=1e-2, min_window=10.0, min_drop=1
         & ((t[last] - t[i0] >= min_window) | (e0[i0] >= min_drop * e0[last]))
     )
     w = jnp.where(clean, (idx >= i0) & (idx < i1), (t >= 0.5 * t[-1]) & (vs > floor))
-    w = w.astype(v.dtype)
+    return w.astype(v.dtype)
+
+
+def window_slope(t, v, w):
+    """Minus the least-squares slope of `log` of `v`'s envelope over the weights `w`."""
+    env = jax.lax.cummax(v, reverse=True)
     y = jnp.log(jnp.where(w > 0, env, 1.0))
     tm = jnp.sum(w * t) / jnp.sum(w)
     ym = jnp.sum(w * y) / jnp.sum(w)
     return -jnp.sum(w * (t - tm) * (y - ym)) / jnp.sum(w * (t - tm) ** 2)
 
 
+def window_rate(t, v, floor, **window):
+    """`fit_decay_rate`'s rate for a decaying `v`, in JAX (`decay_window`, `window_slope`)."""
+    return window_slope(t, v, decay_window(t, v, floor, **window))
+
+
 OBJECTIVES = ("rate", "ratio", "convergence_time")
+# Finite-difference step of the search's gradient, in the unconstrained coordinates
+# (the box coordinate moves by at most a quarter of this times its range).
+FD_STEP = 1e-4
 
 
-def _loss_one(c, objective, templates, ts, t1, rtol, atol, max_steps, floor, band):
-    """The surrogate of objective number `objective` (an index into `OBJECTIVES`, traced:
-    one compiled program serves every objective; `lax.switch` evaluates and
-    differentiates only the chosen one, so another's NaN cannot leak into its gradient)."""
-    s = complete_sample(c)
-    loop, ident, stim = sample_modules(s, model=templates[0], identifier=templates[1])
-    w0 = TWO_PI * s["freq_hz"]
-    traj = simulate(
-        loop,
-        ident,
-        stim,
-        t1=t1,
-        ts=ts,
-        theta0=s["theta0"],
-        r_hat0=s["r_hat0"],
-        rtol=rtol,
-        atol=atol,
-        max_steps=max_steps,
-        solver=make_solver(),
-    )
-    sig = series_of_trajectory(traj, stim)
-    lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(loop, w0)).real)
-    # Outside the Hurwitz region Prop. 2 says nothing (and |l| grows): keep lambda > 0.02.
-    penalty = 100.0 * jax.nn.relu(0.02 - lam)
+@functools.partial(jax.jit, static_argnames="objective")
+def _surrogates(ts, l_norm, id_err, omega_hat, lam, w0, floor, band, *, objective):
+    """The surrogate of every point `[start, j]` (`j = 0` the start itself, `j > 0` its
+    finite-difference neighbours) from its series `[start, j, sample]`: the `|l|` and
+    identifier-error rates over the start's own windows, so a neighbour differs from it
+    by the change of the series alone, as a derivative through the simulation would."""
 
-    def rate():
-        return window_rate(ts, sig["l_norm"], floor) + penalty
-
-    def ratio():
-        nu = window_rate(ts, sig["id_err"], floor * (1.0 + w0**2))
-        return window_rate(ts, sig["l_norm"], floor) / jnp.minimum(lam, nu) + penalty
-
-    def convergence_time():
-        rel = jnp.abs(traj.omega_hat - w0) / w0
+    def one(l_n, e, om, lam, w0):
+        penalty = 100.0 * jax.nn.relu(0.02 - lam)
+        w_l = decay_window(ts, l_n[0], floor)
+        rate = jax.vmap(window_slope, (None, 0, None))(ts, l_n, w_l)
+        if objective == "rate":
+            return rate + penalty
+        if objective == "ratio":
+            w_e = decay_window(ts, e[0], floor * (1.0 + w0[0] ** 2))
+            nu = jax.vmap(window_slope, (None, 0, None))(ts, e, w_e)
+            return rate / jnp.minimum(lam, nu) + penalty
+        rel = jnp.abs(om - w0[:, None]) / w0[:, None]
         outside = jax.nn.sigmoid((rel - band) / (0.25 * band))
-        return -jnp.sum(0.5 * (outside[1:] + outside[:-1]) * jnp.diff(ts))
+        return -jnp.sum(0.5 * (outside[:, 1:] + outside[:, :-1]) * jnp.diff(ts), axis=1)
 
-    return jax.lax.switch(objective, (rate, ratio, convergence_time))
+    return jax.vmap(one)(l_norm, id_err, omega_hat, lam, w0)
 
 
-@functools.cache
-def _grad_program(devices, names, t1, num_ts, rtol, atol, max_steps, floor, band):
-    ts = jnp.linspace(0.0, t1, num_ts)
+def _evaluator(names, lo, hi, bases, objective, templates, settings, devices, chunk_size):
+    """`evaluate(u) -> (surrogate, gradient)` of every start (rows of `u`): each start and
+    its `len(names)` forward neighbours solved as one batch of Monte Carlo samples (the
+    Monte Carlo's compiled chunk program, its measurement)."""
+    t1, sample_hz = settings["t1"], settings["sample_hz"]
+    ts = np.linspace(0.0, t1, int(round(sample_hz * t1)) + 1)
+    program = _chunk_program(devices, float(settings["rtol"]), float(settings["atol"]))
+    sample = functools.partial(sample_modules, model=templates[0], identifier=templates[1])
+    size = -(-chunk_size // len(devices)) * len(devices)
+    n_dim = len(names)
+    shifts = np.concatenate([np.zeros((1, n_dim)), FD_STEP * np.eye(n_dim)])
 
-    def loss(u, lo, hi, fixed, objective, templates):
-        c = dict(fixed)
-        c.update({k: lo[i] + (hi[i] - lo[i]) * jax.nn.sigmoid(u[i]) for i, k in enumerate(names)})
-        return _loss_one(c, objective, templates, ts, t1, rtol, atol, max_steps, floor, band)
+    def evaluate(u):
+        u = np.asarray(u, dtype=float)
+        n_starts = u.shape[0]
+        frac = 1.0 / (1.0 + np.exp(-(u[:, None, :] + shifts[None])))  # (S, D + 1, D)
+        coords = {k: np.repeat([b[k] for b in bases], n_dim + 1) for k in bases[0]}
+        for i, k in enumerate(names):
+            coords[k] = (float(lo[i]) + (float(hi[i]) - float(lo[i])) * frac[..., i]).reshape(-1)
+        full = complete_sample({k: jnp.asarray(v) for k, v in coords.items()})
+        full = {k: np.asarray(v) for k, v in full.items()}
+        model_b, _, _ = sample(full)
+        w0 = TWO_PI * full["freq_hz"]
+        lam = -np.asarray(spectral_abscissa_batched(model_b, w0))
+        parts = [
+            _simulate_chunk(
+                full,
+                idx,
+                program=program,
+                size=size,
+                sample=sample,
+                ts=ts,
+                segment=ts.size - 1,
+                max_steps=settings["max_steps"],
+            )
+            for idx in np.array_split(np.arange(w0.size), -(-w0.size // size))
+        ]
+        series = {
+            k: np.concatenate([p[k] for p in parts]) for k in ("l_norm", "id_err", "omega_hat")
+        }
+        shape = (n_starts, n_dim + 1)
+        values = np.asarray(
+            _surrogates(
+                ts,
+                *(series[k].reshape(shape + (-1,)) for k in ("l_norm", "id_err", "omega_hat")),
+                lam.reshape(shape),
+                w0.reshape(shape),
+                settings["floor"],
+                settings["band"],
+                objective=objective,
+            )
+        )
+        return values[:, 0], (values[:, 1:] - values[:, :1]) / FD_STEP
 
-    def batch(u, lo, hi, fixed, objective, templates):
-        grad = jax.vmap(jax.value_and_grad(loss), in_axes=(0, None, None, 0, None, None))
-        return grad(u, lo, hi, fixed, objective, templates)
-
-    compiled = jax.jit(batch)
-    lanes = NamedSharding(Mesh(np.array(devices), ("lanes",)), PartitionSpec("lanes"))
-
-    def run(u, lo, hi, fixed, objective, templates):
-        # One program over all devices, the starts sharded along its batch axis (XLA
-        # partitions it): one compilation instead of one per device (shard_map does not
-        # compose with diffrax's checkpointed backward loop here).
-        u, fixed = jax.device_put((u, fixed), lanes)
-        index = np.int32(OBJECTIVES.index(objective))
-        out = compiled(u, lo, hi, fixed, index, templates)
-        return tuple(np.asarray(o) for o in out)
-
-    return run
+    return evaluate
 
 
 def worst_case_search(
@@ -231,11 +259,13 @@ def worst_case_search(
     patience: int | None = None,
     min_improvement: float = 1e-3,
     callback=None,
+    chunk_size: int = 64,
     model: TrackingModel | None = None,
     identifier: AbstractIdentifier | None = None,
 ) -> WorstCaseResult:
-    """Adam through the simulation from seeded points of the box, then the best point
-    found checked by a direct simulation.
+    """Adam on the Monte Carlo's measurement from seeded points of the box (gradients by
+    forward finite differences through the simulation, windows held fixed), then the
+    best point found checked by a direct simulation.
 
     **Arguments:**
 
@@ -254,7 +284,10 @@ def worst_case_search(
     - `steps`, `learning_rate`: Adam steps and step size (unconstrained coordinates).
     - `t1`, `sample_hz`, `rtol`, `atol`, `max_steps`, `floor`, `band`: the simulation
       and measurement settings, as in `monte_carlo_stability`.
-    - `devices`: devices to spread the starts over (default: all local devices).
+    - `devices`, `chunk_size`: the solves' devices (default: all local devices) and
+      samples per compiled call, as in `monte_carlo_stability` (with the same values the
+      search reuses its compiled program). Each Adam step solves every start and its
+      `len(names)` finite-difference neighbours, in chunks of `chunk_size`.
     - `patience`, `min_improvement`: stop early once no start has lowered its best
       surrogate by more than the fraction `min_improvement` for `patience` steps in a
       row (`None`: always run `steps` steps). `history` then holds the steps run.
@@ -295,6 +328,7 @@ def worst_case_search(
     ):
         check_positive(name, v)
     check_int("max_steps", max_steps, 1)
+    check_int("chunk_size", chunk_size, 1)
     if init is not None and (isinstance(init, (str, dict)) or len(init) == 0):
         raise ValueError("init must be a non-empty list of coordinate dicts (or None)")
     if patience is not None:
@@ -306,11 +340,7 @@ def worst_case_search(
     hi = jnp.array([box[k][1] for k in names])
     base = default_point(*templates, ranges)
     points = _starting_points(names, box, starts, init, base, key=key)
-    n_starts = len(points)
     devices = check_devices(devices)
-    size = -(-n_starts // len(devices)) * len(devices)
-    points += [points[-1]] * (size - n_starts)
-    fixed = {k: jnp.asarray([p[k] for p in points]) for k in base}
     frac = np.array(
         [[(p[k] - box[k][0]) / (box[k][1] - box[k][0]) for k in names] for p in points]
     ).clip(0.02, 0.98)
@@ -324,24 +354,15 @@ def worst_case_search(
         floor=floor,
         band=band,
     )
-    program = _grad_program(
-        devices,
-        names,
-        float(t1),
-        int(round(sample_hz * t1)) + 1,
-        float(rtol),
-        float(atol),
-        int(max_steps),
-        float(floor),
-        float(band),
+    evaluate = _evaluator(
+        names, lo, hi, points, objective, templates, settings, devices, chunk_size
     )
-    program = functools.partial(program, objective=objective, templates=templates)
     stop = (patience, float(min_improvement))
-    best = _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, stop, callback)
+    best = _adam(evaluate, u, steps, learning_rate, stop, callback)
     # The check measures as the Monte Carlo does (its step budget, its compiled program).
     check: dict[str, Any] = {k: settings[k] for k in ("t1", "sample_hz", "rtol", "atol", "floor")}
-    check.update(model=templates[0], identifier=templates[1])
-    return _result(names, lo, hi, points[:n_starts], *best, objective, check, devices)
+    check.update(model=templates[0], identifier=templates[1], chunk_size=chunk_size)
+    return _result(names, lo, hi, points, *best, objective, check, devices)
 
 
 def _starting_points(names, box, starts, init, base, *, key) -> list[dict]:
@@ -362,9 +383,10 @@ def _starting_points(names, box, starts, init, base, *, key) -> list[dict]:
     ]
 
 
-def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, stop, callback=None):
-    """Adam on all starts at once (elementwise, so each start has its own optimiser),
-    stopped early when `stop = (patience, min_improvement)` says it has converged."""
+def _adam(evaluate, u, steps, learning_rate, stop, callback=None):
+    """Adam on all starts at once (elementwise, so each start has its own optimiser) with
+    `evaluate(u) -> (surrogate, gradient)` per start, stopped early when `stop =
+    (patience, min_improvement)` says it has converged."""
     patience, min_improvement = stop
     stalled = 0
     opt = optax.adam(learning_rate)
@@ -373,24 +395,22 @@ def _adam(program, u, lo, hi, fixed, steps, learning_rate, n_starts, stop, callb
     history, best_loss, best_u = [], np.full(size, np.inf), np.asarray(u)
     best_step = np.zeros(size, int)
     for step in range(steps + 1):
-        loss, grad = program(u, lo, hi, fixed)
-        history.append(loss[:n_starts].tolist())
+        loss, grad = evaluate(u)
+        history.append(loss.tolist())
         better = np.isfinite(loss) & (loss < best_loss)
         # Relative to |best|: the surrogates are rates and ratios of order 0.01-1.
-        gained = better[:n_starts] & (
-            best_loss[:n_starts] - loss[:n_starts] > min_improvement * np.abs(loss[:n_starts])
-        )
+        gained = better & (best_loss - loss > min_improvement * np.abs(loss))
         stalled = 0 if (gained.any() or step == 0) else stalled + 1
         best_loss = np.where(better, loss, best_loss)
         best_u = np.where(better[:, None], np.asarray(u), best_u)
         best_step = np.where(better, step, best_step)
         if callback is not None:
-            callback(step, steps, float(np.min(best_loss[:n_starts])))
+            callback(step, steps, float(np.min(best_loss)))
         if patience is not None and stalled >= patience:
             break
         if step < steps:
             u, state = adam_update(opt, u, state, grad)
-    return best_u[:n_starts], best_loss[:n_starts], best_step[:n_starts], history
+    return best_u, best_loss, best_step, history
 
 
 def _point(names, lo, hi, u, base) -> dict:
@@ -487,13 +507,21 @@ def check_point(
     lam = -float(spectral_abscissa_batched(loop, w0))
     nan = float("nan")
     rows, status, last, measured = [], SweepStatus.OK, None, None
+    program = _chunk_program(devices, float(rtol), float(atol))
     for k in range(extensions + 1):
         duration = t1 * extend**k
-        num_ts = int(round(sample_hz * duration)) + 1
-        ts = np.linspace(0.0, duration, num_ts)
+        ts = np.linspace(0.0, duration, int(round(sample_hz * duration)) + 1)
         steps = int(max_steps * extend**k)  # the step count grows with the duration
-        program = _chunk_program(devices, float(duration), num_ts, float(rtol), float(atol), steps)
-        sig = _simulate_chunk(s, np.zeros(1, int), program, size, sample)
+        sig = _simulate_chunk(
+            s,
+            np.zeros(1, int),
+            program=program,
+            size=size,
+            sample=sample,
+            ts=ts,
+            segment=int(round(sample_hz * t1)),
+            max_steps=steps,
+        )
         if not bool(sig["success"][0]):  # out of steps: flag it, keep the shorter horizons
             status = SweepStatus.MAX_STEPS
         elif not (np.all(np.isfinite(sig["l_norm"])) and np.all(np.isfinite(sig["id_err"]))):

@@ -184,7 +184,9 @@ def _hairer(field, y0: Lanes, k0: Lanes, on, order: int, rtol, atol, span, n: in
 
 
 class LaneResult(eqx.Module):
-    """What `integrate` returns: final state, observer state and per-lane statistics."""
+    """What `integrate` returns: final state, observer state and per-lane statistics;
+    `h`, `k` (the step to continue with and the FSAL stage at `y`) for continuing the
+    solve (`integrate(..., h0=h, k0=k)`; `None` from an engine that does not keep them)."""
 
     y: Lanes
     observed: Any
@@ -192,6 +194,8 @@ class LaneResult(eqx.Module):
     status: Int[Array, " N"]
     num_steps: Int[Array, " N"]
     num_rejected: Int[Array, " N"]
+    h: Float[Array, " N"] | None = None
+    k: Lanes | None = None
 
     @property
     def success(self) -> Bool[Array, " N"]:
@@ -224,12 +228,14 @@ def integrate(
     rtol: float | Array = 1e-8,
     atol: float | Array = 1e-10,
     dt: float | Array | None = None,
-    max_steps: int = 100_000,
+    max_steps: int | Int[Array, " N"] = 100_000,
     observe: Callable[[Array, Lanes, Any], Any] | None = None,
     observed0: Any = None,
     bound: Float[Array, " N"] | None = None,
     bound_states: int | None = None,
     quadratures: Quadratures | None = None,
+    h0: Float[Array, " N"] | None = None,
+    k0: Lanes | None = None,
 ) -> LaneResult:
     """Integrate the autonomous lane-wise ODE `dy/dt = f(y, args)` from `t0` to `t1`.
 
@@ -249,6 +255,9 @@ def integrate(
       status `DIVERGED` (one max over the state per step: cheap next to the stages).
     - `quadratures`: optional `Quadratures`, integrals appended to the state from a
       per-lane start time on (in the same loop, so one compiled step serves both).
+    - `h0`, `k0`: the first step and `f(y0)` of a solve continued from an earlier
+      `LaneResult` (its `h`, `k`); default: Hairer's starting step and `f(y0)`.
+      `max_steps` may then be per lane (the budget left).
 
     **Returns:**
 
@@ -278,13 +287,14 @@ def integrate(
         # or nothing.
         t_switch = jnp.clip(quadratures.start, t0, t1)
         on0 = t0 >= t_switch
-    k0 = field(y, on0)
+    k0 = field(y, on0) if k0 is None else k0
     n_all = len(y)
-    h0 = (
-        _hairer(field, y, k0, on0, tab.error_order, rtol, atol, span, n)
-        if adaptive
-        else jnp.full_like(span, dt)
-    )
+    if h0 is None:
+        h0 = (
+            _hairer(field, y, k0, on0, tab.error_order, rtol, atol, span, n)
+            if adaptive
+            else jnp.full_like(span, dt)
+        )
     zero = jnp.zeros(span.shape, jnp.int32)
     start = jnp.where(span > 0, _RUNNING, int(SweepStatus.OK)).astype(jnp.int32)
     n_bound = n if bound_states is None else bound_states
@@ -348,12 +358,97 @@ def integrate(
             # the controller had chosen before shortening it.
             landed = step & last & ~on
             h_next = jnp.where(landed, jnp.maximum(h_next, h), h_next)
+        if adaptive:
+            # Likewise at `t1`, for a solve continued from there (`h0=`); the step after
+            # a lane's end is used for nothing else.
+            h_next = jnp.where(step & last & (target >= t1), jnp.maximum(h_next, h), h_next)
         h = jnp.where(active, h_next, h)
         return t, h, y, k, status, nsteps, nrej + (active & ~accept).astype(jnp.int32), obs
 
     init = (t0, h0, y, k0, start, zero, zero, observed0)
-    t, _, y, _, status, nsteps, nrej, obs = jax.lax.while_loop(cond, body, init)
-    return LaneResult(y, obs, t, status, nsteps, nrej)
+    t, h, y, k, status, nsteps, nrej, obs = jax.lax.while_loop(cond, body, init)
+    return LaneResult(y, obs, t, status, nsteps, nrej, h, k)
+
+
+def start_lanes(
+    f: Callable[[Lanes, Any], Lanes],
+    y0: Lanes,
+    args: Any,
+    t0: Float[Array, " N"],
+    span: Float[Array, " N"],
+    *,
+    method: str,
+    rtol: float | Array,
+    atol: float | Array,
+) -> LaneResult:
+    """The state of a solve about to start at `t0` (no step taken): `f(y0)` and Hairer's
+    starting step (capped at `span`), for `integrate_sampled`."""
+    y0 = tuple(jnp.broadcast_to(v, t0.shape) for v in y0)
+    k0 = tuple(f(y0, args))
+    h0 = initial_step(f, y0, k0, args, tableau_of(method).error_order, rtol, atol, span)
+    zero = jnp.zeros(t0.shape, jnp.int32)
+    return LaneResult(y0, None, t0, zero + int(SweepStatus.OK), zero, zero, h0, k0)
+
+
+def integrate_sampled(
+    f: Callable[[Lanes, Any], Lanes],
+    start: LaneResult,
+    args: Any,
+    ts: Float[Array, " K"],
+    *,
+    method: str,
+    rtol: float | Array,
+    atol: float | Array,
+    max_steps: int | Array,
+) -> tuple[Lanes, LaneResult]:
+    """Continue the solve `start` (from `start_lanes` or an earlier call) through the
+    times `ts` (shared by the lanes, after `start.t`), every lane landing a step on every
+    `ts[k]`, so the states there are the solution's own, not interpolated.
+
+    One `integrate` per interval, each continued from the last (step size, FSAL stage,
+    the step budget `max_steps` less the steps taken), so the step control is that of a
+    single solve whose steps are shortened to land on the samples. A lane that fails
+    (`NONFINITE`, `MAX_STEPS`) stops there: its later samples repeat its last state and
+    its status says why. An interval of length 0 (e.g. `ts` padded by repeating its
+    last time) takes no step.
+
+    **Returns:**
+
+    `(samples, end)`: the state at every `ts[k]`, one `(K, N)` array per component, and
+    the solve's state at `ts[-1]` (`num_steps`, `num_rejected` counted from the start).
+    """
+
+    def segment(c: LaneResult, t_next):
+        failed = c.status != int(SweepStatus.OK)
+        # A failed lane is given an empty interval: it stays where it stopped.
+        res = integrate(
+            f,
+            c.y,
+            args,
+            c.t,
+            jnp.where(failed, c.t, t_next),
+            method=method,
+            rtol=rtol,
+            atol=atol,
+            max_steps=max_steps - c.num_steps,
+            h0=c.h,
+            k0=c.k,
+        )
+        # A lane given an empty interval keeps its step size (`integrate` leaves it).
+        end = LaneResult(
+            res.y,
+            None,
+            res.t,
+            jnp.where(failed, c.status, res.status),
+            c.num_steps + res.num_steps,
+            c.num_rejected + res.num_rejected,
+            res.h,
+            res.k,
+        )
+        return end, res.y
+
+    end, samples = jax.lax.scan(segment, start, ts)
+    return samples, end
 
 
 def as_lanes(y: Float[Array, "N n"]) -> Lanes:
