@@ -70,13 +70,11 @@ def _map_section(out: pathlib.Path, size: int, seed: int = 0) -> dict:
     log("  stability maps: first call (compiles) ...")
     smap = jax.block_until_ready(stability_map(freq_hz=freq_hz, k4=k4, zeta=zeta).abscissa)
     first = time.perf_counter() - t
-    log(f"  stability maps: compiled and ran in {first:.1f} s; 3 timed runs ...")
-    warm = []
-    for _ in range(3):
-        t = time.perf_counter()
-        smap = stability_map(freq_hz=freq_hz, k4=k4, zeta=zeta)
-        jax.block_until_ready(smap.abscissa)
-        warm.append(time.perf_counter() - t)
+    log(f"  stability maps: compiled and ran in {first:.1f} s; a timed run ...")
+    t = time.perf_counter()
+    smap = stability_map(freq_hz=freq_hz, k4=k4, zeta=zeta)
+    jax.block_until_ready(smap.abscissa)
+    warm = time.perf_counter() - t
     # The reference: LAPACK (numpy's eigvals of each closed-loop matrix, independent of
     # the polynomial path) on a uniform random subsample of the grid's points: the
     # roots path's error shows on any few thousand of them, and LAPACK over all of the
@@ -89,7 +87,8 @@ def _map_section(out: pathlib.Path, size: int, seed: int = 0) -> dict:
     t = time.perf_counter()
     i_f, i_k, i_z = np.unravel_index(picks, a.shape)
     model = TrackingModel(k4=k4[i_k], zeta=zeta[i_z])
-    mats = np.asarray(closed_loop_matrix(model, 2.0 * np.pi * freq_hz[i_f]))
+    # One compiled program, not one per operation of the matrix's assembly.
+    mats = np.asarray(jax.jit(closed_loop_matrix)(model, 2.0 * np.pi * freq_hz[i_f]))
     ref = np.max(np.linalg.eigvals(mats).real, axis=-1)
     lapack = time.perf_counter() - t
     diff = np.abs(a.reshape(-1)[picks] - ref)
@@ -107,7 +106,7 @@ def _map_section(out: pathlib.Path, size: int, seed: int = 0) -> dict:
         "shape": list(a.shape),
         "matrices": int(a.size),
         "first_call_s": round(first, 3),
-        "warm_s": round(min(warm), 3),
+        "warm_s": round(warm, 3),
         "lapack_eigvals_s": round(lapack, 3),
         "lapack_reference_points": int(picks.size),
         "max_abs_diff_vs_eigvals": float(diff.max()),

@@ -18,6 +18,7 @@ import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, PartitionSpec
 
 from .._batching import batch_shape, broadcast_module
 from .._identifier import AdaptiveIdentifier
@@ -69,8 +70,14 @@ def _floquet_one(ident, stim, pieces, rtol, atol):
 
 
 @functools.cache
-def _floquet_program(pieces: int, rtol: float, atol: float):
-    return jax.jit(jax.vmap(lambda i, s: _floquet_one(i, s, pieces, rtol, atol)))
+def _floquet_program(pieces: int, rtol: float, atol: float, devices: tuple):
+    batch = jax.vmap(lambda i, s: _floquet_one(i, s, pieces, rtol, atol))
+    if len(devices) == 1 or _BLOCK % len(devices):
+        return jax.jit(batch)
+    # Each device solves its share of the block (no collectives).
+    spec = PartitionSpec("lanes")
+    mesh = Mesh(np.array(devices), ("lanes",))
+    return jax.jit(jax.shard_map(batch, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
 
 
 def identifier_floquet_rate(
@@ -112,7 +119,8 @@ def identifier_floquet_rate(
         )
         for m in (identifier, stimulus)
     ]
-    program, size = _floquet_program(pieces, rtol, atol), flat[0].gamma.shape[0]
+    devices = tuple(jax.local_devices())
+    program, size = _floquet_program(pieces, rtol, atol, devices), flat[0].gamma.shape[0]
     parts = []
     # Fixed blocks (the last padded by repeating a sample): one compiled program serves a
     # single point, a study of four and a Monte Carlo run of any size alike.
