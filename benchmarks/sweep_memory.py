@@ -1,7 +1,7 @@
 """Peak memory and time of large sweeps that keep nothing in memory (issue 13).
 
     python benchmarks/sweep_memory.py [--sizes 10000,100000,1000000] [--t1 30]
-        [--chunk-size 4096] [--collect] [--json]
+        [--chunk-size 4096] [--collect] [--engine xla|native] [--json]
 
 Each size runs in its own subprocess (so each peak is its own): `jf.sweep` of N
 single-sine trajectories (the paper's model and identifier, frequencies spread over
@@ -26,7 +26,7 @@ import tempfile
 import time
 
 
-def worker(n: int, t1: float, chunk_size: int, collect: bool) -> dict:
+def worker(n: int, t1: float, chunk_size: int, collect: bool, engine: str) -> dict:
     import jax
     import numpy as np
 
@@ -47,6 +47,7 @@ def worker(n: int, t1: float, chunk_size: int, collect: bool) -> dict:
             collect=collect,
             chunk_size=chunk_size,
             progress=False,
+            engine=engine,
         )
         if collect:
             jax.block_until_ready(result.x_final)
@@ -59,6 +60,7 @@ def worker(n: int, t1: float, chunk_size: int, collect: bool) -> dict:
         return {
             "n": n,
             "collect": collect,
+            "engine": engine,
             "wall_s": wall,
             "trajectories_per_s": n / wall,
             "peak_rss_mib": peak / 1024,
@@ -85,16 +87,18 @@ def main(argv=None) -> dict:
     p.add_argument("--t1", type=float, default=30.0)
     p.add_argument("--chunk-size", type=int, default=4096)
     p.add_argument("--collect", action="store_true", help="collect in memory instead")
+    p.add_argument("--engine", choices=("xla", "native"), default="xla", help="jf.sweep's engine")
     p.add_argument("--json", action="store_true")
     p.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker is not None:
-        print(json.dumps(worker(args.worker, args.t1, args.chunk_size, args.collect)))
+        print(json.dumps(worker(args.worker, args.t1, args.chunk_size, args.collect, args.engine)))
         return {}
     rows = []
     for n in (int(v) for v in args.sizes.split(",")):
         cmd = [sys.executable, __file__, "--worker", str(n), "--t1", str(args.t1)]
-        cmd += ["--chunk-size", str(args.chunk_size)] + (["--collect"] if args.collect else [])
+        cmd += ["--chunk-size", str(args.chunk_size), "--engine", args.engine]
+        cmd += ["--collect"] if args.collect else []
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode:
             sys.exit(f"N = {n} failed:\n{done.stderr}")
@@ -104,13 +108,22 @@ def main(argv=None) -> dict:
         b["rss_growth_bytes_per_trajectory"] = (
             (b["peak_rss_mib"] - a["peak_rss_mib"]) * 2**20 / (b["n"] - a["n"])
         )
-    result = {"machine": machine_info(), "t1": args.t1, "chunk_size": args.chunk_size, "rows": rows}
+    result = {
+        "machine": machine_info(),
+        "t1": args.t1,
+        "chunk_size": args.chunk_size,
+        "engine": args.engine,
+        "rows": rows,
+    }
     if args.json:
         print(json.dumps(result, indent=1))
         return result
     m = result["machine"]
     print(f"machine: {m['platform']}, {m['cpu_count']} CPUs; jax {m['versions']['jax']}")
-    print(f"sweep, t1 = {args.t1} s, chunk {args.chunk_size}, collect={args.collect}")
+    print(
+        f"sweep, t1 = {args.t1} s, chunk {args.chunk_size}, collect={args.collect}, "
+        f"engine={args.engine}"
+    )
     print("| N | wall (s) | traj/s | peak RSS (MiB) | growth (B/traj) | disk (MiB) | OK |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:

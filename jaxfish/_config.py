@@ -9,6 +9,7 @@ command line calls it for its own process); the same settings can be made by han
 from __future__ import annotations
 
 import os
+import warnings
 
 import jax
 import numpy as np
@@ -65,6 +66,24 @@ def configure(
     jax.config.update("jax_enable_x64", x64)
     if xla_cpu_tuning:
         os.environ["XLA_FLAGS"] = tuned_xla_flags(os.environ.get("XLA_FLAGS", ""))
+
+
+# The flags when jaxfish was imported (the backend usually starts later, with them).
+_FLAGS_AT_IMPORT = os.environ.get("XLA_FLAGS", "")
+
+
+def warn_untuned(what: str) -> None:
+    """A `RuntimeWarning` if XLA's CPU multi-output fusion is off in this process: `what`
+    (a lane solve that lands on many sample times) runs one to two orders of magnitude
+    slower without it."""
+    if _FUSION not in os.environ.get("XLA_FLAGS", "") + _FLAGS_AT_IMPORT:
+        warnings.warn(
+            f"{what} runs 100x slower or more without XLA's CPU multi-output fusion: call "
+            "jaxfish.configure() (its default xla_cpu_tuning=True) before any JAX "
+            "computation, or add --xla_backend_extra_options=" + _FUSION + " to XLA_FLAGS",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 def tuned_xla_flags(flags: str) -> str:

@@ -1,5 +1,6 @@
 """The same sweep SPMD over two processes (jax.distributed, gloo on 127.0.0.1)."""
 
+import os
 import socket
 import subprocess
 import sys
@@ -8,6 +9,7 @@ import textwrap
 import jax
 import numpy as np
 import pandas as pd
+from conftest import BACKEND_XLA_FLAGS
 
 import jaxfish as jf
 
@@ -44,7 +46,10 @@ def _free_port() -> int:
 def test_two_processes_match_one_process(tmp_path):
     port = str(_free_port())
     procs = [
-        subprocess.Popen([sys.executable, "-c", _WORKER, str(i), port, str(tmp_path)])
+        subprocess.Popen(
+            [sys.executable, "-c", _WORKER, str(i), port, str(tmp_path)],
+            env=dict(os.environ, XLA_FLAGS=BACKEND_XLA_FLAGS),  # this process's XLA flags
+        )
         for i in range(2)
     ]
     for p in procs:

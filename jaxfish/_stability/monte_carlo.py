@@ -30,6 +30,7 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from .._batching import broadcast_module, require_single
+from .._config import warn_untuned
 from .._identifier import AdaptiveIdentifier, safe_sqrt
 from .._interfaces import AbstractIdentifier
 from .._model import TrackingModel
@@ -503,7 +504,9 @@ def monte_carlo_stability(
       gets the same rule, whether it passes or not.
     - `rtol`, `atol`, `max_steps`: solver settings (tight: the rates are fitted down to
       `floor`, and the identifier error's own floor is about `1e-13 (1 + w0^2)`).
-    - `chunk_size`: samples per compiled call (sharded over `devices`).
+    - `chunk_size`: samples per compiled call (sharded over `devices`). The lane solve
+      needs XLA's CPU multi-output fusion (`jf.configure()` turns it on): without it, it
+      runs 100x slower or more, and a `RuntimeWarning` says so.
     - `floor`, `start_fraction`: the fit-window rule of `fit_decay_rate` (the identifier
       error's floor is scaled by `1 + w0^2`, since `theta ~ -w0^2` carries that error).
     - `threshold`: a sample meets Prop. 2 if its `|l|` rate >= `threshold min(lambda, nu)`.
@@ -542,6 +545,7 @@ def monte_carlo_stability(
     check_int("max_steps", max_steps, 1)
     if not isinstance(progress, bool):
         raise TypeError(f"progress must be a bool, got {progress!r}")
+    warn_untuned("monte_carlo_stability")
     devices = check_devices(devices)
     box = check_ranges(ranges)
     template = check_templates(model, identifier, box)

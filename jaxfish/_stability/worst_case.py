@@ -43,6 +43,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Bool, Float, Int
 
+from .._config import warn_untuned
 from .._fit.engine import adam_update
 from .._interfaces import AbstractIdentifier
 from .._model import TrackingModel
@@ -329,6 +330,7 @@ def worst_case_search(
         check_positive(name, v)
     check_int("max_steps", max_steps, 1)
     check_int("chunk_size", chunk_size, 1)
+    warn_untuned("worst_case_search")
     if init is not None and (isinstance(init, (str, dict)) or len(init) == 0):
         raise ValueError("init must be a non-empty list of coordinate dicts (or None)")
     if patience is not None:
