@@ -225,7 +225,12 @@ def test_fallbacks_warn_and_run_xla(monkeypatch):
             engine="native",
             **kw,
         )
-    b = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, method="rk4", dt=0.01, **kw)
+    # The fallback keeps the native engine's one device (one device compiles without the
+    # SPMD partitioner, which rounds some lanes differently under XLA's CPU tuning).
+    one = dict(devices=jax.devices()[:1])
+    b = jf.sweep(
+        jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, method="rk4", dt=0.01, **kw, **one
+    )
     np.testing.assert_array_equal(np.asarray(a.x_final), np.asarray(b.x_final))
     monkeypatch.setattr(build, "_cache", {})
     monkeypatch.setenv("CC", "/nonexistent/cc")
@@ -238,5 +243,5 @@ def test_fallbacks_warn_and_run_xla(monkeypatch):
             engine="native",
             **kw,
         )
-    d = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, max_steps=12345, **kw)
+    d = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, max_steps=12345, **kw, **one)
     np.testing.assert_array_equal(np.asarray(c.x_final), np.asarray(d.x_final))

@@ -436,8 +436,12 @@ def _simulate_chunk(s, idx, *, program, size, sample, ts, segment, max_steps):
         padded = np.concatenate([times, np.full(segment - times.size, times[-1])])
         state, sig = advance(model, ident, stim, state, jnp.asarray(padded), budget)
         parts.append({k: v[:, : times.size] for k, v in sig.items()})
-    series = {k: jnp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
     success = state.status == int(SweepStatus.OK)
+    # A failed lane's series ends where it stopped: NaN, so nothing is fitted to it.
+    series = {
+        k: jnp.where(success[:, None], jnp.concatenate([p[k] for p in parts], axis=1), jnp.nan)
+        for k in parts[0]
+    }
     tc, theta_max = _reductions(
         jnp.asarray(ts), series["omega_hat"], series.pop("theta_hat"), stim.ideal_omega, success
     )
