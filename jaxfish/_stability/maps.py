@@ -238,6 +238,12 @@ def check_devices(devices) -> tuple:
     return tuple(jax.local_devices()) if checked is None else checked
 
 
+def whole_shares(chunk_size: int, devices: tuple) -> int:
+    """`chunk_size` rounded up to a multiple of `len(devices)`: every device's share of a
+    sharded chunk has the same number of lanes."""
+    return -(-chunk_size // len(devices)) * len(devices)
+
+
 class StabilityMap(eqx.Module):
     """The spectral abscissa of the ideal loop on a cartesian grid.
 

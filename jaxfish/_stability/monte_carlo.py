@@ -41,7 +41,7 @@ from .._sweep.store import SweepStore
 from .._system import initial_state, observe, vector_field
 from .._validation import as_float_array, check_int
 from .floquet import identifier_floquet_rate
-from .maps import check_devices, spectral_abscissa_batched
+from .maps import check_devices, spectral_abscissa_batched, whole_shares
 from .monte_carlo_result import BASE_KEYS, MonteCarloResult, measure_rates
 
 # Uniform sampling ranges (lo, hi); lo == hi fixes a value. Am = [[-am_a, 1], [-am_b, -am_c]]
@@ -556,7 +556,7 @@ def monte_carlo_stability(
     s = sample_parameters(n, ranges, key=_check_key(key))
     model_b, ident, stim = sample_modules(s, model=template[0], identifier=template[1])
     lam = -np.asarray(spectral_abscissa_batched(model_b, TWO_PI * s["freq_hz"]))
-    size = -(-chunk_size // len(devices)) * len(devices)
+    size = whole_shares(chunk_size, devices)
     fingerprint = [
         "monte_carlo_stability (measured chunks)",
         f"lane engine, {LANE_METHOD}, a step landing on every sample",

@@ -51,7 +51,7 @@ from .._simulate import DEFAULT_THETA0
 from .._stimulus import TWO_PI, Sine
 from .._sweep.runge_kutta import SweepStatus
 from .._validation import check_int, check_positive
-from .maps import check_devices, spectral_abscissa_batched
+from .maps import check_devices, spectral_abscissa_batched, whole_shares
 from .monte_carlo import (
     _MODEL_COORDS,
     DEFAULT_RANGES,
@@ -190,7 +190,7 @@ def _evaluator(names, lo, hi, bases, objective, templates, settings, devices, ch
     ts = np.linspace(0.0, t1, int(round(sample_hz * t1)) + 1)
     program = _chunk_program(devices, float(settings["rtol"]), float(settings["atol"]))
     sample = functools.partial(sample_modules, model=templates[0], identifier=templates[1])
-    size = -(-chunk_size // len(devices)) * len(devices)
+    size = whole_shares(chunk_size, devices)
     n_dim = len(names)
     shifts = np.concatenate([np.zeros((1, n_dim)), FD_STEP * np.eye(n_dim)])
 
@@ -500,7 +500,7 @@ def check_point(
     """
     check_int("chunk_size", chunk_size, 1)
     devices = check_devices(devices)
-    size = -(-chunk_size // len(devices)) * len(devices)
+    size = whole_shares(chunk_size, devices)
     s1 = complete_sample({k: jnp.asarray(v, dtype=float) for k, v in c.items()})
     s = {k: np.asarray(v)[None] for k, v in s1.items()}  # one row, repeated to `size`
     sample = functools.partial(sample_modules, model=model, identifier=identifier)
