@@ -88,12 +88,14 @@ def check_positive(name: str, x: Any) -> None:
         raise ValueError(f"{name} must be > 0, got {_show(v, ~(v > 0))}")
 
 
-def check_int(name: str, value: Any, least: int) -> None:
-    """A Python/numpy integer (not bool) `>= least`."""
+def check_int(name: str, value: Any, least: int, most: int | None = None) -> None:
+    """A Python/numpy integer (not bool) `>= least` (and `<= most`)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name} must be an int, got {value!r}")
     if value < least:
         raise ValueError(f"{name} must be >= {least}, got {value}")
+    if most is not None and value > most:
+        raise ValueError(f"{name} must be <= {most}, got {value}")
 
 
 def check_nonnegative(name: str, x: Any) -> None:

@@ -127,6 +127,7 @@ def test_sampling_is_reproducible_prefix_stable_and_in_range():
         (dict(rtol=np.nan), ValueError, "rtol"),
         (dict(max_steps=0), ValueError, "max_steps"),
         (dict(max_steps=1.5), TypeError, "max_steps"),
+        (dict(max_steps=2**31), ValueError, "max_steps"),
         (dict(chunk_size=0), ValueError, "chunk_size"),
         (dict(threshold=np.inf), ValueError, "threshold"),
         (dict(extend=0.5), ValueError, "extend"),

@@ -49,6 +49,7 @@ CASES = [
     ("max_steps", TypeError, dict(max_steps=1.5)),
     ("max_steps", TypeError, dict(max_steps="100")),
     ("max_steps", TypeError, dict(max_steps=True)),
+    ("max_steps", ValueError, dict(max_steps=2**31)),  # int32 step counters would wrap
     ("chunk_size", ValueError, dict(chunk_size=0)),
     ("chunk_size", ValueError, dict(chunk_size=-1)),
     ("chunk_size", TypeError, dict(chunk_size=2.5)),

@@ -36,7 +36,7 @@ from .._interfaces import AbstractIdentifier
 from .._model import TrackingModel
 from .._simulate import CONVERGENCE_BAND, convergence_time, simulate
 from .._stimulus import TWO_PI, Sine
-from .._sweep.runge_kutta import SweepStatus, integrate_sampled, start_lanes
+from .._sweep.runge_kutta import MAX_STEPS_LIMIT, SweepStatus, integrate_sampled, start_lanes
 from .._sweep.store import SweepStore
 from .._system import initial_state, observe, vector_field
 from .._validation import as_float_array, check_int
@@ -546,7 +546,7 @@ def monte_carlo_stability(
         start_fraction=start_fraction,
         threshold=threshold,
     )
-    check_int("max_steps", max_steps, 1)
+    check_int("max_steps", max_steps, 1, most=MAX_STEPS_LIMIT)
     if not isinstance(progress, bool):
         raise TypeError(f"progress must be a bool, got {progress!r}")
     warn_untuned("monte_carlo_stability")

@@ -49,7 +49,7 @@ from .._interfaces import AbstractIdentifier
 from .._model import TrackingModel
 from .._simulate import DEFAULT_THETA0
 from .._stimulus import TWO_PI, Sine
-from .._sweep.runge_kutta import SweepStatus
+from .._sweep.runge_kutta import MAX_STEPS_LIMIT, SweepStatus
 from .._validation import check_int, check_positive
 from .maps import check_devices, spectral_abscissa_batched, whole_shares
 from .monte_carlo import (
@@ -328,7 +328,7 @@ def worst_case_search(
         ("band", band),
     ):
         check_positive(name, v)
-    check_int("max_steps", max_steps, 1)
+    check_int("max_steps", max_steps, 1, most=MAX_STEPS_LIMIT)
     check_int("chunk_size", chunk_size, 1)
     warn_untuned("worst_case_search")
     if init is not None and (isinstance(init, (str, dict)) or len(init) == 0):

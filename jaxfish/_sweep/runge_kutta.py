@@ -35,6 +35,10 @@ from jaxtyping import Array, Bool, Float, Int
 Lanes = tuple[Array, ...]  # one (N,) array per state component
 
 
+# Step counters are int32 lanes: a larger budget would wrap.
+MAX_STEPS_LIMIT = 2**31 - 1
+
+
 class SweepStatus(enum.IntEnum):
     """Outcome of one trajectory: the same codes in the integrator's lanes, in
     `SweepResult.status` and in the `status` column of a sweep's Parquet files.
