@@ -1,6 +1,7 @@
 """Sweep throughput: two `jax.distributed` processes against one process (issue 13).
 
-    python benchmarks/distributed_throughput.py [--n 8192] [--t1 30] [--rounds 3] [--json]
+    python benchmarks/distributed_throughput.py [--n 8192] [--t1 30] [--rounds 3]
+        [--engine xla|native|auto] [--json]
 
 The same sweep (N single-sine trajectories of the paper's model, 0.1-2.05 Hz, Tsit5,
 the default tolerances) runs
@@ -14,7 +15,9 @@ Each run compiles with a first call and then times `--repeats` warm calls
 rounds, so a drift of the machine hits both alike. Reported: the fastest warm call per
 run, its median over the rounds, trajectories per second, the two-process / one-process
 ratio, and whether the two results are bitwise equal (they must be: the same lanes land
-on the same devices).
+on the same devices). With `--engine native` each process runs the generated C kernel
+on its own device's share, one OpenMP thread per local device (2 in the one process,
+1 in each of the two).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import sys, time, json
 import numpy as np
 import jax
 n, t1, repeats, out = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+engine = sys.argv[5]
 """
 
 _ONE = (
@@ -48,7 +52,7 @@ jf.configure(num_cpu_devices=2)
 _TWO = (
     _COMMON
     + """
-pid, port = int(sys.argv[5]), sys.argv[6]
+pid, port = int(sys.argv[6]), sys.argv[7]
 jax.config.update("jax_cpu_collectives_implementation", "gloo")
 import jaxfish as jf
 # The same settings as the one process (64-bit, XLA's CPU tuning), one device each.
@@ -62,13 +66,13 @@ assert jax.device_count() == 2
 _RUN = """
 args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.linspace(0.1, 2.05, n)))
 t = time.perf_counter()
-res = jf.sweep(*args, t1=t1, progress=False)
+res = jf.sweep(*args, t1=t1, progress=False, engine=engine)
 jax.block_until_ready(res.x_final)
 first = time.perf_counter() - t
 warm = []
 for _ in range(repeats):
     t = time.perf_counter()
-    res = jf.sweep(*args, t1=t1, progress=False)
+    res = jf.sweep(*args, t1=t1, progress=False, engine=engine)
     jax.block_until_ready(res.x_final)
     warm.append(time.perf_counter() - t)
 if jax.process_index() == 0:
@@ -84,18 +88,19 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _one(n, t1, repeats, out):
-    cmd = [sys.executable, "-c", textwrap.dedent(_ONE + _RUN), str(n), str(t1), str(repeats), out]
+def _one(n, t1, repeats, out, engine):
+    code = textwrap.dedent(_ONE + _RUN)
+    cmd = [sys.executable, "-c", code, str(n), str(t1), str(repeats), out, engine]
     subprocess.run(cmd, check=True)
     return _read(out)
 
 
-def _two(n, t1, repeats, out):
+def _two(n, t1, repeats, out, engine):
     port = str(_port())
     code = textwrap.dedent(_TWO + _RUN)
     procs = [
         subprocess.Popen(
-            [sys.executable, "-c", code, str(n), str(t1), str(repeats), out, str(i), port]
+            [sys.executable, "-c", code, str(n), str(t1), str(repeats), out, engine, str(i), port]
         )
         for i in range(2)
     ]
@@ -125,14 +130,21 @@ def main(argv=None) -> dict:
     p.add_argument("--t1", type=float, default=30.0)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument(
+        "--engine",
+        choices=("auto", "xla", "native"),
+        default="xla",
+        help="jf.sweep's engine (default xla, one SPMD program over the devices; native: "
+        "each process runs its kernel with one thread per local device)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     rows = {"one process, 2 devices": [], "two processes (jax.distributed)": []}
     equal, max_diff, lanes_differing = True, 0.0, 0
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
-            one, x_one = _one(args.n, args.t1, args.repeats, f"{tmp}/one{r}")
-            two, x_two = _two(args.n, args.t1, args.repeats, f"{tmp}/two{r}")
+            one, x_one = _one(args.n, args.t1, args.repeats, f"{tmp}/one{r}", args.engine)
+            two, x_two = _two(args.n, args.t1, args.repeats, f"{tmp}/two{r}", args.engine)
             equal &= bool(np.array_equal(x_one, x_two, equal_nan=True))
             diff = np.abs(x_one - x_two)
             max_diff = max(max_diff, float(np.nanmax(diff)))
@@ -154,6 +166,7 @@ def main(argv=None) -> dict:
         "machine": machine_info(),
         "n": args.n,
         "t1": args.t1,
+        "engine": args.engine,
         "table": table,
         "two_over_one_throughput": base / table["two processes (jax.distributed)"]["warm_s"],
         "bitwise_equal": equal,
@@ -166,7 +179,10 @@ def main(argv=None) -> dict:
         return result
     m = result["machine"]
     print(f"machine: {m['platform']}, {m['cpu_count']} CPUs; jax {m['versions']['jax']}")
-    print(f"sweep N = {args.n}, t1 = {args.t1} s; median over {args.rounds} rounds")
+    print(
+        f"sweep N = {args.n}, t1 = {args.t1} s, engine {args.engine}; "
+        f"median over {args.rounds} rounds"
+    )
     print("| setting | first call (s) | warm (s) | traj/s |")
     print("|---|---|---|---|")
     for name, v in table.items():

@@ -438,6 +438,8 @@ def _sweep(p: dict, setting, engine: str):
         model, ident, stim, t1=bl.T_FINAL, theta0=theta0, progress=False, method=method,
         rtol=tol, atol=tol, engine=engine,
     )  # fmt: skip
+    if res.engine != engine:  # a fallback would time the other engine under this name
+        raise RuntimeError(f"jf.sweep ran engine={res.engine!r}, not {engine!r}")
     return jax.block_until_ready(res)
 
 
@@ -446,8 +448,13 @@ def jaxfish_steps(p: dict, setting, engine: str = "xla") -> np.ndarray:
 
 
 def jaxfish_native_final(p: dict, setting) -> np.ndarray:
-    """`st.jaxfish_final` with `engine="native"` (the C kernel generated from the model)."""
+    """The final loop states with `engine="native"` (the C kernel generated from the model)."""
     return np.asarray(_sweep(p, setting, "native").x_final, np.float64)
+
+
+def jaxfish_xla_final(p: dict, setting) -> np.ndarray:
+    """The final loop states with `engine="xla"`."""
+    return np.asarray(_sweep(p, setting, "xla").x_final, np.float64)
 
 
 def jaxfish_compile_s(p: dict, setting, engine: str = "xla") -> tuple[float, float]:
@@ -469,7 +476,7 @@ def jaxfish_compile_s(p: dict, setting, engine: str = "xla") -> tuple[float, flo
     _sweep(sub, setting, engine)
     first = time.perf_counter() - t0
     if engine == "native":
-        build_s = sum(k.build_s for k in build._cache.values())
+        build_s = sum(k.build_s for k in build._cache.values() if isinstance(k, build.Kernel))
     t0 = time.perf_counter()
     _sweep(sub, setting, engine)
     return max(first - (time.perf_counter() - t0), 0.0), build_s
@@ -599,7 +606,7 @@ def main(argv=None) -> dict:
             kernel_of[name] = k
     if not args.no_jaxfish:
         for engine in args.jaxfish_engines.split(","):
-            fn = st.jaxfish_final if engine == "xla" else jaxfish_native_final
+            fn = jaxfish_xla_final if engine == "xla" else jaxfish_native_final
             for m in JAXFISH_METHODS:
                 name = f"jaxfish {'native' if engine == 'native' else 'sweep'} ({m})"
                 candidates[name] = (fn, [(m, t) for t in st.TOLS])

@@ -17,6 +17,7 @@ first-call times reported separately) and printed as ratios to jaxfish.
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import os
@@ -34,6 +35,9 @@ import baselines as bl  # noqa: E402
 
 ACCURACY = 1e-6
 TOLS = (1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10)
+# The sweep's engines (jf.sweep's `engine`): the native kernel (the default where a C
+# compiler exists) with its two tableaus, XLA with each adaptive one.
+_XLA_METHODS = ("tsit5", "dopri5", "dopri8")
 RK4_DTS = (0.005, 0.004, 0.003, 0.0025, 0.002, 0.0015, 0.001)
 
 
@@ -79,7 +83,7 @@ def jaxfish_modules(p: dict):
     return model, ident, jf.Sine(p["f_hz"], p["amplitude"], p["phase"]), p["theta0"]
 
 
-def jaxfish_final(p: dict, setting, dtype: str = "float64") -> np.ndarray:
+def jaxfish_final(p: dict, setting, dtype: str = "float64", engine: str = "auto") -> np.ndarray:
     import jax
 
     import jaxfish as jf
@@ -88,8 +92,18 @@ def jaxfish_final(p: dict, setting, dtype: str = "float64") -> np.ndarray:
     model, ident, stim, theta0 = jaxfish_modules(p)
     kw = dict(method="rk4", dt=tol) if method == "rk4" else dict(method=method, rtol=tol, atol=tol)
     res = jf.sweep(
-        model, ident, stim, t1=bl.T_FINAL, theta0=theta0, progress=False, dtype=dtype, **kw
+        model,
+        ident,
+        stim,
+        t1=bl.T_FINAL,
+        theta0=theta0,
+        progress=False,
+        dtype=dtype,
+        engine=engine,
+        **kw,
     )
+    if engine != "auto" and res.engine != engine:  # a fallback: not what this row names
+        raise RuntimeError(f"jf.sweep ran engine={res.engine!r}, not {engine!r}")
     return np.asarray(jax.block_until_ready(res.x_final), np.float64)
 
 
@@ -139,9 +153,14 @@ def _methods(skip: set[str]) -> dict:
     """name -> (function(problem, setting) -> x_final (n, 6), candidate settings)."""
     x = bl.X_SLICE
     methods = {
-        "jaxfish sweep (tsit5)": (jaxfish_final, [("tsit5", t) for t in TOLS]),
-        "jaxfish sweep (dopri5)": (jaxfish_final, [("dopri5", t) for t in TOLS]),
-        "jaxfish sweep (dopri8)": (jaxfish_final, [("dopri8", t) for t in TOLS]),
+        **{
+            f"jaxfish sweep ({method}, {engine})": (
+                functools.partial(jaxfish_final, engine=engine),
+                [(method, t) for t in TOLS],
+            )
+            for engine, methods in (("native", ("dopri8", "tsit5")), ("xla", _XLA_METHODS))
+            for method in methods
+        },
         "numba dopri5": (lambda p, t: bl.numba_dopri5_final(p, t, t)[0][:, x], list(TOLS)),
         "numba rk4": (lambda p, dt: bl.numba_rk4_final(p, dt)[:, x], list(RK4_DTS)),
         "torchode dopri5": (lambda p, t: bl.torchode_final(p, t, t)[:, x], list(TOLS)),
@@ -262,10 +281,11 @@ jf.configure()
 def run(q):
     model, ident, stim, theta0 = st.jaxfish_modules(q)
     res = jf.sweep(model, ident, stim, t1=bl.T_FINAL, theta0=theta0, rtol={tol}, atol={tol},
-                   method={method!r}, progress=False)
+                   method={method!r}, progress=False, engine={engine!r})
     return jax.block_until_ready(res.x_final)
 t0 = time.perf_counter()
-run(bl.subset_problem(p, np.arange(min(n, 512))))  # compiles the chunk program
+# compiles the program for the chunk shape of the full run (the engine's default chunk)
+run(bl.subset_problem(p, np.arange(min(n, 4096 if {engine!r} == "native" else 512))))
 first = time.perf_counter() - t0
 t0 = time.perf_counter()
 run(p)
@@ -275,12 +295,12 @@ print(json.dumps(dict(n=n, first_call_s=first, warm_s=warm,
 """
 
 
-def scaling(ns, setting, log) -> list[dict]:
+def scaling(ns, setting, engine, log) -> list[dict]:
     """Time and peak memory of jaxfish sweeps of growing size, each in a fresh process."""
     method, tol = setting
     rows = []
     for n in ns:
-        code = _SCALING_CHILD.format(here=str(HERE), n=n, tol=tol, method=method)
+        code = _SCALING_CHILD.format(here=str(HERE), n=n, tol=tol, method=method, engine=engine)
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
         if out.returncode != 0:
             log(out.stderr[-2000:])
@@ -300,12 +320,12 @@ def scaling(ns, setting, log) -> list[dict]:
 def _table(results: dict, base: str) -> str:
     ref = results[base]["warm_min_s"]
     lines = [
-        f"{'method':26s} {'setting':>20s} {'max err x':>10s} {'warm (s)':>10s} "
+        f"{'method':32s} {'setting':>20s} {'max err x':>10s} {'warm (s)':>10s} "
         f"{'first (s)':>10s} {'CPU/wall':>8s} {'time / jaxfish':>15s}"
     ]
     for name, r in sorted(results.items(), key=lambda kv: kv[1]["warm_min_s"]):
         lines.append(
-            f"{name:26s} {r['setting']!s:>20s} {r['error']:10.2e} "
+            f"{name:32s} {r['setting']!s:>20s} {r['error']:10.2e} "
             f"{r['warm_min_s']:10.3f} {r.get('first_call_s', float('nan')):10.2f} "
             f"{r.get('cpu_per_wall', float('nan')):8.2f} {r['warm_min_s'] / ref:15.2f}"
         )
@@ -369,8 +389,9 @@ def main(argv=None) -> dict:
     }
     if args.scaling:
         log("scaling (jaxfish sweep, fresh process per N):")
+        engine = base.rstrip(")").rsplit(", ", 1)[-1]
         out["scaling"] = scaling(
-            [int(v) for v in args.scaling.split(",")], results[base]["setting"], log
+            [int(v) for v in args.scaling.split(",")], results[base]["setting"], engine, log
         )
     log("\n" + _table(results, base))
     log(

@@ -32,13 +32,15 @@ def configure(
       computes in float64 by default and raises an error, rather than compute in float32,
       when float64 is asked for while this mode is off.
     - `num_cpu_devices`: expose this many CPU devices
-      (`jax.config.update("jax_num_cpu_devices", n)`); `jf.sweep` runs one share of each
-      chunk per device, so one device per core keeps every core busy. Default: one per
-      core available to this process. Pass `1` to leave JAX's device count alone.
+      (`jax.config.update("jax_num_cpu_devices", n)`); `jf.sweep(engine="xla")` and the
+      Monte Carlo run one share of each chunk per device, so one device per core keeps
+      every core busy. Default: one per core available to this process. Pass `1` to
+      leave JAX's device count alone.
     - `xla_cpu_tuning`: add to `XLA_FLAGS` XLA's CPU multi-output fusion and 512-bit
       vectors (`--xla_backend_extra_options=xla_cpu_use_multi_output_fusion
-      --xla_cpu_prefer_vector_width=512`), which make the sweep's fused Runge-Kutta steps
-      markedly faster on CPUs.
+      --xla_cpu_prefer_vector_width=512`), which make the fused Runge-Kutta steps of
+      XLA's lane loops (`jf.sweep(engine="xla")`, the Monte Carlo, the worst-case
+      search) markedly faster on CPUs.
 
     **Raises:**
 

@@ -65,6 +65,7 @@ def test_sweep_json_and_out(tmp_path):
     )
     result = json.loads(proc.stdout)
     assert result["n"] == 6 and result["n_finite"] == 6
+    assert result["engine_asked"] == "auto" and result["engine"] in ("native", "xla")
     assert (tmp_path / "sw" / "_manifest.json").exists()
     assert result["axes"] == {
         "freq_hz": {"min": 0.2, "max": 1.0, "count": 2},

@@ -27,12 +27,16 @@ _WORKER = textwrap.dedent("""
     assert jax.device_count() == 2 and jax.local_device_count() == 1
     f = np.linspace(0.2, 2.0, 20)
     args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(f))
-    res = jf.sweep(*args, t1=15.0, chunk_size=16, progress=False, out=f"{out}/store")
+    kw = dict(t1=15.0, chunk_size=16, progress=False)
+    res = jf.sweep(*args, out=f"{out}/store", engine="xla", **kw)
     # A rerun: process 0 reads and verifies the store and sends the rows to process 1.
-    again = jf.sweep(*args, t1=15.0, chunk_size=16, progress=False, out=f"{out}/store")
+    again = jf.sweep(*args, out=f"{out}/store", engine="xla", **kw)
+    # The native engine: each process's kernel runs its share on its one device.
+    native = jf.sweep(*args, engine="native", **kw)
     np.savez(f"{out}/p{pid}.npz", x=np.asarray(res.x_final), gain=np.asarray(res.gain),
              steps=np.asarray(res.num_steps), x_again=np.asarray(again.x_final),
-             status_again=np.asarray(again.status))
+             status_again=np.asarray(again.status), x_native=np.asarray(native.x_final),
+             gain_native=np.asarray(native.gain), steps_native=np.asarray(native.num_steps))
     jax.distributed.shutdown()
 """)
 
@@ -57,17 +61,17 @@ def test_two_processes_match_one_process(tmp_path):
     f = np.linspace(0.2, 2.0, 20)
     # Each process compiles the program for its one local device, without XLA's SPMD
     # partitioner, as a one-process run on one device does: bitwise equal to that.
-    ref = jf.sweep(
-        jf.TrackingModel(),
-        jf.AdaptiveIdentifier(),
-        jf.Sine(f),
-        t1=15.0,
-        chunk_size=16,
-        progress=False,
-        devices=jax.devices()[:1],
-    )
+    args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(f))
+    kw = dict(t1=15.0, chunk_size=16, progress=False)
+    ref = jf.sweep(*args, devices=jax.devices()[:1], engine="xla", **kw)
+    # The native kernel's lanes do not depend on the lanes beside them: bitwise equal to
+    # one process's native sweep.
+    native = jf.sweep(*args, engine="native", **kw)
     for i in range(2):
         got = np.load(tmp_path / f"p{i}.npz")
+        np.testing.assert_array_equal(got["x_native"], np.asarray(native.x_final))
+        np.testing.assert_array_equal(got["gain_native"], np.asarray(native.gain))
+        np.testing.assert_array_equal(got["steps_native"], np.asarray(native.num_steps))
         np.testing.assert_array_equal(got["x"], np.asarray(ref.x_final))
         np.testing.assert_array_equal(got["gain"], np.asarray(ref.gain))
         np.testing.assert_array_equal(got["steps"], np.asarray(ref.num_steps))

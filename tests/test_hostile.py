@@ -363,6 +363,7 @@ CLI_CASES = [
     ("sumofsines --t1 -60", "--t1"),
     ("sumofsines --zeta -0.1", "--zeta"),
     ("sumofsines --no-data --out {FILE}", "--out"),
+    ("sweep --engine gpu", "--engine"),
     ("stability --n abc", "--n"),
     ("stability --n 0", "--n"),
 ]

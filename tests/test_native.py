@@ -17,7 +17,7 @@ import pytest
 import jaxfish as jf
 from jaxfish._batching import broadcast_module
 from jaxfish._sweep import kernel as K
-from jaxfish._sweep.native import build, engine
+from jaxfish._sweep.native import build, codegen, engine
 from jaxfish._system import layout_of, vector_field
 
 pytestmark = pytest.mark.skipif(
@@ -176,7 +176,7 @@ def test_mixed_sweep_matches_the_xla_engine():
     kw = dict(t1=20.0, method="tsit5", rtol=1e-9, atol=1e-9, max_steps=20_000, progress=False)
     family = list(_family(n, seed=5))
     for name, model, identifier, stimulus in (family[0], family[2]):
-        res_x = jf.sweep(model, identifier, stimulus, **kw)
+        res_x = jf.sweep(model, identifier, stimulus, engine="xla", **kw)
         res_n = jf.sweep(model, identifier, stimulus, engine="native", **kw)
         _compare(res_x, res_n, 1e-6)
         # the convergence time is a step end: the same, or a neighbouring step's
@@ -191,7 +191,7 @@ def test_every_failure_status_as_the_xla_engine():
 
     res_n = jf.sweep(*_modules(), engine="native", chunk_size=4, **KW)
     assert list(np.asarray(res_n.status)) == [int(s) for s in EXPECTED]
-    res_x = jf.sweep(*_modules(), chunk_size=4, **KW)
+    res_x = jf.sweep(*_modules(), engine="xla", chunk_size=4, **KW)
     _compare(res_x, res_n, 1e-6)
     assert int(res_n.num_steps[3]) == KW["max_steps"]
 
@@ -212,36 +212,100 @@ def test_engine_is_validated():
         jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(0.5), t1=10.0, engine="c")
 
 
-def test_fallbacks_warn_and_run_xla(monkeypatch):
-    stim = jf.Sine(np.array([0.5, 0.8]))
+def test_fallbacks_warn_and_run_xla_over_every_device(monkeypatch):
+    """A fallback is decided before any chunk runs: XLA over every device (as
+    `engine="xla"`, bitwise), with a warning naming the reason, and the result says so."""
+    args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.array([0.5, 0.8])))
     kw = dict(t1=12.0, progress=False)
-    with pytest.warns(RuntimeWarning, match="rk4"):
-        a = jf.sweep(
-            jf.TrackingModel(),
-            jf.AdaptiveIdentifier(),
-            stim,
-            method="rk4",
-            dt=0.01,
-            engine="native",
-            **kw,
-        )
-    # The fallback keeps the native engine's one device (one device compiles without the
-    # SPMD partitioner, which rounds some lanes differently under XLA's CPU tuning).
-    one = dict(devices=jax.devices()[:1])
-    b = jf.sweep(
-        jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, method="rk4", dt=0.01, **kw, **one
-    )
+    rk4 = dict(method="rk4", dt=0.01)
+    with pytest.warns(RuntimeWarning, match="engine='native' runs engine='xla'.*rk4"):
+        a = jf.sweep(*args, engine="native", **rk4, **kw)
+    b = jf.sweep(*args, engine="xla", **rk4, **kw)
+    assert a.engine == b.engine == "xla"
     np.testing.assert_array_equal(np.asarray(a.x_final), np.asarray(b.x_final))
+    # No C compiler: "native" and the default "auto" both warn and run XLA.
     monkeypatch.setattr(build, "_cache", {})
     monkeypatch.setenv("CC", "/nonexistent/cc")
-    with pytest.warns(RuntimeWarning, match="no C compiler"):
-        c = jf.sweep(
-            jf.TrackingModel(),
-            jf.AdaptiveIdentifier(),
-            stim,
-            max_steps=12345,
-            engine="native",
-            **kw,
+    ref = jf.sweep(*args, engine="xla", max_steps=12345, **kw)
+    for asked in ("native", "auto"):
+        with pytest.warns(
+            RuntimeWarning, match=f"engine='{asked}' runs engine='xla'.*no C compiler"
+        ):
+            got = jf.sweep(*args, engine=asked, max_steps=12345, **kw)
+        assert got.engine == "xla"
+        np.testing.assert_array_equal(np.asarray(got.x_final), np.asarray(ref.x_final))
+    # A model whose code the generator cannot write in C (found while tracing).
+    monkeypatch.delenv("CC")
+
+    def refuse(*_, **__):
+        raise codegen.Unsupported("no C rule for primitive 'made_up'")
+
+    monkeypatch.setattr(codegen, "generate", refuse)
+    with pytest.warns(RuntimeWarning, match="engine='auto' runs engine='xla'.*made_up"):
+        got = jf.sweep(*args, max_steps=12345, **kw)
+    assert got.engine == "xla"
+    np.testing.assert_array_equal(np.asarray(got.x_final), np.asarray(ref.x_final))
+
+
+def test_a_build_failure_is_remembered(monkeypatch):
+    """The compiler is not run again for a kernel that failed to build."""
+    calls = []
+
+    def fail(self, *a, **k):
+        calls.append(1)
+        raise build.BuildError("compiling the native kernel failed: simulated")
+
+    monkeypatch.setattr(build, "_cache", {})
+    monkeypatch.setattr(build.Kernel, "__init__", fail)
+    for _ in range(2):
+        with pytest.raises(build.BuildError, match="simulated"):
+            build.kernel("int x;")
+    assert len(calls) == 1
+
+
+def test_native_threads_follow_the_devices(monkeypatch):
+    """One OpenMP thread per device of `devices` (the cores the caller gives the sweep),
+    and no result depends on their number."""
+    monkeypatch.setattr(engine, "CONTRACT", True)
+    seen = []
+    run = build.Kernel.run
+
+    def spy(self, *a):
+        seen.append(a[-1])
+        return run(self, *a)
+
+    monkeypatch.setattr(build.Kernel, "run", spy)
+    args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.linspace(0.2, 2.0, 70)))
+    kw = dict(t1=12.0, progress=False, engine="native")
+    both = jf.sweep(*args, **kw)
+    one = jf.sweep(*args, devices=jax.devices()[:1], **kw)
+    assert seen == [min(2, engine.cores()), 1]
+    for key in ("x_final", "gain", "num_steps", "status"):
+        np.testing.assert_array_equal(np.asarray(getattr(one, key)), np.asarray(getattr(both, key)))
+
+
+def test_auto_engine_is_native_where_it_can_be(monkeypatch):
+    """`engine="auto"` (the default) runs the native kernel for the adaptive methods in
+    float64 (bitwise its results), and XLA without a warning for rk4 and float32."""
+    import warnings
+
+    monkeypatch.setattr(engine, "CONTRACT", True)  # the production build
+    args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.array([0.5, 0.8])))
+    kw = dict(t1=12.0, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fallback
+        auto, native = jf.sweep(*args, **kw), jf.sweep(*args, engine="native", **kw)
+    xla = jf.sweep(*args, engine="xla", **kw)
+    assert auto.engine == native.engine == "native" and xla.engine == "xla"
+    for key in ("x_final", "gain", "num_steps", "status"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(auto, key)), np.asarray(getattr(native, key)), err_msg=key
         )
-    d = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, max_steps=12345, **kw, **one)
-    np.testing.assert_array_equal(np.asarray(c.x_final), np.asarray(d.x_final))
+    # Not trivially so: the two engines round differently.
+    assert not np.array_equal(np.asarray(auto.x_final), np.asarray(xla.x_final))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fallback warning: XLA is the engine asked for
+        for extra in (dict(method="rk4", dt=0.01), dict(dtype=jnp.float32, rtol=1e-5, atol=1e-5)):
+            a = jf.sweep(*args, **kw, **extra)
+            b = jf.sweep(*args, engine="xla", **kw, **extra)
+            np.testing.assert_array_equal(np.asarray(a.x_final), np.asarray(b.x_final))

@@ -47,14 +47,25 @@ def _one(tree, i):
 
 @pytest.fixture(scope="module")
 def result(batch):
+    """The XLA engine's sweep (the engine whose invariances the tests below check)."""
+    model, ident, stim, theta0 = batch
+    kw = dict(t1=T1, theta0=theta0, rtol=1e-10, atol=1e-10, progress=False)
+    return jf.sweep(model, ident, stim, engine="xla", **kw)
+
+
+@pytest.fixture(scope="module")
+def native_result(batch):
+    """The default engine's sweep (`"auto"`: the native kernel where a compiler is found)."""
     model, ident, stim, theta0 = batch
     return jf.sweep(
         model, ident, stim, t1=T1, theta0=theta0, rtol=1e-10, atol=1e-10, progress=False
     )
 
 
-def test_matches_loop_of_simulate(batch, result):
+@pytest.mark.parametrize("engine", ["xla", "auto"])
+def test_matches_loop_of_simulate(batch, engine, request):
     model, ident, stim, theta0 = batch
+    result = request.getfixturevalue("result" if engine == "xla" else "native_result")
     for i in range(0, 24, 5):
         traj = jf.simulate(
             _one(model, i),
@@ -102,7 +113,7 @@ def test_gain_matches_frequency_response_once_converged():
 
 def test_chunks_devices_and_order_do_not_change_results(batch, result):
     model, ident, stim, theta0 = batch
-    kw = dict(t1=T1, theta0=theta0, rtol=1e-10, atol=1e-10, progress=False)
+    kw = dict(t1=T1, theta0=theta0, rtol=1e-10, atol=1e-10, progress=False, engine="xla")
     variants = [
         jf.sweep(model, ident, stim, chunk_size=8, **kw),
         jf.sweep(model, ident, stim, chunk_size=6, sort=False, **kw),
@@ -250,7 +261,7 @@ _DEVICE_COUNTS = textwrap.dedent("""
     import jaxfish as jf
     args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.linspace(0.1, 2.05, 96)))
     runs = [jf.sweep(*args, t1=20.0, progress=False, rtol=1e-10, atol=1e-10,
-                     devices=jax.devices()[:d]) for d in (2, 3, 4)]
+                     devices=jax.devices()[:d], engine="xla") for d in (2, 3, 4)]
     for r in runs[1:]:
         for name in ("x_final", "gain", "convergence_time", "num_steps", "status"):
             np.testing.assert_array_equal(np.asarray(getattr(r, name)),

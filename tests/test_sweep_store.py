@@ -156,3 +156,15 @@ def test_collect_is_checked():
         jf.sweep(*_args(), collect=False, **KW)
     with pytest.raises(TypeError, match="collect"):
         jf.sweep(*_args(), collect=0, **KW)
+
+
+def test_a_store_of_another_engine_is_refused_naming_it(tmp_path):
+    """The engines round differently: a store is resumed by the engine that wrote it, and
+    the refusal says which that was."""
+    jf.sweep(*_args(), out=tmp_path / "s", engine="xla", **KW)
+    manifest = json.loads((tmp_path / "s" / "_manifest.json").read_text())
+    assert manifest["settings"]["engine"] == "xla"
+    with pytest.raises(ValueError, match="engine 'xla' there, 'native' here"):
+        jf.sweep(*_args(), out=tmp_path / "s", engine="native", **KW)
+    again = jf.sweep(*_args(), out=tmp_path / "s", engine="xla", **KW)
+    assert again.engine == "xla" and again.summary()["engine"] == "xla"

@@ -110,6 +110,13 @@ def _parser() -> Parser:
         help="trajectories per compiled call (default chosen by the sweep)",
     )
     w.add_argument(
+        "--engine",
+        choices=("auto", "xla", "native"),
+        default="auto",
+        help="the sweep's engine (default auto: the native C kernel where a compiler is "
+        "found, else XLA; see jf.sweep)",
+    )
+    w.add_argument(
         "--out",
         type=pathlib.Path,
         default=None,

@@ -108,6 +108,7 @@ def sweep_command(args) -> dict:
         chunk_size=args.chunk_size,
         out=args.out,
         progress=not args.json,
+        engine=args.engine,
     )
     jax.block_until_ready(res.x_final)
     elapsed = time.perf_counter() - start
@@ -118,6 +119,7 @@ def sweep_command(args) -> dict:
         },
         "t1": args.t1,
         "devices": len(jax.devices()),
+        "engine_asked": args.engine,
         "sweep_time_s": round(elapsed, 3),
         "trajectories_per_s": round(g.size / elapsed, 1),
     }

@@ -49,6 +49,9 @@ class SweepSettings(eqx.Module):
     method: str = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
     engine: str = eqx.field(static=True, default="xla")
+    # The native kernel's OpenMP threads: no result depends on them (not in a store's
+    # fingerprint).
+    threads: int = eqx.field(static=True, default=1)
 
 
 def _quadrature_rates(y, args):
@@ -187,7 +190,7 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
 
         second = integrate_or_fallback(
             vector_field, lanes, args, t1, method=settings.method, observe=_observe_lane,
-            observe_args=(args, settings.band), **common,
+            observe_args=(args, settings.band), threads=settings.threads, **common,
         )  # fmt: skip
     if second is None:
         second = integrate(

@@ -51,6 +51,8 @@ class SweepStore:
     - `num_rows`: the number of trajectories, if known (indices are checked against it).
     - `lock`: hold an exclusive lock on `out` until `close()`, remove stale temporary
       files and refuse a second concurrent writer.
+    - `settings`: settings of the computation in clear text (JSON values), written to
+      the manifest beside the fingerprint, so that a refusal can name what differs.
     """
 
     def __init__(
@@ -61,8 +63,10 @@ class SweepStore:
         *,
         num_rows: int | None = None,
         lock: bool = False,
+        settings: dict | None = None,
     ):
         self.writer = writer
+        self.settings = settings
         self.path = pathlib.Path(out)
         self.num_rows = num_rows
         self.fingerprint = _digest([f"format {_FORMAT}"] + list(fingerprint_parts))
@@ -112,6 +116,8 @@ class SweepStore:
     def _open_manifest(self) -> None:
         manifest = self.path / "_manifest.json"
         body = {"fingerprint": self.fingerprint, "num_rows": self.num_rows, "format": _FORMAT}
+        if self.settings is not None:
+            body["settings"] = self.settings
         if not manifest.exists():
             if any(self.path.glob(_CHUNK_GLOB)):
                 raise ValueError(
@@ -153,9 +159,24 @@ class SweepStore:
             ) from None
         if not isinstance(found, dict) or found.get("fingerprint") != self.fingerprint:
             raise ValueError(
-                f"out={str(self.path)!r} holds results of a different sweep (inputs or "
-                "settings differ); use a new directory or delete it"
+                f"out={str(self.path)!r} holds results of a different sweep "
+                f"({self._differs(found)}); use a new directory or delete it"
             )
+
+    def _differs(self, found) -> str:
+        """What differs from the manifest `found`, as far as its settings say."""
+        theirs = found.get("settings") if isinstance(found, dict) else None
+        if not isinstance(theirs, dict) or self.settings is None:
+            return "inputs or settings differ"
+        names = sorted(
+            k for k in set(theirs) | set(self.settings) if theirs.get(k) != self.settings.get(k)
+        )
+        if not names:
+            return "its inputs differ"
+        said = ", ".join(
+            f"{k} {theirs.get(k)!r} there, {self.settings.get(k)!r} here" for k in names
+        )
+        return f"settings differ: {said}"
 
     # -- writing ------------------------------------------------------------------
 

@@ -1,4 +1,4 @@
-"""`sweep`: many trajectories at once, chunked, sharded over CPU devices, resumable."""
+"""`sweep`: many trajectories at once, chunked, on every core, resumable."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import dataclasses
 import os
 import pathlib
 import sys
+import warnings
 from typing import Any, Literal, overload
 
 import equinox as eqx
@@ -20,13 +21,15 @@ from .._simulate import _check_types, check_r_hat0, resolve_theta0
 from .._system import check_composition
 from .._types import ArrayInput
 from .._validation import check_devices, check_int, is_concrete
-from .devices import ShardedRunner
+from .devices import ShardedRunner, default_devices
 from .kernel import SweepSettings
-from .runge_kutta import SweepStatus
+from .native.build import BuildError, compiler
+from .native.engine import cores, unavailable
+from .runge_kutta import MAX_STEPS_LIMIT, SweepStatus
 from .store import SweepStore, flat_columns
 
 _METHODS = ("tsit5", "dopri5", "dopri8", "rk4")
-_ENGINES = ("xla", "native")
+_ENGINES = ("auto", "xla", "native")
 # Means in `summary()`, over the OK trajectories only.
 _MEANS = ("l_final", "gain", "phase_deg", "rms_error", "convergence_time", "num_steps")
 
@@ -60,6 +63,7 @@ class SweepResult(eqx.Module):
     - `inputs`: each trajectory's inputs, one entry per batched field of the model,
       identifier and stimulus (by field name, e.g. `k4`, `Am`, `freq_hz`), plus `theta0`
       and `r_hat0`.
+    - `engine`: the engine that computed them, `"native"` or `"xla"` (see `jf.sweep`).
 
     `to_dataframe()` is this as one table, the same as the sweep's Parquet files.
     """
@@ -83,10 +87,11 @@ class SweepResult(eqx.Module):
     num_steps: Int[Array, " N"]
     num_rejected: Int[Array, " N"]
     inputs: dict
+    engine: str = eqx.field(static=True, default="xla")
 
     def summary(self) -> dict:
         """`n`, `n_finite`, `counts` (trajectories per status name), `failures` (the
-        counts of the statuses other than ok) and `mean_*` over the OK trajectories
+        counts of the statuses other than ok), `engine` and `mean_*` over the OK trajectories
         only (NaN if there is none). An OK trajectory's metrics are all finite, except
         `convergence_time`, which is inf where `omega_hat` is outside its band at `t1`:
         `mean_convergence_time` is over the converged ones, and `n_not_converged` counts
@@ -99,6 +104,7 @@ class SweepResult(eqx.Module):
             "n_finite": int(ok.sum()),
             "counts": counts,
             "failures": {k: v for k, v in counts.items() if k != "ok"},
+            "engine": self.engine,
         }
         for key in _MEANS:
             v = np.asarray(getattr(self, key))[ok].astype(np.float64)
@@ -122,8 +128,9 @@ class SweepResult(eqx.Module):
 
 
 def result_fields() -> tuple[str, ...]:
-    """The per-trajectory fields of `SweepResult`, in order (all but `inputs`)."""
-    return tuple(f.name for f in dataclasses.fields(SweepResult) if f.name != "inputs")
+    """The per-trajectory fields of `SweepResult`, in order (all but `inputs`, `engine`)."""
+    skip = ("inputs", "engine")
+    return tuple(f.name for f in dataclasses.fields(SweepResult) if f.name not in skip)
 
 
 def _batch_size(model, identifier, stimulus, theta0) -> int:
@@ -283,7 +290,7 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
             f"dt is only used by method='rk4'; the adaptive {method!r} chooses its own steps "
             "(leave dt=None)"
         )
-    check_int("max_steps", max_steps, 1)
+    check_int("max_steps", max_steps, 1, most=MAX_STEPS_LIMIT)
     if chunk_size is not None:
         check_int("chunk_size", chunk_size, 1)
     band = _real_number("band", band)
@@ -322,7 +329,7 @@ def sweep(
     devices=None,
     dtype=jnp.float64,
     collect: Literal[True] = True,
-    engine: str = "xla",
+    engine: str = "auto",
 ) -> SweepResult: ...
 
 
@@ -350,7 +357,7 @@ def sweep(
     devices=None,
     dtype=jnp.float64,
     collect: Literal[False],
-    engine: str = "xla",
+    engine: str = "auto",
 ) -> pathlib.Path: ...
 
 
@@ -377,7 +384,7 @@ def sweep(
     devices=None,
     dtype=jnp.float64,
     collect: bool = True,
-    engine: str = "xla",
+    engine: str = "auto",
 ) -> SweepResult | pathlib.Path:
     """Run a batch of trajectories and reduce each to per-trajectory metrics.
 
@@ -414,8 +421,8 @@ def sweep(
       per-trajectory result or input copy is held, so memory does not grow with N
       beyond the inputs given and a few bytes of bookkeeping per trajectory (order,
       done mask); the sweep then returns the path `out` (read it with pandas, as above).
-    - `chunk_size`: trajectories per compiled call (bounds memory); default 256 per device
-      (4096 with `engine="native"`).
+    - `chunk_size`: trajectories per compiled call (bounds memory); default 4096 with the
+      native engine, 256 per device with `"xla"`.
     - `progress`: a progress bar on stderr.
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
       (default), `"dopri5"` or `"dopri8"` (diffrax's eighth-order tableau: fewer,
@@ -437,28 +444,39 @@ def sweep(
       the largest initial state entry.
     - `sort`: group trajectories of similar step counts (by stimulus frequency) into the
       same chunk, so no chunk waits for one hard trajectory; results keep input order.
-    - `devices`: a non-empty sequence of devices to shard each chunk over (default
-      `jax.devices()`: all local CPU devices, or every process's under
-      `jax.distributed`, where each process runs the same call, all receive the full
-      result and only process 0 writes to `out`).
-    - `dtype`: float64 (default) or float32 (about twice as fast at equal tolerance, with
-      a rounding floor on the results).
-    - `engine`: `"xla"` (default): every step is JAX, compiled by XLA. `"native"`: the
-      same per-lane algorithm (steps, controller, window quadratures, observer,
-      divergence bound, statuses) in a C kernel that is generated from the model's own
-      vector field, compiled with the system's C compiler (`$CC`, else `gcc` or `cc`)
-      on first use in a process, and run with one trajectory per SIMD lane; only the
-      state-independent parts of the model (computed by JAX) and the metrics stay in
-      JAX. Statuses are the same as with `"xla"` and metrics agree to rounding, not
-      bitwise; results are bitwise the same for any `chunk_size`, `devices` or `sort`.
-      It falls back to `"xla"` with a `RuntimeWarning` naming the reason when there is
-      no C compiler, when the model uses an operation the generator has no C for, with
-      `method="rk4"` or with float32.
+    - `devices`: a non-empty sequence of devices to run on (default `jax.devices()`: all
+      local CPU devices, or every process's under `jax.distributed`, where each process
+      runs the same call, all receive the full result and only process 0 writes to
+      `out`). The XLA engine shards each chunk over them; the native engine runs one
+      OpenMP thread per device of this process (at most one per core), so `devices`
+      sets how many cores a sweep uses with either engine (`jf.configure()` exposes
+      one device per core).
+    - `dtype`: float64 (default) or float32 (XLA engine only; about twice as fast as
+      XLA in float64 at equal tolerance, not faster than the native engine in float64,
+      with a rounding floor on the results).
+    - `engine`: `"auto"` (default): `"native"` for the adaptive methods in float64 when
+      its kernel builds here, else `"xla"`. `"xla"`: every step is JAX, compiled by
+      XLA. `"native"`: the same per-lane algorithm (steps, controller, window
+      quadratures, observer, divergence bound, statuses) in a C kernel that is
+      generated from the model's own vector field, compiled with the system's C
+      compiler (`$CC`, else `gcc` or `cc`, with OpenMP) on first use in a process, and
+      run with one trajectory per SIMD lane; only the state-independent parts of the
+      model (computed by JAX) and the metrics stay in JAX. Statuses are the same as with
+      `"xla"` and metrics agree to within the tolerance, not bitwise (the compilers
+      round differently; step counts may differ by a few per trajectory). Whether the
+      kernel builds is tried before any chunk runs: where it cannot (no C compiler, an
+      operation of the model the generator has no C for, `method="rk4"`, float32),
+      `"native"` and `"auto"` run `"xla"` over every device with a `RuntimeWarning`
+      naming the reason (`"auto"` says nothing for `"rk4"` and float32, which are
+      XLA's by design). `SweepResult.engine` is the engine that ran; a store written
+      by one engine is not resumed by the other.
 
     **Returns:**
 
-    A `SweepResult`, bitwise the same for any `chunk_size` or `sort` and any set of two
-    or more `devices` (on one device: the same to within the solver's tolerance, see
+    A `SweepResult`, bitwise the same for any `chunk_size`, `sort` and `devices` with
+    the native engine (on one machine: the kernel is compiled for its CPU); with
+    `"xla"`, for any `chunk_size` or `sort` and any set of two or more `devices` (on
+    one device: the same to within the solver's tolerance, see
     `jaxfish/_sweep/devices.py`); with
     `collect=False`, the `pathlib.Path` of `out`, whose rows are those same results.
     """
@@ -471,7 +489,7 @@ def sweep(
     _bool_option("collect", collect)
     devices = check_devices(devices)
     if not isinstance(engine, str) or engine not in _ENGINES:
-        raise ValueError(f"engine must be 'xla' or 'native', got {engine!r}")
+        raise ValueError(f"engine must be 'auto', 'xla' or 'native', got {engine!r}")
     out = _check_out(out)
     if not collect and out is None:
         raise ValueError("collect=False needs out=...: the results must go somewhere")
@@ -505,27 +523,33 @@ def sweep(
         divergence_bound=jnp.asarray(divergence_bound, dtype),
         method=method,
         max_steps=max_steps,
-        engine=engine,
+        engine="xla",
     )
     lanes = (model, identifier, stimulus, theta0, r_hat0)
+    settings = _resolve_engine(engine, settings, lanes, devices, np.dtype(dtype))
     inputs = _input_columns((model, identifier, stimulus), theta0, r_hat0, n)
     order = np.argsort(_difficulty(stimulus), kind="stable") if sort else np.arange(n)
     runner = ShardedRunner(settings, devices)
     # The native kernel refills its SIMD lanes within a chunk: larger chunks, less JAX per lane.
-    chunk = chunk_size or (4096 if engine == "native" else 256 * runner.num_devices)
+    chunk = chunk_size or (4096 if settings.engine == "native" else 256 * runner.num_devices)
     store = None
     if out is not None:
         # Inputs and numerical settings only: chunking, devices and order change nothing.
-        fingerprint = _fingerprint_inputs((lanes, settings, str(dtype)))
-        store = _open_store(out, fingerprint, n, runner.multiprocess)
+        unthreaded = dataclasses.replace(settings, threads=1)  # threads change nothing
+        fingerprint = _fingerprint_inputs((lanes, unthreaded, str(dtype)))
+        said = {"engine": settings.engine, "method": settings.method, "dtype": str(dtype)}
+        store = _open_store(out, fingerprint, n, runner.multiprocess, said)
     try:
         fields = _finished_rows(store, runner, lanes, n, collect)
         todo = order[~fields.pop(".done")[order]] if fields else order
-        chunks = [todo[i : i + chunk] for i in range(0, todo.size, chunk)]
+        # Chunks of equal size (to one), each at most `chunk`: the last is not mostly
+        # padding (copies of a lane, integrated in full).
+        chunks = np.array_split(todo, -(-todo.size // chunk)) if todo.size else []
+        size = max((c.size for c in chunks), default=0)
         number = store.next_number() if store is not None and store.writer else 0
         bar = _progress(len(chunks), progress)
         for k, idx in enumerate(chunks):
-            part = runner.run(_take(lanes, idx), size=chunk if len(chunks) > 1 else None)
+            part = runner.run(_take(lanes, idx), size=size if len(chunks) > 1 else None)
             if store is not None:
                 rows = np.argsort(idx, kind="stable")  # each file's rows in input order
                 store.save(
@@ -550,17 +574,59 @@ def sweep(
     return SweepResult(
         **{k: jax.device_put(fields[k]) for k in result_fields()},
         inputs={k: jax.device_put(np.ascontiguousarray(v)) for k, v in inputs.items()},
+        engine=settings.engine,
     )
 
 
-def _open_store(out, fingerprint, n: int, multiprocess: bool) -> SweepStore:
+def _resolve_engine(engine: str, settings: SweepSettings, lanes, devices, dtype) -> SweepSettings:
+    """`settings` with the engine that will run: `"xla"`, or `"native"` if its kernel
+    builds for these lanes (tried here, before any chunk or store, so that a fallback
+    runs XLA over every device and the store's fingerprint names the engine that ran).
+    `"auto"` asks for XLA without a word where the native kernel cannot run by design
+    (`"rk4"`, float32); any other reason is a `RuntimeWarning`, as for `"native"`. Under
+    jax.distributed every process makes the same choice (native only if all can)."""
+    xla = dataclasses.replace(settings, engine="xla", threads=1)
+    if engine == "xla" or (engine == "auto" and (settings.method == "rk4" or dtype != np.float64)):
+        return xla
+    devices = default_devices() if devices is None else devices
+    me = jax.process_index()
+    mine = sum(d.process_index == me for d in devices)
+    # One OpenMP thread per device of this process: `devices` sets how many cores work.
+    native = dataclasses.replace(settings, engine="native", threads=max(1, min(mine, cores())))
+    try:
+        compiler()
+        reason = None
+    except BuildError as err:
+        reason = str(err)
+    if reason is None:
+        probe = ShardedRunner(native, devices)
+        reason = unavailable(lambda: probe.output_spec(_take(lanes, np.arange(1))))
+    if len({d.process_index for d in devices}) > 1:
+        from jax.experimental import multihost_utils
+
+        can = np.asarray(multihost_utils.process_allgather(np.int32(reason is None)))
+        if reason is None and not can.all():
+            reason = "the native kernel is not available on another process of this run"
+    if reason is None:
+        return native
+    warnings.warn(
+        f"jf.sweep: engine={engine!r} runs engine='xla' (several times slower): {reason}",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+    return xla
+
+
+def _open_store(out, fingerprint, n: int, multiprocess: bool, settings: dict) -> SweepStore:
     """The store (process 0 writes and locks). Under jax.distributed every process learns
     whether any of them could not open it, so that none waits for ever in the collectives
     that follow: the process that failed raises its own error, the others say which did."""
     writer = jax.process_index() == 0
     store, error = None, None
     try:
-        store = SweepStore(out, fingerprint, writer=writer, num_rows=n, lock=writer)
+        store = SweepStore(
+            out, fingerprint, writer=writer, num_rows=n, lock=writer, settings=settings
+        )
     except Exception as err:  # re-raised below, after the others have been told
         error = err
     if multiprocess:

@@ -98,14 +98,17 @@ def cpu_flags() -> set[str]:
 
 
 _lock = threading.Lock()
-_cache: dict[str, Kernel] = {}
+_cache: dict[str, Kernel | BuildError] = {}
 _build_dir: pathlib.Path | None = None
 
 
 def _directory() -> pathlib.Path:
     global _build_dir
     if _build_dir is None:
-        _build_dir = pathlib.Path(tempfile.mkdtemp(prefix="jaxfish-native-"))
+        try:
+            _build_dir = pathlib.Path(tempfile.mkdtemp(prefix="jaxfish-native-"))
+        except OSError as err:
+            raise BuildError(f"no directory to build the native kernel in: {err}") from err
         atexit.register(shutil.rmtree, _build_dir, True)
     return _build_dir
 
@@ -119,7 +122,10 @@ class Kernel:
         key = f"{source}\0{contract}\0{lanes}"
         digest = hashlib.sha256(key.encode()).hexdigest()[:16]
         c_path = _directory() / f"kernel_{digest}.c"
-        c_path.write_text(source)
+        try:
+            c_path.write_text(source)
+        except OSError as err:
+            raise BuildError(f"writing the native kernel's source failed: {err}") from err
         so_path = c_path.with_suffix(".so")
         # -fno-math-errno lets sqrt compile to the vector instruction (no errno for
         # negative input); it changes no result.
@@ -148,7 +154,10 @@ class Kernel:
             raise BuildError(f"compiling the native kernel failed:\n{errors[-1]}")
         self.build_s = time.perf_counter() - t0  # the compiler's time (for benchmarks)
         self.command = " ".join(cmd)
-        lib = ctypes.CDLL(str(so_path))
+        try:
+            lib = ctypes.CDLL(str(so_path))
+        except OSError as err:  # e.g. a temporary directory mounted noexec
+            raise BuildError(f"loading the compiled native kernel failed: {err}") from err
         dp = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
         ip = np.ctypeslib.ndpointer(np.int32, flags="C_CONTIGUOUS")
         lib.jf_lanes.restype = ctypes.c_int
@@ -195,9 +204,16 @@ class Kernel:
 
 
 def kernel(source: str, contract: bool = True, lanes: int | None = None) -> Kernel:
-    """The kernel for `source`, built once per process."""
+    """The kernel for `source`, built once per process (a failure too: the same
+    `BuildError` again, not another attempt, for every later call)."""
     key = hashlib.sha256(f"{source}\0{contract}\0{lanes}".encode()).hexdigest()
     with _lock:
         if key not in _cache:
-            _cache[key] = Kernel(source, contract, lanes)
-        return _cache[key]
+            try:
+                _cache[key] = Kernel(source, contract, lanes)
+            except BuildError as err:
+                _cache[key] = err
+        found = _cache[key]
+    if isinstance(found, BuildError):
+        raise found
+    return found

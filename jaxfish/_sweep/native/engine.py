@@ -9,6 +9,7 @@ per lane (`vmap`), and reach it as residuals. The kernel (`build`) runs through
 
 from __future__ import annotations
 
+import contextvars
 import os
 import warnings
 from collections.abc import Callable
@@ -123,11 +124,28 @@ def prepare(
     return Program(kern, gen, residuals, tuple(axes), ns, nq)
 
 
-def _threads() -> int:
-    """OpenMP threads per call: every core (the sweep runs the native engine on one
-    device per process)."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return max(1, cores or 1)
+def cores() -> int:
+    """The cores this process may run on."""
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, n or 1)
+
+
+# Set while `unavailable` traces: a fallback is raised to it instead of warned about.
+_strict: contextvars.ContextVar[bool] = contextvars.ContextVar("jaxfish_native", default=False)
+
+
+def unavailable(trace: Callable[[], Any]) -> str | None:
+    """Call `trace` (which traces a program that integrates on the native kernel) and
+    return why the kernel cannot run it, or `None` if it can (the kernel is then built
+    and cached for the program's real trace)."""
+    token = _strict.set(True)
+    try:
+        trace()
+    except Fallback as err:
+        return str(err)
+    finally:
+        _strict.reset(token)
+    return None
 
 
 def integrate(
@@ -143,9 +161,11 @@ def integrate(
     observed0=None,
     bound=None,
     quadratures: Quadratures | None = None,
+    threads: int = 1,
 ) -> LaneResult:
     """`runge_kutta.integrate` from `t0 = 0` on the kernel of `program` (see `prepare`):
-    the same arguments, with the observer's arguments `observe_args` explicit."""
+    the same arguments, with the observer's arguments `observe_args` explicit, run on
+    `threads` OpenMP threads (no result depends on their number)."""
     n_lanes = t1.shape[0]
     dtype = jnp.float64
     leaves, _, _, _ = _known_leaves((args, observe_args), n_lanes)
@@ -169,7 +189,6 @@ def integrate(
         axis=1,
     )
     kern = program.kernel
-    threads = _threads()
 
     def host(y, res, lane, rtol):
         out = kern.run(
@@ -224,6 +243,8 @@ def integrate_or_fallback(
             quadratures=quadratures,
         )
     except Fallback as err:
+        if _strict.get():
+            raise
         warnings.warn(
             f"jf.sweep: engine='native' is not available here, running engine='xla': {err}",
             RuntimeWarning,
