@@ -23,6 +23,7 @@ from .._types import ArrayInput
 from .._validation import check_devices, check_int, is_concrete
 from .devices import ShardedRunner, default_devices
 from .kernel import SweepSettings
+from .native import engine as native_engine
 from .native.build import BuildError, compiler
 from .native.engine import cores, unavailable
 from .runge_kutta import MAX_STEPS_LIMIT, SweepStatus
@@ -578,6 +579,21 @@ def sweep(
     )
 
 
+# What the native kernel was built for in this process, so that a sweep of the same
+# kind does not trace its probe again: the keys of the compiled chunk programs (devices,
+# static settings, the lanes' structure and per-lane shapes), less the chunk's size.
+_NATIVE_BUILT: set = set()
+
+
+def _native_key(settings: SweepSettings, lanes, devices) -> tuple:
+    leaves, treedef = jax.tree_util.tree_flatten(_take(lanes, np.arange(1)))
+    shapes = tuple(
+        (np.shape(x), str(np.result_type(x))) if eqx.is_array(x) else repr(x) for x in leaves
+    )
+    static = eqx.partition(settings, eqx.is_array)[1]
+    return (tuple(devices), static, treedef, shapes, native_engine.CONTRACT)
+
+
 def _resolve_engine(engine: str, settings: SweepSettings, lanes, devices, dtype) -> SweepSettings:
     """`settings` with the engine that will run: `"xla"`, or `"native"` if its kernel
     builds for these lanes (tried here, before any chunk or store, so that a fallback
@@ -598,9 +614,12 @@ def _resolve_engine(engine: str, settings: SweepSettings, lanes, devices, dtype)
         reason = None
     except BuildError as err:
         reason = str(err)
-    if reason is None:
+    key = _native_key(native, lanes, devices)
+    if reason is None and key not in _NATIVE_BUILT:
         probe = ShardedRunner(native, devices)
         reason = unavailable(lambda: probe.output_spec(_take(lanes, np.arange(1))))
+        if reason is None:
+            _NATIVE_BUILT.add(key)
     if len({d.process_index for d in devices}) > 1:
         from jax.experimental import multihost_utils
 
