@@ -7,6 +7,7 @@ including every failure status; and `jf.sweep(engine="native")` for invariance t
 chunking and for its fallback to XLA.
 """
 
+import os
 import shutil
 
 import jax
@@ -309,3 +310,17 @@ def test_auto_engine_is_native_where_it_can_be(monkeypatch):
             a = jf.sweep(*args, **kw, **extra)
             b = jf.sweep(*args, engine="xla", **kw, **extra)
             np.testing.assert_array_equal(np.asarray(a.x_final), np.asarray(b.x_final))
+
+
+def test_cc_may_hold_arguments(monkeypatch):
+    """`$CC` is split as a shell would (e.g. `ccache gcc`); an unsplittable one is no
+    compiler, not a crash."""
+    cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    monkeypatch.setenv("CC", f"env {cc}")
+    assert build.compiler() == ["env", cc]
+    monkeypatch.setattr(build, "_cache", {})
+    args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.array([0.5])))
+    assert jf.sweep(*args, t1=8.0, progress=False, engine="native").engine == "native"
+    monkeypatch.setenv("CC", "'unbalanced")
+    with pytest.raises(build.BuildError, match="cannot be split"):
+        build.compiler()

@@ -116,7 +116,7 @@ def test_table_on_disk_is_the_result_in_memory(failing):
     np.testing.assert_array_equal(table["index"].to_numpy(), np.arange(6))
     expected_columns = {"index"}
     for name in jf.SweepResult.__dataclass_fields__:
-        if name == "inputs":
+        if name in ("inputs", "engine"):  # the engine: in the store's manifest
             continue
         for col, v in _flat(res, name).items():
             expected_columns.add(col)

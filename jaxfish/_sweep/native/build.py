@@ -8,6 +8,7 @@ import ctypes
 import hashlib
 import os
 import pathlib
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -26,13 +27,18 @@ class BuildError(Exception):
     """No C compiler, or the generated kernel did not compile."""
 
 
-def compiler() -> str:
-    """`$CC`, else `gcc` or `cc` on PATH; `BuildError` if there is none."""
+def compiler() -> list[str]:
+    """The compiler's command: `$CC` (split as a shell would, e.g. `ccache gcc`), else
+    `gcc` or `cc` on PATH; `BuildError` if there is none."""
     cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
-    if not cc or not shutil.which(cc):
+    try:
+        command = shlex.split(cc) if cc else []
+    except ValueError as err:
+        raise BuildError(f"no C compiler (CC={cc!r} cannot be split: {err})") from None
+    if not command or not shutil.which(command[0]):
         found = f"CC={cc!r} is not an executable" if cc else "no gcc or cc on PATH"
         raise BuildError(f"no C compiler ({found})")
-    return cc
+    return command
 
 
 def _hex(v: float) -> str:
@@ -40,15 +46,20 @@ def _hex(v: float) -> str:
 
 
 def _stage_calls(tab: Tableau) -> str:
+    """Each stage's state in one pass over the states (the weighted sum of the earlier
+    stages held in a register, summed in the tableau's order), then its field. The
+    quadratures (states NS..NA) feed no stage's field, so only the last stage's state,
+    the step's result, has them."""
     lines = []
     for s, row in enumerate(tab.a, start=1):
         last = s == len(tab.a)
         out = "y1" if last else "yt"
         terms = [(j, v) for j, v in enumerate(row) if v != 0.0]
-        loops = [f"acc[i] = {_hex(terms[0][1])} * k[{terms[0][0]}][i];"]
-        loops += [f"acc[i] += {_hex(v)} * k[{j}][i];" for j, v in terms[1:]]
-        loops.append(f"{out}[i] = y[i] + hu * acc[i];")
-        lines += [f"            for (int i = 0; i < NA; i++) {ln}" for ln in loops]
+        total = " + ".join(f"{_hex(v)} * k[{j}][i]" for j, v in terms)
+        lines.append(
+            f"            for (int i = 0; i < {'NA' if last else 'NS'}; i++) "
+            f"{out}[i] = y[i] + hu * ({total});"
+        )
         lines.append(f"            field_full({out}, c, {'on_last' if last else 'on'}, k[{s}]);")
     return "\n".join(lines)
 
@@ -129,7 +140,7 @@ class Kernel:
         so_path = c_path.with_suffix(".so")
         # -fno-math-errno lets sqrt compile to the vector instruction (no errno for
         # negative input); it changes no result.
-        base = [cc, "-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fPIC", "-shared"]
+        base = [*cc, "-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fPIC", "-shared"]
         if not contract:
             # XLA's rounding: no fused multiply-adds, pow correctly rounded.
             base += ["-ffp-contract=off", "-DJF_EXACT_POW"]
@@ -138,7 +149,8 @@ class Kernel:
         if lanes is not None:
             base.append(f"-DW={lanes}")
         base += [str(c_path), "-o", str(so_path)]
-        attempts = [base[:1] + ["-DJF_MVEC"] + base[1:] + ["-lmvec", "-lm"], base + ["-lm"]]
+        k = len(cc)
+        attempts = [base[:k] + ["-DJF_MVEC"] + base[k:] + ["-lmvec", "-lm"], base + ["-lm"]]
         errors = []
         t0 = time.perf_counter()
         for cmd in attempts:
