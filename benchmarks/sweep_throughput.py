@@ -284,8 +284,12 @@ def run(q):
                    method={method!r}, progress=False, engine={engine!r})
     return jax.block_until_ready(res.x_final)
 t0 = time.perf_counter()
-# compiles the program for the chunk shape of the full run (the engine's default chunk)
-run(bl.subset_problem(p, np.arange(min(n, 4096 if {engine!r} == "native" else 512))))
+# compiles the programs for the chunk shapes of the full run: a full chunk (the engine's
+# default size) and the last, shorter one
+chunk = 4096 if {engine!r} == "native" else 512
+run(bl.subset_problem(p, np.arange(min(n, chunk))))
+if n > chunk and n % chunk:
+    run(bl.subset_problem(p, np.arange(n % chunk)))
 first = time.perf_counter() - t0
 t0 = time.perf_counter()
 run(p)

@@ -423,7 +423,9 @@ def sweep(
       beyond the inputs given and a few bytes of bookkeeping per trajectory (order,
       done mask); the sweep then returns the path `out` (read it with pandas, as above).
     - `chunk_size`: trajectories per compiled call (bounds memory); default 4096 with the
-      native engine, 256 per device with `"xla"`.
+      native engine, 256 per device with `"xla"`. A shorter chunk (the last, or a small
+      sweep) is padded to one of a few sizes (powers of two, then multiples of an
+      eighth of `chunk_size`), so sweeps of other sizes reuse the compiled programs.
     - `progress`: a progress bar on stderr.
     - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
       (default), `"dopri5"` or `"dopri8"` (diffrax's eighth-order tableau: fewer,
@@ -543,14 +545,11 @@ def sweep(
     try:
         fields = _finished_rows(store, runner, lanes, n, collect)
         todo = order[~fields.pop(".done")[order]] if fields else order
-        # Chunks of equal size (to one), each at most `chunk`: the last is not mostly
-        # padding (copies of a lane, integrated in full).
-        chunks = np.array_split(todo, -(-todo.size // chunk)) if todo.size else []
-        size = max((c.size for c in chunks), default=0)
+        chunks = [todo[i : i + chunk] for i in range(0, todo.size, chunk)]
         number = store.next_number() if store is not None and store.writer else 0
         bar = _progress(len(chunks), progress)
         for k, idx in enumerate(chunks):
-            part = runner.run(_take(lanes, idx), size=size if len(chunks) > 1 else None)
+            part = runner.run(_take(lanes, idx), size=_bucket(idx.size, chunk))
             if store is not None:
                 rows = np.argsort(idx, kind="stable")  # each file's rows in input order
                 store.save(
@@ -592,6 +591,18 @@ def _native_key(settings: SweepSettings, lanes, devices) -> tuple:
     )
     static = eqx.partition(settings, eqx.is_array)[1]
     return (tuple(devices), static, treedef, shapes, native_engine.CONTRACT)
+
+
+def _bucket(m: int, chunk: int) -> int:
+    """The lanes a chunk of `m <= chunk` trajectories is padded to: the next power of
+    two up to `chunk / 8`, above it the next multiple of `chunk / 8`. So sweeps of any
+    size share a few compiled chunk shapes, and a short chunk is padded by less than
+    itself or an eighth of a full one (padding lanes are copies of a lane, integrated in
+    full; the runner pads further to whole SIMD blocks per device)."""
+    step = max(1, chunk // 8)
+    if m <= step:
+        return min(step, 1 << max(0, m - 1).bit_length())
+    return min(chunk, -(-m // step) * step)
 
 
 def _resolve_engine(engine: str, settings: SweepSettings, lanes, devices, dtype) -> SweepSettings:
