@@ -20,6 +20,14 @@ _FUSION = "xla_cpu_use_multi_output_fusion"
 _EXTRA = "--xla_backend_extra_options="
 
 
+def affinity_cores() -> int | None:
+    """The cores this process may run on (its CPU affinity), or `None` where the platform
+    does not say."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    return len(os.sched_getaffinity(0)) or None
+
+
 def configure(
     *, x64: bool = True, num_cpu_devices: int | None = None, xla_cpu_tuning: bool = True
 ) -> None:
@@ -52,7 +60,7 @@ def configure(
     if not isinstance(xla_cpu_tuning, bool):
         raise TypeError(f"xla_cpu_tuning must be a bool, got {xla_cpu_tuning!r}")
     if num_cpu_devices is None:
-        num_cpu_devices = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        num_cpu_devices = affinity_cores() or 1
     check_int("num_cpu_devices", num_cpu_devices, 1)
     n = int(num_cpu_devices)
     try:

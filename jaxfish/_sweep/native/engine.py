@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..._config import affinity_cores
 from ..runge_kutta import LaneResult, Lanes, Quadratures, tableau_of
 from . import build, codegen
 
@@ -125,9 +126,9 @@ def prepare(
 
 
 def cores() -> int:
-    """The cores this process may run on."""
-    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return max(1, n or 1)
+    """The cores this process may run on (all the machine's where the platform does not
+    say)."""
+    return affinity_cores() or os.cpu_count() or 1
 
 
 # Set while `unavailable` traces: a fallback is raised to it instead of warned about.
