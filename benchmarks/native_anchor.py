@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import enum
+import functools
 import hashlib
 import json
 import os
@@ -447,14 +448,10 @@ def jaxfish_steps(p: dict, setting, engine: str = "xla") -> np.ndarray:
     return np.asarray(_sweep(p, setting, engine).num_steps)
 
 
-def jaxfish_native_final(p: dict, setting) -> np.ndarray:
-    """The final loop states with `engine="native"` (the C kernel generated from the model)."""
-    return np.asarray(_sweep(p, setting, "native").x_final, np.float64)
-
-
-def jaxfish_xla_final(p: dict, setting) -> np.ndarray:
-    """The final loop states with `engine="xla"`."""
-    return np.asarray(_sweep(p, setting, "xla").x_final, np.float64)
+def jaxfish_final(p: dict, setting, engine: str) -> np.ndarray:
+    """The final loop states of jaxfish's sweep with this `engine` (`"native"`: the C
+    kernel generated from the model)."""
+    return np.asarray(_sweep(p, setting, engine).x_final, np.float64)
 
 
 def jaxfish_compile_s(p: dict, setting, engine: str = "xla") -> tuple[float, float]:
@@ -606,7 +603,7 @@ def main(argv=None) -> dict:
             kernel_of[name] = k
     if not args.no_jaxfish:
         for engine in args.jaxfish_engines.split(","):
-            fn = jaxfish_xla_final if engine == "xla" else jaxfish_native_final
+            fn = functools.partial(jaxfish_final, engine=engine)
             for m in JAXFISH_METHODS:
                 name = f"jaxfish {'native' if engine == 'native' else 'sweep'} ({m})"
                 candidates[name] = (fn, [(m, t) for t in st.TOLS])

@@ -584,8 +584,8 @@ def sweep(
 _NATIVE_BUILT: set = set()
 
 
-def _native_key(settings: SweepSettings, lanes, devices) -> tuple:
-    leaves, treedef = jax.tree_util.tree_flatten(_take(lanes, np.arange(1)))
+def _native_key(settings: SweepSettings, one_lane, devices) -> tuple:
+    leaves, treedef = jax.tree_util.tree_flatten(one_lane)
     shapes = tuple(
         (np.shape(x), str(np.result_type(x))) if eqx.is_array(x) else repr(x) for x in leaves
     )
@@ -625,10 +625,11 @@ def _resolve_engine(engine: str, settings: SweepSettings, lanes, devices, dtype)
         reason = None
     except BuildError as err:
         reason = str(err)
-    key = _native_key(native, lanes, devices)
+    one_lane = _take(lanes, np.arange(1))
+    key = _native_key(native, one_lane, devices)
     if reason is None and key not in _NATIVE_BUILT:
         probe = ShardedRunner(native, devices)
-        reason = unavailable(lambda: probe.output_spec(_take(lanes, np.arange(1))))
+        reason = unavailable(lambda: probe.output_spec(one_lane))
         if reason is None:
             _NATIVE_BUILT.add(key)
     if len({d.process_index for d in devices}) > 1:
