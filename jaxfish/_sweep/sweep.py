@@ -491,7 +491,9 @@ def sweep(
     _bool_option("sort", sort)
     _bool_option("collect", collect)
     devices = check_devices(devices)
-    if not isinstance(engine, str) or engine not in _ENGINES:
+    if not isinstance(engine, str):
+        raise TypeError(f"engine must be a str ('auto', 'xla' or 'native'), got {engine!r}")
+    if engine not in _ENGINES:
         raise ValueError(f"engine must be 'auto', 'xla' or 'native', got {engine!r}")
     out = _check_out(out)
     if not collect and out is None:
