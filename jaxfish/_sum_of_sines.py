@@ -164,11 +164,15 @@ def unwrapped_phase_deg(freq_hz, response) -> Float[Array, "... K"]:
     Unwrapped in ascending frequency from the principal value at the lowest one, so a lag
     that grows past 180 deg stays negative (-200 deg, not +160 deg); returned in the order
     of `freq_hz`. Needs the true phase to change by less than 180 deg between neighbouring
-    frequencies, as it does on the LIMBS grid for delays below a second.
+    frequencies, as it does on the LIMBS grid for delays below a second. `freq_hz` may carry
+    batch axes broadcasting with `response`'s.
     """
-    order = jnp.argsort(jnp.asarray(freq_hz))
-    phase = jnp.unwrap(jnp.angle(jnp.asarray(response)[..., order]), axis=-1)
-    return jnp.degrees(phase[..., jnp.argsort(order)])
+    response = jnp.asarray(response)
+    freq_hz = jnp.broadcast_to(jnp.asarray(freq_hz), response.shape)
+    order = jnp.argsort(freq_hz, axis=-1)
+    ascending = jnp.take_along_axis(jnp.angle(response), order, axis=-1)
+    phase = jnp.unwrap(ascending, axis=-1)
+    return jnp.degrees(jnp.take_along_axis(phase, jnp.argsort(order, axis=-1), axis=-1))
 
 
 def log_complex_cost(model_response, data_response) -> Float[Array, ...]:

@@ -88,7 +88,7 @@ def test_generated_functions_are_the_models_own(member):
     ns = layout_of(*args[:3]).size
     y0 = tuple(jnp.zeros(n_lanes) for _ in range(ns))
     band = jnp.asarray(0.02)
-    quad = K.Quadratures(jnp.zeros(n_lanes), K._quadrature_rates, K.NUM_QUADRATURES)
+    quad = K.Quadratures(jnp.zeros(n_lanes), K._quadrature_rates, K.num_quadratures(stimulus))
     program = engine.prepare(
         vector_field, y0, args, n_lanes, method="dopri8", observe=K._observe_lane,
         observe_args=(args, band), quadratures=quad, contract=False,
@@ -103,7 +103,7 @@ def test_generated_functions_are_the_models_own(member):
     ref = np.stack([np.asarray(v) for v in vector_field(lanes, args)], 1)
     assert rel(program.kernel.eval(0, y, res, ns), ref) < 1e-14, name
     ref = np.stack([np.asarray(v) for v in K._quadrature_rates(lanes, args)], 1)
-    assert rel(program.kernel.eval(1, y, res, K.NUM_QUADRATURES), ref) < 1e-14, name
+    assert rel(program.kernel.eval(1, y, res, K.num_quadratures(stimulus)), ref) < 1e-14, name
     # The observer: inside and outside the band, converged or not yet.
     rng = np.random.default_rng(2)
     t = rng.uniform(0, 10, n_lanes)

@@ -161,7 +161,7 @@ def test_generated_c_of_the_pll_is_the_jax_field(options, monkeypatch):
     ns = layout_of(*args[:3]).size
     y0 = tuple(jnp.zeros(n_lanes) for _ in range(ns))
     band = jnp.asarray(0.02)
-    quad = K.Quadratures(jnp.zeros(n_lanes), K._quadrature_rates, K.NUM_QUADRATURES)
+    quad = K.Quadratures(jnp.zeros(n_lanes), K._quadrature_rates, K.num_quadratures(stim))
     program = engine.prepare(
         vector_field, y0, args, n_lanes, method="dopri8", observe=K._observe_lane,
         observe_args=(args, band), quadratures=quad, contract=False,
@@ -173,7 +173,7 @@ def test_generated_c_of_the_pll_is_the_jax_field(options, monkeypatch):
     got = program.kernel.eval(0, y, res, ns)
     assert_allclose(got, want, rtol=1e-14, atol=1e-300)
     want = np.stack([np.asarray(v) for v in K._quadrature_rates(lanes, args)], 1)
-    assert_allclose(program.kernel.eval(1, y, res, K.NUM_QUADRATURES), want, rtol=1e-14,
+    assert_allclose(program.kernel.eval(1, y, res, K.num_quadratures(stim)), want, rtol=1e-14,
                     atol=1e-300)  # fmt: skip
 
 

@@ -26,11 +26,11 @@ from jaxtyping import Array, Float
 
 from .._steady_state import steady_window
 from .._stimulus import Sine
+from .._sum_of_sines import unwrapped_phase_deg
 from .._system import ideal_omegas, layout_of, stack_omegas, vector_field
 from .._tolerance import amplitude_scale, state_scales
 from .runge_kutta import Quadratures, SweepStatus, as_lanes, integrate
 
-NUM_QUADRATURES = 6  # see `_quadrature_rates`
 # A lane is `TRANSIENT`, not `OK`, when its ideal loop's slowest mode still holds more
 # than this share of its initial size at the window's start, `exp(abscissa * t_w)`: a
 # guard against windows that plainly hold the transient (the gain's error is of the
@@ -60,15 +60,32 @@ class SweepSettings(eqx.Module):
     threads: int = eqx.field(static=True, default=1)
 
 
+def num_quadratures(stimulus) -> int:
+    """The window's quadratures: four per stimulus component (`y` and `y_ideal` against
+    its sine and cosine), then `e^2` and `e_ideal^2`; see `_quadrature_rates`."""
+    return 4 * stimulus.num_components + 2
+
+
 def _quadrature_rates(y, args):
-    """Integrands of the window quadratures (single-sine stimulus), elementwise."""
+    """Integrands of the window quadratures, elementwise: for each component k, `y s1_k`,
+    `y s2_k / w_k` (its `A_k sin` and `A_k cos` of the component's phase, the exosystem's
+    states), the same for `y_ideal`, then `e^2` and `e_ideal^2`."""
     loop, identifier, stimulus, _ = args
     s, w, x, x_ideal = layout_of(loop, identifier, stimulus).split(y)
     r = stimulus.output(s)
     y_fish, y_ideal = loop.output(x), loop.output(x_ideal)
-    r1, c1 = r[0], r[1] / stimulus.ideal_omega  # A sin, A cos of the stimulus phase
-    e, e_ideal = identifier.reference(w, r) - y_fish, r1 - y_ideal
-    return y_fish * r1, y_fish * c1, y_ideal * r1, y_ideal * c1, e * e, e_ideal * e_ideal
+    omegas, _, _ = stimulus.components()
+    k = len(s) // 2
+    sines = tuple(s[:k])
+    cosines = tuple(s[k + i] / omegas[..., i] for i in range(k))
+    e, e_ideal = identifier.reference(w, r) - y_fish, r[0] - y_ideal
+    return (
+        tuple(y_fish * v for v in sines)
+        + tuple(y_fish * v for v in cosines)
+        + tuple(y_ideal * v for v in sines)
+        + tuple(y_ideal * v for v in cosines)
+        + (e * e, e_ideal * e_ideal)
+    )
 
 
 def _outside_band(y, args, band):
@@ -95,23 +112,29 @@ def _observe_lane(t, y, t_conv, observe_args):
     return _convergence_observer(args, band, len(y))(t, y, t_conv)
 
 
-def _window_metrics(q: Float[Array, "6 N"], window, amplitude):
-    """Gain/phase of y and y_ideal against r1 on a window of whole stimulus periods, where
-    `int r1^2 = int (r2/w0)^2 = A^2 W / 2` and `int r1 r2 = 0`: the Fourier coefficients
-    `y ~ a r1 + b r2/w0` give `gain = hypot(a, b)`, `phase = atan2(b, a)`. And RMS errors."""
-    yr, yc, ir, ic, ee, eei = q
-    norm = 2.0 / (amplitude**2 * window)
+def _window_metrics(
+    q: Float[Array, "Q N"], window, amplitudes: Float[Array, "N K"], freqs: Float[Array, "N K"]
+):
+    """Per-component gain/phase of y and y_ideal against r1 on a window of whole periods
+    of every component, where `int s1_k^2 = int (s2_k/w_k)^2 = A_k^2 W / 2` and the
+    components are orthogonal: the Fourier coefficients `y ~ a_k s1_k + b_k s2_k/w_k` give
+    `gain_k = hypot(a_k, b_k)`, `phase_k = atan2(b_k, a_k)` (unwrapped across frequency,
+    as `jf.unwrapped_phase_deg`). And RMS errors."""
+    k = amplitudes.shape[-1]
+    ee, eei = q[4 * k], q[4 * k + 1]
+    norm = 2.0 / (amplitudes * amplitudes * window[:, None])
 
     def gain_phase(a, b):
-        return jnp.hypot(a, b) * norm, jnp.degrees(jnp.arctan2(b, a))
+        a, b = a.T, b.T
+        return jnp.hypot(a, b) * norm, unwrapped_phase_deg(freqs, jax.lax.complex(a, b))
 
-    gain, phase = gain_phase(yr, yc)
-    gain_i, phase_i = gain_phase(ir, ic)
+    gain, phase = gain_phase(q[:k], q[k : 2 * k])
+    gain_i, phase_i = gain_phase(q[2 * k : 3 * k], q[3 * k : 4 * k])
     return dict(
-        gain=gain,
-        phase_deg=phase,
-        gain_ideal=gain_i,
-        phase_deg_ideal=phase_i,
+        component_gain=gain,
+        component_phase_deg=phase,
+        component_gain_ideal=gain_i,
+        component_phase_deg_ideal=phase_i,
         rms_error=jnp.sqrt(ee / window),
         rms_error_ideal=jnp.sqrt(eei / window),
     )
@@ -204,7 +227,7 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
             stimulus, y0, settings.divergence_bound, identifier.num_frequencies
         ),
         observed0=conv0,
-        quadratures=Quadratures(t_w, _quadrature_rates, NUM_QUADRATURES),
+        quadratures=Quadratures(t_w, _quadrature_rates, num_quadratures(stimulus)),
     )
     second = None
     if settings.engine == "native":
@@ -236,14 +259,16 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
         num_rejected=second.num_rejected,
     )
     out.update(
-        status=_undefined_metrics_fail(out, second.status, single, identifier),
+        status=_undefined_metrics_fail(
+            out, second.status, single, identifier, _lane_amplitudes(stimulus, n_lanes)
+        ),
         ideal_loop_matrix=ideal_loop_matrices(loop, stimulus),
         window_start=t_w,
     )
     return out
 
 
-def _undefined_metrics_fail(out, status, single, identifier):
+def _undefined_metrics_fail(out, status, single, identifier, amplitudes):
     """A lane that finished but whose metrics are not all finite (e.g. the window's
     quadratures underflowed for a tiny amplitude) is `NONFINITE`, not `OK` with a NaN or
     inf beside numbers. Gain and phase count for single sines only (NaN by design
@@ -255,7 +280,11 @@ def _undefined_metrics_fail(out, status, single, identifier):
     finite = jnp.ones(status.shape, bool)
     for key, v in out.items():
         if key not in skip and jnp.issubdtype(v.dtype, jnp.floating):
-            finite &= jnp.all(jnp.isfinite(v.reshape(v.shape[0], -1)), axis=1)
+            v = v.reshape(v.shape[0], -1)
+            if key.startswith("component_"):
+                # A component of zero amplitude has no response (NaN by design).
+                v = jnp.where(amplitudes == 0, 0.0, v)
+            finite &= jnp.all(jnp.isfinite(v), axis=1)
     ok = status == int(SweepStatus.OK)
     return jnp.where(ok & ~finite, int(SweepStatus.NONFINITE), status).astype(status.dtype)
 
@@ -267,7 +296,7 @@ def _state_atol(atol, loop, identifier, stimulus):
     products of two signals), so a refuge in mm or in km is solved alike."""
     scales = state_scales(loop, identifier, stimulus)
     a = amplitude_scale(stimulus)
-    scales = scales + (a * a,) * NUM_QUADRATURES
+    scales = scales + (a * a,) * num_quadratures(stimulus)
     return tuple(atol * jnp.broadcast_to(v, a.shape) for v in scales)
 
 
@@ -279,6 +308,11 @@ def _estimates_of(identifier) -> tuple[str, ...]:
     state = tuple(jnp.zeros(()) for _ in range(identifier.num_states))
     named = identifier.observables(state)
     return tuple(k for k, v in _ESTIMATES.items() if v in named)
+
+
+def _lane_amplitudes(stimulus, n_lanes: int) -> Array:
+    """Each lane's component amplitudes, `(N, K)`."""
+    return jnp.broadcast_to(stimulus.components()[1], (n_lanes, stimulus.num_components))
 
 
 def _final_metrics(loop, identifier, stimulus, y_final, q, window, single):
@@ -295,11 +329,14 @@ def _final_metrics(loop, identifier, stimulus, y_final, q, window, single):
         omega_hat_final=stack_omegas(identifier.omegas(w)),
         l_final=jnp.linalg.norm(x - x_ideal, axis=1),
     )
-    amplitude = stimulus.amplitude if single else jnp.ones_like(window)
-    metrics = _window_metrics(q, window, amplitude)
-    if not single:
+    amplitudes = _lane_amplitudes(stimulus, window.shape[0])
+    freqs = jnp.broadcast_to(
+        stimulus.components()[0], amplitudes.shape
+    )  # rad/s: only their order matters here
+    metrics = _window_metrics(q, window, amplitudes, freqs)
+    for key in _GAIN_PHASE:
         # Gain and phase against r1 are defined for a single sine only.
-        for key in _GAIN_PHASE:
-            metrics[key] = jnp.full_like(metrics[key], jnp.nan)
+        one = metrics["component_" + key][:, 0]
+        metrics[key] = one if single else jnp.full_like(one, jnp.nan)
     out.update(metrics)
     return out

@@ -51,6 +51,15 @@ class SweepResult(eqx.Module):
       to `r1`, from exact quadratures over the last whole stimulus periods (single-sine
       stimuli; NaN otherwise); `rms_error` (`rms_error_ideal`): the RMS of `e`
       (`e_ideal`) over the same window.
+    - `component_gain`, `component_phase_deg` (and `*_ideal`), (N, K): the response of `y`
+      (`y_ideal`) at each of the stimulus's K components, in the stimulus's order, from
+      exact quadratures of `y` against the component's own sine and cosine over the
+      window: `Y(f_k) / R(f_k)` as the experiments analyse a sum of sines (phase in
+      degrees, negative = lag, unwrapped across frequency as `jf.unwrapped_phase_deg`).
+      Exact when the window holds a whole number of periods of every component (the
+      LIMBS refuge's 20 s window does; otherwise the components leak into each other and
+      a warning says so). For a `jf.Sine`, K = 1 and they equal `gain`, `phase_deg`. A
+      component of zero amplitude has NaN there.
     - `convergence_time`: the end of the first solver step from which `omega_hat` stays
       within `band` of the stimulus frequency (inf if it is outside at `t1`); with n
       frequencies, from which every estimate stays within `band` of its ideal-loop
@@ -84,6 +93,10 @@ class SweepResult(eqx.Module):
     phase_deg: Float[Array, " N"]
     gain_ideal: Float[Array, " N"]
     phase_deg_ideal: Float[Array, " N"]
+    component_gain: Float[Array, "N K"]
+    component_phase_deg: Float[Array, "N K"]
+    component_gain_ideal: Float[Array, "N K"]
+    component_phase_deg_ideal: Float[Array, "N K"]
     rms_error: Float[Array, " N"]
     rms_error_ideal: Float[Array, " N"]
     convergence_time: Float[Array, " N"]
@@ -273,6 +286,18 @@ def _check_window(stimulus, t1, fraction):
             f"the lowest frequency is {w.min() / (2 * np.pi):.4g} Hz (period "
             f"{2 * np.pi / w.min():.4g} s)"
         )
+    if stimulus.num_components > 1:
+        # The components' quadratures are orthogonal only over whole periods of each.
+        cycles = fraction * t1 * np.asarray(stimulus.components()[0]) / (2 * np.pi)
+        if np.any(np.abs(cycles - np.round(cycles)) > 1e-6 * np.maximum(cycles, 1.0)):
+            warnings.warn(
+                f"the steady-state window ({fraction * t1:g} s, the last window_fraction of "
+                "[0, t1]) is not a whole number of periods of every stimulus component: "
+                "component_gain and component_phase_deg mix the components (choose t1 so "
+                "that window_fraction * t1 is, e.g. 20 s for the LIMBS refuge)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
 
 
 def _check_out(out):
