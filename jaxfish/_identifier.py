@@ -116,6 +116,11 @@ class AdaptiveIdentifier(AbstractIdentifier):
       `DEFAULT_LAMBDA_M = 1`; must be `None` with the paper's law).
     - `floor`: small positive floor of `m` (squared refuge unit), normalised law only
       (default `DEFAULT_FLOOR = 1e-12`; `None` with the paper's law).
+    - `track_estimate`: the loop tracks the estimate `r_hat1` (static; default `True`,
+      the paper's design) or, with `False`, the refuge `r1` itself, as
+      `jf.PLLIdentifier` and `jf.MultiSineIdentifier` do: the identifier then only
+      tunes the internal model, and with `k4 = 0` the loop is the pathway alone (the
+      variant that nests the pathway model).
 
     **State** (`initial_state`): `(r_hat1, r_hat2, theta_hat)`, and `m` after them with
     the normalised law. The solvers' absolute tolerance of each follows its own scale
@@ -133,6 +138,7 @@ class AdaptiveIdentifier(AbstractIdentifier):
     normalized: bool = eqx.field(static=True)
     lambda_m: Float[Array, "*#batch"] | None = eqx.field(converter=_optional("lambda_m"))
     floor: Float[Array, "*#batch"] | None = eqx.field(converter=_optional("floor"))
+    track_estimate: bool = eqx.field(static=True, default=True)
 
     uses_r_hat0 = True
 
@@ -145,9 +151,11 @@ class AdaptiveIdentifier(AbstractIdentifier):
         normalized: bool = False,
         lambda_m=None,
         floor=None,
+        track_estimate: bool = True,
     ):
-        if not isinstance(normalized, (bool, np.bool_)):
-            raise TypeError(f"normalized must be a bool, got {normalized!r}")
+        for name, flag in (("normalized", normalized), ("track_estimate", track_estimate)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise TypeError(f"{name} must be a bool, got {flag!r}")
         normalized = bool(normalized)
         if not normalized:
             for name, value in (("lambda_m", lambda_m), ("floor", floor)):
@@ -165,6 +173,7 @@ class AdaptiveIdentifier(AbstractIdentifier):
             floor = DEFAULT_FLOOR if floor is None else floor
         self.lambda_m = _optional("lambda_m")(lambda_m)
         self.floor = _optional("floor")(floor)
+        self.track_estimate = bool(track_estimate)
 
     def __check_init__(self):
         check_core_shape("Am", self.Am, (2, 2))
@@ -299,9 +308,8 @@ class AdaptiveIdentifier(AbstractIdentifier):
         return (self.omega(state[2]),)
 
     def reference(self, state: State, r) -> Array:
-        """The loop tracks the estimate `r_hat1` (the paper's design)."""
-        del r
-        return state[0]
+        """The estimate `r_hat1` (the paper's design), or `r1` with `track_estimate=False`."""
+        return state[0] if self.track_estimate else r[0]
 
     def observables(self, state: State) -> dict:
         return dict(r_hat=(state[0], state[1]), theta_hat=state[2])
