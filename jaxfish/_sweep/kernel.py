@@ -29,7 +29,7 @@ from .._stimulus import Sine
 from .._sum_of_sines import unwrapped_phase_deg
 from .._system import ideal_omegas, layout_of, stack_omegas, vector_field
 from .._tolerance import amplitude_scale, state_scales
-from .runge_kutta import Quadratures, SweepStatus, as_lanes, integrate
+from .runge_kutta import STEP, Controller, Quadratures, SweepStatus, as_lanes, integrate
 
 # A lane is `TRANSIENT`, not `OK`, when its ideal loop's slowest mode still holds more
 # than this share of its initial size at the window's start, `exp(abscissa * t_w)`: a
@@ -42,7 +42,8 @@ class SweepSettings(eqx.Module):
     """Solver and metric settings shared by all lanes.
 
     `method` and `max_steps` are static (they change the program); the numbers are
-    arrays, so changing `t1` or a tolerance reuses the compiled sweep.
+    arrays, so changing `t1`, a tolerance or the controller's `safety`, `factormin`,
+    `factormax` (default `runge_kutta.STEP`'s) reuses the compiled sweep.
     """
 
     t1: Float[Array, ""]
@@ -54,6 +55,9 @@ class SweepSettings(eqx.Module):
     divergence_bound: Float[Array, ""]
     method: str = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
+    safety: Float[Array, ""] = eqx.field(default=STEP.safety, converter=jnp.asarray)
+    factormin: Float[Array, ""] = eqx.field(default=STEP.factormin, converter=jnp.asarray)
+    factormax: Float[Array, ""] = eqx.field(default=STEP.factormax, converter=jnp.asarray)
     engine: str = eqx.field(static=True, default="xla")
     # The native kernel's OpenMP threads: no result depends on them (not in a store's
     # fingerprint).
@@ -221,6 +225,7 @@ def run_chunk(model, identifier, stimulus, y0, settings: SweepSettings) -> dict[
     # compiled step instead of two; each lane lands a step on its t_w).
     common: dict[str, Any] = dict(
         rtol=settings.rtol,
+        controller=Controller(settings.safety, settings.factormin, settings.factormax),
         atol=_state_atol(settings.atol, loop, identifier, stimulus),
         max_steps=settings.max_steps,
         bound=_divergence_bound(

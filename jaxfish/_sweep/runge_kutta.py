@@ -24,7 +24,7 @@ from __future__ import annotations
 import enum
 import functools
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import diffrax
 import equinox as eqx
@@ -68,6 +68,62 @@ class SweepStatus(enum.IntEnum):
 _RUNNING = -1
 
 
+class StepConstants(NamedTuple):
+    """The step control's numbers, defined here once for both lane engines: `integrate`
+    reads them from `STEP` when it is traced, and the native kernel's C source is
+    written with them (`native.codegen.kernel_constants`, so the built kernel's hash
+    covers them).
+
+    - `safety`, `factormin`, `factormax`: the I-controller's defaults, `h_next = h
+      clip(safety err^(-1/order), factormin, factormax)`; run-time values in both
+      engines (`SweepSettings`, `integrate`'s `controller`), these are the defaults.
+    - `error_floor`: `err` is taken as at least this in the controller (a step with no
+      error grows by `factormax` at most, never by `inf`).
+    - `landing_ulps`: a step ending within this many ulp of its target lands on it.
+    - `hairer_*`: Hairer, Norsett & Wanner's starting step (II.4): `h0 =
+      hairer_first_fraction d0 / d1` (or `hairer_small_step` when `d0` or `d1 <
+      hairer_tiny_norm`), `h1 = (hairer_error_target / max(d1, d2))^(1/order)` (or
+      `max(hairer_small_step, hairer_flat_shrink h0)` when `max(d1, d2) <=
+      hairer_flat_norm`; the divisor at least `hairer_divisor_floor`), the step
+      `min(hairer_growth h0, h1, span)`.
+    """
+
+    safety: float = 0.9
+    factormin: float = 0.2
+    factormax: float = 10.0
+    error_floor: float = 1e-10
+    landing_ulps: float = 100.0
+    hairer_tiny_norm: float = 1e-5
+    hairer_small_step: float = 1e-6
+    hairer_first_fraction: float = 0.01
+    hairer_error_target: float = 0.01
+    hairer_flat_norm: float = 1e-15
+    hairer_flat_shrink: float = 1e-3
+    hairer_divisor_floor: float = 1e-300
+    hairer_growth: float = 100.0
+
+
+STEP = StepConstants()
+
+
+class Controller(eqx.Module):
+    """The lanes' I-controller at run time (scalars or per-lane arrays; defaults
+    `STEP`'s when `integrate` is traced): the step after an attempt with error norm
+    `err` is `h clip(safety max(err, error_floor)^(-1/order), factormin, factormax)`."""
+
+    safety: Any = None
+    factormin: Any = None
+    factormax: Any = None
+
+    def resolved(self) -> tuple[Any, Any, Any]:
+        """`(safety, factormin, factormax)`, `STEP`'s where not given."""
+        return (
+            STEP.safety if self.safety is None else self.safety,
+            STEP.factormin if self.factormin is None else self.factormin,
+            STEP.factormax if self.factormax is None else self.factormax,
+        )
+
+
 class Tableau(eqx.Module):
     """Explicit Runge-Kutta coefficients (FSAL methods: the last stage is `f(y1)`)."""
 
@@ -78,7 +134,9 @@ class Tableau(eqx.Module):
     fsal: bool = eqx.field(static=True)
 
 
-_METHODS = ("tsit5", "dopri5", "dopri8", "rk4")
+# The lane engines' methods: adaptive (FSAL, embedded error estimate) and fixed-step.
+METHODS = ("tsit5", "dopri5", "dopri8", "rk4")
+METHODS_MESSAGE = "method must be 'tsit5', 'dopri5', 'dopri8' or 'rk4'"
 
 
 def tableau_of(method: str) -> Tableau:
@@ -102,7 +160,7 @@ def tableau_of(method: str) -> Tableau:
     if method == "rk4":
         a = ((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0))
         return Tableau(a, (1 / 6, 1 / 3, 1 / 3, 1 / 6), None, error_order=4, fsal=False)
-    raise ValueError(f"method must be 'tsit5', 'dopri5', 'dopri8' or 'rk4', got {method!r}")
+    raise ValueError(f"{METHODS_MESSAGE}, got {method!r}")
 
 
 def _axpy(y: Lanes, h: Array, ks: list[Lanes], coeffs) -> Lanes:
@@ -173,11 +231,6 @@ def _sum_squares(err: Lanes, y0: Lanes, y1: Lanes, rtol, atol) -> Array:
     return functools.reduce(jnp.add, terms)
 
 
-def error_norm(err: Lanes, y0: Lanes, y1: Lanes, rtol, atol) -> Array:
-    """Per-lane RMS of `err / (atol + rtol max(|y0|, |y1|))` (diffrax's default norm)."""
-    return jnp.sqrt(_sum_squares(err, y0, y1, rtol, atol) / len(err))
-
-
 def initial_step(f, y0: Lanes, k0: Lanes, args, order: int, rtol, atol, span: Array) -> Array:
     """Hairer, Norsett & Wanner's starting step (II.4), per lane, capped at the span."""
     return _hairer(_as_field(f, args), y0, k0, None, order, rtol, atol, span, len(y0))
@@ -191,17 +244,19 @@ def _hairer(field, y0: Lanes, k0: Lanes, on, order: int, rtol, atol, span, n: in
     def rms(v):
         return jnp.sqrt(sum(jnp.square(a / s) for a, s in zip(v, scale)) / n)
 
+    c = STEP
     d0, d1 = rms(y0), rms(k0)
-    h0 = jnp.where((d0 < 1e-5) | (d1 < 1e-5), 1e-6, 0.01 * d0 / d1)
+    tiny = (d0 < c.hairer_tiny_norm) | (d1 < c.hairer_tiny_norm)
+    h0 = jnp.where(tiny, c.hairer_small_step, c.hairer_first_fraction * d0 / d1)
     k1 = field(tuple(v + h0 * k for v, k in zip(y0, k0)), on)
     d2 = rms(tuple(a - b for a, b in zip(k1, k0))) / h0
     dmax = jnp.maximum(d1, d2)
     h1 = jnp.where(
-        dmax <= 1e-15,
-        jnp.maximum(1e-6, h0 * 1e-3),
-        (0.01 / jnp.maximum(dmax, 1e-300)) ** (1.0 / order),
+        dmax <= c.hairer_flat_norm,
+        jnp.maximum(c.hairer_small_step, h0 * c.hairer_flat_shrink),
+        (c.hairer_error_target / jnp.maximum(dmax, c.hairer_divisor_floor)) ** (1.0 / order),
     )
-    return jnp.minimum(jnp.minimum(100 * h0, h1), span)
+    return jnp.minimum(jnp.minimum(c.hairer_growth * h0, h1), span)
 
 
 class LaneResult(eqx.Module):
@@ -257,6 +312,7 @@ def integrate(
     quadratures: Quadratures | None = None,
     h0: Float[Array, " N"] | None = None,
     k0: Lanes | None = None,
+    controller: Controller | None = None,
 ) -> LaneResult:
     """Integrate the autonomous lane-wise ODE `dy/dt = f(y, args)` from `t0` to `t1`.
 
@@ -269,8 +325,7 @@ def integrate(
       a tuple of one of those per state (the states of `y0`, then the quadratures'), so
       that each state's absolute tolerance can follow its own scale.
     - `method`: `"tsit5"`, `"dopri5"` or `"dopri8"` (adaptive, per-lane I-controller,
-      safety 0.9, factors in [0.2, 10]) or `"rk4"` (fixed step `dt`, shortened to land
-      on `t1`).
+      `controller`) or `"rk4"` (fixed step `dt`, shortened to land on `t1`).
     - `observe`: optional `observe(t, y, observed) -> observed`, called for every lane
       after each accepted step with the states of `y0` (its result is kept only for
       lanes that stepped).
@@ -282,6 +337,8 @@ def integrate(
     - `h0`, `k0`: the first step and `f(y0)` of a solve continued from an earlier
       `LaneResult` (its `h`, `k`); default: Hairer's starting step and `f(y0)`.
       `max_steps` may then be per lane (the budget left).
+    - `controller`: the adaptive methods' safety factor and step-factor bounds
+      (`Controller`; default `STEP`'s, safety 0.9, factors in [0.2, 10]).
 
     **Returns:**
 
@@ -293,6 +350,8 @@ def integrate(
     """
     tab = tableau_of(method)
     adaptive = tab.b_error is not None
+    constants = STEP
+    safety, factormin, factormax = (controller or Controller()).resolved()
     if dt is None:
         if not adaptive:
             raise ValueError("dt is required for the fixed-step method 'rk4'")
@@ -340,10 +399,11 @@ def integrate(
         else:
             on = t >= t_switch
             target = jnp.where(on, t1, t_switch)
-        # A step ending within 100 ulp of its target lands on it (as diffrax clips):
+        # A step ending within `landing_ulps` of its target lands on it (as diffrax clips):
         # accumulated rounding must not leave a last step of 1e-16 s (e.g. rk4 with
         # dt = 0.1 on [0, 1]).
-        last = t + h >= target - 100 * jnp.finfo(t.dtype).eps * jnp.abs(target)
+        ulps = constants.landing_ulps * jnp.finfo(t.dtype).eps
+        last = t + h >= target - ulps * jnp.abs(target)
         h_use = jnp.where(last, target - t, h)
         # The FSAL stage at y1 is the next step's first: it sees the quadratures when
         # this step ends on their start.
@@ -357,7 +417,8 @@ def integrate(
                 q = _sum_squares(err[n:], y[n:], y1[n:], rtol, atol[n:])
                 en = jnp.sqrt(jnp.where(on, (total + q) / n_all, total / n))
             accept = en <= 1.0
-            fac = jnp.clip(0.9 * jnp.maximum(en, 1e-10) ** (-1.0 / tab.error_order), 0.2, 10.0)
+            grow = jnp.maximum(en, constants.error_floor) ** (-1.0 / tab.error_order)
+            fac = jnp.clip(safety * grow, factormin, factormax)
             h_next = h_use * fac
             finite = jnp.isfinite(en)
         else:

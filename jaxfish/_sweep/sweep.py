@@ -27,11 +27,10 @@ from .kernel import STEADY_THRESHOLD, SweepSettings
 from .native import engine as native_engine
 from .native.build import BuildError, compiler
 from .native.engine import cores, unavailable
-from .runge_kutta import MAX_STEPS_LIMIT, SweepStatus
+from .runge_kutta import MAX_STEPS_LIMIT, METHODS, METHODS_MESSAGE, SweepStatus
 from .sensitivity import run_traced
 from .store import SweepStore, status_names, table_columns
 
-_METHODS = ("tsit5", "dopri5", "dopri8", "rk4")
 _ENGINES = ("auto", "xla", "native")
 # Means in `summary()`, over the OK trajectories only.
 _MEANS = ("l_final", "gain", "phase_deg", "rms_error", "convergence_time", "num_steps")
@@ -323,8 +322,8 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
         raise ValueError(f"t1 must be > 0, got {t1}")
     if not isinstance(method, str):
         raise TypeError(f"method must be a string, got {method!r}")
-    if method not in _METHODS:
-        raise ValueError(f"method must be 'tsit5', 'dopri5', 'dopri8' or 'rk4', got {method!r}")
+    if method not in METHODS:
+        raise ValueError(f"{METHODS_MESSAGE}, got {method!r}")
     tol = {}
     for name, value in (("rtol", rtol), ("atol", atol)):
         tol[name] = _real_number(name, value)

@@ -22,7 +22,7 @@ import jax.ffi
 import numpy as np
 
 from ..runge_kutta import Tableau
-from .codegen import Generated
+from .codegen import Generated, kernel_constants
 
 TEMPLATE = pathlib.Path(__file__).with_name("kernel.c.in")
 
@@ -100,6 +100,7 @@ def c_source(gen: Generated, tab: Tableau, ns: int, nq: int, observe: bool) -> s
         ("@ORDER@", str(tab.error_order)),
         ("@ERROR_COMB@", _error_comb(tab)),
         ("@STAGE_CALLS@", _stage_calls(tab)),
+        ("@CONSTANTS@", kernel_constants()),
     ):
         src = src.replace(key, val)
     return src

@@ -554,3 +554,29 @@ def generate(functions: Sequence[LaneFunction], known_avals: Sequence):
     digest = hashlib.sha256(source.encode()).hexdigest()[:16]
     gen = Generated(source, max(n_res, 1), counts, flops, digest)
     return gen, residuals
+
+
+# The kernel's `ctrl` operand: the run-time controller values, in this order. Every
+# other field of `runge_kutta.STEP` is compiled into the kernel (`kernel_constants`).
+CONTROL_OPERAND = ("rtol", "safety", "factormin", "factormax")
+
+
+def kernel_constants() -> str:
+    """The C definitions of the kernel's step constants, run-time control slots and
+    status codes, written from their Python definitions (`runge_kutta.STEP`,
+    `runge_kutta.SweepStatus`, the running-lane code), read when called: exact hex
+    floats, so the kernel's arithmetic is that of `runge_kutta.integrate`."""
+    from .. import runge_kutta as rk  # read at call time (a changed table follows)
+
+    lines = [
+        f"#define JF_{name.upper()} {float(getattr(rk.STEP, name)).hex()} "
+        f"/* {getattr(rk.STEP, name)!r} */"
+        for name in rk.STEP._fields
+        if name not in CONTROL_OPERAND
+    ]
+    slots = ", ".join(f"C_{name.upper()}" for name in CONTROL_OPERAND)
+    lines.append(f"enum {{ {slots}, NCTRL }};")
+    codes = [f"RUNNING = {int(rk._RUNNING)}"]
+    codes += [f"{s.name} = {int(s.value)}" for s in rk.SweepStatus]
+    lines.append(f"enum {{ {', '.join(codes)} }};")
+    return "\n".join(lines) + "\n"

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..._config import affinity_cores
-from ..runge_kutta import LaneResult, Lanes, Quadratures, per_state, tableau_of
+from ..runge_kutta import Controller, LaneResult, Lanes, Quadratures, per_state, tableau_of
 from . import build, codegen
 
 # Fused multiply-adds in the generated C (faster; not bitwise XLA's rounding). The tests
@@ -163,11 +163,13 @@ def integrate(
     bound=None,
     quadratures: Quadratures | None = None,
     threads: int = 1,
+    controller: Controller | None = None,
 ) -> LaneResult:
     """`runge_kutta.integrate` from `t0 = 0` on the kernel of `program` (see `prepare`):
     the same arguments, with the observer's arguments `observe_args` explicit, run on
     `threads` OpenMP threads (no result depends on their number). `atol` may be one per
-    state (the system's, then the quadratures'), as there."""
+    state (the system's, then the quadratures'), and `controller` the I-controller's
+    run-time values, as there."""
     n_lanes = t1.shape[0]
     dtype = jnp.float64
     leaves, _, _, _ = _known_leaves((args, observe_args), n_lanes)
@@ -201,11 +203,15 @@ def integrate(
     # A typed XLA custom call: it runs inside the compiled program on whichever device
     # owns the lanes (several at once under shard_map), with no Python in between.
     call = jax.ffi.ffi_call(kern.target, shapes, vmap_method="sequential")
+    # The kernel's run-time control values, in the order of `codegen.CONTROL_OPERAND`.
+    safety, factormin, factormax = (controller or Controller()).resolved()
+    values = dict(rtol=rtol, safety=safety, factormin=factormin, factormax=factormax)
+    ctrl = jnp.stack([jnp.asarray(values[k], dtype) for k in codegen.CONTROL_OPERAND])
     y_out, obs_t, ints = call(
         y,
         res,
         lane,
-        jnp.asarray(rtol, dtype),
+        ctrl,
         max_steps=np.int64(max_steps),
         threads=np.int64(threads),
     )
