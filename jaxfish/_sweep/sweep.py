@@ -624,10 +624,7 @@ def sweep(
         engine="xla",
     )
     lanes = (model, identifier, stimulus, theta0, r_hat0)
-    if traced:
-        settings = _traced_engine(engine, settings)
-    else:
-        settings = _resolve_engine(engine, settings, lanes, devices, np.dtype(dtype))
+    settings = _resolve_engine(engine, settings, lanes, devices, np.dtype(dtype))
     inputs = _input_columns((model, identifier, stimulus), theta0, r_hat0, n)
     key = _difficulty(stimulus) if sort else None
     order = np.arange(n) if key is None else np.argsort(key, kind="stable")
@@ -739,19 +736,6 @@ def _is_traced(tree) -> bool:
     return not all(is_concrete(x) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _traced_engine(engine: str, settings: SweepSettings) -> SweepSettings:
-    """The XLA engine, which the tangents of a sweep of traced inputs need; a
-    `RuntimeWarning` for `engine="native"`, whose kernel has no tangents yet."""
-    if engine == "native":
-        warnings.warn(
-            "jf.sweep: engine='native' runs engine='xla' for traced inputs (under jax.jvp, "
-            "jax.jacfwd, jax.jit, ...): the native kernel computes no tangents",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-    return dataclasses.replace(settings, engine="xla", threads=1)
-
-
 def _sweep_traced(runner: ShardedRunner, lanes, inputs, order, chunk: int, progress) -> SweepResult:
     """The chunks of a sweep of traced inputs (`sensitivity.run_traced`), in JAX: no
     store, the results as JAX values (tracers) in input order."""
@@ -764,7 +748,7 @@ def _sweep_traced(runner: ShardedRunner, lanes, inputs, order, chunk: int, progr
     bar.close()
     inverse = np.argsort(np.concatenate(chunks), kind="stable")
     fields = {k: jnp.concatenate([p[k] for p in parts])[inverse] for k in result_fields()}
-    return SweepResult(**fields, inputs=inputs, engine="xla")
+    return SweepResult(**fields, inputs=inputs, engine=runner.settings.engine)
 
 
 # What the native kernel was built for in this process, so that a sweep of the same

@@ -58,7 +58,9 @@ def _stage_calls(tab: Tableau) -> str:
     """Each stage's state in one pass over the states (the weighted sum of the earlier
     stages held in a register, summed in the tableau's order), then its field. The
     quadratures (states NS..NA) feed no stage's field, so only the last stage's state,
-    the step's result, has them."""
+    the step's result, has them. In the sensitivity kernel (NP > 0) each stage's
+    tangents follow it: the derivative of the same sum, with the step's own tangent
+    `dhu` (nonzero only on a step that lands on a moving target), then their field."""
     lines = []
     for s, row in enumerate(tab.a, start=1):
         last = s == len(tab.a)
@@ -69,7 +71,18 @@ def _stage_calls(tab: Tableau) -> str:
             f"            for (int i = 0; i < {'NA' if last else 'NS'}; i++) "
             f"{out}[i] = y[i] + hu * ({total});"
         )
-        lines.append(f"            field_full({out}, c, {'on_last' if last else 'on'}, k[{s}]);")
+        on = "on_last" if last else "on"
+        lines.append(f"            field_full({out}, c, {on}, k[{s}]);")
+        dtotal = " + ".join(f"{_hex(v)} * dk[{j}][g][i]" for j, v in terms)
+        lines += [
+            "#if NP > 0",
+            "            for (int g = 0; g < NP; g++)",
+            f"                for (int i = 0; i < {'NA' if last else 'NS'}; i++)",
+            f"                    d{out}[g][i] = dy[g][i]"
+            f" + (dhu[g] * ({total}) + hu * ({dtotal}));",
+            f"            field_tan_full({out}, d{out}, c, {on}, dk[{s}]);",
+            "#endif",
+        ]
     return "\n".join(lines)
 
 
@@ -79,8 +92,12 @@ def _error_comb(tab: Tableau) -> str:
     return " + ".join(f"{_hex(v)} * k[{j}][i]" for j, v in terms) or "0.0"
 
 
-def c_source(gen: Generated, tab: Tableau, ns: int, nq: int, observe: bool) -> str:
-    """The kernel's C source for the generated lane functions and an FSAL tableau."""
+def c_source(
+    gen: Generated, tab: Tableau, ns: int, nq: int, observe: bool, directions: int = 0
+) -> str:
+    """The kernel's C source for the generated lane functions and an FSAL tableau; with
+    `directions > 0` the sensitivity kernel (`gen` then has `field_tan`, and `rates_tan`
+    if `nq > 0`)."""
     if not (tab.fsal and tab.b_error is not None):
         raise BuildError("the native kernel needs an adaptive FSAL tableau")
     generated = gen.source
@@ -89,12 +106,24 @@ def c_source(gen: Generated, tab: Tableau, ns: int, nq: int, observe: bool) -> s
         generated += stub.format("rates")
     if "gen_observe" not in generated:
         generated += stub.format("observe")
+    if directions:
+        # Not inlined into the stages: the primal's arithmetic is then the primal
+        # kernel's (the compiler cannot merge the tangents' copies of primal values into
+        # it and contract it differently), so both take the same steps.
+        for name in ("field_tan", "rates_tan"):
+            generated = generated.replace(
+                f"static inline void gen_{name}(",
+                f"static __attribute__((noinline)) void gen_{name}(",
+            )
+        if "gen_rates_tan" not in generated:
+            generated += stub.format("rates_tan")
     src = TEMPLATE.read_text()
     for key, val in (
         ("@NS@", str(ns)),
         ("@NQ@", str(nq)),
         ("@NR@", str(gen.num_residuals)),
         ("@HAS_OBSERVE@", "1" if observe else "0"),
+        ("@NP@", str(directions)),
         ("@GENERATED@", generated),
         ("@STAGES@", str(len(tab.a) + 1)),
         ("@ORDER@", str(tab.error_order)),
@@ -347,7 +376,9 @@ class Kernel:
         lib.jf_eval.argtypes = [ctypes.c_int, ctypes.c_int, dp, ctypes.c_int, dp, dp, ctypes.c_int]
         self.lib = lib
         self.lanes = int(lib.jf_lanes())
-        self.ns, self.nq, self.nr, observe, self.nlane = (int(lib.jf_sizes(i)) for i in range(5))
+        self.ns, self.nq, self.nr, observe, self.nlane, self.directions = (
+            int(lib.jf_sizes(i)) for i in range(6)
+        )
         self.observe = bool(observe)
         # The XLA FFI target, named by the kernel's source and flags: a compiled program
         # that calls it (also one from JAX's persistent cache) runs this process's build of

@@ -98,7 +98,8 @@ _UNARY = {
     "sign": "vsign",
 }
 _BINARY_FN = {"max": "vmaxn", "min": "vminn", "pow": "v_pow", "atan2": "v_atan2", "rem": "v_fmod"}
-_INFIX = {"add": "+", "sub": "-", "mul": "*", "div": "/"}
+# `add_any`: the sum of two tangents (in linearised functions, `engine._tangents`).
+_INFIX = {"add": "+", "add_any": "+", "sub": "-", "mul": "*", "div": "/"}
 _COMPARE = {"eq": "==", "ne": "!=", "lt": "<", "le": "<=", "gt": ">", "ge": ">="}
 _LOGIC = {"and": "&", "or": "|", "xor": "^"}
 _CALLS = ("pjit", "jit", "closed_call", "core_call", "remat", "checkpoint")

@@ -5,11 +5,21 @@ The lane functions (vector field, quadrature rates, observer) are traced on one 
 written in C (`codegen`); their state-independent parts run in JAX before the kernel,
 per lane (`vmap`), and reach it as residuals. The kernel (`build`) is an XLA FFI
 custom call (`jax.ffi.ffi_call`), one call per device's share of the chunk.
+
+`integrate` is a `jax.custom_jvp`: its tangents come from a second kernel generated for
+the same lane functions augmented by their forward-mode derivatives (the linearisation
+of the field and of the quadrature rates, `jax.linearize`, written in C like the field),
+which integrates the tangents as extra states on the primal's accepted steps, with the
+error norm and the divergence bound on the primal states only (as the XLA engine under
+differentiation: CVODES' `errconS = False`). Under `jax.jacfwd` (a `vmap` over tangent
+directions) the directions are folded into that one kernel call (`custom_vmap`), up to
+`MAX_DIRECTIONS` per call, so one primal solve carries all of them.
 """
 
 from __future__ import annotations
 
 import contextvars
+import functools
 import os
 import warnings
 from collections.abc import Callable
@@ -19,6 +29,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_batching import custom_vmap
 
 from ..._config import affinity_cores
 from ..runge_kutta import Controller, LaneResult, Lanes, Quadratures, per_state, tableau_of
@@ -27,6 +38,9 @@ from . import build, codegen
 # Fused multiply-adds in the generated C (faster; not bitwise XLA's rounding). The tests
 # turn them off to compare lane by lane with the XLA engine.
 CONTRACT = True
+# Tangent directions per sensitivity kernel call: more are split into calls of at most
+# this many (each solves the primal again), so the generated C stays of moderate size.
+MAX_DIRECTIONS = 8
 
 
 class Fallback(Exception):
@@ -60,6 +74,12 @@ class Program(eqx.Module):
     axes: tuple = eqx.field(static=True)
     ns: int = eqx.field(static=True)
     nq: int = eqx.field(static=True)
+    # A sensitivity kernel's tangent directions (0: the primal kernel), and which known
+    # leaves are floating (the others have no tangents).
+    directions: int = eqx.field(static=True, default=0)
+    floating: tuple = eqx.field(static=True, default=())
+    # `sensitivity(p)`: the sensitivity program of the same functions for p directions.
+    sensitivity: Callable | None = eqx.field(static=True, default=None)
 
 
 def prepare(
@@ -73,10 +93,16 @@ def prepare(
     observe_args: Any = None,
     quadratures: Quadratures | None = None,
     contract: bool | None = None,
+    directions: int = 0,
 ) -> Program:
     """Generate and build the kernel for these lane functions; `Fallback` with the
     reason if that is not possible (unsupported primitive, no compiler, fixed-step
-    method, a dtype other than float64)."""
+    method, a dtype other than float64).
+
+    With `directions = p > 0`, the sensitivity kernel: its known inputs are the lane
+    functions' followed by `p` tangents of their floating leaves, and it integrates `p`
+    tangents of the state beside it (`gen_field_tan`, `gen_rates_tan`: the
+    linearisations of the field and of the rates, `jax.linearize`)."""
     tab = tableau_of(method)
     if tab.b_error is None or not tab.fsal:
         raise Fallback(f"method {method!r} (the native kernel runs the adaptive FSAL methods)")
@@ -85,30 +111,45 @@ def prepare(
     ns = len(y0)
     leaves, axes, avals, rebuild = _known_leaves((args, observe_args), n_lanes)
     nk = len(leaves)
+    floating = tuple(i for i, a in enumerate(avals) if jnp.issubdtype(a.dtype, jnp.inexact))
+    # The sensitivity kernel's known inputs: the functions', then each direction's
+    # tangents of the floating ones (the primal functions ignore these).
+    avals = avals + [avals[i] for i in floating] * directions
+    axes = axes + [axes[i] for i in floating] * directions
 
     def field(*xs):
-        y, known = xs[:ns], xs[ns:]
+        y, known = xs[:ns], xs[ns : ns + nk]
         return tuple(f(tuple(y), rebuild(known)[0]))
 
     functions = [codegen.LaneFunction("field", field, ns)]
+    # The functions whose tangents the sensitivity kernel integrates: the field's and
+    # the quadrature rates' (the observer's value has none).
+    differentiated = [("field_tan", field)]
     nq = 0
     if quadratures is not None:
         nq = quadratures.size
         rates_fn = quadratures.rates
 
         def rates(*xs):
-            y, known = xs[:ns], xs[ns:]
+            y, known = xs[:ns], xs[ns : ns + nk]
             return tuple(rates_fn(tuple(y), rebuild(known)[0]))
 
         functions.append(codegen.LaneFunction("rates", rates, ns))
+        differentiated.append(("rates_tan", rates))
     if observe is not None:
 
         def observer(*xs):
-            t, y, obs, known = xs[0], xs[1 : ns + 1], xs[ns + 1], xs[ns + 2 :]
+            t, y, obs, known = xs[0], xs[1 : ns + 1], xs[ns + 1], xs[ns + 2 : ns + 2 + nk]
             return (observe(t, tuple(y), obs, rebuild(known)[1]),)
 
         functions.append(codegen.LaneFunction("observe", observer, ns + 2))
-    assert len(avals) == nk
+    if directions:
+        n_in = ns * (1 + directions)
+        tangent = functools.partial(
+            _tangents, ns=ns, nk=nk, floating=floating, directions=directions
+        )
+        functions += [codegen.LaneFunction(name, tangent(fn), n_in) for name, fn in differentiated]
+    assert len(avals) == nk + len(floating) * directions
     try:
         gen, residuals = codegen.generate(functions, avals)
     except codegen.Unsupported as err:
@@ -117,12 +158,52 @@ def prepare(
         raise Fallback("the lane functions' outputs do not match the state")
     if observe is not None and gen.num_outputs["observe"] != 1:
         raise Fallback("the observer must return one float per lane")
-    source = build.c_source(gen, tab, ns, nq, observe is not None)
+    if directions and (
+        gen.num_outputs["field_tan"] != ns * directions
+        or gen.num_outputs.get("rates_tan", 0) != nq * directions
+    ):
+        raise Fallback("the lane functions' tangents do not match the state")
+    source = build.c_source(gen, tab, ns, nq, observe is not None, directions)
     try:
         kern = build.kernel(source, contract=CONTRACT if contract is None else contract)
     except build.BuildError as err:
         raise Fallback(str(err)) from err
-    return Program(kern, gen, residuals, tuple(axes), ns, nq)
+    sensitivity = None
+    if not directions:
+        sensitivity = functools.partial(
+            prepare, f, y0, args, n_lanes, method=method, observe=observe,
+            observe_args=observe_args, quadratures=quadratures, contract=contract,
+        )  # fmt: skip
+    return Program(kern, gen, residuals, tuple(axes), ns, nq, directions, floating, sensitivity)
+
+
+def _tangents(fn: Callable, *, ns: int, nk: int, floating: tuple, directions: int) -> Callable:
+    """The lane function `fn(*y, *known, ...)` -> its tangents in `directions`
+    directions: `(*y, *dy_1, ..., *dy_p, *known, *dknown_1, ..., *dknown_p)` -> the
+    tangents of its outputs, direction after direction (`dknown_j` the tangents of the
+    floating known leaves). One `jax.linearize`: the primal values the tangents need are
+    computed once, the linear map applied per direction."""
+    nf = len(floating)
+
+    def tangents(*xs):
+        y, dys = xs[:ns], xs[ns : ns * (1 + directions)]
+        rest = xs[ns * (1 + directions) :]
+        known, dknowns = list(rest[:nk]), rest[nk:]
+
+        def of(y, kf):
+            full = list(known)
+            for j, i in enumerate(floating):
+                full[i] = kf[j]
+            return tuple(fn(*y, *full))
+
+        _, lin = jax.linearize(of, tuple(y), tuple(known[i] for i in floating))
+        out = []
+        for g in range(directions):
+            dy = tuple(dys[g * ns : (g + 1) * ns])
+            out += list(lin(dy, tuple(dknowns[g * nf : (g + 1) * nf])))
+        return tuple(out)
+
+    return tangents
 
 
 def cores() -> int:
@@ -169,12 +250,15 @@ def integrate(
     the same arguments, with the observer's arguments `observe_args` explicit, run on
     `threads` OpenMP threads (no result depends on their number). `atol` may be one per
     state (the system's, then the quadratures'), and `controller` the I-controller's
-    run-time values, as there."""
+    run-time values, as there.
+
+    Differentiable (`jax.jvp`, `jax.jacfwd`, `jax.linearize`) in `y0`, `args` and the
+    quadratures' start, as `runge_kutta.integrate`: the steps are the primal's (the
+    tangents of `rtol`, `atol`, `bound`, `observed0` and the controller change nothing;
+    the observed value has a zero tangent, as a step-end time)."""
     n_lanes = t1.shape[0]
     dtype = jnp.float64
     leaves, _, _, _ = _known_leaves((args, observe_args), n_lanes)
-    res = jax.vmap(program.residuals, in_axes=program.axes)(*leaves)
-    res = res.reshape(n_lanes, -1).astype(dtype)
     y = jnp.stack([jnp.broadcast_to(v, (n_lanes,)) for v in y0], axis=1).astype(dtype)
 
     def lane_vector(v, default):
@@ -194,27 +278,12 @@ def integrate(
         ],
         axis=1,
     )
-    kern = program.kernel
-    shapes = (
-        jax.ShapeDtypeStruct((n_lanes, na), dtype),
-        jax.ShapeDtypeStruct((n_lanes, 2), dtype),
-        jax.ShapeDtypeStruct((n_lanes, 3), jnp.int32),
-    )
-    # A typed XLA custom call: it runs inside the compiled program on whichever device
-    # owns the lanes (several at once under shard_map), with no Python in between.
-    call = jax.ffi.ffi_call(kern.target, shapes, vmap_method="sequential")
     # The kernel's run-time control values, in the order of `codegen.CONTROL_OPERAND`.
     safety, factormin, factormax = (controller or Controller()).resolved()
     values = dict(rtol=rtol, safety=safety, factormin=factormin, factormax=factormax)
     ctrl = jnp.stack([jnp.asarray(values[k], dtype) for k in codegen.CONTROL_OPERAND])
-    y_out, obs_t, ints = call(
-        y,
-        res,
-        lane,
-        ctrl,
-        max_steps=np.int64(max_steps),
-        threads=np.int64(threads),
-    )
+    run = _differentiable(program, int(max_steps), int(threads))
+    y_out, obs_t, ints = run(y, list(leaves), lane, ctrl)
     obs, t = obs_t[:, 0], obs_t[:, 1]
     status, nsteps, nrej = ints[:, 0], ints[:, 1], ints[:, 2]
     return LaneResult(
@@ -225,6 +294,124 @@ def integrate(
         nsteps,
         nrej,
     )
+
+
+# The kernel's lane row's column of the quadratures' start (kernel.c.in, L_TSWITCH).
+_L_TSWITCH = 1
+
+
+def _call(program: Program, y, known, lane, ctrl, max_steps: int, threads: int, tangents=()):
+    """The kernel of `program` on the lanes: `(y, obs_t, ints)`, and with `tangents =
+    (dy0 (n, p, NS), dknown (the floating leaves' tangents, each (p, ...)), dtsw (n, p))`
+    for a sensitivity program also `dy (n, p, NA)`."""
+    n_lanes, dtype = y.shape[0], y.dtype
+    na = program.ns + program.nq
+    inputs = list(known)
+    if program.directions:
+        _, dknown, _ = tangents
+        for g in range(program.directions):
+            inputs += [d[g] for d in dknown]
+    res = jax.vmap(program.residuals, in_axes=program.axes)(*inputs)
+    res = res.reshape(n_lanes, -1).astype(dtype)
+    shapes = [
+        jax.ShapeDtypeStruct((n_lanes, na), dtype),
+        jax.ShapeDtypeStruct((n_lanes, 2), dtype),
+        jax.ShapeDtypeStruct((n_lanes, 3), jnp.int32),
+    ]
+    operands = [y, res, lane, ctrl]
+    if program.directions:
+        dy0, _, dtsw = tangents
+        shapes.append(jax.ShapeDtypeStruct((n_lanes, program.directions, na), dtype))
+        operands += [dy0.astype(dtype), dtsw.astype(dtype)]
+    # A typed XLA custom call: it runs inside the compiled program on whichever device
+    # owns the lanes (several at once under shard_map), with no Python in between.
+    call = jax.ffi.ffi_call(program.kernel.target, tuple(shapes), vmap_method="sequential")
+    return call(*operands, max_steps=np.int64(max_steps), threads=np.int64(threads))
+
+
+def _differentiable(program: Program, max_steps: int, threads: int) -> Callable:
+    """`_call` of the primal kernel as a `jax.custom_jvp` of `(y0, known leaves, lane
+    row, ctrl)`: its rule runs the primal kernel (so the primal is the primal sweep's,
+    bitwise, and stays known under `jax.linearize`) and the sensitivity kernel for the
+    tangents."""
+
+    @jax.custom_jvp
+    def run(y, known, lane, ctrl):
+        return tuple(_call(program, y, known, lane, ctrl, max_steps, threads))
+
+    @run.defjvp
+    def run_jvp(primals, tangents) -> Any:
+        y, known, lane, ctrl = primals
+        dy, dknown, dlane, _ = tangents
+        out = run(y, known, lane, ctrl)
+        dfloat = [jnp.asarray(dknown[i])[None] for i in program.floating]
+        _, dy_out = _sensitivities(program, max_steps, threads)(
+            y, known, lane, ctrl, dy[:, None], dfloat, dlane[:, None, _L_TSWITCH]
+        )
+        zero = jnp.zeros_like(out[1])
+        return out, (dy_out[:, 0], zero, np.zeros(out[2].shape, jax.dtypes.float0))
+
+    return run
+
+
+def _sensitivities(program: Program, max_steps: int, threads: int) -> Callable:
+    """`(y0, known, lane, ctrl, dy0 (n, p, NS), dknown (each (p, ...)), dtsw (n, p))` ->
+    `(y, dy (n, p, NA))` on sensitivity kernels of at most `MAX_DIRECTIONS` directions.
+    Batched over tangents only (`jax.jacfwd`'s `vmap`), the batch becomes more
+    directions of the same call; batched primal inputs are mapped one by one."""
+
+    @custom_vmap
+    def sens(y, known, lane, ctrl, dy0, dknown, dtsw):
+        p = dy0.shape[1]
+        assert program.sensitivity is not None
+        y_out, parts = None, []
+        for g0 in range(0, p, MAX_DIRECTIONS):
+            g1 = min(p, g0 + MAX_DIRECTIONS)
+            try:
+                tangent = program.sensitivity(directions=g1 - g0)
+            except Fallback as err:  # the primal kernel built: this should too
+                raise RuntimeError(f"the native sensitivity kernel: {err}") from err
+            cut = (dy0[:, g0:g1], [d[g0:g1] for d in dknown], dtsw[:, g0:g1])
+            y_g, _, _, dy_g = _call(tangent, y, known, lane, ctrl, max_steps, threads, cut)
+            y_out = y_g if y_out is None else y_out
+            parts.append(dy_g)
+        return y_out, jnp.concatenate(parts, axis=1)
+
+    @sens.def_vmap
+    def sens_batched(axis_size, in_batched, y, known, lane, ctrl, dy0, dknown, dtsw):
+        yb, kb, lb, rb, dyb, dkb, dtb = in_batched
+        if yb or any(kb) or lb or rb:
+            # Batched primal inputs (a vmapped sweep): one kernel call per batch member.
+            def member(xs):
+                return sens(*xs)
+
+            def batched(x, b):
+                return x if b else jnp.broadcast_to(x, (axis_size, *jnp.shape(x)))
+
+            xs = jax.tree_util.tree_map(
+                batched, (y, known, lane, ctrl, dy0, dknown, dtsw), tuple(in_batched)
+            )
+            return jax.lax.map(member, xs), (True, True)
+        n, p = dy0.shape[1:3] if dyb else dy0.shape[:2]
+
+        def fold(x, b, axis):  # the batch (axis 0) into the direction axis `axis`
+            x = x if b else jnp.broadcast_to(x, (axis_size, *jnp.shape(x)))
+            x = jnp.moveaxis(x, 0, axis)
+            return x.reshape(*x.shape[:axis], axis_size * p, *x.shape[axis + 2 :])
+
+        y_out, dy_out = sens(
+            y,
+            known,
+            lane,
+            ctrl,
+            fold(dy0, dyb, 1),
+            [fold(d, b, 0) for d, b in zip(dknown, dkb)],
+            fold(dtsw, dtb, 1),
+        )
+        dy_out = jnp.moveaxis(dy_out.reshape(n, axis_size, p, -1), 1, 0)
+        return (y_out, dy_out), (False, True)
+
+    return sens
 
 
 def integrate_or_fallback(
