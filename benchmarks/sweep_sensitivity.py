@@ -8,8 +8,11 @@ in 0.1-2.05 Hz, random stable gains and adaptive gains, float64 (the throughput
 benchmark's). The sensitivities are `jax.jacfwd` of the gains and phases with respect to
 a factor on each of the six loop parameters (k1, k2, k3, tau, k4, zeta) of every
 trajectory: six tangent directions, (N, 6) Jacobians. The primal sweep is timed on each
-engine that runs here (XLA; the native kernel where a C compiler is found); the
-sensitivities run on XLA (the native kernel computes no tangents yet). Times are warm
+engine that runs here (XLA; the native kernel where a C compiler is found), and so are
+the sensitivities (on the native engine the kernel's own tangents: the variational
+equations generated into C, all six directions in one kernel call). The cost ratio
+reported per engine is the 6-direction `jacfwd` over that engine's primal sweep (at most
+1 + p = 7 is the target). Times are warm
 (the minimum of `--repeats` calls, results ready: `jax.block_until_ready`); the first
 call, which compiles, is reported apart.
 """
@@ -97,15 +100,30 @@ def main(argv=None) -> dict:
         rows[f"primal sweep ({engine})"] = _timed(
             lambda e=engine: metrics(np.ones(6), e), args.repeats
         )
-    log("jax.jvp, 1 direction (xla) ...")
-    rows["jvp, 1 direction (xla)"] = _timed(
-        lambda: jax.jvp(metrics, (ones,), (jnp.eye(6)[0],)), args.repeats
-    )
-    log("jax.jacfwd, 6 directions (xla) ...")
-    rows["jacfwd, 6 parameters (xla)"] = _timed(lambda: jax.jacfwd(metrics)(ones), args.repeats)
-    jac = rows["jacfwd, 6 parameters (xla)"]["out"]
+    for engine in engines:
+        log(f"jax.jvp, 1 direction ({engine}) ...")
+        rows[f"jvp, 1 direction ({engine})"] = _timed(
+            lambda e=engine: jax.jvp(lambda s: metrics(s, e), (ones,), (jnp.eye(6)[0],)),
+            args.repeats,
+        )
+        log(f"jax.jacfwd, 6 directions ({engine}) ...")
+        rows[f"jacfwd, 6 parameters ({engine})"] = _timed(
+            lambda e=engine: jax.jacfwd(lambda s: metrics(s, e))(ones), args.repeats
+        )
+    finite = {}
+    for engine in engines:
+        jac = rows[f"jacfwd, 6 parameters ({engine})"]["out"]
+        finite[engine] = int(np.all(np.isfinite(np.asarray(jac[0])), axis=1).sum())
+    if "native" in engines:
+        # The two engines' tangents, lane by lane (to the solver's tolerance).
+        a = np.asarray(rows["jacfwd, 6 parameters (native)"]["out"][0])
+        b = np.asarray(rows["jacfwd, 6 parameters (xla)"]["out"][0])
+        both = np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(b), axis=1)
+        scale = np.max(np.abs(b[both]), axis=0)
+        agreement = float(np.max(np.abs(a[both] - b[both]) / scale))
+    else:
+        agreement = None
     primal = rows["primal sweep (xla)"]["warm_min_s"]
-    finite = np.all(np.isfinite(np.asarray(jac[0])), axis=1)
     for row in rows.values():
         row.pop("out")
         row["ratio_to_primal_xla"] = row["warm_min_s"] / primal
@@ -113,10 +131,16 @@ def main(argv=None) -> dict:
         nat = rows["primal sweep (native)"]["warm_min_s"]
         for row in rows.values():
             row["ratio_to_primal_native"] = row["warm_min_s"] / nat
+    # The cost of the 6-parameter sensitivity sweep over the primal, engine by engine.
+    ratios = {
+        e: rows[f"jacfwd, 6 parameters ({e})"]["warm_min_s"]
+        / rows[f"primal sweep ({e})"]["warm_min_s"]
+        for e in engines
+    }
     lines = [
         f"N = {args.n}, t1 = {args.t1} s, rtol = atol = {args.rtol}, tsit5, "
-        f"{len(jax.devices())} devices; {int(finite.sum())}/{args.n} lanes with finite "
-        "tangents",
+        f"{len(jax.devices())} devices; lanes with finite tangents: "
+        + ", ".join(f"{e} {finite[e]}/{args.n}" for e in engines),
         f"{'run':34s} {'first call s':>12s} {'warm s':>9s} {'/ primal xla':>12s}"
         + (f" {'/ primal native':>15s}" if "primal sweep (native)" in rows else ""),
     ]
@@ -128,6 +152,13 @@ def main(argv=None) -> dict:
         if "ratio_to_primal_native" in row:
             line += f" {row['ratio_to_primal_native']:15.2f}"
         lines.append(line)
+    lines.append(
+        "sensitivity (jacfwd, 6 parameters) / primal, same engine: "
+        + ", ".join(f"{e} {r:.2f}x" for e, r in ratios.items())
+        + " (target <= 7x)"
+    )
+    if agreement is not None:
+        lines.append(f"gain tangents, native against xla: max relative difference {agreement:.2g}")
     log("\n".join(lines))
     out = {
         "machine": machine_info(),
@@ -135,7 +166,9 @@ def main(argv=None) -> dict:
         "t1": args.t1,
         "rtol": args.rtol,
         "method": "tsit5",
-        "lanes_with_finite_tangents": int(finite.sum()),
+        "lanes_with_finite_tangents": finite,
+        "sensitivity_over_primal": ratios,
+        "native_against_xla_gain_tangents": agreement,
         "results": rows,
     }
     if args.json:

@@ -357,3 +357,29 @@ def test_cc_may_hold_arguments(monkeypatch):
     monkeypatch.setenv("CC", "'unbalanced")
     with pytest.raises(build.BuildError, match="cannot be split"):
         build.compiler()
+
+
+def test_native_sweep_inside_jit_with_other_jax_code(monkeypatch):
+    """`jf.sweep(..., engine="native")` of traced inputs inside `jax.jit`, with other JAX
+    code around it: the kernel runs in the compiled program (the result says "native"),
+    its values bitwise the eager native sweep's."""
+    monkeypatch.setattr(engine, "CONTRACT", True)
+    ident, stim = jf.AdaptiveIdentifier(), jf.Sine(np.linspace(0.2, 2.0, 8))
+    engines = []
+
+    @jax.jit
+    def program(k4):
+        r = jf.sweep(jf.TrackingModel(k4=k4), ident, stim, t1=12.0, progress=False, engine="native")
+        engines.append(r.engine)
+        return jnp.cumsum(r.gain) * jnp.sin(k4), r.gain, r.num_steps
+
+    k4 = jnp.linspace(0.5, 2.0, 8)
+    total, gain, steps = program(k4)
+    eager = jf.sweep(
+        jf.TrackingModel(k4=np.asarray(k4)), ident, stim, t1=12.0, progress=False, engine="native"
+    )
+    assert engines == ["native"] and eager.engine == "native"
+    np.testing.assert_array_equal(np.asarray(gain), np.asarray(eager.gain))
+    np.testing.assert_array_equal(np.asarray(steps), np.asarray(eager.num_steps))
+    want = np.cumsum(np.asarray(eager.gain)) * np.sin(np.asarray(k4))
+    np.testing.assert_allclose(np.asarray(total), want, rtol=1e-14)

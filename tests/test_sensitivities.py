@@ -1,6 +1,11 @@
 """Forward sensitivities through `jf.sweep` (`jax.jvp`, `jax.jacfwd`, `jax.linearize`)
 against central differences of the sweep and against `diffrax.ForwardMode` on a direct
-diffrax solve of the same system and the same window quadratures."""
+diffrax solve of the same system and the same window quadratures, on both engines (the
+XLA lanes; the native kernel's own tangents, where a C compiler is found)."""
+
+import shutil
+import warnings
+from typing import Any
 
 import diffrax
 import jax
@@ -138,12 +143,17 @@ def _reference_gain_phase(p, freq, amplitude):
     return {"gain": jnp.hypot(q[0], q[1]) * norm, "phase_deg": jnp.degrees(jnp.arctan2(q[1], q[0]))}
 
 
-def test_jacfwd_against_diffrax_forward_mode(jacobian):
-    ref = jax.jit(
+@pytest.fixture(scope="module")
+def forward_mode():
+    """`diffrax.ForwardMode` derivatives of the gain and phase of the N lanes."""
+    return jax.jit(
         jax.vmap(jax.jacfwd(_reference_gain_phase), in_axes=(None, 0, 0)),
     )(jnp.asarray(P0), jnp.asarray(FREQ), jnp.asarray(AMPLITUDE))
+
+
+def test_jacfwd_against_diffrax_forward_mode(jacobian, forward_mode):
     for k in ("gain", "phase_deg"):
-        _close(jacobian[k], ref[k], 1e-6, k)
+        _close(jacobian[k], forward_mode[k], 1e-6, k)
 
 
 @pytest.mark.slow  # three more compiled programs (jvp, linearize, dopri8 differences)
@@ -221,23 +231,155 @@ def test_traced_inputs_are_checked():
 
     with pytest.raises(ValueError, match="out="):
         jax.jvp(stored, (jnp.asarray(3.0),), (jnp.asarray(1.0),))
-    with pytest.warns(RuntimeWarning, match="native kernel computes no tangents"):
-        jax.eval_shape(
-            lambda k1: (
-                jf.sweep(
-                    eqx_replace(model, k1),
-                    jf.AdaptiveIdentifier(),
-                    jf.Sine(FREQ),
-                    t1=T1,
-                    engine="native",
-                    progress=False,
-                ).gain
-            ),
-            jnp.asarray(3.0),
-        )
 
 
 def eqx_replace(model, k1):
     import equinox as eqx
 
     return eqx.tree_at(lambda m: m.k1, model, k1)
+
+
+# ---- The native kernel's own tangents (engine="native") ----
+
+native = pytest.mark.skipif(
+    shutil.which("gcc") is None and shutil.which("cc") is None, reason="no C compiler"
+)
+N_NATIVE = 64
+# Every ninth lane is one of the XLA tests' lanes (compared with their Jacobian).
+COMMON = slice(None, None, 9)
+FREQ_NATIVE = np.linspace(0.1, 1.5, N_NATIVE)
+FREQ_NATIVE[COMMON] = FREQ
+AMPLITUDE_NATIVE = np.linspace(0.5, 2.0, N_NATIVE)
+AMPLITUDE_NATIVE[COMMON] = AMPLITUDE
+FAILED = 1  # a lane whose ideal loop is not Hurwitz (k1 < 0): NaN values and tangents
+NATIVE_OUTPUTS = ("gain", "phase_deg", "x_final", "rms_error")
+# Three components, multiples of 0.05 Hz: whole periods in the 20 s window.
+FREQS_SOS = np.array([0.15, 0.55, 1.25])
+SOS_T1, SOS_FRACTION = 40.0, 0.5
+SOS_OUTPUTS = ("component_gain", "component_phase_deg", "x_final")
+
+
+def _native_model(p, failed=True):
+    k1, k2, k3, tau, k4, zeta = (jnp.broadcast_to(p[..., i], (N_NATIVE,)) for i in range(6))
+    if failed:
+        k1 = jnp.where(jnp.arange(N_NATIVE) == FAILED, -5.0, k1)
+    return jf.TrackingModel(k1=k1, k2=k2, k3=k3, tau=tau, k4=k4, zeta=zeta)
+
+
+def _sos_stimulus():
+    rng = np.random.default_rng(3)
+    return jf.SumOfSines(
+        np.broadcast_to(FREQS_SOS, (N_NATIVE, 3)),
+        rng.uniform(0.05, 0.5, (N_NATIVE, 3)),
+        rng.uniform(0, 2 * np.pi, (N_NATIVE, 3)),
+        ideal_freq_hz=0.55,
+    )
+
+
+def _native_outputs(p, stimulus=None, outputs=NATIVE_OUTPUTS, engine: Any = "native", **kw):
+    # The single-sine lanes hold one failed lane.
+    model = _native_model(p, failed=stimulus is None)
+    stimulus = jf.Sine(FREQ_NATIVE, AMPLITUDE_NATIVE, 0.3) if stimulus is None else stimulus
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no fallback to XLA
+        r = jf.sweep(
+            model,
+            jf.AdaptiveIdentifier(),
+            stimulus,
+            engine=engine,
+            progress=False,
+            **{"t1": T1, **TOL, **kw},
+        )
+    assert r.engine == engine
+    return {k: getattr(r, k) for k in outputs}
+
+
+def _without_failed(d):
+    return {k: np.delete(np.asarray(v), FAILED, axis=0) for k, v in d.items()}
+
+
+@pytest.fixture(scope="module")
+def native_jacobian():
+    return jax.jacfwd(_native_outputs)(jnp.asarray(P0))
+
+
+@native
+def test_native_jacfwd_against_xla_central_differences_and_diffrax(
+    native_jacobian, jacobian, forward_mode
+):
+    """`jax.jacfwd` of a 64-lane native sweep in the six loop parameters: its tangents
+    (the kernel's variational equations) against central differences of the native
+    sweep at tight tolerance, the XLA engine's tangents and `diffrax.ForwardMode` on the
+    lanes they share; a failed lane has NaN tangents, the others finite ones."""
+    for k in NATIVE_OUTPUTS:
+        d = np.asarray(native_jacobian[k])
+        assert np.all(np.isnan(d[FAILED])), k
+        assert np.all(np.isfinite(np.delete(d, FAILED, axis=0))), k
+    fd = _central(lambda p: _native_outputs(p, **ACCURATE), P0, 1e-4 * P0)
+    jac, fd = _without_failed(native_jacobian), _without_failed(fd)
+    for k in NATIVE_OUTPUTS:
+        _close(jac[k], fd[k], 1e-6, f"native {k} against central differences")
+    for k in ("gain", "phase_deg", "x_final", "rms_error"):
+        # The two engines take the same steps up to rounding (the kernel's fused
+        # multiply-adds): far below the solver's tolerance.
+        _close(native_jacobian[k][COMMON], jacobian[k], 1e-8, f"native {k} against xla")
+    for k in ("gain", "phase_deg"):
+        _close(native_jacobian[k][COMMON], forward_mode[k], 1e-6, f"native {k} against diffrax")
+
+
+@native
+def test_native_jacfwd_of_sum_of_sines_components():
+    """The per-component responses of a 3-sine stimulus (window quadratures against each
+    component's sine and cosine): the native tangents against central differences."""
+    stimulus = _sos_stimulus()
+
+    def of(p, **kw):
+        return _native_outputs(
+            p, stimulus, SOS_OUTPUTS, t1=SOS_T1, window_fraction=SOS_FRACTION, **kw
+        )
+
+    jac = jax.jacfwd(of)(jnp.asarray(P0))
+    assert jac["component_gain"].shape == (N_NATIVE, 3, 6)
+    fd = _central(lambda p: of(p, **ACCURATE), P0, 1e-4 * P0)
+    for k in SOS_OUTPUTS:
+        _close(jac[k], fd[k], 1e-6, f"native {k}")
+
+
+@native
+@pytest.mark.slow  # the XLA engine's sum-of-sines sensitivity program (a long compilation)
+def test_native_sum_of_sines_tangents_are_the_xla_engines():
+    stimulus = _sos_stimulus()
+    jac = {
+        e: jax.jacfwd(
+            lambda p, e=e: _native_outputs(
+                p, stimulus, SOS_OUTPUTS, e, t1=SOS_T1, window_fraction=SOS_FRACTION
+            )
+        )(jnp.asarray(P0))
+        for e in ("native", "xla")
+    }
+    for k in SOS_OUTPUTS:
+        _close(jac["native"][k], jac["xla"][k], 1e-8, k)
+
+
+@native
+@pytest.mark.slow  # three more programs (jvp, linearize, one device)
+def test_native_jvp_linearize_and_devices(native_jacobian):
+    """`jax.jvp` and `jax.linearize` of a native sweep agree with `jacfwd`'s columns; the
+    primal under `jax.jvp` is the primal sweep bitwise (the rule runs the primal kernel);
+    the tangents on one device (all cores) are those on two devices, bitwise."""
+    p = jnp.asarray(P0)
+    v = jnp.asarray([0.3, -0.2, 0.1, 0.05, 1.0, -0.4])
+    out, dot = jax.jvp(_native_outputs, (p,), (v,))
+    lin_out, lin = jax.linearize(_native_outputs, p)
+    dot_lin = lin(v)
+    plain = _native_outputs(P0)
+    for k in NATIVE_OUTPUTS:
+        want = _without_failed({k: np.asarray(native_jacobian[k]) @ np.asarray(v)})[k]
+        got = _without_failed({k: dot[k]})[k]
+        _close(got[..., None], want[..., None], 1e-12, f"jvp {k}")
+        np.testing.assert_array_equal(np.asarray(dot_lin[k]), np.asarray(dot[k]), err_msg=k)
+        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(plain[k]), err_msg=k)
+        np.testing.assert_array_equal(np.asarray(lin_out[k]), np.asarray(plain[k]), err_msg=k)
+    one = jax.jacfwd(lambda q: _native_outputs(q, devices=jax.devices()[:1]))(p)
+    for k in NATIVE_OUTPUTS:
+        np.testing.assert_array_equal(np.asarray(one[k]), np.asarray(native_jacobian[k]), k)

@@ -465,10 +465,19 @@ def sweep(
     time, has tangent 0 (the derivative of a fixed step grid's time, not of a band
     crossing of the exact solution); integer fields have none. A trajectory that is not
     `OK` has NaN tangents in every floating field. Such a sweep takes no `out=` (a
-    `ValueError`), runs on the XLA engine over the devices of this process (with
-    `engine="native"`, a `RuntimeWarning` says so: the native kernel computes no
-    tangents), is not sorted when the stimulus frequencies are traced, and checks the
-    values of only its concrete inputs.
+    `ValueError`), runs over the devices of this process, is not sorted when the
+    stimulus frequencies are traced, and checks the values of only its concrete inputs.
+
+    Both engines compute the tangents themselves. On `engine="native"` (and `"auto"`
+    where the kernel builds) the variational equations are C like the field: the
+    generator writes the linearisation of the model's vector field and of the window
+    quadratures' rates (`jax.linearize` of them) into a second kernel, which integrates
+    the tangent states as extra states by the same Runge-Kutta stages on the primal's
+    accepted steps, with the error norm, the step control and the divergence bound on
+    the primal states only (CVODES' `errconS = False`, as on XLA). The primal values
+    under differentiation are the primal kernel's, bitwise the plain native sweep; under
+    `jax.jacfwd` all directions (up to 8 per call) are tangent states of one kernel call
+    beside one primal solve. `SweepResult.engine` names the engine that ran.
 
     **Arguments:**
 
@@ -760,7 +769,7 @@ _NATIVE_BUILT: set = set()
 def _native_key(settings: SweepSettings, one_lane, devices) -> tuple:
     leaves, treedef = jax.tree_util.tree_flatten(one_lane)
     shapes = tuple(
-        (np.shape(x), str(np.result_type(x))) if eqx.is_array(x) else repr(x) for x in leaves
+        (np.shape(x), str(jnp.result_type(x))) if eqx.is_array(x) else repr(x) for x in leaves
     )
     static = eqx.partition(settings, eqx.is_array)[1]
     return (tuple(devices), static, treedef, shapes, native_engine.CONTRACT)
