@@ -30,6 +30,7 @@ if TYPE_CHECKING:
         stack_limbs as stack_limbs,
     )
     from ._fit.compare import (
+        ADAPTIVE_MODELS as ADAPTIVE_MODELS,
         COMPARE_MODELS as COMPARE_MODELS,
         ComparisonData as ComparisonData,
         ModelComparison as ModelComparison,
@@ -56,6 +57,11 @@ if TYPE_CHECKING:
         PairedComparison as PairedComparison,
         common_datasets as common_datasets,
         paired_comparison as paired_comparison,
+    )
+    from ._fit.sum_of_sines_model import (
+        SUM_OF_SINES_PARAMETERS as SUM_OF_SINES_PARAMETERS,
+        SumOfSinesFit as SumOfSinesFit,
+        fit_sum_of_sines_model as fit_sum_of_sines_model,
     )
     from ._fit.time_domain import (
         TimeDomainFit as TimeDomainFit,

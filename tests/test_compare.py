@@ -77,38 +77,35 @@ def test_pathway_cost_test_equals_numpy_computation(data_dir):
         assert float(worse) > float(fit.cost)
 
 
-def test_imp_lane_equals_a_direct_simulation(data_dir):
-    data = jf.comparison_data(data_dir, fish=["hope"], limit=1)
-    k4_grid, zeta_grid = (0.01, 1.0), (0.2,)
-    result = jf.compare_models(data, ["imp"], k4_grid=k4_grid, zeta_grid=zeta_grid, t1=30.0)
-    s = result.scores["imp"]
-    k1, k2, k3, tau, k4, zeta = np.asarray(s.params)[0]
-    assert k4 in k4_grid and zeta in zeta_grid
+def _simulated_cost(params, identifier, data, t1):
+    """Training and test costs of one parameter set by a direct `jf.simulate` and DFT."""
+    k1, k2, k3, tau, k4, zeta = params
     out = jf.sum_of_sines_response(
-        jf.TrackingModel(k1, k2, k3, k4, zeta, tau),
-        jf.AdaptiveIdentifier(),
-        data.stimulus,
-        t1=30.0,
-        rtol=1e-7,
-        atol=1e-9,
-    )
+        jf.TrackingModel(k1, k2, k3, k4, zeta, tau), identifier, data.stimulus, t1=t1,
+        rtol=1e-9, atol=1e-11,
+    )  # fmt: skip
     idx = [int(np.argmin(np.abs(jf.LIMBS_STIMULUS_HZ - f))) for f in np.asarray(data.freq_hz)]
     h = np.asarray(out["response"])[idx]
-    cost = lambda d: np.sum(np.abs(np.log(h / np.asarray(d))) ** 2)  # noqa: E731
-    assert float(s.cost_train[0]) == pytest.approx(cost(data.train[0]), rel=1e-9)
-    assert float(s.cost_test[0]) == pytest.approx(cost(data.test[0]), rel=1e-9)
-    # The grid's other point is no better on the training half (the fit chose the minimum).
-    other = [v for v in k4_grid if v != k4][0]
-    out2 = jf.sum_of_sines_response(
-        jf.TrackingModel(k1, k2, k3, other, zeta, tau),
-        jf.AdaptiveIdentifier(),
-        data.stimulus,
-        t1=30.0,
-        rtol=1e-7,
-        atol=1e-9,
+    return tuple(
+        float(np.sum(np.abs(np.log(h / np.asarray(d[0]))) ** 2)) for d in (data.train, data.test)
     )
-    h2 = np.asarray(out2["response"])[idx]
-    assert np.sum(np.abs(np.log(h2 / np.asarray(data.train[0]))) ** 2) >= float(s.cost_train[0])
+
+
+def test_joint_fit_scores_equal_a_direct_simulation_and_nest_the_pathway(data_dir):
+    """The loop-on-r1 model (nests the pathway): its scores are those of its parameters
+    simulated independently, and its training cost is not above the pathway's."""
+    data = jf.comparison_data(data_dir, fish=["hope"], limit=1)
+    result = jf.compare_models(
+        data, ["pathway", "imp_r1"], t1=30.0, polish_steps=4, unbounded=False
+    )
+    s = result.scores["imp_r1"]
+    train, test = _simulated_cost(np.asarray(s.params)[0], jf.AdaptiveIdentifier(
+        track_estimate=False), data, 30.0)  # fmt: skip
+    assert float(s.cost_train[0]) == pytest.approx(train, rel=2e-3)
+    assert float(s.cost_test[0]) == pytest.approx(test, rel=2e-3)
+    assert int(s.n_params[0]) == 6
+    pathway = float(result.scores["pathway"].cost_train[0])
+    assert float(s.cost_train[0]) <= pathway * (1 + 1e-3)
 
 
 def _synthetic(n=2, f=12):
@@ -152,12 +149,12 @@ def test_compare_models_validates_its_arguments():
         jf.compare_models(data, ["imp"], scale=0.0)
     with pytest.raises(ValueError, match="t1"):
         jf.compare_models(data, ["imp"], t1=10.0)
-    with pytest.raises(ValueError, match="k4_grid"):
-        jf.compare_models(data, ["imp"], k4_grid=(-1.0,))
-    with pytest.raises(ValueError, match="zeta_grid"):
-        jf.compare_models(data, ["imp"], zeta_grid=())
-    with pytest.raises(TypeError, match="chunk_size"):
-        jf.compare_models(data, ["imp"], chunk_size=1.5)  # pyright: ignore[reportArgumentType]
+    with pytest.raises(ValueError, match="polish_steps"):
+        jf.compare_models(data, ["imp"], polish_steps=0)
+    with pytest.raises(TypeError, match="polish_steps"):
+        jf.compare_models(data, ["imp"], polish_steps=1.5)  # pyright: ignore[reportArgumentType]
+    with pytest.raises(TypeError, match="unbounded"):
+        jf.compare_models(data, ["imp"], unbounded=1)  # pyright: ignore[reportArgumentType]
     with pytest.raises(ValueError, match="train must have shape"):
         jf.ComparisonData(**{**_fields(data), "fish": ("a",)})  # one name, two datasets
     with pytest.raises(ValueError, match="data_dir"):
@@ -222,7 +219,11 @@ def test_cli_json_schema_and_figure(tmp_path, data_dir):
             "--limit",
             "1",
             "--models",
-            "pathway,imp_normalized,imp_multisine,loewner",
+            "pathway,imp_multisine,loewner",
+            "--polish-steps",
+            "2",
+            "--t1",
+            "30",
             "--figure",
             str(png),
             "--json",
@@ -239,14 +240,17 @@ def test_cli_json_schema_and_figure(tmp_path, data_dir):
 
     result = json.loads(proc.stdout, parse_constant=no_constants)
     models = result["models"]
-    assert list(models) == ["pathway", "imp_normalized", "imp_multisine", "loewner"]
+    assert list(models) == ["pathway", "imp_multisine", "loewner"]
+    # The unbounded refit is beside the models, in the same form.
+    assert list(result["variants"]) == ["imp_multisine_unbounded"]
+    models = {**models, **result["variants"]}
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "compare:" in proc.stderr  # progress goes to stderr
     for name, entry in models.items():
         if entry["status"] == "skipped":
             assert entry["datasets"] is None
-            assert entry["reason"].startswith(f"model {name} needs")
-            assert f"model {name} needs" in proc.stderr
+            assert entry["reason"].startswith(f"model {name} could not be simulated")
+            assert f"model {name} could not be simulated" in proc.stderr
             continue
         assert entry["status"] == "ok"
         (ds,) = entry["datasets"]

@@ -9,6 +9,7 @@ import numpy as np
 
 from .._fit.compare import (
     COMPARE_MODELS,
+    VARIANT_MODELS,
     LIMBS_FISH,
     ModelComparison,
     compare_models,
@@ -56,6 +57,17 @@ def add_compare_arguments(p) -> None:
         type=number("t1", kind="positive"),
         default=40.0,
         help="simulated seconds per IMP simulation (the last 20 s are analysed)",
+    )
+    p.add_argument(
+        "--polish-steps",
+        type=number("polish-steps", kind="positive", integer=True),
+        default=15,
+        help="Levenberg-Marquardt iterations of each adaptive model's joint fit",
+    )
+    p.add_argument(
+        "--bounded-only",
+        action="store_true",
+        help="fit the adaptive models within their physical ranges only (no unbounded refit)",
     )
     p.add_argument(
         "--figure",
@@ -201,8 +213,12 @@ def comparison_json(result: ModelComparison) -> dict:
             "datasets": None,
         }
     ordered = {m: out[m] for m, _ in result.method}
+    # The contract's `models` holds one fit per model (bounded); the loop-on-r1 variant of
+    # the paper's law and every unbounded fit are beside it, in the same form.
+    variants = {m: v for m, v in ordered.items() if m in VARIANT_MODELS or m.endswith("_unbounded")}
     return {
-        "models": ordered,
+        "models": {m: v for m, v in ordered.items() if m not in variants},
+        "variants": variants,
         "excluded": [{"index": i, "fish": f, "lux": x, "reason": r} for i, f, x, r in excluded],
     }
 
@@ -224,7 +240,15 @@ def compare_command(args) -> dict:
         bar.note("load data")
         data = comparison_data(data_dir, fish=fish, limit=args.limit)
         bar.note(f"{len(data.fish)} datasets split into even (train) and odd (test) trials")
-        result = compare_models(data, models, scale=args.scale, t1=args.t1, progress=bar.step)
+        result = compare_models(
+            data,
+            models,
+            scale=args.scale,
+            t1=args.t1,
+            polish_steps=args.polish_steps,
+            unbounded=not args.bounded_only,
+            progress=bar.step,
+        )
     out = {
         **comparison_json(result),
         "data": str(data_dir),

@@ -13,16 +13,17 @@ are not used because some of them hold NaN dropouts.
 - `"pathway"`: `(k1 s + k2) / (s (s + k3))` and the Pade delay (4 parameters), fitted by
   [`jaxfish.fit_open_loop`][] to the training open loop; its closed loop is
   [`jaxfish.frequency_response`][] with `k4 = 0`.
-- `"imp"`, `"imp_normalized"`, `"imp_multisine"`: the pathway above plus an adaptive internal
-  model (`k4`, `zeta`: 6 parameters) whose response is *simulated* under the recorded refuge
-  ([`jaxfish.sum_of_sines_response`][], identifier running) with the paper's identifier, its
-  normalised law, or the n-frequency identifier. `k4`, `zeta` are chosen on a grid by the
-  training cost; every dataset and grid point is one lane of one `jax.vmap` of one
-  `jax.jit`-compiled simulation. These models do **not** nest the pathway, although the
-  grid starts at a negligible `k4`: the paper's loop tracks the identifier's estimate
-  `r_hat1`, not `r1`, so with no internal model it is the pathway behind the identifier,
-  which acts as a reference filter under the 13-sine refuge. A best point on the grid's
-  edge is flagged `AT_BOUND`.
+- the adaptive models, `"imp"` (the paper's identifier, the loop tracking its estimate
+  `r_hat1`), `"imp_r1"` (the same identifier, the loop tracking `r1`), `"imp_normalized"`,
+  `"imp_multisine"` (`jf.MultiSineIdentifier(n=3)`, loop on `r1`) and `"pll"` (the
+  enhanced PLL, loop on `r1`): the pathway plus an internal model tuned by the
+  identifier (`k4`, `zeta`: 6 parameters), *simulated* under the recorded refuge with the
+  identifier running, every parameter fitted jointly with exact gradients
+  ([`jaxfish.fit_sum_of_sines_model`][]), within physical ranges and, as
+  `NAME_unbounded`, without them. The models whose loop tracks `r1` nest the pathway
+  (`k4 = 0`); the paper's loop tracks `r_hat1`, so with no internal model it is the
+  pathway behind the identifier, which under the 13-sine refuge acts as a reference
+  filter: it does not nest the pathway.
 - `"loewner"`: [`jaxfish.loewner`][] (strictly proper, real) of the training closed loop, its
   order chosen from the singular values at the training data's own noise level (the relative
   difference of the means of the training half's even and odd trials); `2 * order` parameters.
@@ -33,10 +34,8 @@ from __future__ import annotations
 import pathlib
 import warnings
 from collections.abc import Callable, Sequence
-from typing import cast
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Complex, Float, Int
@@ -47,7 +46,7 @@ from .._identifier import AdaptiveIdentifier
 from .._loewner import loewner
 from .._model import TrackingModel
 from .._multisine import MultiSineIdentifier
-from .._simulate import Trajectory
+from .._pll import PLLIdentifier
 from .._stimulus import SumOfSines
 from .._sum_of_sines import (
     LIMBS_STIMULUS_HZ,
@@ -55,11 +54,11 @@ from .._sum_of_sines import (
     load_shuttle,
     log_complex_cost,
     spectral_response,
-    sum_of_sines_response,
 )
 from .._validation import check_finite, check_int, check_positive
 from .diagnostics import FitStatus
 from .open_loop import fit_open_loop
+from .sum_of_sines_model import fit_sum_of_sines_model
 
 __all__ = [
     "COMPARE_MODELS",
@@ -71,15 +70,22 @@ __all__ = [
 ]
 
 #: The models [`jaxfish.compare_models`][] knows, in the order it reports them.
-COMPARE_MODELS = ("pathway", "imp", "imp_normalized", "imp_multisine", "loewner")
-_IMP_MODELS = ("imp", "imp_normalized", "imp_multisine")
+COMPARE_MODELS = (
+    "pathway",
+    "imp",
+    "imp_r1",
+    "imp_normalized",
+    "imp_multisine",
+    "pll",
+    "loewner",
+)
+#: The adaptive models: each is also fitted without the physical bounds, reported as
+#: `NAME_unbounded`.
+ADAPTIVE_MODELS = ("imp", "imp_r1", "imp_normalized", "imp_multisine", "pll")
+# Reported beside the models (`jaxfish compare --json`'s `variants`): the paper's
+# identifier with the loop on r1.
+VARIANT_MODELS = ("imp_r1",)
 LIMBS_FISH = ("doris", "finn", "hope", "len", "ruby")
-# k4 from "no internal model" (1e-3 is below every pathway gain the fish data give) to far
-# above the pathway's gains; zeta across light to heavy damping.
-DEFAULT_K4_GRID = tuple(float(v) for v in np.geomspace(1e-3, 30.0, 12))
-DEFAULT_ZETA_GRID = (0.05, 0.2, 0.8)
-# A pathway fit an IMP model can build on (else it inherits the pathway's status).
-_USABLE_PATHWAY = (int(FitStatus.CONVERGED), int(FitStatus.NOT_CONVERGED))
 
 
 class ComparisonData(eqx.Module):
@@ -303,106 +309,69 @@ def _pathway(data: ComparisonData) -> tuple[ModelScores, Float[Array, "N 4"], In
 
 
 def _identifier(name: str):
-    if name == "imp":
-        return AdaptiveIdentifier()
-    if name == "imp_normalized":
-        return AdaptiveIdentifier(normalized=True)
-    return MultiSineIdentifier(n=3)
+    """The frequency estimator of an adaptive model (name without `_unbounded`)."""
+    return {
+        "imp": lambda: AdaptiveIdentifier(),
+        "imp_r1": lambda: AdaptiveIdentifier(track_estimate=False),
+        "imp_normalized": lambda: AdaptiveIdentifier(normalized=True),
+        "imp_multisine": lambda: MultiSineIdentifier(n=3),
+        "pll": lambda: PLLIdentifier(normalized=True),
+    }[name]()
 
 
-_NEEDS = {
-    "imp_normalized": "jf.simulate with the normalised identifier "
-    "(jf.AdaptiveIdentifier(normalized=True))",
-    "imp_multisine": "jf.simulate with jf.MultiSineIdentifier(n=3) and its n-oscillator "
-    "internal model",
-}
+# The internal model of each start, beside the pathway fit: a negligible one (the pathway
+# itself where the model nests it) and a lightly damped one of unit gain.
+_STARTS_K4_ZETA = ((1e-3, 0.2), (1.0, 0.2))
+_PLACEHOLDER_PATHWAY = (1.0, 1.0, 1.0, 0.1)
 
 
-def _imp_lanes(identifier, stimulus, t1, rtol, atol, max_steps):
-    """One jit-compiled vmap: the simulated closed loop at the 13 stimulus frequencies."""
-
-    def one(k1, k2, k3, k4, zeta, tau):
-        model = TrackingModel(k1, k2, k3, k4, zeta, tau)
-        out = sum_of_sines_response(
-            model, identifier, stimulus, t1=t1, rtol=rtol, atol=atol, max_steps=max_steps
-        )
-        traj = cast(Trajectory, out["traj"])  # the one non-array entry
-        return jnp.where(traj.success, cast(Array, out["response"]), jnp.nan)
-
-    return jax.jit(jax.vmap(one))
-
-
-def _imp(
+def _adaptive(
     name,
     data: ComparisonData,
     pathway: Float[Array, "N 4"],
-    pathway_status: Int[Array, " N"],
     *,
     scale,
-    k4_grid,
-    zeta_grid,
     t1,
-    chunk,
-    progress,
+    polish_steps,
+    engine,
+    warm: ModelScores | None = None,
 ) -> ModelScores | str:
-    """Grid fit of (k4, zeta) through the simulated response; a string says why not run."""
+    """The joint fit of all six loop parameters (`jf.fit_sum_of_sines_model`), bounded
+    (physical ranges) or, given the bounded fit `warm`, unbounded from its optimum; a
+    string says why the model could not run."""
     identifier = _identifier(name)
     amps = jnp.asarray(scale, data.stimulus.amplitudes.dtype) * data.stimulus.amplitudes
     stimulus = SumOfSines(data.stimulus.freqs_hz, amps, data.stimulus.phases)
-    # ~2000 steps suffice for 40 s of a stable loop; a lane of an unstable one would hold up
-    # every lane of its vmap until max_steps, so fail it early (NaN, warned about).
-    run = _imp_lanes(identifier, stimulus, t1, 1e-7, 1e-9, 20_000)
-    k4g, zg = np.meshgrid(np.asarray(k4_grid, float), np.asarray(zeta_grid, float), indexing="ij")
-    k4g, zg = k4g.ravel(), zg.ravel()
-    g = k4g.size
-    n = pathway.shape[0]
-    # Lanes: dataset-major, grid-minor; padded to whole chunks so one compilation serves all.
-    lane_p = np.repeat(np.asarray(pathway), g, axis=0)
-    lane_k4, lane_z = np.tile(k4g, n), np.tile(zg, n)
-    # A failed pathway fit (NaN) would make the simulation's checks fail: simulate a
-    # placeholder and discard it.
-    bad = ~np.all(np.isfinite(lane_p), axis=1)
-    lane_p[bad] = (1.0, 1.0, 1.0, 0.1)
-    total = lane_k4.size
-    size = min(chunk, total)
-    pad = (-total) % size
-    cols = [lane_p[:, 0], lane_p[:, 1], lane_p[:, 2], lane_k4, lane_z, lane_p[:, 3]]
-    cols = [np.concatenate([c, np.full(pad, c[-1])]) for c in cols]
-    try:
-        jax.eval_shape(run, *(jnp.asarray(c[:size]) for c in cols))
-    except (TypeError, ValueError) as err:
-        return f"model {name} needs {_NEEDS.get(name, 'a working simulation')} ({err})"
-    out = []
-    for start in range(0, total + pad, size):
-        out.append(np.asarray(run(*(jnp.asarray(c[start : start + size]) for c in cols))))
-        if progress is not None:
-            progress(f"{name}: {min(start + size, total)}/{total} simulations")
-    freqs = np.asarray(data.stimulus.freqs_hz)
-    idx = np.array([int(np.argmin(np.abs(freqs - f))) for f in np.asarray(data.freq_hz)])
-    h = np.concatenate(out)[:total, idx].reshape(n, g, -1)
-    h[bad.reshape(n, g)] = np.nan
-    failed = int(np.sum(~np.all(np.isfinite(h), axis=-1)))
-    if failed:
-        warnings.warn(
-            f"model {name}: {failed} of {total} simulations failed (NaN, left out of the grid)",
-            RuntimeWarning,
-            stacklevel=3,
+    n = len(data.fish)
+    if warm is None:
+        p = np.array(pathway, dtype=float)
+        p[~np.all(np.isfinite(p), axis=1)] = _PLACEHOLDER_PATHWAY
+        # Inside the bounded ranges (tau in (0, 0.5) s): a pathway fit at tau = 0 starts
+        # just off it.
+        p[:, 3] = np.clip(p[:, 3], 1e-3, 0.45)
+        starts = np.stack(
+            [np.column_stack([p, np.full(n, k4), np.full(n, z)]) for k4, z in _STARTS_K4_ZETA],
+            axis=1,
         )
-    cost = np.asarray(log_complex_cost(h, np.asarray(data.train)[:, None, :]))
-    cost = np.where(np.isfinite(cost), cost, np.inf)
-    best = np.argmin(cost, axis=1)
-    any_ok = np.isfinite(cost[np.arange(n), best])
-    h_best = np.where(any_ok[:, None], h[np.arange(n), best], np.nan)
-    params = np.concatenate([np.asarray(pathway), k4g[best][:, None], zg[best][:, None]], axis=1)
-    params[~any_ok] = np.nan
-    # The best grid point on the grid's edge is a fit at a bound (the true optimum may lie
-    # beyond it); a degenerate pathway stays degenerate with an oscillator added.
-    k4s, zs = np.unique(k4g), np.unique(zg)
-    edge = np.isin(k4g[best], k4s[[0, -1]]) | (np.isin(zg[best], zs[[0, -1]]) & (zs.size > 1))
-    status = np.where(edge, int(FitStatus.AT_BOUND), int(FitStatus.CONVERGED))
-    inherited = np.asarray(pathway_status)
-    status = np.where(np.isin(inherited, _USABLE_PATHWAY), status, inherited)
-    return _scores(jnp.asarray(h_best), jnp.asarray(h_best), data, 6, params, status)
+    else:
+        starts = np.array(warm.params, dtype=float)
+        starts[~np.all(np.isfinite(starts), axis=1)] = _PLACEHOLDER_PATHWAY + (1e-3, 0.2)
+    try:
+        fit = fit_sum_of_sines_model(
+            data.freq_hz,
+            data.train,
+            identifier,
+            stimulus,
+            starts=starts,
+            bounded=warm is None,
+            t1=t1,
+            polish_steps=polish_steps,
+            engine=engine,
+        )
+    except (TypeError, ValueError) as err:
+        return f"model {name} could not be simulated ({err})"
+    h = fit.response
+    return _scores(h, h, data, 6, fit.params, fit.status)
 
 
 def _loewner(data: ComparisonData) -> ModelScores:
@@ -435,9 +404,9 @@ def compare_models(
     *,
     scale: float = 1.0,
     t1: float = 40.0,
-    k4_grid: Sequence[float] = DEFAULT_K4_GRID,
-    zeta_grid: Sequence[float] = DEFAULT_ZETA_GRID,
-    chunk_size: int = 256,
+    polish_steps: int = 15,
+    unbounded: bool = True,
+    engine: str = "auto",
     progress: Callable[[str], None] | None = None,
 ) -> ModelComparison:
     """Fit each model on the training half of every dataset and score it on the test half.
@@ -445,32 +414,39 @@ def compare_models(
     **Arguments:**
 
     - `data`: a [`jaxfish.ComparisonData`][] from [`jaxfish.comparison_data`][].
-    - `models`: names from `COMPARE_MODELS` (`"pathway"`, `"imp"`, `"imp_normalized"`,
-        `"imp_multisine"`, `"loewner"`); the IMP models also fit the pathway.
-    - `scale`: factor applied to the refuge before simulating the IMP models (> 0; 1 keeps
-        metres, 100 gives centimetres). Linear models do not depend on it; the paper's
-        identifier does, through `gamma * amplitude^2`.
-    - `t1`: simulated seconds per IMP simulation; the last 20 s are analysed (> 20).
-    - `k4_grid`, `zeta_grid`: the grid of the IMP fit (k4 >= 0, zeta > 0).
-    - `chunk_size`: simulations per compiled call (an int >= 1; all calls share one
-        compilation).
-    - `progress`: called with a one-line message after each chunk and model (or None).
+    - `models`: names from `COMPARE_MODELS`; the adaptive models (`ADAPTIVE_MODELS`) also
+        fit the pathway, which gives their starts.
+    - `scale`: factor applied to the refuge before simulating the adaptive models (> 0; 1
+        keeps metres, 100 gives centimetres). Linear models do not depend on it; the
+        paper's identifier does, through `gamma * amplitude^2`.
+    - `t1`: simulated seconds per adaptive simulation; the last 20 s are analysed (> 20).
+    - `polish_steps`: Levenberg-Marquardt iterations of each adaptive fit.
+    - `unbounded`: also fit every adaptive model without its physical bounds, from its
+        bounded optimum (reported as `NAME_unbounded`).
+    - `engine`: the sweep engine of the adaptive fits (`"auto"`: native where a compiler
+        is found).
+    - `progress`: called with a one-line message after each model (or None).
 
     **Returns:**
 
     A [`jaxfish.ModelComparison`][]. The models: `"pathway"` is
     [`jaxfish.fit_open_loop`][] on the training open loop `T / (1 - T)` (k1, k2, k3, tau),
-    its closed loop [`jaxfish.frequency_response`][] with `k4 = 0`. The IMP models keep that
-    pathway and choose `k4`, `zeta` on the grid by the training cost of the response
-    simulated under `data.stimulus` ([`jaxfish.sum_of_sines_response`][]) with the paper's
-    identifier (`"imp"`), its normalised law (`"imp_normalized"`) or
-    `jf.MultiSineIdentifier(n=3)` (`"imp_multisine"`); every dataset and grid point is a lane
-    of one `jax.vmap` of one compiled simulation, and a failed simulation is NaN and left
-    out of the grid (warned about). `"loewner"` is [`jaxfish.loewner`][] (strictly proper)
-    of the training closed loop with the order from the singular values at `data.noise`,
-    `2 * order` parameters. A model whose simulation cannot run at all (e.g. a composition
-    `jf.simulate` refuses) is listed in `skipped` with the reason and warned about, never
-    given numbers.
+    its closed loop [`jaxfish.frequency_response`][] with `k4 = 0`. Each adaptive model is
+    [`jaxfish.fit_sum_of_sines_model`][] in all six loop parameters (k1, k2, k3, tau, k4,
+    zeta) jointly, its response simulated under `data.stimulus` with the paper's
+    identifier (`"imp"`, the loop tracking `r_hat1`), the same identifier with the loop
+    tracking `r1` (`"imp_r1"`: with `k4 = 0` it is the pathway, so it nests it), the
+    normalised law (`"imp_normalized"`), `jf.MultiSineIdentifier(n=3)`
+    (`"imp_multisine"`, loop on `r1`) or the enhanced PLL (`"pll"`,
+    `jf.PLLIdentifier(normalized=True)`, loop on `r1`), from two starts per dataset: the
+    pathway fit with a negligible internal model (`k4 = 1e-3`) and with `k4 = 1`, both
+    `zeta = 0.2`. A model nesting the pathway therefore never ends with a training cost
+    above the pathway's (up to the simulation's accuracy). Bounded: `zeta` in [0, 2],
+    `tau` in [0, 0.5] s, gains >= 0; a parameter on a bound makes the fit `AT_BOUND`.
+    `"loewner"` is [`jaxfish.loewner`][] (strictly proper) of the training closed loop
+    with the order from the singular values at `data.noise`, `2 * order` parameters. A
+    model whose simulation cannot run at all is listed in `skipped` with the reason and
+    warned about, never given numbers.
     """
     if not isinstance(data, ComparisonData):
         raise TypeError(f"data must be a jf.ComparisonData, got {type(data).__name__}")
@@ -487,66 +463,85 @@ def compare_models(
     check_positive("t1", t1)
     if t1 <= 20.0:
         raise ValueError(f"t1 must exceed the 20 s analysis window, got {t1}")
-    k4s, zetas = np.asarray(k4_grid, float), np.asarray(zeta_grid, float)
-    for name, grid in (("k4_grid", k4s), ("zeta_grid", zetas)):
-        if grid.ndim != 1 or grid.size == 0:
-            raise ValueError(f"{name} must be a non-empty 1-D sequence, got shape {grid.shape}")
-        check_finite(name, grid)
-    if np.any(k4s < 0):
-        raise ValueError("k4_grid must be >= 0")
-    check_positive("zeta_grid", zetas)
-    check_int("chunk_size", chunk_size, 1)
+    check_int("polish_steps", polish_steps, 1)
+    if not isinstance(unbounded, (bool, np.bool_)):
+        raise TypeError(f"unbounded must be a bool, got {unbounded!r}")
     say = progress if progress is not None else (lambda _msg: None)
     scores: dict[str, ModelScores] = {}
     skipped: list[tuple[str, str]] = []
-    pathway_params = pathway_status = None
-    if "pathway" in models or any(m in models for m in _IMP_MODELS):
-        pathway_scores, pathway_params, pathway_status = _pathway(data)
+    pathway_params = None
+    if "pathway" in models or any(m in models for m in ADAPTIVE_MODELS):
+        pathway_scores, pathway_params, _ = _pathway(data)
         if "pathway" in models:
             scores["pathway"] = pathway_scores
         say("pathway: fitted")
+
+    def fit(name, warm=None):
+        assert pathway_params is not None
+        return _adaptive(
+            name,
+            data,
+            pathway_params,
+            scale=float(scale),
+            t1=float(t1),
+            polish_steps=int(polish_steps),
+            engine=engine,
+            warm=warm,
+        )
+
+    names: list[str] = []
     for name in models:
-        if name in _IMP_MODELS:
-            assert pathway_params is not None and pathway_status is not None
-            result = _imp(
-                name,
-                data,
-                pathway_params,
-                pathway_status,
-                scale=float(scale),
-                k4_grid=k4s,
-                zeta_grid=zetas,
-                t1=float(t1),
-                chunk=int(chunk_size),
-                progress=progress,
-            )
+        if name in ADAPTIVE_MODELS:
+            assert pathway_params is not None
+            names.append(name)
+            result = fit(name)
             if isinstance(result, str):
                 warnings.warn(result + "; skipped", RuntimeWarning, stacklevel=2)
                 skipped.append((name, result))
-            else:
-                scores[name] = result
-                say(f"{name}: fitted")
+                continue
+            scores[name] = result
+            say(f"{name}: fitted")
+            if unbounded:
+                names.append(name + "_unbounded")
+                free = fit(name, result)
+                if isinstance(free, str):
+                    skipped.append((name + "_unbounded", free))
+                else:
+                    scores[name + "_unbounded"] = free
+                say(f"{name}_unbounded: fitted")
         elif name == "loewner":
             scores[name] = _loewner(data)
+            names.append(name)
             say("loewner: fitted")
-    grid_text = (
-        f"grid search over k4 in {k4s.tolist()} x zeta in {zetas.tolist()} by the "
-        f"training cost of the simulated response (t1 = {t1:g} s, last 20 s analysed, refuge "
-        f"x {scale:g}), pathway fixed from the pathway fit"
+        else:
+            names.append(name)
+    joint = (
+        f"jf.fit_sum_of_sines_model: k1, k2, k3, tau, k4, zeta jointly by Levenberg-Marquardt "
+        f"on the sweep's forward sensitivities ({polish_steps} iterations, 2 starts from the "
+        f"pathway fit), simulated for t1 = {t1:g} s under the recorded refuge x {scale:g}, "
+        f"last 20 s analysed, bounded (zeta <= 2, tau <= 0.5 s)"
     )
+    free_text = "the same fit without bounds, from the bounded optimum"
+    loop = {
+        "imp": "jf.AdaptiveIdentifier(), loop on r_hat1 (the paper's)",
+        "imp_r1": "jf.AdaptiveIdentifier(track_estimate=False), loop on r1 (nests the pathway)",
+        "imp_normalized": "normalised identifier, loop on r_hat1",
+        "imp_multisine": "jf.MultiSineIdentifier(n=3), loop on r1",
+        "pll": "jf.PLLIdentifier(normalized=True), loop on r1",
+    }
     method = {
         "pathway": "jf.fit_open_loop on the training open loop T / (1 - T)",
-        "imp": grid_text + ", jf.AdaptiveIdentifier()",
-        "imp_normalized": grid_text + ", normalised identifier",
-        "imp_multisine": grid_text + ", jf.MultiSineIdentifier(n=3)",
         "loewner": "jf.loewner of the training closed loop, order from the singular values "
         "at the training noise level, strictly proper",
     }
+    for name, text in loop.items():
+        method[name] = f"{joint}; {text}"
+        method[name + "_unbounded"] = f"{free_text}; {text}"
     return ModelComparison(
         fish=data.fish,
         lux=data.lux,
         scores=scores,
         skipped=tuple(skipped),
         scale=float(scale),
-        method=tuple((m, method[m]) for m in models),
+        method=tuple((m, method[m]) for m in names),
     )

@@ -64,8 +64,9 @@ class SumOfSinesFit(eqx.Module):
         rank-deficient Jacobian; `NOT_CONVERGED`: the gradient test failed;
         `NOT_FINITE`: every start's simulation failed).
     - `at_bound`: (N, P) which parameters sit on a bound (the active bounds).
-    - `stderr`: (N, P) Gauss-Newton standard errors of `params` (inf at a bound or along an
-        unidentified direction).
+    - `stderr`: (N, P) Gauss-Newton standard errors of `params`, `sigma^2 (J^T J)^+` with
+        `sigma^2 = cost / (2F - rank)`: inf at a bound or along an unidentified direction,
+        NaN without residual degrees of freedom (`2F <= P`).
     - `jacobian_rank`, `condition_number`: (N,) of the residual Jacobian in the internal
         parameters.
     - `grad_norm`: (N,) the cost's gradient norm there.
@@ -233,7 +234,7 @@ def fit_sum_of_sines_model(
     if data.ndim != 2 or data.shape[1] != freq.size:
         raise ValueError(
             f"response must have shape (datasets, {freq.size}) to match freq_hz, got "
-            f"{jnp.shape(response)}"
+            f"{tuple(jnp.asarray(response).shape)}"
         )
     check_finite("response", data)
     if np.any(np.asarray(data) == 0):
