@@ -6,9 +6,15 @@ site_author: the jaxfish authors
 repo_url: !ENV [JAXFISH_REPO_URL, null]
 
 strict: true  # every warning (broken link, unresolved API reference) fails the build
+# The README's figures (drawn by the CLI and scripts, committed in docs/): no page shows
+# them, each example page draws its own at build time.
+exclude_docs: |
+  /*.png
 
 theme:
   name: material
+  # The system's fonts: no request to a font CDN (the site works offline).
+  font: false
   features:
     - navigation.sections
     - toc.integrate
@@ -44,7 +50,13 @@ markdown_extensions:
 
 extra_javascript:
   - javascripts/mathjax.js  # configuration first: arithmatex's \( \) and \[ \] delimiters
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  # Served from the site, no CDN: scripts/docs_hooks.py copies it from the docs extra's
+  # django-static-mathjax package (MathJax 3, SVG output: one file, no web fonts).
+  - javascripts/mathjax/tex-svg.js
+
+# MathJax from a package, the example pages' cache and the data directory (see the module).
+hooks:
+  - scripts/docs_hooks.py
 
 plugins:
   - search

@@ -306,7 +306,6 @@ def clip_outliers(ax, *, pad: float = 0.08, whisker: float = 3.0, unit: str = ""
             va="bottom",
         )
     return sum(len(v) for v in clipped.values())
-    return clipped
 
 
 def legend_beside(ax, *, note: str | None = None, title: str | None = None, **kw):
@@ -337,7 +336,8 @@ def bode_figure(
     data_hz=None,
     figsize=(8.4, 5.6),
 ) -> pathlib.Path:
-    """A Bode plot written to `path`.
+    """A Bode plot written to `path` (returns the path), or returned as a matplotlib figure
+    if `path` is None (for `html`: the docs' pages draw it so).
 
     `curves`: `(label, freq_hz, complex response, style dict)` drawn as lines, solid over
     `data_hz`'s range (default: the points' frequencies) and dashed beyond; `points`:
@@ -374,4 +374,4 @@ def bode_figure(
             for c in curves
         )
         legend_beside(axes[0], note=BEYOND_DATA if beyond else None)
-        return save(fig, path)
+        return fig if path is None else save(fig, path)
