@@ -9,8 +9,8 @@ import numpy as np
 
 from .._fit.compare import (
     COMPARE_MODELS,
-    VARIANT_MODELS,
     LIMBS_FISH,
+    VARIANT_MODELS,
     ModelComparison,
     compare_models,
     comparison_data,
