@@ -219,7 +219,7 @@ def test_cli_json_schema_and_figure(tmp_path, data_dir):
             "--limit",
             "1",
             "--models",
-            "pathway,imp_multisine,loewner",
+            "pathway,pll,loewner",
             "--polish-steps",
             "2",
             "--t1",
@@ -240,9 +240,9 @@ def test_cli_json_schema_and_figure(tmp_path, data_dir):
 
     result = json.loads(proc.stdout, parse_constant=no_constants)
     models = result["models"]
-    assert list(models) == ["pathway", "imp_multisine", "loewner"]
+    assert list(models) == ["pathway", "pll", "loewner"]
     # The unbounded refit is beside the models, in the same form.
-    assert list(result["variants"]) == ["imp_multisine_unbounded"]
+    assert list(result["variants"]) == ["pll_unbounded"]
     models = {**models, **result["variants"]}
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "compare:" in proc.stderr  # progress goes to stderr

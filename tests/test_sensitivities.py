@@ -383,3 +383,23 @@ def test_native_jvp_linearize_and_devices(native_jacobian):
     one = jax.jacfwd(lambda q: _native_outputs(q, devices=jax.devices()[:1]))(p)
     for k in NATIVE_OUTPUTS:
         np.testing.assert_array_equal(np.asarray(one[k]), np.asarray(native_jacobian[k]), k)
+
+
+def test_native_without_a_sensitivity_kernel_warns_and_runs_xla():
+    """The n-frequency identifier's field has integer (sorting) parts in its tangents that
+    the C generator refuses: the differentiated sweep says so and runs XLA, with XLA's
+    derivatives, instead of failing mid-solve."""
+    stim = jf.SumOfSines(np.array([0.15, 0.55, 1.25]), np.array([0.3, 0.2, 0.1]), np.zeros(3))
+
+    def gain(k4, engine):
+        model = jf.TrackingModel(k4=k4)
+        out = jf.sweep(
+            model, jf.MultiSineIdentifier(n=3), stim, t1=40.0, engine=engine, progress=False
+        )
+        return out.component_gain
+
+    k4 = jnp.array([1.0, 2.0])
+    with pytest.warns(RuntimeWarning, match="sensitivity kernel cannot be generated"):
+        native = jax.jacfwd(lambda k: gain(k, "native"))(k4)
+    xla = jax.jacfwd(lambda k: gain(k, "xla"))(k4)
+    np.testing.assert_array_equal(np.asarray(native), np.asarray(xla))

@@ -104,6 +104,28 @@ class ShardedRunner:
         rows = finalize({k: np.zeros(v.shape, v.dtype) for k, v in raw.items()})
         return {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in rows.items()}
 
+    def tangent_spec(self, lanes) -> None:
+        """Trace (not run) the forward sensitivities of `lanes`' chunk program in every
+        floating leaf, so that an engine that cannot differentiate these lanes says so
+        before any chunk runs."""
+        dynamic, static = eqx.partition(self.settings, eqx.is_array)
+        leaves, treedef = jax.tree_util.tree_flatten(lanes)
+        floating = [
+            i for i, x in enumerate(leaves) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+        ]
+
+        def program(xs):
+            full = list(leaves)
+            for i, x in zip(floating, xs):
+                full[i] = x
+            model, identifier, stimulus, theta0, r_hat0 = jax.tree_util.tree_unflatten(
+                treedef, full
+            )
+            return _chunk_program(model, identifier, stimulus, theta0, r_hat0, dynamic, static)
+
+        xs = [leaves[i] for i in floating]
+        jax.eval_shape(lambda v: jax.jvp(program, (v,), (v,)), xs)
+
     def run(self, lanes, size: int | None = None) -> dict[str, np.ndarray]:
         """Results for `lanes = (model, identifier, stimulus, theta0, r_hat0)` (leading
         lane axis), in order, finalized (`kernel.finalize`).

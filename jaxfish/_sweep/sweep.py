@@ -633,7 +633,7 @@ def sweep(
         engine="xla",
     )
     lanes = (model, identifier, stimulus, theta0, r_hat0)
-    settings = _resolve_engine(engine, settings, lanes, devices, np.dtype(dtype))
+    settings = _resolve_engine(engine, settings, lanes, devices, np.dtype(dtype), traced)
     inputs = _input_columns((model, identifier, stimulus), theta0, r_hat0, n)
     key = _difficulty(stimulus) if sort else None
     order = np.arange(n) if key is None else np.argsort(key, kind="stable")
@@ -787,13 +787,16 @@ def _bucket(m: int, chunk: int) -> int:
     return min(chunk, -(-m // step) * step)
 
 
-def _resolve_engine(engine: str, settings: SweepSettings, lanes, devices, dtype) -> SweepSettings:
+def _resolve_engine(
+    engine: str, settings: SweepSettings, lanes, devices, dtype, traced: bool = False
+) -> SweepSettings:
     """`settings` with the engine that will run: `"xla"`, or `"native"` if its kernel
     builds for these lanes (tried here, before any chunk or store, so that a fallback
     runs XLA over every device and the store's fingerprint names the engine that ran).
     `"auto"` asks for XLA without a word where the native kernel cannot run by design
     (`"rk4"`, float32); any other reason is a `RuntimeWarning`, as for `"native"`. Under
-    jax.distributed every process makes the same choice (native only if all can)."""
+    jax.distributed every process makes the same choice (native only if all can). For
+    `traced` lanes (a differentiated sweep) the native sensitivity kernel must build too."""
     xla = dataclasses.replace(settings, engine="xla", threads=1)
     if engine == "xla" or (engine == "auto" and (settings.method == "rk4" or dtype != np.float64)):
         return xla
@@ -815,6 +818,13 @@ def _resolve_engine(engine: str, settings: SweepSettings, lanes, devices, dtype)
         reason = unavailable(lambda: probe.output_spec(one_lane))
         if reason is None:
             _NATIVE_BUILT.add(key)
+    if reason is None and traced and (key, "tangents") not in _NATIVE_BUILT:
+        probe = ShardedRunner(native, devices)
+        reason = unavailable(lambda: probe.tangent_spec(one_lane))
+        if reason is None:
+            _NATIVE_BUILT.add((key, "tangents"))
+        else:
+            reason = f"its sensitivity kernel cannot be generated: {reason}"
     if len({d.process_index for d in devices}) > 1:
         from jax.experimental import multihost_utils
 

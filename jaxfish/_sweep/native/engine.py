@@ -370,6 +370,8 @@ def _sensitivities(program: Program, max_steps: int, threads: int) -> Callable:
             try:
                 tangent = program.sensitivity(directions=g1 - g0)
             except Fallback as err:  # the primal kernel built: this should too
+                if _strict.get():  # a probe (`unavailable`): the sweep then runs XLA
+                    raise
                 raise RuntimeError(f"the native sensitivity kernel: {err}") from err
             cut = (dy0[:, g0:g1], [d[g0:g1] for d in dknown], dtsw[:, g0:g1])
             y_g, _, _, dy_g = _call(tangent, y, known, lane, ctrl, max_steps, threads, cut)
