@@ -78,12 +78,23 @@ def _random_states(ns, n_lanes, seed):
     return rng.normal(size=(n_lanes, ns)) * rng.choice([0.1, 1.0, 10.0], size=(n_lanes, ns))
 
 
-@pytest.mark.parametrize("member", range(4))
+def _generated_cases(n_lanes: int):
+    """The family, and the PLL (sin, cos, abs, max in its field) plain and normalised."""
+    yield from _family(n_lanes)
+    rng = np.random.default_rng(5)
+    for options in ({}, dict(normalized=True, track_estimate=True)):
+        stim = jf.Sine(rng.uniform(0.2, 1.5, n_lanes), rng.uniform(0.5, 2.0, n_lanes))
+        ident = jf.PLLIdentifier(mu2=rng.uniform(5, 20, n_lanes), **options)
+        yield f"pll {options}", jf.TrackingModel(), ident, stim
+
+
+@pytest.mark.parametrize("member", range(6))
 def test_generated_functions_are_the_models_own(member):
     """Field, quadrature rates and observer in C equal JAX's (eager, op by op, the same
-    rounding as C without FMA) on random states, to ~1e-15."""
+    rounding as C without FMA) on random states, to ~1e-15: every member of the family
+    and the PLL."""
     n_lanes = 37
-    name, model, identifier, stimulus = list(_family(n_lanes))[member]
+    name, model, identifier, stimulus = list(_generated_cases(n_lanes))[member]
     args = _args(model, identifier, stimulus, n_lanes)
     ns = layout_of(*args[:3]).size
     y0 = tuple(jnp.zeros(n_lanes) for _ in range(ns))

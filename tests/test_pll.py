@@ -9,16 +9,12 @@ import shutil
 import warnings
 
 import diffrax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference_identifiers as ref
 from conftest import assert_allclose
 
 import jaxfish as jf
-from jaxfish._sweep import kernel as K
-from jaxfish._sweep.native import engine
-from jaxfish._system import layout_of, vector_field
 
 F_LOCK = 0.55
 W_LOCK = 2 * np.pi * F_LOCK
@@ -144,37 +140,6 @@ def test_sweep_native_matches_simulate_and_xla():
         warnings.simplefilter("error", RuntimeWarning)
         res = _sweep_against_simulate("native", ident)
     assert res.engine == "native"
-
-
-@pytest.mark.skipif(not has_cc, reason="no C compiler")
-@pytest.mark.parametrize("options", [{}, dict(normalized=True, track_estimate=True)])
-def test_generated_c_of_the_pll_is_the_jax_field(options, monkeypatch):
-    """sin, cos, abs, max of the PLL's field in C against JAX on random states."""
-    from test_native import _args, _random_states, _residuals
-
-    monkeypatch.setattr(engine, "CONTRACT", False)
-    n_lanes = 37
-    rng = np.random.default_rng(5)
-    stim = jf.Sine(rng.uniform(0.2, 1.5, n_lanes), rng.uniform(0.5, 2.0, n_lanes))
-    ident = jf.PLLIdentifier(mu2=rng.uniform(5, 20, n_lanes), **options)
-    args = _args(jf.TrackingModel(), ident, stim, n_lanes)
-    ns = layout_of(*args[:3]).size
-    y0 = tuple(jnp.zeros(n_lanes) for _ in range(ns))
-    band = jnp.asarray(0.02)
-    quad = K.Quadratures(jnp.zeros(n_lanes), K._quadrature_rates, K.num_quadratures(stim))
-    program = engine.prepare(
-        vector_field, y0, args, n_lanes, method="dopri8", observe=K._observe_lane,
-        observe_args=(args, band), quadratures=quad, contract=False,
-    )  # fmt: skip
-    res = _residuals(program, args, (args, band), n_lanes)
-    y = _random_states(ns, n_lanes, 6)
-    lanes = tuple(jnp.asarray(y[:, i]) for i in range(ns))
-    want = np.stack([np.asarray(v) for v in vector_field(lanes, args)], 1)
-    got = program.kernel.eval(0, y, res, ns)
-    assert_allclose(got, want, rtol=1e-14, atol=1e-300)
-    want = np.stack([np.asarray(v) for v in K._quadrature_rates(lanes, args)], 1)
-    assert_allclose(program.kernel.eval(1, y, res, K.num_quadratures(stim)), want, rtol=1e-14,
-                    atol=1e-300)  # fmt: skip
 
 
 def test_inputs_are_checked_naming_them():
