@@ -11,7 +11,7 @@ from reference import reference_closed_loop_matrix
 
 import jaxfish as jf
 from jaxfish._cli.stability_figures import stability_map_figure
-from jaxfish._cli.stability_reports import (
+from jaxfish._stability.assumptions import (
     amplitude_scaling,
     non_hurwitz_study,
     theta_positive_study,
@@ -155,30 +155,63 @@ def test_full_grid_takes_seconds():
     assert warm < 10.0, warm
 
 
+def test_the_commands_map_is_lapacks_on_random_grid_points():
+    """`jaxfish stability`'s grid (its frequencies, k4 in [0, 40], zeta in [0, 1], 256 x
+    256): the roots path against LAPACK (numpy's eigvals of each closed-loop matrix) on a
+    uniform random subsample of 4096 points (the whole grid: the slow test above)."""
+    from jaxfish._cli.stability import MAP_FREQS_HZ
+
+    f, k4, zeta = np.array(MAP_FREQS_HZ), np.linspace(0, 40, 256), np.linspace(0, 1, 256)
+    picks = np.random.default_rng(0).choice(f.size * k4.size * zeta.size, 4096, replace=False)
+    i_f, i_k, i_z = np.unravel_index(picks, (f.size, k4.size, zeta.size))
+    model = jf.TrackingModel(k4=k4[i_k], zeta=zeta[i_z])
+    fast = spectral_abscissa_batched(model, 2 * np.pi * f[i_f])
+    mats = np.asarray(jax.jit(jf.closed_loop_matrix)(model, 2 * np.pi * f[i_f]))
+    assert_allclose(fast, np.linalg.eigvals(mats).real.max(-1), rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: theta_positive_study(-0.5), "freq_hz"),
+        (lambda: theta_positive_study(omega_min_hz=np.nan), "omega_min_hz"),
+        (lambda: theta_positive_study(t1="long"), "t1"),
+        (lambda: amplitude_scaling([0.01]), "amplitudes"),
+        (lambda: amplitude_scaling([0.01, -0.02]), "amplitudes"),
+        (lambda: amplitude_scaling([0.01, 0.02], freq_hz=0.0), "freq_hz"),
+        (lambda: non_hurwitz_study((0.25, -1.0)), "freqs_hz"),
+        (lambda: non_hurwitz_study(t1=0.0), "t1"),
+    ],
+)
+def test_assumption_studies_check_their_inputs(call, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        call()
+
+
 # ---- When the paper's assumptions fail -------------------------------------------------
 
 
 def test_theta_hat_positive_transient_clamp_versus_projection():
     out = theta_positive_study(0.55, omega_min_hz=0.05, t1=40.0)
-    clamp, proj, blocked = out["clamp"], out["projection"], out["floor_above_w0"]
+    clamp, proj, blocked = out.clamp, out.projection, out.floor_above_w0
     # The defaults overshoot through zero frequency: omega_hat is clamped to 0, where the
     # frozen loop has an eigenvalue at 0 (pathway and oscillator both integrate) ...
-    assert clamp["theta_hat_max"] > 1.0 and clamp["omega_hat_min"] == 0.0
-    assert abs(out["abscissa_at_omega_hat_0"]) < 1e-12
+    assert clamp.theta_hat_max > 1.0 and clamp.omega_hat_min == 0.0
+    assert abs(out.abscissa_at_omega_hat_0) < 1e-12
     # ... but the transient is short and Prop. 2's rate still holds.
     for case in (clamp, proj):
-        assert case["rate_l"] >= 0.9 * min(case["lam"], case["nu"]), case
-        assert case["convergence_time"] < 3.0
+        assert case.rate_l >= 0.9 * min(case.lam, case.nu), case
+        assert case.convergence_time < 3.0
     w_min = 2 * np.pi * 0.05
     # The update is switched off at the floor, so theta_hat can cross it only by the
     # solver's error within one step (rtol 1e-10): 1e-7 relative is generous.
-    assert proj["theta_hat_max"] <= -(w_min**2) * (1 - 1e-7)
-    assert proj["omega_hat_min"] >= w_min * (1 - 1e-12)
+    assert proj.theta_hat_max <= -(w_min**2) * (1 - 1e-7)
+    assert proj.omega_hat_min >= w_min * (1 - 1e-12)
     # A floor above the stimulus frequency blocks convergence: omega_hat sits at the floor
     # and |l| does not decay.
-    assert blocked["convergence_time"] == np.inf
-    assert_allclose(blocked["final_omega_error"], 2 * np.pi * 0.55 * 0.5, rtol=1e-6, atol=0)
-    assert blocked["rate_l"] < 0.05 * blocked["lam"] and blocked["final_abs_l"] > 0.1
+    assert blocked.convergence_time == np.inf
+    assert_allclose(blocked.final_omega_error, 2 * np.pi * 0.55 * 0.5, rtol=1e-6, atol=0)
+    assert blocked.rate_l < 0.05 * blocked.lam and blocked.final_abs_l > 0.1
 
 
 def test_identifier_rate_is_floquet_and_independent_of_theta0_sign():
@@ -210,7 +243,7 @@ def test_identifier_rate_scales_with_amplitude_squared():
     # Averaging: nu = c gamma A^2 (1 + O(gamma A^2)); over A = 0.01-0.08 the correction
     # changes nu / (gamma A^2) by 0.2%, so the slope is 2 to within 0.01.
     out = amplitude_scaling([0.01, 0.02, 0.04, 0.08])
-    assert abs(out["slope"] - 2.0) < 0.01, out
+    assert abs(out.slope - 2.0) < 0.01, out
     # Direct simulations at small amplitudes agree with the Floquet rates.
     ident, w0 = jf.AdaptiveIdentifier(), 2 * np.pi * 0.55
     measured = []
@@ -239,14 +272,14 @@ def test_identifier_rate_scales_with_amplitude_squared():
 
 def test_non_hurwitz_frequencies_make_l_grow():
     out = non_hurwitz_study((0.25, 0.95, 1.45), k4=32.0, zeta=0.1, t1=40.0)
-    stable, *unstable = out["cases"]
-    assert stable["lam"] > 0 and stable["rate_l"] >= 0.9 * min(stable["lam"], stable["nu"])
+    stable, *unstable = out.cases
+    assert stable.lam > 0 and stable.rate_l >= 0.9 * min(stable.lam, stable.nu)
     for case in unstable:
         # lam = -abscissa < 0: |l| and x_ideal grow at the abscissa (Prop. 2 fails).
-        assert case["lam"] < -0.1
-        assert_allclose(case["rate_l"], case["lam"], rtol=0.02, atol=0)
-        assert_allclose(case["rate_x_ideal"], case["lam"], rtol=0.02, atol=0)
-        assert case["final_abs_l"] > 1e3
+        assert case.lam < -0.1
+        assert_allclose(case.rate_l, case.lam, rtol=0.02, atol=0)
+        assert_allclose(case.rate_x_ideal, case.lam, rtol=0.02, atol=0)
+        assert case.final_abs_l > 1e3
 
 
 def test_near_resonance_lambda_nu_is_where_the_rate_claim_is_thinnest():

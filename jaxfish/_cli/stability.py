@@ -17,8 +17,8 @@ from .options import log
 from .progress import Progress
 
 MAP_FREQS_HZ = (0.1, 0.25, 0.55, 0.95, 1.45, 1.85, 2.05)
-# Grid points checked against LAPACK (a uniform random subsample, drawn from --seed).
-MAP_REFERENCE_POINTS = 4096
+# The stimulus amplitudes of the slow-excitation study.
+AMPLITUDES = (0.01, 0.02, 0.04, 0.08)
 
 
 def add_stability_arguments(s) -> None:
@@ -54,7 +54,6 @@ def add_stability_arguments(s) -> None:
 
 
 def _map_section(out: pathlib.Path, size: int, seed: int, bar: Progress) -> dict:
-    from .._frequency import closed_loop_matrix
     from .._model import TrackingModel
     from .._stability.maps import stability_map
     from .stability_figures import stability_map_figure
@@ -64,32 +63,12 @@ def _map_section(out: pathlib.Path, size: int, seed: int, bar: Progress) -> dict
         np.linspace(0.0, 40.0, size),
         np.linspace(0.0, 1.0, size),
     )
+    del seed  # the map has nothing random (the signature is every section's)
     t = time.perf_counter()
-    bar.note("stability maps: first call (compiles)")
-    smap = jax.block_until_ready(stability_map(freq_hz=freq_hz, k4=k4, zeta=zeta).abscissa)
-    first = time.perf_counter() - t
-    bar.note(f"stability maps: compiled and ran in {first:.1f} s; a timed run")
-    t = time.perf_counter()
+    bar.note("stability maps: compiles and runs")
     smap = stability_map(freq_hz=freq_hz, k4=k4, zeta=zeta)
-    jax.block_until_ready(smap.abscissa)
-    warm = time.perf_counter() - t
-    # The reference: LAPACK (numpy's eigvals of each closed-loop matrix, independent of
-    # the polynomial path) on a uniform random subsample of the grid's points: the
-    # roots path's error shows on any few thousand of them, and LAPACK over all of the
-    # grid cost most of this phase.
-    a = np.asarray(smap.abscissa)
-    picks = np.random.default_rng(seed).choice(
-        a.size, size=min(MAP_REFERENCE_POINTS, a.size), replace=False
-    )
-    bar.note(f"stability maps: the LAPACK reference on {picks.size} random grid points")
-    t = time.perf_counter()
-    i_f, i_k, i_z = np.unravel_index(picks, a.shape)
-    model = TrackingModel(k4=k4[i_k], zeta=zeta[i_z])
-    # One compiled program, not one per operation of the matrix's assembly.
-    mats = np.asarray(jax.jit(closed_loop_matrix)(model, 2.0 * np.pi * freq_hz[i_f]))
-    ref = np.max(np.linalg.eigvals(mats).real, axis=-1)
-    lapack = time.perf_counter() - t
-    diff = np.abs(a.reshape(-1)[picks] - ref)
+    a = np.asarray(smap.abscissa)  # (checked against LAPACK by tests/test_stability.py)
+    elapsed = time.perf_counter() - t
     data = smap.save(out / "stability_map_k4_zeta.npz")
     d = TrackingModel()
     fig = stability_map_figure(
@@ -103,11 +82,7 @@ def _map_section(out: pathlib.Path, size: int, seed: int, bar: Progress) -> dict
     return {
         "shape": list(a.shape),
         "matrices": int(a.size),
-        "first_call_s": round(first, 3),
-        "warm_s": round(warm, 3),
-        "lapack_eigvals_s": round(lapack, 3),
-        "lapack_reference_points": int(picks.size),
-        "max_abs_diff_vs_eigvals": float(diff.max()),
+        "time_s": round(elapsed, 3),
         "hurwitz_fraction_per_freq": {
             str(f): float(np.mean(a[i] < 0)) for i, f in enumerate(MAP_FREQS_HZ)
         },
@@ -220,12 +195,13 @@ def _nanmin(values) -> float | None:
 
 
 def _assumption_section(bar: Progress) -> dict:
-    from .stability_reports import amplitude_scaling, non_hurwitz_study, theta_positive_study
+    from .._stability import assumptions as a
+    from . import stability_reports as r
 
     studies = (
-        ("theta_hat_positive", theta_positive_study),
-        ("amplitude_scaling", lambda: amplitude_scaling([0.01, 0.02, 0.04, 0.08])),
-        ("non_hurwitz", non_hurwitz_study),
+        ("theta_hat_positive", lambda: r.theta_positive_report(a.theta_positive_study())),
+        ("amplitude_scaling", lambda: r.amplitude_report(a.amplitude_scaling(AMPLITUDES))),
+        ("non_hurwitz", lambda: r.non_hurwitz_report(a.non_hurwitz_study())),
     )
     out = {}
     for name, study in studies:

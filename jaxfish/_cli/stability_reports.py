@@ -1,27 +1,22 @@
 """The words and JSON reports of `jaxfish stability` (command-line side only): why a Monte
 Carlo sample misses Prop. 2's rate, the worst-case search and its check as JSON, and the
-assumption-failure studies (the library's measurements assembled into reports)."""
+assumption-failure studies of `jaxfish._stability.assumptions` as JSON."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 
-from .._identifier import AdaptiveIdentifier
-from .._model import TrackingModel
-from .._simulate import DEFAULT_THETA0, simulate
-from .._stability.floquet import identifier_floquet_rate
-from .._stability.maps import spectral_abscissa_batched
-from .._stability.monte_carlo_result import (
-    BASE_KEYS,
-    MonteCarloResult,
-    fit_decay_rate,
-    two_mode_rate,
+from .._stability.assumptions import (
+    AmplitudeScaling,
+    NonHurwitzStudy,
+    RateMeasurement,
+    ThetaPositiveStudy,
 )
+from .._stability.monte_carlo_result import BASE_KEYS, MonteCarloResult, two_mode_rate
 from .._stability.worst_case import PointCheck, WorstCaseResult
-from .._stimulus import Sine
 from .._sweep.runge_kutta import SweepStatus
 
 
@@ -170,90 +165,47 @@ def search_report(res: WorstCaseResult, settings: dict) -> dict:
     }
 
 
-# ---- When the paper's assumptions fail ---------------------------------------------------
+# ---- When the paper's assumptions fail (the library's studies, as JSON) -----------------
 
 
-def amplitude_scaling(amplitudes, *, freq_hz: float = 0.55, identifier=None) -> dict:
-    """`nu(amplitude)` from Floquet theory and the slope of `log nu` against
-    `log amplitude` (2 for slow excitation: `nu ~ gamma amplitude^2`)."""
-    amps = np.asarray(amplitudes, dtype=float)
-    ident = AdaptiveIdentifier() if identifier is None else identifier
-    nu = identifier_floquet_rate(ident, Sine(freq_hz, jnp.asarray(amps)))
-    slope = np.polyfit(np.log(amps), np.log(nu), 1)[0]
+def measurement_report(m: RateMeasurement) -> dict:
+    """A `RateMeasurement` as a dict of floats, its field names as keys."""
+    return {f.name: float(getattr(m, f.name)) for f in dataclasses.fields(m)}
+
+
+def theta_positive_report(study: ThetaPositiveStudy) -> dict:
+    """A `ThetaPositiveStudy` as JSON: each case's measurement, the floor cases with their
+    `omega_min_hz`."""
     return {
-        "freq_hz": freq_hz,
-        "gamma": float(ident.gamma),
-        "amplitudes": amps.tolist(),
-        "nu": nu.tolist(),
-        "nu_over_gamma_a2": (nu / (float(ident.gamma) * amps**2)).tolist(),
-        "slope": float(slope),
+        "clamp": measurement_report(study.clamp),
+        "projection": {"omega_min_hz": study.omega_min_hz, **measurement_report(study.projection)},
+        "floor_above_w0": {
+            "omega_min_hz": study.floor_above_w0_hz,
+            **measurement_report(study.floor_above_w0),
+        },
+        "abscissa_at_omega_hat_0": study.abscissa_at_omega_hat_0,
     }
 
 
-def _measure(
-    model,
-    ident,
-    stim,
-    *,
-    t1,
-    theta0=DEFAULT_THETA0,
-    r_hat0=(0.5, -1.0),
-    sample_hz=20.0,
-    rtol=1e-10,
-    atol=1e-12,
-) -> dict:
-    ts = np.linspace(0.0, t1, int(round(sample_hz * t1)) + 1)
-    traj = simulate(
-        model, ident, stim, t1=t1, ts=ts, theta0=theta0, r_hat0=r_hat0, rtol=rtol, atol=atol
-    )
-    w0 = float(stim.ideal_omega)
-    err = np.sqrt(
-        np.sum(np.asarray(traj.r_hat - traj.r) ** 2, -1) + (np.asarray(traj.theta_hat) + w0**2) ** 2
-    )
-    l_norm = np.linalg.norm(np.asarray(traj.l), axis=-1)
-    th = np.asarray(traj.theta_hat)
-    return dict(
-        lam=-float(spectral_abscissa_batched(model, w0)),
-        nu=fit_decay_rate(ts, err, floor=1e-10 * (1 + w0**2))[0],
-        rate_l=fit_decay_rate(ts, l_norm, floor=1e-10)[0],
-        rate_x_ideal=fit_decay_rate(ts, np.linalg.norm(np.asarray(traj.x_ideal), axis=-1))[0],
-        theta_hat_max=float(th.max()),
-        time_theta_hat_positive=float(np.sum(th > 0) / sample_hz),
-        omega_hat_min=float(np.min(np.asarray(traj.omega_hat)[ts > 0])),
-        convergence_time=float(traj.convergence_time()),
-        final_abs_l=float(l_norm[-1]),
-        final_omega_error=float(abs(float(traj.omega_hat[-1]) - w0)),
-    )
-
-
-def theta_positive_study(
-    freq_hz: float = 0.55, *, omega_min_hz: float = 0.05, t1: float = 40.0
-) -> dict:
-    """The defaults at `freq_hz` from `theta0 = -(2 pi 0.1)^2`: `theta_hat > 0` in the
-    transient (`omega_hat` clamped to 0) against the projection floor `omega_min`, and
-    a floor above the stimulus frequency (where the projection blocks convergence)."""
-    model, stim = TrackingModel(), Sine(freq_hz)
-    out: dict[str, dict | float] = {"clamp": _measure(model, AdaptiveIdentifier(), stim, t1=t1)}
-    for name, f_min in (("projection", omega_min_hz), ("floor_above_w0", 1.5 * freq_hz)):
-        ident = AdaptiveIdentifier(omega_min=2.0 * np.pi * f_min)
-        out[name] = {"omega_min_hz": f_min, **_measure(model, ident, stim, t1=t1)}
-    out["abscissa_at_omega_hat_0"] = float(spectral_abscissa_batched(model, 0.0))
-    return out
-
-
-def non_hurwitz_study(
-    freqs_hz=(0.25, 0.95, 1.45), *, k4: float = 32.0, zeta: float = 0.1, t1: float = 40.0
-) -> dict:
-    """The default gains with a strong oscillator (`k4`, `zeta`): Hurwitz at low
-    frequency, not above ~0.5 Hz. Per frequency: the spectral abscissa and the measured
-    rates of `|l|` and `|x_ideal|` (negative = growth)."""
-    model = TrackingModel(k4=k4, zeta=zeta)
+def amplitude_report(study: AmplitudeScaling) -> dict:
+    """An `AmplitudeScaling` as JSON (arrays as lists)."""
     return {
-        "k4": k4,
-        "zeta": zeta,
-        "freqs_hz": list(freqs_hz),
+        "freq_hz": study.freq_hz,
+        "gamma": study.gamma,
+        "amplitudes": np.asarray(study.amplitudes).tolist(),
+        "nu": np.asarray(study.nu).tolist(),
+        "nu_over_gamma_a2": np.asarray(study.nu_over_gamma_a2).tolist(),
+        "slope": study.slope,
+    }
+
+
+def non_hurwitz_report(study: NonHurwitzStudy) -> dict:
+    """A `NonHurwitzStudy` as JSON: one measurement per frequency, with its `freq_hz`."""
+    return {
+        "k4": study.k4,
+        "zeta": study.zeta,
+        "freqs_hz": list(study.freqs_hz),
         "cases": [
-            {"freq_hz": f, **_measure(model, AdaptiveIdentifier(), Sine(f), t1=t1)}
-            for f in freqs_hz
+            {"freq_hz": f, **measurement_report(c)} for f, c in zip(study.freqs_hz, study.cases)
         ],
     }
