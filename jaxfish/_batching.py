@@ -70,22 +70,26 @@ def take_flat(module: _M, shape: tuple[int, ...], idx: np.ndarray) -> _M:
     as a module of batch shape `(len(idx),)`, without materialising the broadcast: each
     field (per-system axes kept, `core_ndim`) is indexed along its own batch axes."""
     idx = np.asarray(idx)
-    where = np.unravel_index(idx, shape) if shape else ()
+    return take_where(module, shape, np.unravel_index(idx, shape) if shape else (), idx.size)
+
+
+def take_where(module: _M, shape: tuple[int, ...], where: tuple, n: int) -> _M:
+    """`take_flat` at the `n` multi-indices `where` (`np.unravel_index` of the flat
+    indices into `shape`, numpy or JAX arrays): traceable, so a jitted caller gathers
+    and computes in one program."""
     out: eqx.Module = module
     for name, value, ndim in array_fields(module):
-        out = _replace(out, name, take_flat_array(value, shape, where, idx.size, ndim))
+        out = _replace(out, name, take_flat_array(value, shape, where, n, ndim))
     return typing.cast(_M, out)
 
 
 def take_flat_array(value, shape: tuple[int, ...], where: tuple, n: int, core_ndim: int = 0):
     """`value` (batch axes right-aligned against `shape`, then `core_ndim` per-system
     axes) at the `n` multi-indices `where` (`np.unravel_index` of flat indices into
-    `shape`), shape `(n, *core)`."""
+    `shape`, numpy or JAX arrays), shape `(n, *core)`."""
     batch = jnp.shape(value)[: jnp.ndim(value) - core_ndim]
     lead = len(shape) - len(batch)
-    index = tuple(
-        np.zeros_like(where[lead + k]) if n == 1 else where[lead + k] for k, n in enumerate(batch)
-    )
+    index = tuple(0 * where[lead + k] if n == 1 else where[lead + k] for k, n in enumerate(batch))
     if not index:  # no batch axes: one system, repeated
         core = jnp.shape(value)
         xp = np if isinstance(value, np.ndarray) else jnp

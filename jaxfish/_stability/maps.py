@@ -27,7 +27,7 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 from jaxtyping import Array, Bool, Complex, Float
 
-from .._batching import batch_shape, take_flat, take_flat_array
+from .._batching import batch_shape, take_flat_array, take_where
 from .._frequency import closed_loop_matrix
 from .._limits import check_points
 from .._model import TrackingModel
@@ -208,36 +208,55 @@ def spectral_abscissa_batched(
     omega = jnp.asarray(omega, dtype=model.k1.dtype)
     core = () if n_freq == 1 else (n_freq,)
     d = len(devices)
-    # Blocks of at most BLOCK_POINTS systems, each built from the fields' own axes (no
-    # broadcast of the whole batch), so memory is the result plus one block.
-    first = min(n, BLOCK_POINTS)
+    # Blocks of at most BLOCK_POINTS systems, each gathered from the fields' own axes (no
+    # broadcast of the whole batch), so memory is the result plus one block. A small
+    # batch is padded to SMALL_BLOCK: one compiled program for every batch up to it
+    # (a Monte Carlo's, a search step's, one point), one for the blocks of a map.
+    first = max(min(n, BLOCK_POINTS), SMALL_BLOCK)
     per_device = -(-first // d)
     chunk = min(chunk_size, -(-per_device // 8) * 8)
     block = -(-first // (d * chunk)) * d * chunk
     absc = np.empty(n)
     for lo in range(0, n, block):
         idx = np.arange(lo, min(lo + block, n))
-        part_model = take_flat(model, shape, idx)
-        where = np.unravel_index(idx, shape) if shape else ()
-        part_omega = take_flat_array(omega, shape, where, idx.size, len(core))
         if method == "eigvals":
-            mats = closed_loop_matrix(part_model, part_omega)
+            mats = _gathered(model, omega, shape, idx, len(core), idx.size, matrices=True)
             absc[idx] = np.asarray(jnp.max(jnp.linalg.eigvals(mats).real, axis=-1))
             continue
-        coeffs = _polynomials(part_model, part_omega)
+        # The last block is padded by repeating its last system: the same shapes, the
+        # same compiled programs, for every block.
+        coeffs = _gathered(model, omega, shape, idx, len(core), block, matrices=False)
         check_finite("model", coeffs)
-        padded = jnp.concatenate(
-            [coeffs, jnp.broadcast_to(coeffs[-1:], (block - idx.size,) + coeffs.shape[1:])]
-        )
-        a, ok = _abscissa_program(devices, chunk, max_iter)(padded)
+        a, ok = _abscissa_program(devices, chunk, max_iter)(coeffs)
         a, ok = np.array(a[: idx.size]), np.asarray(ok[: idx.size])
         if not ok.all():
-            # Near-multiple roots converge only linearly: hand the few stragglers to LAPACK.
-            bad = np.flatnonzero(~ok)
-            mats = closed_loop_matrix(take_flat(part_model, (idx.size,), bad), part_omega[bad])
-            a[bad] = np.linalg.eigvals(np.asarray(mats)).real.max(axis=-1)
+            # Near-multiple roots converge only linearly: hand the few stragglers to LAPACK
+            # (their matrices built by one program per power-of-two count).
+            bad = idx[~ok]
+            size = max(8, 1 << int(bad.size - 1).bit_length())
+            mats = np.asarray(_gathered(model, omega, shape, bad, len(core), size, matrices=True))
+            a[~ok] = np.linalg.eigvals(mats[: bad.size]).real.max(axis=-1)
         absc[idx] = a
     return jnp.asarray(absc.reshape(shape))
+
+
+def _gathered(model, omega, shape, idx, core_ndim: int, size: int, *, matrices: bool):
+    """The characteristic polynomials `(size, m)` (or the closed-loop matrices) of the
+    systems at the flat indices `idx` of the batch `shape`, padded to `size` by repeating
+    the last, gathered and built in one compiled program."""
+    idx = np.concatenate([idx, np.full(size - idx.size, idx[-1])])
+    where = tuple(jnp.asarray(w) for w in np.unravel_index(idx, shape)) if shape else ()
+    return _gather_program(model, omega, where, shape, size, core_ndim, matrices)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4, 5, 6))
+def _gather_program(model, omega, where, shape, size, core_ndim, matrices):
+    part_model = take_where(model, shape, where, size)
+    part_omega = take_flat_array(omega, shape, where, size, core_ndim)
+    if matrices:
+        return closed_loop_matrix(part_model, part_omega)
+    coeffs = characteristic_polynomial(part_model, part_omega)
+    return jnp.broadcast_to(coeffs, part_omega.shape[:1] + coeffs.shape[-1:])
 
 
 # Systems per block of `spectral_abscissa_batched` (coefficients of a block: a few tens
@@ -245,12 +264,8 @@ def spectral_abscissa_batched(
 # and `stability_map`'s broadcast of it).
 BLOCK_POINTS = 2**18
 BYTES_PER_POINT = 24
-
-
-@jax.jit
-def _polynomials(model, omega):
-    coeffs = characteristic_polynomial(model, omega)
-    return jnp.broadcast_to(coeffs, omega.shape[:1] + coeffs.shape[-1:])
+# Batches up to this many systems are padded to it (about 3 ms of roots).
+SMALL_BLOCK = 1024
 
 
 def _dimension_names(ndim: int) -> list[str]:
