@@ -19,7 +19,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -40,28 +39,18 @@ def _load(data: Path):
     return batch, bode
 
 
-def _timed(call, warm: int):
-    import jax
-
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(call())
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(warm):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(call())
-        times.append(time.perf_counter() - t0)
-    return out, first, float(np.median(times))
-
-
 def worker(data: Path, warm: int, out: Path) -> None:
     """One process: fit both, time them, save the results to `out` (.npz and .json)."""
     import jaxfish as jf
 
     jf.configure()
     batch, bode = _load(data)
-    ol, ol_first, ol_warm = _timed(lambda: jf.fit_open_loop(batch.freq_hz, batch.cp), warm)
-    imp, imp_first, imp_warm = _timed(lambda: jf.fit_imp(bode), warm)
+    from timing import timed  # benchmarks/, this script's directory
+
+    t_ol = timed(lambda: jf.fit_open_loop(batch.freq_hz, batch.cp), warm)
+    t_imp = timed(lambda: jf.fit_imp(bode), warm)
+    ol, ol_first, ol_warm = t_ol["out"], t_ol["first_call_s"], t_ol["warm_median_s"]
+    imp, imp_first, imp_warm = t_imp["out"], t_imp["first_call_s"], t_imp["warm_median_s"]
     np.savez(
         out.with_suffix(".npz"),
         ol_params=np.asarray(ol.params),

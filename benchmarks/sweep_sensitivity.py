@@ -23,7 +23,6 @@ import argparse
 import json
 import pathlib
 import sys
-import time
 import warnings
 
 import numpy as np
@@ -32,22 +31,9 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 import baselines as bl  # noqa: E402
 from sweep_throughput import machine_info  # noqa: E402
+from timing import timed  # noqa: E402
 
 NAMES = ("k1", "k2", "k3", "tau", "k4", "zeta")
-
-
-def _timed(fn, repeats: int) -> dict:
-    import jax
-
-    t = time.perf_counter()
-    out = jax.block_until_ready(fn())
-    first = time.perf_counter() - t
-    warm = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        warm.append(time.perf_counter() - t)
-    return {"first_call_s": first, "warm_min_s": min(warm), "warm_s": warm, "out": out}
 
 
 def main(argv=None) -> dict:
@@ -97,17 +83,17 @@ def main(argv=None) -> dict:
         log(f"native engine not available here: {[str(w.message) for w in caught]}")
     for engine in engines:
         log(f"primal sweep, {engine} ...")
-        rows[f"primal sweep ({engine})"] = _timed(
+        rows[f"primal sweep ({engine})"] = timed(
             lambda e=engine: metrics(np.ones(6), e), args.repeats
         )
     for engine in engines:
         log(f"jax.jvp, 1 direction ({engine}) ...")
-        rows[f"jvp, 1 direction ({engine})"] = _timed(
+        rows[f"jvp, 1 direction ({engine})"] = timed(
             lambda e=engine: jax.jvp(lambda s: metrics(s, e), (ones,), (jnp.eye(6)[0],)),
             args.repeats,
         )
         log(f"jax.jacfwd, 6 directions ({engine}) ...")
-        rows[f"jacfwd, 6 parameters ({engine})"] = _timed(
+        rows[f"jacfwd, 6 parameters ({engine})"] = timed(
             lambda e=engine: jax.jacfwd(lambda s: metrics(s, e))(ones), args.repeats
         )
     finite = {}
