@@ -101,6 +101,33 @@ def test_all_phases_run_and_json_is_strict(tmp_path, monkeypatch, capsys):
         assert phase in err
 
 
+@pytest.mark.parametrize("fails", [False, True])
+def test_the_assumption_studies_run_beside_the_other_phases(tmp_path, monkeypatch, fails):
+    """Started first, in a thread of their own: their result (or their error) lands in
+    its section at the end, in the phases' order, the others' results untouched."""
+    import threading
+
+    calls = []
+    _fake_phases(monkeypatch, calls)
+    main = threading.get_ident()
+
+    def studies(bar):
+        calls.append(("assumptions", threading.get_ident() != main))
+        if fails:
+            raise RuntimeError("injected")
+        return {"slope": 2.0}
+
+    monkeypatch.setattr(sc, "_assumption_section", studies)
+    result = sc.stability_command(_args(tmp_path, no_assumptions=False))
+    assert ("assumptions", True) in calls and {"map", "mc", "rate", "ratio"} <= set(calls)
+    assert list(result)[:4] == ["stability_map", "monte_carlo", "worst_case", "assumptions"]
+    if fails:
+        assert result["assumptions"] == {"error": "RuntimeError: injected"}
+        assert result["errors"] == ["assumptions"]
+    else:
+        assert result["assumptions"] == {"slope": 2.0} and result["errors"] == []
+
+
 @pytest.mark.parametrize("failing", ["map", "mc", "search", "check"])
 def test_a_failed_phase_is_reported_and_the_rest_still_runs(tmp_path, monkeypatch, failing):
     calls = []

@@ -7,6 +7,7 @@ import inspect
 import math
 import pathlib
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
@@ -194,7 +195,7 @@ def _nanmin(values) -> float | None:
     return float(np.nanmin(v)) if np.any(np.isfinite(v)) else None
 
 
-def _assumption_section(bar: Progress) -> dict:
+def _assumption_section(bar: Progress | _Silent) -> dict:
     from .._stability import assumptions as a
     from . import stability_reports as r
 
@@ -210,7 +211,14 @@ def _assumption_section(bar: Progress) -> dict:
     return out
 
 
-def _guarded(phase: str, bar: Progress, fn, *args):
+class _Silent:
+    """A progress bar that shows nothing (for a phase run beside the others)."""
+
+    def note(self, message: str) -> None:
+        del message
+
+
+def _guarded(phase: str, bar: Progress | _Silent, fn, *args):
     """`fn(*args)`, or `{"error": ...}` if it raises: one failed phase must not lose the
     others' results (the error is also logged on stderr, its time beside the bar)."""
     t = time.perf_counter()
@@ -260,7 +268,17 @@ def stability_command(args) -> dict:
 
     phases = 2 + (args.search_starts > 0) + (not args.no_assumptions)
     size = args.map_size
-    with Progress("stability", phases, quiet=args.quiet) as bar:
+    with Progress("stability", phases, quiet=args.quiet) as bar, ThreadPoolExecutor(1) as pool:
+        # The assumption studies need nothing from the other phases and spend most of
+        # their time compiling, on one core: started first, beside the maps and the Monte
+        # Carlo (which leave the second core idle while they compile), they cost the
+        # command little of its wall time. Their notes would overwrite the bar's, so they
+        # keep to their own stage (the results are the same computed either way).
+        studies = None
+        if not args.no_assumptions:
+            studies = pool.submit(
+                _guarded, "assumptions", _Silent(), _assumption_section, _Silent()
+            )
         bar.stage(f"stability maps: {len(MAP_FREQS_HZ)} x {size} x {size}")
         result["stability_map"] = _guarded(
             "stability maps", bar, _map_section, out, size, args.seed, bar
@@ -278,7 +296,8 @@ def stability_command(args) -> dict:
             save()
         if not args.no_assumptions:
             bar.stage("assumption failures")
-            result["assumptions"] = _guarded("assumptions", bar, _assumption_section, bar)
+            assert studies is not None
+            result["assumptions"] = studies.result()
             save()
     figures = [result["stability_map"].get("figure")]
     figures += result["monte_carlo"].get("figures", [])

@@ -209,10 +209,10 @@ def spectral_abscissa_batched(
     core = () if n_freq == 1 else (n_freq,)
     d = len(devices)
     # Blocks of at most BLOCK_POINTS systems, each gathered from the fields' own axes (no
-    # broadcast of the whole batch), so memory is the result plus one block. A small
-    # batch is padded to SMALL_BLOCK: one compiled program for every batch up to it
-    # (a Monte Carlo's, a search step's, one point), one for the blocks of a map.
-    first = max(min(n, BLOCK_POINTS), SMALL_BLOCK)
+    # broadcast of the whole batch), so memory is the result plus one block. (Padding
+    # small batches to one size would save compilations, but the Aberth loop runs until
+    # its whole chunk converges: other chunks, other last bits of the roots.)
+    first = min(n, BLOCK_POINTS)
     per_device = -(-first // d)
     chunk = min(chunk_size, -(-per_device // 8) * 8)
     block = -(-first // (d * chunk)) * d * chunk
@@ -264,8 +264,6 @@ def _gather_program(model, omega, where, shape, size, core_ndim, matrices):
 # and `stability_map`'s broadcast of it).
 BLOCK_POINTS = 2**18
 BYTES_PER_POINT = 24
-# Batches up to this many systems are padded to it (about 3 ms of roots).
-SMALL_BLOCK = 1024
 
 
 def _dimension_names(ndim: int) -> list[str]:
