@@ -199,16 +199,18 @@ def _assumption_section(bar: Progress | _Silent) -> dict:
     from .._stability import assumptions as a
     from . import stability_reports as r
 
+    # The amplitude study first: it compiles the Floquet program, which the Monte Carlo
+    # (running beside it) then finds compiled. Reported in the studies' usual order.
     studies = (
-        ("theta_hat_positive", lambda: r.theta_positive_report(a.theta_positive_study())),
         ("amplitude_scaling", lambda: r.amplitude_report(a.amplitude_scaling(AMPLITUDES))),
+        ("theta_hat_positive", lambda: r.theta_positive_report(a.theta_positive_study())),
         ("non_hurwitz", lambda: r.non_hurwitz_report(a.non_hurwitz_study())),
     )
     out = {}
     for name, study in studies:
         bar.note(f"assumptions: {name}")
         out[name] = _guarded(f"assumptions ({name})", bar, study)
-    return out
+    return {k: out[k] for k in ("theta_hat_positive", "amplitude_scaling", "non_hurwitz")}
 
 
 class _Silent:
