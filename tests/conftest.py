@@ -1,4 +1,7 @@
+import atexit
 import os
+import shutil
+import tempfile
 
 # The tests run under jaxfish.configure()'s CPU tuning (XLA's multi-output fusion), as the
 # command line and the documented setup do: the Monte Carlo's lane solve needs it. Set for
@@ -18,6 +21,24 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_num_cpu_devices", 2)
 jax.devices()  # the backend starts here, with the flags above
 import jaxfish  # noqa: E402, F401  (it reads the flags the backend started with)
+
+# The tests compile the same programs again and again (new closures, new processes of
+# pytest-xdist, new models with the same shapes): JAX's persistent compilation cache, in a
+# temporary directory of this test run only (never the user's cache, never set by the
+# library). The first process to load this file (pytest's, or xdist's controller) makes it
+# and removes it at exit; xdist's workers inherit it through the environment.
+_CACHE_VARIABLE = "JAXFISH_TEST_COMPILATION_CACHE"
+if _CACHE_VARIABLE not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="jaxfish-test-jax-cache-")
+    os.environ[_CACHE_VARIABLE] = _cache
+    _owner = os.getpid()
+    atexit.register(lambda: os.getpid() == _owner and shutil.rmtree(_cache, ignore_errors=True))
+jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+# A size limit turns on the cache's file lock, so that one worker never reads an entry
+# another is still writing.
+jax.config.update("jax_compilation_cache_max_size", 8 * 2**30)
 
 if _FLAGS is None:
     del os.environ["XLA_FLAGS"]
