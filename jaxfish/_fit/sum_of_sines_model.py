@@ -25,7 +25,7 @@ from .._stimulus import SumOfSines
 from .._sweep.runge_kutta import SweepStatus
 from .._sweep.sweep import sweep
 from .._types import ArrayInput
-from .._validation import as_float_array, check_finite, check_positive
+from .._validation import as_float_array, check_devices, check_finite, check_positive
 from .diagnostics import FitStatus, derived_stderr
 from .engine import check_options, least_squares
 from .open_loop import _from_params, _to_params
@@ -165,6 +165,7 @@ def fit_sum_of_sines_model(
     polish_steps: int = 20,
     gtol: float = 1e-6,
     engine: str = "auto",
+    devices=None,
 ) -> SumOfSinesFit:
     """Fit every parameter of an adaptive tracking model jointly to sum-of-sines responses.
 
@@ -206,6 +207,8 @@ def fit_sum_of_sines_model(
     - `polish_steps`: Levenberg-Marquardt iterations (each one sensitivity sweep).
     - `gtol`: the gradient test of `status`: `grad_norm <= gtol (1 + cost)`.
     - `engine`: the sweep's engine (`"auto"`, `"xla"`, `"native"`).
+    - `devices`: the devices of the sweep (default: the first device, where the native
+        kernel uses every core of the process; a fit's lanes are few).
 
     **Returns:**
 
@@ -258,8 +261,10 @@ def fit_sum_of_sines_model(
             "starts must lie in the parameters' ranges "
             f"({dict(zip(names, ranges, strict=True))}; theta0 <= 0)"
         )
+    devices = check_devices(devices) or (jax.devices()[0],)
     args = _Problem(
         names=names,
+        devices=devices,
         model=model,
         identifier=identifier,
         stimulus=stimulus,
@@ -309,6 +314,7 @@ def fit_sum_of_sines_model(
 
 class _Problem(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)
+    devices: tuple = eqx.field(static=True)
     model: TrackingModel
     identifier: AbstractIdentifier
     stimulus: SumOfSines
@@ -349,6 +355,7 @@ def _residuals(z: Float[Array, "N S P"], target, args: _Problem) -> Float[Array,
         atol=1e-9,
         max_steps=20_000,
         engine=args.engine,
+        devices=args.devices,
         progress=False,
     )
     idx = jnp.asarray(args.index)
