@@ -365,21 +365,36 @@ def test_native_sum_of_sines_tangents_are_the_xla_engines():
 @pytest.mark.slow  # three more programs (jvp, linearize, one device)
 def test_native_jvp_linearize_and_devices(native_jacobian):
     """`jax.jvp` and `jax.linearize` of a native sweep agree with `jacfwd`'s columns; the
-    primal under `jax.jvp` is the primal sweep bitwise (the rule runs the primal kernel);
-    the tangents on one device (all cores) are those on two devices, bitwise."""
+    primal under `jax.jvp` is the primal sweep's (the rule runs the primal kernel: its
+    states, steps and statuses bitwise; the metrics computed from them by XLA in a larger
+    program, to rounding); the tangents on one device (all cores) are those on two
+    devices, bitwise."""
     p = jnp.asarray(P0)
     v = jnp.asarray([0.3, -0.2, 0.1, 0.05, 1.0, -0.4])
-    out, dot = jax.jvp(_native_outputs, (p,), (v,))
-    lin_out, lin = jax.linearize(_native_outputs, p)
+    exact = ("x_final", "num_steps", "status")  # the kernel's own outputs
+
+    def outputs(q):
+        return _native_outputs(q, outputs=NATIVE_OUTPUTS + exact[1:])
+
+    out, dot = jax.jvp(outputs, (p,), (v,))
+    lin_out, lin = jax.linearize(outputs, p)
     dot_lin = lin(v)
-    plain = _native_outputs(P0)
+    plain = outputs(P0)
     for k in NATIVE_OUTPUTS:
         want = _without_failed({k: np.asarray(native_jacobian[k]) @ np.asarray(v)})[k]
         got = _without_failed({k: dot[k]})[k]
         _close(got[..., None], want[..., None], 1e-12, f"jvp {k}")
-        np.testing.assert_array_equal(np.asarray(dot_lin[k]), np.asarray(dot[k]), err_msg=k)
-        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(plain[k]), err_msg=k)
-        np.testing.assert_array_equal(np.asarray(lin_out[k]), np.asarray(plain[k]), err_msg=k)
+        # The same kernel's tangents; the metrics' tangents from them in another program.
+        np.testing.assert_allclose(
+            np.asarray(dot_lin[k]), np.asarray(dot[k]), rtol=1e-14, atol=0, err_msg=k
+        )
+    for k in NATIVE_OUTPUTS + exact[1:]:
+        for primal in (out, lin_out):
+            a, b = np.asarray(primal[k]), np.asarray(plain[k])
+            if k in exact:
+                np.testing.assert_array_equal(a, b, err_msg=k)
+            else:
+                np.testing.assert_allclose(a, b, rtol=1e-14, atol=0, err_msg=k)
     one = jax.jacfwd(lambda q: _native_outputs(q, devices=jax.devices()[:1]))(p)
     for k in NATIVE_OUTPUTS:
         np.testing.assert_array_equal(np.asarray(one[k]), np.asarray(native_jacobian[k]), k)

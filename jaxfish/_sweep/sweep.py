@@ -474,8 +474,9 @@ def sweep(
     quadratures' rates (`jax.linearize` of them) into a second kernel, which integrates
     the tangent states as extra states by the same Runge-Kutta stages on the primal's
     accepted steps, with the error norm, the step control and the divergence bound on
-    the primal states only (CVODES' `errconS = False`, as on XLA). The primal values
-    under differentiation are the primal kernel's, bitwise the plain native sweep; under
+    the primal states only (CVODES' `errconS = False`, as on XLA). The primal under
+    differentiation is the primal kernel's (states, steps and statuses bitwise the
+    plain native sweep's; metrics computed from them to rounding); under
     `jax.jacfwd` all directions (up to 8 per call) are tangent states of one kernel call
     beside one primal solve. `SweepResult.engine` names the engine that ran.
 
