@@ -113,6 +113,53 @@ def test_generated_functions_are_the_models_own(member):
     np.testing.assert_array_equal(got, ref)
 
 
+def test_generated_tangents_are_jax_jvp_of_the_field():
+    """The sensitivity kernel's linearised field and rates in C (two directions at once,
+    tangents in the states and in every floating input) equal `jax.jvp` of the model's
+    own functions on random states and tangents."""
+    n_lanes, p = 37, 2
+    _, model, identifier, stimulus = next(_family(n_lanes))
+    args = _args(model, identifier, stimulus, n_lanes)
+    ns, nq = layout_of(*args[:3]).size, K.num_quadratures(stimulus)
+    y0 = tuple(jnp.zeros(n_lanes) for _ in range(ns))
+    quad = K.Quadratures(jnp.zeros(n_lanes), K._quadrature_rates, nq)
+    program = engine.prepare(
+        vector_field, y0, args, n_lanes, method="tsit5", quadratures=quad, contract=False,
+        directions=p,
+    )  # fmt: skip
+    assert program.directions == p and program.floating
+    leaves, _, _, rebuild = engine._known_leaves((args, None), n_lanes)
+    rng = np.random.default_rng(4)
+    floating = program.floating
+    dleaves = [[jnp.asarray(rng.normal(size=np.shape(leaves[i]))) for i in floating] for _ in "ab"]
+    inputs = list(leaves) + [d for g in range(p) for d in dleaves[g]]
+    res = jax.vmap(program.residuals, in_axes=program.axes)(*inputs)
+    res = np.asarray(res).reshape(n_lanes, -1)
+    y = _random_states(ns, n_lanes, 1)
+    dys = [_random_states(ns, n_lanes, 5 + g) for g in range(p)]
+    field_tan = program.kernel.eval(3, np.column_stack([y, *dys]), res, ns * p)
+    rates_tan = program.kernel.eval(4, np.column_stack([y, *dys]), res, nq * p)
+
+    def of(fn):
+        def call(lanes, known):
+            full = list(leaves)
+            for j, i in enumerate(floating):
+                full[i] = known[j]
+            return jnp.stack(fn(lanes, rebuild(full)[0]), axis=1)
+
+        return call
+
+    lanes = tuple(jnp.asarray(y[:, i]) for i in range(ns))
+    for g in range(p):
+        dlanes = tuple(jnp.asarray(dys[g][:, i]) for i in range(ns))
+        primal_known = tuple(leaves[i] for i in floating)
+        for fn, got, m in ((vector_field, field_tan, ns), (K._quadrature_rates, rates_tan, nq)):
+            _, ref = jax.jvp(of(fn), (lanes, primal_known), (dlanes, tuple(dleaves[g])))
+            ref = np.asarray(ref)
+            err = np.max(np.abs(got[:, g * m : (g + 1) * m] - ref)) / np.max(np.abs(ref))
+            assert err < 1e-13, (fn.__name__, g, err)
+
+
 def test_unsupported_primitive_is_a_fallback():
     def field(y, args):
         return (jnp.round(y[0]).astype(jnp.int32).astype(y[0].dtype),)

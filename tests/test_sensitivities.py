@@ -398,3 +398,34 @@ def test_native_jvp_linearize_and_devices(native_jacobian):
     one = jax.jacfwd(lambda q: _native_outputs(q, devices=jax.devices()[:1]))(p)
     for k in NATIVE_OUTPUTS:
         np.testing.assert_array_equal(np.asarray(one[k]), np.asarray(native_jacobian[k]), k)
+
+
+@native
+def test_native_tangents_in_the_stimulus_and_theta0():
+    """Tangents in the stimulus (frequency, amplitude: the steady-state window, whose
+    start the kernel's steps land on, moves with the frequency) and in the initial
+    condition `theta0`, on the native kernel, against central differences."""
+
+    def of_inputs(x, **kw):
+        freq, amplitude, theta0 = x[:N_NATIVE], x[N_NATIVE : 2 * N_NATIVE], x[2 * N_NATIVE :]
+        r = jf.sweep(
+            _native_model(jnp.asarray(P0), failed=False),
+            jf.AdaptiveIdentifier(),
+            jf.Sine(freq, amplitude, 0.3),
+            theta0=theta0,
+            t1=T1,
+            engine="native",
+            progress=False,
+            **{**TOL, **kw},
+        )
+        assert r.engine == "native"
+        return {k: getattr(r, k) for k in ("gain", "phase_deg", "x_final")}
+
+    x0 = np.concatenate([FREQ_NATIVE, AMPLITUDE_NATIVE, np.full(N_NATIVE, -0.5)])
+    u = np.concatenate(
+        [np.linspace(-1, 1, N_NATIVE), np.linspace(1, 2, N_NATIVE), np.linspace(2, -1, N_NATIVE)]
+    )
+    _, dot = jax.jvp(of_inputs, (jnp.asarray(x0),), (jnp.asarray(u),))
+    fd = _central(lambda s: of_inputs(x0 + s[0] * u, **ACCURATE), np.zeros(1), np.array([1e-5]))
+    for k in ("gain", "phase_deg", "x_final"):
+        _close(dot[k][..., None], fd[k], 1e-6, f"native stimulus/theta0 {k}")
