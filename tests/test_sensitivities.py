@@ -425,7 +425,13 @@ def test_native_tangents_in_the_stimulus_and_theta0():
     u = np.concatenate(
         [np.linspace(-1, 1, N_NATIVE), np.linspace(1, 2, N_NATIVE), np.linspace(2, -1, N_NATIVE)]
     )
-    _, dot = jax.jvp(of_inputs, (jnp.asarray(x0),), (jnp.asarray(u),))
+    # At rtol = 1e-12: the tangents are those of the discrete solution on the primal's
+    # steps (not error-controlled), and a frequency moves the window the gain is
+    # measured over; at 1e-10 a lane's gain tangent is off by 1.5e-6.
+    _, dot = jax.jvp(
+        lambda x: of_inputs(x, rtol=1e-12, atol=1e-12), (jnp.asarray(x0),), (jnp.asarray(u),)
+    )
     fd = _central(lambda s: of_inputs(x0 + s[0] * u, **ACCURATE), np.zeros(1), np.array([1e-5]))
     for k in ("gain", "phase_deg", "x_final"):
-        _close(dot[k][..., None], fd[k], 1e-6, f"native stimulus/theta0 {k}")
+        err = _close(dot[k][..., None], fd[k], 1e-6, f"native stimulus/theta0 {k}")
+        print(f"native stimulus/theta0 {k}: max relative error {err:.2e}")
