@@ -89,6 +89,12 @@ if TYPE_CHECKING:
         MultiSineIdentifier as MultiSineIdentifier,
     )
     from ._normalized import NormalizedIdentifier as NormalizedIdentifier
+    from ._options import (
+        RK4 as RK4,
+        MetricSettings as MetricSettings,
+        OptimizerSettings as OptimizerSettings,
+        RunSettings as RunSettings,
+    )
     from ._pade import PadeDelay as PadeDelay
     from ._pll import PLLIdentifier as PLLIdentifier
     from ._simulate import (
@@ -135,7 +141,11 @@ if TYPE_CHECKING:
     )
     from ._sweep.grid import Grid as Grid, grid as grid
     from ._sweep.runge_kutta import SweepStatus as SweepStatus
-    from ._sweep.sweep import SweepResult as SweepResult, sweep as sweep
+    from ._sweep.sweep import (
+        SweepResult as SweepResult,
+        sweep as sweep,
+        sweep_to_parquet as sweep_to_parquet,
+    )
     from ._version import __version__ as __version__
 
 

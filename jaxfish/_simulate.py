@@ -16,6 +16,17 @@ from ._config import require_dtype
 from ._identifier import DEFAULT_THETA0
 from ._interfaces import AbstractIdentifier
 from ._model import TrackingModel
+from ._options import (
+    BAND,
+    RK4,
+    SIMULATE_ATOL,
+    SIMULATE_MAX_STEPS,
+    SIMULATE_RTOL,
+    SIMULATE_SOLVER,
+    deprecated,
+    refuse_both,
+    refuse_unknown,
+)
 from ._steady_state import phasor, steady_window
 from ._stimulus import AbstractStimulus
 from ._sweep.runge_kutta import MAX_STEPS_LIMIT
@@ -59,24 +70,35 @@ def _unknown(what: str, why: str) -> None:
     )
 
 
-# The default band of `Trajectory.convergence_time` (relative half-width).
-CONVERGENCE_BAND = 0.02
+# The default band of `Trajectory.convergence_time` (relative half-width), the sweep's.
+CONVERGENCE_BAND = BAND
 
 
 def convergence_time(ts, omega_hat, omega_ref, band) -> tuple[Array, Array]:
     """`Trajectory.convergence_time` of the samples `omega_hat` (time axis first) at `ts`:
-    `(time, unknown)`, `unknown` where the estimate has been in the band for less than
-    one period of the slowest `omega_ref` at the end (the time is then not a result)."""
+    `(time, unknown)`, `unknown` where the time is not a result (`convergence_unknown`).
+
+    The one definition of a convergence time, the sweep's too (on its grid of accepted
+    step ends): the first time of the run's grid from which every estimate stays within
+    `band` (relative) of its ideal-loop frequency `omega_ref` to the end; inf if it is
+    outside at the end; unknown if it has been inside for less than one period of the
+    slowest `omega_ref` at the end."""
     outside = jnp.abs(omega_hat - omega_ref) > band * omega_ref
     if outside.ndim > 1:
         outside = jnp.any(outside, axis=-1)
     idx = jnp.arange(ts.shape[0])
     last_out = jnp.max(jnp.where(outside, idx, -1))
     n = ts.shape[0]
-    t_in = ts[jnp.clip(last_out + 1, 0, n - 1)]
-    slowest = 2 * jnp.pi / jnp.min(omega_ref)
-    too_short = (last_out < n - 1) & (ts[-1] - t_in < slowest)
-    return jnp.where(last_out == n - 1, jnp.inf, t_in), too_short
+    t_in = jnp.where(last_out == n - 1, jnp.inf, ts[jnp.clip(last_out + 1, 0, n - 1)])
+    return t_in, convergence_unknown(t_in, ts[-1], 2 * jnp.pi / jnp.min(omega_ref), jnp)
+
+
+def convergence_unknown(t_conv, t_end, slowest_period, xp=np):
+    """Where a convergence time `t_conv` (finite) leaves less than `slowest_period` (one
+    period of the slowest ideal-loop frequency) before the end of the run `t_end`: the
+    estimate has not been seen to stay, so the time is unknown (NaN), in `jf.simulate`
+    and in `jf.sweep` alike. `xp`: `numpy` or `jax.numpy`."""
+    return xp.isfinite(t_conv) & (t_end - t_conv < slowest_period)
 
 
 class Trajectory(eqx.Module):
@@ -114,7 +136,9 @@ class Trajectory(eqx.Module):
 
     def convergence_time(self, band: float = CONVERGENCE_BAND) -> Float[Array, ""]:
         """First sample time from which `|omega_hat - omega_ref| <= band * omega_ref` holds
-        to the end (for every estimate, with several frequencies).
+        to the end (for every estimate, with several frequencies). The same definition as
+        `SweepResult.convergence_time`, whose grid is the solver's accepted step ends
+        instead of the samples `ts` (see `docs/conventions.md`).
 
         **Arguments:**
 
@@ -273,9 +297,7 @@ def _vector(name, value, n, dtype):
     return jnp.asarray(value, dtype)
 
 
-def _check_options(t1, rtol, atol, solver, stepsize_controller, dt0, max_steps, adjoint):
-    check_positive_scalar("rtol", rtol)
-    check_positive_scalar("atol", atol)
+def _check_options(t1, solver, stepsize_controller, dt0, max_steps, adjoint):
     check_int("max_steps", max_steps, 1, MAX_STEPS_LIMIT)
     if dt0 is not None:
         check_positive_scalar("dt0", dt0)
@@ -288,17 +310,36 @@ def _check_options(t1, rtol, atol, solver, stepsize_controller, dt0, max_steps, 
     ):
         if value is not None and not isinstance(value, cls):
             raise TypeError(f"{name} must be a diffrax.{cls.__name__}, got {value!r}")
+    if isinstance(stepsize_controller, diffrax.PIDController):
+        check_positive_scalar("stepsize_controller.rtol", stepsize_controller.rtol)
+        check_positive_scalar("stepsize_controller.atol", stepsize_controller.atol)
+        if isinstance(solver, RK4):
+            raise ValueError(
+                "jf.RK4() has no error estimate, so a PIDController cannot control it: use "
+                "stepsize_controller=diffrax.ConstantStepSize() and dt0="
+            )
 
 
-def make_controller(solver, stepsize_controller, rtol, atol, dt0):
-    """The step-size controller: adaptive PID for embedded solvers, constant steps otherwise."""
-    if stepsize_controller is not None:
-        return stepsize_controller
-    if isinstance(solver, diffrax.AbstractAdaptiveSolver):
-        return diffrax.PIDController(rtol=rtol, atol=atol)
-    if dt0 is None:
-        raise ValueError(f"dt0 is required with the fixed-step solver {type(solver).__name__}")
-    return diffrax.ConstantStepSize()
+def make_controller(solver, stepsize_controller, scale, dt0):
+    """The step-size controller diffrax runs: a `PIDController` (given, or the default
+    `SIMULATE_RTOL`, `SIMULATE_ATOL` for an adaptive solver) with its `atol` multiplied by
+    each state's scale `scale` (as the lane engines read it), any other controller as it
+    is, constant steps for a fixed-step solver."""
+    if stepsize_controller is None:
+        adaptive = isinstance(solver, diffrax.AbstractAdaptiveSolver) and not isinstance(
+            solver, RK4
+        )
+        if not adaptive:
+            if dt0 is None:
+                raise ValueError(
+                    f"dt0 is required with the fixed-step solver {type(solver).__name__}"
+                )
+            return diffrax.ConstantStepSize()
+        stepsize_controller = diffrax.PIDController(rtol=SIMULATE_RTOL, atol=SIMULATE_ATOL)
+    if isinstance(stepsize_controller, diffrax.PIDController):
+        atol = stepsize_controller.atol * scale
+        return eqx.tree_at(lambda c: c.atol, stepsize_controller, atol)
+    return stepsize_controller
 
 
 @eqx.filter_jit
@@ -324,6 +365,25 @@ def _solve(loop, identifier, stimulus, y0, t1, ts, solver, controller, dt0, max_
     return sig, sol.stats["num_steps"], ok
 
 
+def _old_tolerances(old: dict, stepsize_controller):
+    """`stepsize_controller` from the deprecated `rtol=`, `atol=` of `jf.simulate` (each a
+    `DeprecationWarning`): the `PIDController` they stood for."""
+    refuse_unknown("jf.simulate", old, ("rtol", "atol"))
+    if not old:
+        return stepsize_controller
+    if stepsize_controller is not None:
+        refuse_both("jf.simulate", "rtol=/atol=", "stepsize_controller=")
+    for k in old:
+        deprecated(
+            "jf.simulate", k, "stepsize_controller=diffrax.PIDController(rtol=, atol=)",
+            stacklevel=4,
+        )  # fmt: skip
+    rtol, atol = old.get("rtol", SIMULATE_RTOL), old.get("atol", SIMULATE_ATOL)
+    check_positive_scalar("rtol", rtol)
+    check_positive_scalar("atol", atol)
+    return diffrax.PIDController(rtol=rtol, atol=atol)
+
+
 def simulate(
     model: TrackingModel,
     identifier: AbstractIdentifier,
@@ -335,14 +395,13 @@ def simulate(
     r_hat0=(0.0, 0.0),
     x0=None,
     x_ideal0=None,
-    rtol: float = 1e-8,
-    atol: float = 1e-10,
     solver: diffrax.AbstractSolver | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     dt0=None,
-    max_steps: int = 200_000,
+    max_steps: int = SIMULATE_MAX_STEPS,
     adjoint: diffrax.AbstractAdjoint | None = None,
     dtype=jnp.float64,
+    **deprecated_keywords,
 ) -> Trajectory:
     """Simulate the adaptive-IMP model (identifier + closed loop + ideal loop) on `[0, t1]`.
 
@@ -361,17 +420,23 @@ def simulate(
       0.1 Hz; `jf.MultiSineIdentifier`: the initial frequency guesses in Hz, `(n,)`).
     - `r_hat0`: initial state estimate (must be zeros for an identifier without one);
       `x0`, `x_ideal0`: initial loop states (zeros), `loop.num_states` entries.
-    - `rtol`, `atol`: tolerances of the default adaptive controller (finite, > 0); `atol`
-      is relative to each state's own scale (the refuge amplitude `max |A_k|` for the
-      stimulus, loop and ideal-loop states and `r_hat`, `w0^2` for `theta_hat`, see
-      `docs/conventions.md`): a refuge measured in mm or in km is solved alike.
-    - `solver`: a diffrax solver, default `diffrax.Tsit5()`; fixed-step solvers need `dt0`.
-    - `stepsize_controller`, `dt0`, `max_steps`, `adjoint`: passed to `diffrax.diffeqsolve`
-      (default adjoint: `RecursiveCheckpointAdjoint`, i.e. reverse-mode through the solver,
-      for `jax.grad` and `jax.jacrev`; `adjoint=diffrax.ForwardMode()` for `jax.jvp` and
-      `jax.jacfwd`, which with a reverse-mode adjoint are a `TypeError` saying so);
+    - `solver`: a diffrax solver, default `diffrax.Tsit5()`; fixed-step solvers
+      (`jf.RK4()`, or any solver with `diffrax.ConstantStepSize()`) need `dt0`.
+    - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-8, atol=1e-10)` for
+      an adaptive solver, `diffrax.ConstantStepSize()` for a fixed-step one. A
+      `PIDController`'s `atol` is relative to each state's own scale, as in `jf.sweep`
+      (the refuge amplitude `max |A_k|` for the stimulus, loop and ideal-loop states and
+      `r_hat`, `w0^2` for `theta_hat`, see `docs/conventions.md`): a refuge measured in
+      mm or in km is solved alike; `rtol`, `atol` finite and > 0.
+    - `dt0`, `max_steps`, `adjoint`: passed to `diffrax.diffeqsolve` (default adjoint:
+      `RecursiveCheckpointAdjoint`, i.e. reverse-mode through the solver, for `jax.grad`
+      and `jax.jacrev`; `adjoint=diffrax.ForwardMode()` for `jax.jvp` and `jax.jacfwd`,
+      which with a reverse-mode adjoint are a `TypeError` saying so);
       `dt0` in `(0, t1]`, `max_steps` an int >= 1.
     - `dtype`: floating dtype of the computation (float64 by default; float32 for speed).
+
+    The keywords `rtol=`, `atol=` are deprecated (one release, a `DeprecationWarning`, the
+    same results): pass `stepsize_controller=diffrax.PIDController(rtol=, atol=)`.
 
     **Returns:**
 
@@ -379,12 +444,13 @@ def simulate(
     `Trajectory.success` (and NaNs); called directly, it raises `SolverError` (a
     `RuntimeError`). Bad arguments raise `ValueError`/`TypeError` naming them.
     """
+    stepsize_controller = _old_tolerances(deprecated_keywords, stepsize_controller)
     dtype = require_dtype("dtype", dtype)
     _check_types(model, identifier, stimulus)
     for name, module in (("model", model), ("identifier", identifier), ("stimulus", stimulus)):
         require_single(name, module)
     check_positive_scalar("t1", t1)
-    _check_options(t1, rtol, atol, solver, stepsize_controller, dt0, max_steps, adjoint)
+    _check_options(t1, solver, stepsize_controller, dt0, max_steps, adjoint)
     if ts is None:
         ts = default_ts(t1)
     else:
@@ -400,13 +466,13 @@ def simulate(
         _vector("x0", x0, n, dtype),
         _vector("x_ideal0", x_ideal0, n, dtype),
     )
-    solver = diffrax.Tsit5() if solver is None else solver
+    solver = SIMULATE_SOLVER() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     loop, identifier, stimulus = _cast((loop, identifier, stimulus), dtype)
     # Each state's absolute tolerance follows its own scale (the refuge amplitude for the
     # signals, w0^2 for theta_hat, ...): a refuge in mm or in km is solved alike.
     scale = jnp.stack(state_scales(loop, identifier, stimulus))
-    controller = make_controller(solver, stepsize_controller, rtol, atol * scale, dt0)
+    controller = make_controller(solver, stepsize_controller, scale, dt0)
     theta0 = jnp.asarray(theta0, dtype)
     y0 = jnp.stack(initial_state(loop, identifier, stimulus, theta0, *y0_parts))
     t1 = jnp.asarray(t1, dtype)
@@ -436,7 +502,7 @@ def simulate(
     if is_concrete(ok) and not bool(ok):
         raise SolverError(
             f"the ODE solve did not finish ({int(steps)} steps; max_steps={max_steps}): "
-            "raise max_steps or loosen rtol/atol"
+            "raise max_steps or loosen the stepsize_controller's rtol/atol"
         )
     omega_ref = stack_omegas(ideal_omegas(stimulus, loop.num_frequencies))
     return Trajectory(ts=ts.astype(dtype), omega_ref=omega_ref, num_steps=steps, success=ok, **sig)

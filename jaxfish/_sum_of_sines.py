@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Complex, Float
 
+from ._options import deprecated
 from ._scaling import power_of_two
 from ._simulate import Trajectory, simulate
 from ._stimulus import SumOfSines
@@ -125,23 +126,27 @@ def sum_of_sines_response(
     *,
     t1: float = 40.0,
     window: float = 20.0,
-    sample_rate: float = 25.0,
+    sample_hz: float = 25.0,
     theta0=None,
     **simulate_kw,
 ) -> dict[str, Float[Array, ...] | Trajectory]:
     """Per-frequency closed-loop response of the adaptive and the ideal loop to `stimulus`.
 
-    Simulates `[0, t1]` and analyses the last `window` seconds sampled at `sample_rate`,
-    like the experiments (20 s at 25 Hz). `theta0` is passed to `jf.simulate` (`None`: the
+    Simulates `[0, t1]` and analyses the last `window` seconds sampled at `sample_hz`,
+    like the experiments (20 s at 25 Hz; the keyword `sample_rate=` is deprecated, one
+    release). `theta0` is passed to `jf.simulate` (`None`: the
     identifier's own default). Returns `freq_hz`, `response` (complex, `y` vs `r1`),
     `response_ideal`, `gain`, `phase_deg` (degrees, negative = lag, unwrapped across
     frequency: a lag past 180 deg reads -200, not +160), `gain_ideal`, `phase_deg_ideal`
     (the same for the ideal loop) and the trajectory `traj` (at the samples).
     """
+    if "sample_rate" in simulate_kw:
+        deprecated("jf.sum_of_sines_response", "sample_rate", "sample_hz=")
+        sample_hz = simulate_kw.pop("sample_rate")
     if window > t1:
         raise ValueError(f"window ({window} s) must not exceed t1 ({t1} s)")
-    n = int(round(window * sample_rate))
-    ts = t1 - window + jnp.arange(n, dtype=float) / sample_rate
+    n = int(round(window * sample_hz))
+    ts = t1 - window + jnp.arange(n, dtype=float) / sample_hz
     traj = simulate(model, identifier, stimulus, t1=t1, ts=ts, theta0=theta0, **simulate_kw)
     freqs = stimulus.freqs_hz
     h = spectral_response(traj.ts, traj.y, traj.r[:, 0], freqs)

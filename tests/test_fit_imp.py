@@ -91,15 +91,15 @@ def test_rank_and_condition_match_numpy(fits, case):
     fit = fits[case]
     rank, n_params = CASES[case]
     assert fit.z.shape[-1] == n_params
-    assert int(fit.rank[0]) == rank  # noise-free, at the truth: the derived rank
+    assert int(fit.jacobian_rank[0]) == rank  # noise-free, at the truth: the derived rank
     for i in range(fit.cost.shape[0]):
         jac = np.asarray(fit.jacobian[i])
         s = np.linalg.svd(jac, compute_uv=False)
         # The documented rule: singular values above RANK_RTOL (or numpy's eps rule) * s_max.
         tol = max(RANK_RTOL, max(jac.shape) * np.finfo(jac.dtype).eps) * s[0]
-        assert int(fit.rank[i]) == np.linalg.matrix_rank(jac, tol=tol)
+        assert int(fit.jacobian_rank[i]) == np.linalg.matrix_rank(jac, tol=tol)
         assert_allclose(fit.singular_values[i][: s.size], s, rtol=1e-9, atol=1e-14 * s[0])
-        if fit.rank[i] == n_params:
+        if fit.jacobian_rank[i] == n_params:
             assert_allclose(fit.condition_number[i], s[0] / s[-1], rtol=1e-6, atol=0)
         else:
             assert float(fit.condition_number[i]) > 1e12
@@ -170,7 +170,7 @@ def test_real_data_ranks(fits, real):
         pytest.skip("LIMBS data not found")
     for case, (rank, n_params) in CASES.items():
         fit = fits[case]
-        assert int(fit.rank[-1]) <= rank, case
+        assert int(fit.jacobian_rank[-1]) <= rank, case
         # A rank-deficient variant finds no unique model: never "converged".
         assert bool(fit.converged[-1]) == bool(fit.identifiable[-1]), case
         assert int(fit.status[-1]) in (
@@ -178,7 +178,7 @@ def test_real_data_ranks(fits, real):
             jf.FitStatus.UNIDENTIFIABLE,
             jf.FitStatus.AT_BOUND,
         )
-    assert int(fits[("smooth", 0.1)].rank[-1]) == 6
+    assert int(fits[("smooth", 0.1)].jacobian_rank[-1]) == 6
     tau = np.asarray(fits[("smooth", 0.1)].shared[-1, 3])
     assert 0.05 < tau < 0.15
 

@@ -242,7 +242,7 @@ def test_bad_data(change, error, match):
 def test_bad_options():
     fish, refuge = synthetic(TRUE, 0.0, 0)
     for kwargs, error, match in [
-        (dict(sample_rate_hz=0.0), ValueError, "sample_rate_hz"),
+        (dict(sample_hz=0.0), ValueError, "sample_hz"),
         (dict(oscillator_hz=-0.5), ValueError, "oscillator_hz"),
         (dict(init=[1.0, 2.0]), ValueError, "init"),
         (dict(init=[1.0, -2.0, 1.0, 0.1]), ValueError, "init"),

@@ -273,7 +273,7 @@ def _rk4_sweep(dt):
 
 def test_rk4_inaccurate_step_warns():
     """dt = 0.06 is stable at 2.05 Hz but its gain is far off: step doubling says so."""
-    with pytest.warns(RuntimeWarning, match=r"method='rk4' with dt=0\.06") as rec:
+    with pytest.warns(RuntimeWarning, match=r"solver=jf.RK4\(\) with dt0=0\.06") as rec:
         res = _rk4_sweep(0.06)
     assert "smaller dt" in str(rec[0].message)
     assert np.all(np.asarray(res.status) == jf.SweepStatus.OK)  # stable: no status says it

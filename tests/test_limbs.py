@@ -52,7 +52,7 @@ def test_all_files_shapes_and_units(records):
             assert 12 <= n_trials <= 30
             assert r.fish_x.shape == r.refuge_x.shape == (n_trials, 500)
             assert r.fish_x_clean.shape[1] == 500 and 1 <= r.fish_x_clean.shape[0] <= n_trials
-            assert r.sample_rate_hz == 25.0 and r.duration_s == 20.0
+            assert r.sample_hz == 25.0 and r.duration_s == 20.0
             # Metres: the refuge swings a few centimetres (a cm file would read 1-10).
             swing = np.nanmax(r.refuge_x, axis=1) - np.nanmin(r.refuge_x, axis=1)
             assert 0.03 < np.nanmedian(swing) < 0.1

@@ -232,7 +232,7 @@ def _fit_imp(args, record, bode, out_dir, zeta, bar):
         "stderr_k4_over_zeta": _numbers(fit.stderr_ratio),
         "stderr_null_means": "not identified by the data (infinite) or pinned at 0",
         "n_params": int(fit.z.shape[-1]),
-        "jacobian_rank": int(fit.rank),
+        "jacobian_rank": int(fit.jacobian_rank),
         "condition_number": _numbers(fit.condition_number),
         "cost": _numbers(fit.cost),
         **_outcome(fit),

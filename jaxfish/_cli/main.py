@@ -100,10 +100,16 @@ def _simulate_arguments(s: Parser) -> None:
         help="adaptive gain (default the identifier's, 200)",
     )
     s.add_argument(
-        "--rtol", type=number("rtol", kind="positive"), default=1e-8, help="relative tolerance"
+        "--rtol",
+        type=number("rtol", kind="positive"),
+        default=None,
+        help="relative tolerance (default: jf.simulate's)",
     )
     s.add_argument(
-        "--atol", type=number("atol", kind="positive"), default=1e-10, help="absolute tolerance"
+        "--atol",
+        type=number("atol", kind="positive"),
+        default=None,
+        help="absolute tolerance, relative to each state's scale (default: jf.simulate's)",
     )
     s.add_argument(
         "--max-steps",
@@ -127,10 +133,16 @@ def _sweep_arguments(w: Parser) -> None:
     )
     w.add_argument("--t1", type=number("t1", kind="positive"), default=30.0, help="duration (s)")
     w.add_argument(
-        "--rtol", type=number("rtol", kind="positive"), default=1e-8, help="relative tolerance"
+        "--rtol",
+        type=number("rtol", kind="positive"),
+        default=None,
+        help="relative tolerance (default: jf.sweep's)",
     )
     w.add_argument(
-        "--atol", type=number("atol", kind="positive"), default=1e-8, help="absolute tolerance"
+        "--atol",
+        type=number("atol", kind="positive"),
+        default=None,
+        help="absolute tolerance, relative to each state's scale (default: jf.sweep's)",
     )
     w.add_argument(
         "--chunk-size",

@@ -9,6 +9,7 @@ import numpy as np
 from .._frequency import frequency_response, spectral_abscissa
 from .._identifier import AdaptiveIdentifier
 from .._model import TrackingModel
+from .._options import SIMULATE_ATOL, SIMULATE_RTOL, SWEEP_ATOL, SWEEP_RTOL, RunSettings
 from .._simulate import DEFAULT_THETA0, simulate
 from .._stimulus import Sine
 from .._validation import check_int, check_real
@@ -33,6 +34,17 @@ def _summary(model, traj) -> dict:
     }
 
 
+def controller(args, rtol: float, atol: float):
+    """The `diffrax.PIDController` of `--rtol`, `--atol`, each defaulting to the library's
+    (`rtol`, `atol`: the command's function's defaults from `jaxfish._options`)."""
+    import diffrax
+
+    return diffrax.PIDController(
+        rtol=rtol if args.rtol is None else args.rtol,
+        atol=atol if args.atol is None else args.atol,
+    )
+
+
 def simulate_command(args) -> dict:
     ident = AdaptiveIdentifier() if args.gamma is None else AdaptiveIdentifier(gamma=args.gamma)
     model = TrackingModel()
@@ -45,8 +57,7 @@ def simulate_command(args) -> dict:
             Sine(args.freq_hz, args.amplitude, args.phase),
             t1=args.t1,
             theta0=theta0,
-            rtol=args.rtol,
-            atol=args.atol,
+            stepsize_controller=controller(args, SIMULATE_RTOL, SIMULATE_ATOL),
             max_steps=args.max_steps,
         )
         bar.stage("steady state and analytic response")
@@ -82,7 +93,7 @@ def sweep_command(args) -> dict:
     import time
 
     from .._sweep.grid import grid
-    from .._sweep.sweep import sweep
+    from .._sweep.sweep import sweep_stored
 
     axes = {}
     for spec in args.grid:
@@ -108,7 +119,8 @@ def sweep_command(args) -> dict:
 
     jax.monitoring.register_event_duration_secs_listener(on_duration)
     start = time.perf_counter()
-    res = sweep(
+    res = sweep_stored(
+        args.out,
         g.model,
         g.identifier,
         g.stimulus,
@@ -116,12 +128,8 @@ def sweep_command(args) -> dict:
         # sweep's theta0 is unannotated, so pyright takes its float default as its type;
         # arrays are part of its contract.
         theta0=g.theta0,  # pyright: ignore[reportArgumentType]
-        rtol=args.rtol,
-        atol=args.atol,
-        chunk_size=args.chunk_size,
-        out=args.out,
-        progress=not args.quiet,
-        engine=args.engine,
+        stepsize_controller=controller(args, SWEEP_RTOL, SWEEP_ATOL),
+        run=RunSettings(chunk_size=args.chunk_size, progress=not args.quiet, engine=args.engine),
     )
     jax.block_until_ready(res.x_final)
     elapsed = time.perf_counter() - start
@@ -160,10 +168,17 @@ def sweep_command(args) -> dict:
 
 def _bode_points(model, ident, freqs_hz, t1):
     """Steady-state gain/phase of the adaptive loop simulated at each frequency (a sweep)."""
+    import diffrax
+
     from .._sweep.sweep import sweep
 
     res = sweep(
-        model, ident, Sine(jnp.asarray(freqs_hz)), t1=t1, rtol=1e-9, atol=1e-9, progress=False
+        model,
+        ident,
+        Sine(jnp.asarray(freqs_hz)),
+        t1=t1,
+        stepsize_controller=diffrax.PIDController(rtol=1e-9, atol=1e-9),
+        run=RunSettings(progress=False),
     )
     return res.gain, res.phase_deg, res.convergence_time
 

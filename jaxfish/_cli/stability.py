@@ -117,6 +117,7 @@ def _map_section(out: pathlib.Path, size: int, seed: int, bar: Progress) -> dict
 
 
 def _mc_section(args, out: pathlib.Path):
+    from .._options import RunSettings
     from .._stability.monte_carlo import monte_carlo_stability
     from .stability_figures import convergence_figure, rate_scatter_figure
     from .stability_reports import counterexample_reports
@@ -126,9 +127,9 @@ def _mc_section(args, out: pathlib.Path):
         args.n,
         key=jax.random.key(args.seed),
         t1=args.t1,
-        chunk_size=args.chunk_size,
         out=out / "monte_carlo",
-        progress=not args.quiet,  # on stderr, so it never mixes with --json on stdout
+        # The progress bar is on stderr, so it never mixes with --json on stdout.
+        run=RunSettings(chunk_size=args.chunk_size, progress=not args.quiet),
     )
     elapsed = time.perf_counter() - t
     data = res.to_csv(out / "monte_carlo_samples.csv")
@@ -152,6 +153,7 @@ def _search_section(args, res, bar) -> dict:
     """Two searches: the slowest |l| decay in the box from random starts, and the thinnest
     Prop. 2 margin (ratio) refined from the Monte Carlo's lowest-ratio samples. Each search
     is its own sub-phase: a failure in one is reported and the other still runs."""
+    from .._options import RunSettings
     from .._stability.worst_case import worst_case_search
     from .stability_reports import search_report
 
@@ -163,7 +165,7 @@ def _search_section(args, res, bar) -> dict:
         usable = m["finite"] & m["hurwitz"] & np.isfinite(m["ratio"])
         seeds = np.flatnonzero(usable)[np.argsort(m["ratio"][usable])[: args.search_starts]]
     searches: list[tuple[str, dict[str, Any]]] = [
-        ("slowest_rate", dict(objective="rate", starts=args.search_starts))
+        ("slowest_rate", dict(objective="rate", n_starts=args.search_starts))
     ]
     if seeds.size and res is not None:
         searches.append(
@@ -185,7 +187,7 @@ def _search_section(args, res, bar) -> dict:
                 patience=args.search_patience or None,
                 t1=args.t1,
                 callback=progress,
-                chunk_size=args.chunk_size,  # the Monte Carlo's compiled solve
+                run=RunSettings(chunk_size=args.chunk_size),  # the Monte Carlo's compiled solve
                 **kwargs,
             )
             rep = search_report(found, _search_settings(worst_case_search, t1=args.t1))
@@ -205,9 +207,16 @@ def _search_section(args, res, bar) -> dict:
 
 def _search_settings(search, **given) -> dict:
     """The measurement settings a search ran with: its own defaults, updated by `given`."""
+    from .. import _options as o
+
     names = ("t1", "sample_hz", "rtol", "atol", "max_steps", "floor", "band")
     params = inspect.signature(search).parameters
-    return {k: given.get(k, params[k].default if k in params else None) for k in names}
+    # The solve's and the measurement's defaults live in the options module (the search
+    # takes them as `stepsize_controller=`, `run=`, `metrics=`).
+    option = dict(
+        rtol=o.STABILITY_RTOL, atol=o.STABILITY_ATOL, max_steps=o.SEARCH_MAX_STEPS, band=o.BAND
+    )
+    return {k: given.get(k, params[k].default if k in params else option.get(k)) for k in names}
 
 
 def _fraction(mask) -> float | None:

@@ -11,6 +11,7 @@ import numpy as np
 
 from .._identifier import AdaptiveIdentifier
 from .._model import TrackingModel
+from .._options import STABILITY_ATOL, STABILITY_RTOL
 from .._simulate import DEFAULT_THETA0, simulate
 from .._stability.floquet import identifier_floquet_rate
 from .._stability.maps import spectral_abscissa_batched
@@ -199,13 +200,17 @@ def _measure(
     theta0=DEFAULT_THETA0,
     r_hat0=(0.5, -1.0),
     sample_hz=20.0,
-    rtol=1e-10,
-    atol=1e-12,
+    rtol=STABILITY_RTOL,
+    atol=STABILITY_ATOL,
 ) -> dict:
+    import diffrax
+
     ts = np.linspace(0.0, t1, int(round(sample_hz * t1)) + 1)
+    controller = diffrax.PIDController(rtol=rtol, atol=atol)
     traj = simulate(
-        model, ident, stim, t1=t1, ts=ts, theta0=theta0, r_hat0=r_hat0, rtol=rtol, atol=atol
-    )
+        model, ident, stim, t1=t1, ts=ts, theta0=theta0, r_hat0=r_hat0,
+        stepsize_controller=controller,
+    )  # fmt: skip
     w0 = float(stim.ideal_omega)
     err = np.sqrt(
         np.sum(np.asarray(traj.r_hat - traj.r) ** 2, -1) + (np.asarray(traj.theta_hat) + w0**2) ** 2

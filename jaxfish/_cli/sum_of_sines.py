@@ -127,14 +127,15 @@ def _cm(ts_x):
 
 
 def _responses(model, stim, gammas, t1):
+    import diffrax
+
     def one(gamma):
         out = sum_of_sines_response(
             model,
             AdaptiveIdentifier(gamma=gamma),
             stim,
             t1=t1,
-            rtol=1e-8,
-            atol=1e-10,
+            stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10),
             max_steps=400_000,
         )
         traj = cast(Trajectory, out["traj"])  # the one non-array entry

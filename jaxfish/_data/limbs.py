@@ -52,7 +52,8 @@ class LimbsRecord:
     - `refuge_x`: (trials, samples) refuge position in metres (`shuttleX`).
     - `fish_x_clean`: (trials kept, samples) trials kept after outlier removal (`fishXClean`),
         or `None` when the file lacks them.
-    - `sample_rate_hz`: 25.0.
+    - `sample_hz`: the sampling rate, 25.0 Hz (`sample_rate_hz` is its deprecated name,
+        one release).
     - `lux_nominal`: the nominal illumination tick (`luxTick`), or `None`.
     - `illumination`: the illumination index (`illumination`), or `None`.
     - `conductivity`: water conductivity code (`conductivity`), or `None` (missing in finn, ruby).
@@ -68,7 +69,7 @@ class LimbsRecord:
     fish_x: np.ndarray
     refuge_x: np.ndarray
     fish_x_clean: np.ndarray | None = None
-    sample_rate_hz: float = 25.0
+    sample_hz: float = 25.0
     lux_nominal: float | None = None
     illumination: int | None = None
     conductivity: float | None = None
@@ -77,7 +78,15 @@ class LimbsRecord:
     @property
     def duration_s(self) -> float:
         """Length of one trial in seconds."""
-        return self.fish_x.shape[-1] / self.sample_rate_hz
+        return self.fish_x.shape[-1] / self.sample_hz
+
+    @property
+    def sample_rate_hz(self) -> float:
+        """Deprecated name of `sample_hz` (one release)."""
+        from .._options import deprecated
+
+        deprecated("jf.LimbsRecord", "sample_rate_hz", "sample_hz", attribute=True)
+        return self.sample_hz
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

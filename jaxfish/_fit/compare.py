@@ -35,6 +35,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from typing import cast
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -204,7 +205,7 @@ def split_record(record: LimbsRecord, shuttle) -> dict:
             f"shuttle must have {trials.shape[1]} samples (one per trial sample), "
             f"got shape {shuttle.shape}"
         )
-    ts = np.arange(trials.shape[1]) / record.sample_rate_hz
+    ts = np.arange(trials.shape[1]) / record.sample_hz
     f = np.asarray(record.freq_hz)
     even, odd = trials[0::2], trials[1::2]
     train_a = _half_closed_loop(even[0::2], shuttle, f, ts)
@@ -324,7 +325,12 @@ def _imp_lanes(identifier, stimulus, t1, rtol, atol, max_steps):
     def one(k1, k2, k3, k4, zeta, tau):
         model = TrackingModel(k1, k2, k3, k4, zeta, tau)
         out = sum_of_sines_response(
-            model, identifier, stimulus, t1=t1, rtol=rtol, atol=atol, max_steps=max_steps
+            model,
+            identifier,
+            stimulus,
+            t1=t1,
+            stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+            max_steps=max_steps,
         )
         traj = cast(Trajectory, out["traj"])  # the one non-array entry
         return jnp.where(traj.success, cast(Array, out["response"]), jnp.nan)

@@ -34,6 +34,12 @@ from .._data.bode_csv import BodeData, load_bode_csv
 from .._frequency import frequency_response
 from .._limits import MAX_RESAMPLES
 from .._model import TrackingModel
+from .._options import (
+    IMP_OPTIMIZER,
+    OptimizerSettings,
+    optimizer_settings,
+    refuse_unknown,
+)
 from .._pade import PadeDelay, check_order
 from .._validation import check_int, check_key, check_positive
 from .diagnostics import FitStatus, derived_stderr, require_x64
@@ -62,8 +68,10 @@ class ImpFit(eqx.Module):
         per-frequency variants, rank-deficient by design, are therefore never converged.
     - `status`: (N,) the [`jaxfish.FitStatus`][] code.
     - `jacobian`: (N, 2F, P) weighted residual Jacobian in `z` (jax.jacfwd), real parts first.
-    - `singular_values` (N, P), `rank` (N,), `condition_number` (N,): of `jacobian`.
-    - `sigma2`: (N,) residual variance used: `cost / (2F - rank)`, or 1 with `absolute_sigma`.
+    - `singular_values` (N, P), `jacobian_rank` (N,), `condition_number` (N,): of
+        `jacobian` (`rank` is the deprecated name of `jacobian_rank`, one release).
+    - `sigma2`: (N,) residual variance used: `cost / (2F - jacobian_rank)`, or 1 with
+        `absolute_sigma`.
     - `cov`: (N, P, P) Gauss-Newton covariance `sigma2 (J^T J)^+` of `z` (pseudo-inverse:
         zero, not infinite, along unidentified directions; see the standard errors).
     - `stderr_shared` (N, 4), `stderr_k4`, `stderr_zeta`, `stderr_ratio` (N, F): delta-method
@@ -83,7 +91,7 @@ class ImpFit(eqx.Module):
     status: Int[Array, "*N"]
     jacobian: Float[Array, "*N M P"]
     singular_values: Float[Array, "*N P"]
-    rank: Int[Array, "*N"]
+    jacobian_rank: Int[Array, "*N"]
     condition_number: Float[Array, "*N"]
     sigma2: Float[Array, "*N"]
     cov: Float[Array, "*N P P"]
@@ -106,7 +114,15 @@ class ImpFit(eqx.Module):
     @property
     def identifiable(self) -> Bool[Array, "*N"]:
         """Full column rank: every internal parameter is determined by the data."""
-        return self.rank == self.z.shape[-1]
+        return self.jacobian_rank == self.z.shape[-1]
+
+    @property
+    def rank(self) -> Int[Array, "*N"]:
+        """Deprecated name of `jacobian_rank` (one release)."""
+        from .._options import deprecated
+
+        deprecated("jf.ImpFit", "rank", "jacobian_rank", attribute=True)
+        return self.jacobian_rank
 
     @property
     def model(self) -> TrackingModel:
@@ -174,13 +190,11 @@ def fit_imp(
     degree: int = 1,
     zeta: float | None = 0.1,
     n_starts: int = 16,
-    steps: int = 200,
-    polish_steps: int = 60,
-    learning_rate: float = 0.05,
     absolute_sigma: bool = False,
     init=None,
-    gtol: float = 1e-6,
     pade_order: int = 2,
+    optimizer: OptimizerSettings | None = None,
+    **deprecated_keywords,
 ) -> ImpFit:
     """Fit the adaptive-IMP model's tuned closed loop to gain/phase data, all datasets at once.
 
@@ -202,7 +216,11 @@ def fit_imp(
         is fitted; `None` fits zeta too. The data see only k4 / zeta (module note), so fitting
         both leaves one unidentified direction per zeta parameter; the defaults
         (`"smooth"`, zeta fixed) give a full-rank fit.
-    - `n_starts`, `steps`, `polish_steps`, `learning_rate`, `gtol`: as for `fit_open_loop`.
+    - `n_starts`: as for `fit_open_loop`.
+    - `optimizer`: a [`jaxfish.OptimizerSettings`][], as for `fit_open_loop`, except
+        `polish_steps=60` by default (`steps=200`, `learning_rate=0.05`, `gtol=1e-6`). The
+        keywords `steps=`, `polish_steps=`, `learning_rate=`, `gtol=` are deprecated (one
+        release).
     - `absolute_sigma`: take the SDs as the true noise levels (`sigma2 = 1`); default scales
         the covariance by the residual variance. Needs SDs.
     - `init`: optional warm start, internal parameters (P,) such as another fit's `z` with the
@@ -214,6 +232,10 @@ def fit_imp(
 
     An [`jaxfish.ImpFit`][] with the data's batch shape.
     """
+    steps, polish_steps, learning_rate, gtol = optimizer_settings(
+        "jf.fit_imp", optimizer, deprecated_keywords, **IMP_OPTIMIZER
+    )
+    refuse_unknown("jf.fit_imp", deprecated_keywords, ())
     if not isinstance(data, BodeData):
         raise TypeError(
             f"data must be a jf.BodeData (see jf.load_bode_csv), got {type(data).__name__}"
@@ -392,7 +414,7 @@ def _fit(
         converged=fit.status == FitStatus.CONVERGED,
         jacobian=fit.jacobian,
         singular_values=fit.singular_values,
-        rank=fit.rank,
+        jacobian_rank=fit.rank,
         condition_number=fit.condition_number,
         sigma2=fit.sigma2,
         cov=fit.covariance,

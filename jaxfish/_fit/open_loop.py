@@ -16,6 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Complex, Float, Int
 
+from .._options import (
+    OPEN_LOOP_OPTIMIZER,
+    OptimizerSettings,
+    optimizer_settings,
+    refuse_unknown,
+)
 from .._scaling import power_of_two
 from .._types import ArrayInput
 from .._validation import as_float_array, check_finite, check_positive, is_concrete
@@ -103,11 +109,9 @@ def fit_open_loop(
     cp: ArrayInput,
     *,
     n_starts: int = 16,
-    steps: int = 200,
-    polish_steps: int = 30,
-    learning_rate: float = 0.05,
     bounds: tuple = ((0.0, 0.0, 0.0, 0.0), (np.inf, np.inf, np.inf, np.inf)),
-    gtol: float = 1e-6,
+    optimizer: OptimizerSettings | None = None,
+    **deprecated_keywords,
 ) -> OpenLoopFit:
     """Fit `(k1 s + k2) / (s (s + k3)) exp(-tau s)` to open-loop responses, all datasets at once.
 
@@ -132,18 +136,23 @@ def fit_open_loop(
     - `freq_hz`: (F,) frequencies in Hz, > 0.
     - `cp`: (N, F) or (F,) complex open-loop responses, finite and nonzero.
     - `n_starts`: starts per dataset.
-    - `steps`: Adam steps per start.
-    - `polish_steps`: Levenberg-Marquardt steps after Adam.
-    - `learning_rate`: Adam's learning rate (on the unconstrained parameters).
     - `bounds`: `(lower, upper)`, each four numbers for k1, k2, k3, tau, with
         `0 <= lower < upper`; `upper` may be `inf`. Kept by reparametrisation
         (`lower + exp(z)`, or a scaled sigmoid when `upper` is finite).
-    - `gtol`: gradient tolerance for `converged`.
+    - `optimizer`: a [`jaxfish.OptimizerSettings`][]; its `None` fields default to
+        `steps=200` Adam steps per start (learning rate `learning_rate=0.05`, on the
+        unconstrained parameters), then `polish_steps=30` Levenberg-Marquardt steps,
+        and `gtol=1e-6`, the gradient tolerance of `converged`. The keywords `steps=`,
+        `polish_steps=`, `learning_rate=`, `gtol=` are deprecated (one release).
 
     **Returns:**
 
     An [`jaxfish.OpenLoopFit`][] whose fields have cp's batch shape (none for a 1-D `cp`).
     """
+    steps, polish_steps, learning_rate, gtol = optimizer_settings(
+        "jf.fit_open_loop", optimizer, deprecated_keywords, **OPEN_LOOP_OPTIMIZER
+    )
+    refuse_unknown("jf.fit_open_loop", deprecated_keywords, ())
     freq_hz, cp, lower, upper = _check_inputs(freq_hz, cp, bounds)
     check_options(
         n_starts=n_starts,

@@ -56,7 +56,7 @@ def _as_trials(name, x):
     return v.astype(np.float64)
 
 
-def prepare_trials(fish_x, refuge_x, sample_rate_hz: float) -> TrialData:
+def prepare_trials(fish_x, refuge_x, sample_hz: float) -> TrialData:
     """Check and prepare (trials, S) or (N, trials, S) fish and refuge positions."""
     fish, refuge = _as_trials("fish_x", fish_x), _as_trials("refuge_x", refuge_x)
     if fish.shape != refuge.shape:
@@ -68,9 +68,9 @@ def prepare_trials(fish_x, refuge_x, sample_rate_hz: float) -> TrialData:
         raise ValueError(
             f"fish_x needs at least {_MIN_SAMPLES} samples per trial, got {fish.shape[-1]}"
         )
-    check_positive("sample_rate_hz", sample_rate_hz)
-    if np.ndim(sample_rate_hz) != 0:
-        raise ValueError(f"sample_rate_hz must be a number, got {sample_rate_hz!r}")
+    check_positive("sample_hz", sample_hz)
+    if np.ndim(sample_hz) != 0:
+        raise ValueError(f"sample_hz must be a number, got {sample_hz!r}")
     if not np.all(np.isfinite(refuge)):
         raise ValueError("refuge_x must be finite (NaN or inf found)")
     if np.any(np.isinf(fish)):
@@ -96,7 +96,7 @@ def prepare_trials(fish_x, refuge_x, sample_rate_hz: float) -> TrialData:
     scale = np.sqrt(np.sum(fish**2, axis=(1, 2)))
     if np.any(scale == 0):
         raise ValueError("fish_x is constant in some dataset: nothing to fit")
-    ts, coeffs = periodic_spline(refuge, float(sample_rate_hz))
+    ts, coeffs = periodic_spline(refuge, float(sample_hz))
     coeffs = tuple(jnp.asarray(c) for c in coeffs)
     return TrialData(
         jnp.asarray(ts), coeffs, jnp.asarray(fish), jnp.asarray(mask), jnp.asarray(scale), batched

@@ -19,6 +19,13 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .._limits import MAX_ITERATIONS, MAX_RESAMPLES
+from .._options import (
+    TIME_DOMAIN_OPTIMIZER,
+    OptimizerSettings,
+    optimizer_settings,
+    refuse_unknown,
+    renamed,
+)
 from .._pade import check_order
 from .._types import ArrayInput
 from .._validation import check_finite, check_int, check_key, check_positive
@@ -97,15 +104,13 @@ def fit_time_domain(
     fish_x: ArrayInput,
     refuge_x: ArrayInput,
     *,
-    sample_rate_hz: float = 25.0,
+    sample_hz: float = 25.0,
     oscillator_hz: ArrayInput | None = None,
     init=None,
-    steps: int = 40,
-    polish_steps: int = 20,
-    learning_rate: float = 0.05,
     substeps: int = 2,
-    gtol: float = 1e-6,
     pade_order: int = 2,
+    optimizer: OptimizerSettings | None = None,
+    **deprecated_keywords,
 ) -> TimeDomainFit:
     """Fit the loop to raw trials by differentiating through the diffrax simulation.
 
@@ -117,10 +122,11 @@ def fit_time_domain(
 
     **Arguments:**
 
-    - `fish_x`, `refuge_x`: (trials, S) or (N, trials, S) positions at `sample_rate_hz`, same
+    - `fish_x`, `refuge_x`: (trials, S) or (N, trials, S) positions at `sample_hz`, same
         shape. `refuge_x` must be finite; a dataset batch may pad missing trials with all-NaN
         `fish_x` rows (and any finite `refuge_x`).
-    - `sample_rate_hz`: sampling rate (25 Hz for LIMBS).
+    - `sample_hz`: sampling rate (25 Hz for LIMBS; `sample_rate_hz=` is its deprecated
+        name, one release).
     - `oscillator_hz`: `None` fits the second-order pathway + Pade delay (k1, k2, k3, tau; the
         identifier assumes a single sine, so the sum-of-sines trials are fitted without it);
         a frequency in Hz fits the full loop with the oscillator frozen there (adds k4, zeta);
@@ -128,17 +134,25 @@ def fit_time_domain(
         oscillators (`jf.MultiOscillator`, sharing k4 and zeta) frozen at them, e.g. at the
         stimulus's own frequencies.
     - `init`: starting parameters (P,), default the generic `DEFAULT_INIT`.
-    - `steps`, `polish_steps`, `learning_rate`: Adam steps (reverse mode, checkpointed
-        adjoint), then Levenberg-Marquardt steps (forward-mode Jacobian).
     - `substeps`: fixed Tsit5 steps per sample interval (2: 1e-5 relative error at 25 Hz).
-    - `gtol`: gradient tolerance for `converged`.
+    - `optimizer`: a [`jaxfish.OptimizerSettings`][]: `steps` Adam steps (reverse mode,
+        checkpointed adjoint; default 40, `learning_rate=0.05`), then `polish_steps`
+        Levenberg-Marquardt steps (forward-mode Jacobian; default 20); `gtol` (default
+        1e-6), the gradient tolerance for `converged`. The keywords `steps=`,
+        `polish_steps=`, `learning_rate=`, `gtol=` are deprecated (one release).
     - `pade_order`: order of the delay's Pade approximation (default 2, the paper's).
 
     **Returns:**
 
     A [`jaxfish.TimeDomainFit`][] with the batch shape of the inputs (none for 2-D inputs).
     """
-    data = prepare_trials(fish_x, refuge_x, sample_rate_hz)
+    where = "jf.fit_time_domain"
+    sample_hz = renamed(where, deprecated_keywords, "sample_rate_hz", "sample_hz", sample_hz, 25.0)
+    steps, polish_steps, learning_rate, gtol = optimizer_settings(
+        where, optimizer, deprecated_keywords, **TIME_DOMAIN_OPTIMIZER
+    )
+    refuse_unknown(where, deprecated_keywords, ())
+    data = prepare_trials(fish_x, refuge_x, sample_hz)
     require_x64("fit_time_domain (it computes in float64)")
     oscillator_hz = _check_options(
         steps, polish_steps, substeps, learning_rate, gtol, oscillator_hz
@@ -184,16 +198,20 @@ def time_domain_cost(
     fish_x: ArrayInput,
     refuge_x: ArrayInput,
     *,
-    sample_rate_hz: float = 25.0,
+    sample_hz: float = 25.0,
     oscillator_hz: ArrayInput | None = None,
     substeps: int = 2,
     adjoint: diffrax.AbstractAdjoint | None = None,
     pade_order: int = 2,
+    **deprecated_keywords,
 ) -> Float[Array, ""]:
     """The cost [`jaxfish.fit_time_domain`][] minimises, at `params` (differentiable in `params`;
     the data must be concrete). `adjoint` defaults to `RecursiveCheckpointAdjoint` with one
-    checkpoint per solver step."""
-    data = prepare_trials(fish_x, refuge_x, sample_rate_hz)
+    checkpoint per solver step (`sample_rate_hz=` is the deprecated name of `sample_hz`)."""
+    where = "jf.time_domain_cost"
+    sample_hz = renamed(where, deprecated_keywords, "sample_rate_hz", "sample_hz", sample_hz, 25.0)
+    refuse_unknown(where, deprecated_keywords, ())
+    data = prepare_trials(fish_x, refuge_x, sample_hz)
     if data.batched:
         shape = np.shape(np.asarray(fish_x))
         raise ValueError(f"fish_x must have shape (trials, S) here, got {shape}")

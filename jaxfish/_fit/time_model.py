@@ -35,12 +35,12 @@ PATHWAY_NAMES = ("k1", "k2", "k3", "tau")
 OSCILLATOR_NAMES = PATHWAY_NAMES + ("k4", "zeta")
 
 
-def periodic_spline(refuge_x: np.ndarray, sample_rate_hz: float) -> tuple[np.ndarray, tuple]:
+def periodic_spline(refuge_x: np.ndarray, sample_hz: float) -> tuple[np.ndarray, tuple]:
     """Knots (S+1,) and diffrax cubic coefficients `(d, c, b, a)`, each (S, *batch), of the
     periodic cubic splines through the samples of `refuge_x` (*batch, S) (the period closes at
     t = S / fs)."""
     n = refuge_x.shape[-1]
-    ts = np.arange(n + 1) / sample_rate_hz
+    ts = np.arange(n + 1) / sample_hz
     closed = np.concatenate([refuge_x, refuge_x[..., :1]], axis=-1)
     spline = scipy.interpolate.CubicSpline(ts, closed, axis=-1, bc_type="periodic")
     # scipy's c[m] (S, *batch) multiplies (t - t_i)^(3 - m); diffrax wants (d, c, b, a) in the

@@ -36,6 +36,13 @@ from .._identifier import AdaptiveIdentifier, safe_sqrt
 from .._interfaces import AbstractIdentifier
 from .._limits import check_points
 from .._model import TrackingModel
+from .._options import (
+    STABILITY_MAX_STEPS,
+    STABILITY_SOLVER,
+    RunSettings,
+    lane_settings,
+    method_of,
+)
 from .._simulate import CONVERGENCE_BAND, convergence_time, simulate
 from .._stimulus import TWO_PI, Sine
 from .._sweep.runge_kutta import MAX_STEPS_LIMIT, SweepStatus, integrate_sampled, start_lanes
@@ -291,8 +298,7 @@ def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_ste
         ts=ts,
         theta0=theta0,
         r_hat0=r_hat0,
-        rtol=rtol,
-        atol=atol,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
         max_steps=max_steps,
         solver=make_solver(),
     )
@@ -304,7 +310,7 @@ def make_solver() -> diffrax.AbstractSolver:
     `LANE_METHOD`): 8th order, because at the tight tolerances the rate fits need it
     takes several times fewer steps than `simulate`'s Tsit5, which more than pays for
     its stages."""
-    return diffrax.Dopri8()
+    return STABILITY_SOLVER()
 
 
 def pointwise_signals(r, r_hat, theta_hat, x, x_ideal, w0) -> dict:
@@ -334,7 +340,7 @@ def series_of_trajectory(traj, stim) -> dict:
 
 # `make_solver()`'s tableau in the lane engine: the Monte Carlo, its checks and the
 # search's solves (one choice, so that they measure alike).
-LANE_METHOD = "dopri8"
+LANE_METHOD = method_of(STABILITY_SOLVER())
 
 
 def _lane_system(model, ident, stim):
@@ -358,7 +364,7 @@ def _state_atol(loop, ident, stim, atol):
 
 
 @functools.cache
-def _chunk_program(devices: tuple, rtol: float, atol: float):
+def _chunk_program(devices: tuple, rtol: float, atol: float, method: str = LANE_METHOD):
     """The compiled lane solve of a chunk of samples, in two programs: `start` (initial
     states, first step) and `advance` (through the next samples of `ts`, landing a step on
     each), so every horizon reuses the same two (`_simulate_chunk` calls `advance` once
@@ -373,7 +379,7 @@ def _chunk_program(devices: tuple, rtol: float, atol: float):
             args,
             jnp.zeros_like(span),
             span,
-            method=LANE_METHOD,
+            method=method,
             rtol=rtol,
             atol=_state_atol(loop, ident, stim, atol),
         )
@@ -386,7 +392,7 @@ def _chunk_program(devices: tuple, rtol: float, atol: float):
             begin,
             args,
             ts,
-            method=LANE_METHOD,
+            method=method,
             rtol=rtol,
             atol=_state_atol(loop, ident, stim, atol),
             max_steps=max_steps,
@@ -483,18 +489,16 @@ def monte_carlo_stability(
     extend: float = 4.0,
     extensions: int = 2,
     sample_hz: float = 20.0,
-    rtol: float = 1e-10,
-    atol: float = 1e-12,
-    max_steps: int = 400_000,
-    chunk_size: int = 64,
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    run: RunSettings | None = None,
     floor: float = 1e-10,
     start_fraction: float = 1e-2,
     threshold: float = 0.9,
     out=None,
-    progress: bool = True,
-    devices=None,
     model: TrackingModel | None = None,
     identifier: AbstractIdentifier | None = None,
+    **deprecated_keywords,
 ) -> MonteCarloResult:
     """Sample `n` random systems, simulate each, and test Prop. 2's rate `min(lambda, nu)`.
 
@@ -508,18 +512,22 @@ def monte_carlo_stability(
       `t1` (slow identifiers) are simulated again over `extend * t1` and measured there,
       up to `extensions` times (`t1 extend^k`; `extend=1` turns this off). Every sample
       gets the same rule, whether it passes or not.
-    - `rtol`, `atol`, `max_steps`: solver settings (tight: the rates are fitted down to
-      `floor`, and the identifier error's own floor is about `1e-13 (1 + w0^2)`).
-    - `chunk_size`: samples per compiled call (sharded over `devices`). The lane solve
-      needs XLA's CPU multi-output fusion (`jf.configure()` turns it on): without it, it
-      runs 100x slower or more, and a `RuntimeWarning` says so.
+    - `solver`, `stepsize_controller`: the lane solve, an adaptive lane-engine solver
+      (default `diffrax.Dopri8()`; `diffrax.Tsit5()`, `diffrax.Dopri5()`) and a
+      `diffrax.PIDController` (default `rtol=1e-10, atol=1e-12`, tight: the rates are
+      fitted down to `floor`, and the identifier error's own floor is about
+      `1e-13 (1 + w0^2)`; `atol` relative to each state's scale, as in `jf.sweep`).
+    - `run`: a `jf.RunSettings`; its `max_steps` (default 400000), `chunk_size` (samples
+      per compiled call, sharded over `devices`; default 64), `progress` (a progress bar
+      on stderr) and `devices` (default: all local devices) are used, its other fields
+      must stay at their defaults. The lane solve needs XLA's CPU multi-output fusion
+      (`jf.configure()` turns it on): without it, it runs 100x slower or more, and a
+      `RuntimeWarning` says so.
     - `floor`, `start_fraction`: the fit-window rule of `fit_decay_rate` (the identifier
       error's floor is scaled by `1 + w0^2`, since `theta ~ -w0^2` carries that error).
     - `threshold`: a sample meets Prop. 2 if its `|l|` rate >= `threshold min(lambda, nu)`.
     - `out`: directory; each finished chunk is written there (Parquet) and a rerun with
       the same arguments resumes without recomputing it.
-    - `progress`: a progress bar on stderr.
-    - `devices`: devices to shard the chunks over (default: all local devices).
     - `model`, `identifier`: templates of the sampled systems (default `TrackingModel()`,
       `AdaptiveIdentifier()`). Each sample is its template with the fields the box
       samples (`k1`..`tau`, `gamma`, `Am`, `Q`) replaced, so the static configuration
@@ -531,10 +539,25 @@ def monte_carlo_stability(
       `nu` and Props. 1-2 are defined against it. `nu_floquet` is NaN where the exact
       Floquet rate does not apply (the normalised law, a projection floor).
 
+    The keywords `rtol=`, `atol=` (`stepsize_controller=`), `max_steps=`, `chunk_size=`,
+    `progress=`, `devices=` (`run=`) are deprecated (one release, a `DeprecationWarning`,
+    the same results).
+
     **Returns:**
 
     A `MonteCarloResult` (per-sample arrays, `.summary()`, `.counterexamples()`).
     """
+    kw = lane_settings(
+        "jf.monte_carlo_stability",
+        solver,
+        stepsize_controller,
+        run,
+        deprecated_keywords,
+        defaults=dict(max_steps=STABILITY_MAX_STEPS, chunk_size=64, progress=True, devices=None),
+    )
+    method, rtol, atol = kw["method"], kw["rtol"], kw["atol"]
+    max_steps, chunk_size = kw["max_steps"], kw["chunk_size"]
+    progress, devices = kw["progress"], kw["devices"]
     _check_settings(
         n,
         chunk_size,
@@ -570,7 +593,7 @@ def monte_carlo_stability(
     size = whole_shares(chunk_size, devices)
     fingerprint = [
         "monte_carlo_stability (measured chunks)",
-        f"lane engine, {LANE_METHOD}, a step landing on every sample",
+        f"lane engine, {method}, a step landing on every sample",
         np.asarray(jax.random.key_data(_check_key(key))),
         n,
         repr(sorted(box.items())),
@@ -592,7 +615,7 @@ def monte_carlo_stability(
         # samples per call): a longer pass costs no compilation.
         solve = functools.partial(
             _simulate_chunk,
-            program=_chunk_program(devices, float(rtol), float(atol)),
+            program=_chunk_program(devices, float(rtol), float(atol), method),
             ts=ts,
             segment=segment,
             max_steps=int(max_steps * duration / t1),  # the budget grows with the duration

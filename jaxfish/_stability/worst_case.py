@@ -36,6 +36,7 @@ from __future__ import annotations
 import functools
 from typing import Any
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -48,6 +49,18 @@ from .._fit.engine import adam_update
 from .._interfaces import AbstractIdentifier
 from .._limits import MAX_ITERATIONS, MAX_STARTS
 from .._model import TrackingModel
+from .._options import (
+    SEARCH_MAX_STEPS,
+    STABILITY_ATOL,
+    STABILITY_MAX_STEPS,
+    STABILITY_RTOL,
+    MetricSettings,
+    RunSettings,
+    check_module,
+    deprecated,
+    lane_settings,
+    refuse_both,
+)
 from .._simulate import DEFAULT_THETA0
 from .._stimulus import TWO_PI, Sine
 from .._sweep.runge_kutta import MAX_STEPS_LIMIT, SweepStatus
@@ -56,6 +69,7 @@ from .maps import check_devices, spectral_abscissa_batched, whole_shares
 from .monte_carlo import (
     _MODEL_COORDS,
     DEFAULT_RANGES,
+    LANE_METHOD,
     _check_key,
     _chunk_program,
     _simulate_chunk,
@@ -190,7 +204,9 @@ def _evaluator(names, lo, hi, bases, objective, templates, settings, devices, ch
     Monte Carlo's compiled chunk program, its measurement)."""
     t1, sample_hz = settings["t1"], settings["sample_hz"]
     ts = np.linspace(0.0, t1, int(round(sample_hz * t1)) + 1)
-    program = _chunk_program(devices, float(settings["rtol"]), float(settings["atol"]))
+    program = _chunk_program(
+        devices, float(settings["rtol"]), float(settings["atol"]), settings["method"]
+    )
     sample = functools.partial(sample_modules, model=templates[0], identifier=templates[1])
     size = whole_shares(chunk_size, devices)
     n_dim = len(names)
@@ -247,24 +263,23 @@ def worst_case_search(
     objective: str = "rate",
     names: tuple[str, ...] | None = None,
     ranges: dict | None = None,
-    starts: int = 4,
+    n_starts: int = 4,
     init: list[dict] | None = None,
     steps: int = 30,
     learning_rate: float = 0.2,
     t1: float = 60.0,
     sample_hz: float = 20.0,
-    rtol: float = 1e-10,
-    atol: float = 1e-12,
-    max_steps: int = 100_000,
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    metrics: MetricSettings | None = None,
+    run: RunSettings | None = None,
     floor: float = 1e-10,
-    band: float = 0.02,
-    devices=None,
     patience: int | None = None,
     min_improvement: float = 1e-3,
     callback=None,
-    chunk_size: int = 64,
     model: TrackingModel | None = None,
     identifier: AbstractIdentifier | None = None,
+    **deprecated_keywords,
 ) -> WorstCaseResult:
     """Adam on the Monte Carlo's measurement from seeded points of the box (gradients by
     forward finite differences through the simulation, windows held fixed), then the
@@ -281,16 +296,20 @@ def worst_case_search(
       `default_point(model, identifier, ranges)` (the templates' values). `ranges`:
       overrides of the box (a `None` range drops a template coordinate, as in
       `monte_carlo_stability`).
-    - `starts`: random starts, uniform in the inner 90% of the box; `init`: instead, a
+    - `n_starts`: random starts, uniform in the inner 90% of the box; `init`: instead, a
       list of coordinate dicts (e.g. Monte Carlo samples' `row(i)`), whose unsearched
       coordinates are also kept.
     - `steps`, `learning_rate`: Adam steps and step size (unconstrained coordinates).
-    - `t1`, `sample_hz`, `rtol`, `atol`, `max_steps`, `floor`, `band`: the simulation
-      and measurement settings, as in `monte_carlo_stability`.
-    - `devices`, `chunk_size`: the solves' devices (default: all local devices) and
-      samples per compiled call, as in `monte_carlo_stability` (with the same values the
-      search reuses its compiled program). Each Adam step solves every start and its
-      `len(names)` finite-difference neighbours, in chunks of `chunk_size`.
+    - `t1`, `sample_hz`, `solver`, `stepsize_controller`, `floor`: the simulation and
+      measurement settings, as in `monte_carlo_stability`; `metrics`: a
+      `jf.MetricSettings` whose `band` is the band of the `"convergence_time"`
+      objective (its other fields are not used here and must stay at their defaults).
+    - `run`: a `jf.RunSettings`; its `max_steps` (default 100000), `devices` (default:
+      all local devices) and `chunk_size` (samples per compiled call, default 64) are
+      used as in `monte_carlo_stability` (with the same values the search reuses its
+      compiled program), its other fields must stay at their defaults. Each Adam step
+      solves every start and its `len(names)` finite-difference neighbours, in chunks of
+      `chunk_size`.
     - `patience`, `min_improvement`: stop early once no start has lowered its best
       surrogate by more than the fraction `min_improvement` for `patience` steps in a
       row (`None`: always run `steps` steps). `history` then holds the steps run.
@@ -303,7 +322,39 @@ def worst_case_search(
 
     A `WorstCaseResult`: every start's initial and best point and surrogate, the loss
     history, the best point and its `check` (a `PointCheck`).
+
+    The keywords `starts=` (`n_starts=`), `rtol=`, `atol=` (`stepsize_controller=`),
+    `band=` (`metrics=`), `max_steps=`, `chunk_size=`, `devices=` (`run=`) are deprecated
+    (one release, a `DeprecationWarning`, the same results).
     """
+    where = "jf.worst_case_search"
+    old = dict(deprecated_keywords)
+    if "starts" in old:
+        deprecated(where, "starts", "n_starts=")
+        n_starts = old.pop("starts")
+    if "band" in old:
+        if metrics is not None:
+            refuse_both(where, "band", "metrics=jf.MetricSettings(band=...)")
+        deprecated(where, "band", "metrics=jf.MetricSettings(band=...)")
+        band = old.pop("band")
+    else:
+        metrics = check_module("metrics", metrics, MetricSettings)
+        unset = MetricSettings()
+        for k in ("window_fraction", "divergence_bound"):
+            if getattr(metrics, k) != getattr(unset, k):
+                raise ValueError(f"{where}: metrics.{k} is not used here (leave it at its default)")
+        band = metrics.band
+    kw = lane_settings(
+        where,
+        solver,
+        stepsize_controller,
+        run,
+        old,
+        defaults=dict(max_steps=SEARCH_MAX_STEPS, chunk_size=64, devices=None),
+    )
+    method, rtol, atol = kw["method"], kw["rtol"], kw["atol"]
+    max_steps, chunk_size, devices = kw["max_steps"], kw["chunk_size"], kw["devices"]
+    starts = n_starts
     if objective not in OBJECTIVES:
         raise ValueError(
             f"objective must be 'rate', 'ratio' or 'convergence_time', got {objective!r}"
@@ -364,6 +415,7 @@ def worst_case_search(
         sample_hz=sample_hz,
         rtol=rtol,
         atol=atol,
+        method=method,
         max_steps=max_steps,
         floor=floor,
         band=band,
@@ -374,7 +426,9 @@ def worst_case_search(
     stop = (patience, float(min_improvement))
     best = _adam(evaluate, u, steps, learning_rate, stop, callback)
     # The check measures as the Monte Carlo does (its step budget, its compiled program).
-    check: dict[str, Any] = {k: settings[k] for k in ("t1", "sample_hz", "rtol", "atol", "floor")}
+    check: dict[str, Any] = {
+        k: settings[k] for k in ("t1", "sample_hz", "rtol", "atol", "method", "floor")
+    }
     check.update(model=templates[0], identifier=templates[1], chunk_size=chunk_size)
     return _result(names, lo, hi, points, *best, objective, check, devices)
 
@@ -481,9 +535,10 @@ def check_point(
     *,
     t1=60.0,
     sample_hz=20.0,
-    rtol=1e-10,
-    atol=1e-12,
-    max_steps=400_000,
+    rtol=STABILITY_RTOL,
+    atol=STABILITY_ATOL,
+    max_steps=STABILITY_MAX_STEPS,
+    method: str = LANE_METHOD,
     floor=1e-10,
     extend=4.0,
     extensions: int = 2,
@@ -521,7 +576,7 @@ def check_point(
     lam = -float(spectral_abscissa_batched(loop, w0))
     nan = float("nan")
     rows, status, last, measured = [], SweepStatus.OK, None, None
-    program = _chunk_program(devices, float(rtol), float(atol))
+    program = _chunk_program(devices, float(rtol), float(atol), method)
     for k in range(extensions + 1):
         duration = t1 * extend**k
         ts = np.linspace(0.0, duration, int(round(sample_hz * duration)) + 1)

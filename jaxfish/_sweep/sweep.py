@@ -7,8 +7,9 @@ import os
 import pathlib
 import sys
 import warnings
-from typing import Any, Literal, overload
+from typing import Any
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -18,8 +19,26 @@ from jaxtyping import Array, Bool, Float, Int
 from .._batching import array_fields, batch_shape, broadcast_module
 from .._config import require_dtype
 from .._limits import check_points
-from .._simulate import _check_types, check_r_hat0, resolve_theta0
-from .._system import check_composition
+from .._options import (
+    FACTORMAX,
+    FACTORMIN,
+    RK4,
+    SAFETY,
+    SWEEP_ATOL,
+    SWEEP_MAX_STEPS,
+    SWEEP_RTOL,
+    SWEEP_SOLVER,
+    MetricSettings,
+    RunSettings,
+    check_module,
+    deprecated,
+    lane_solve,
+    refuse_both,
+    refuse_unknown,
+    require_default_controller,
+)
+from .._simulate import _check_types, check_r_hat0, convergence_unknown, resolve_theta0
+from .._system import check_composition, ideal_omegas
 from .._types import ArrayInput
 from .._validation import check_devices, check_int, is_concrete
 from .devices import ShardedRunner, default_devices
@@ -60,10 +79,13 @@ class SweepResult(eqx.Module):
       LIMBS refuge's 20 s window does; otherwise the components leak into each other and
       a warning says so). For a `jf.Sine`, K = 1 and they equal `gain`, `phase_deg`. A
       component of zero amplitude has NaN there.
-    - `convergence_time`: the end of the first solver step from which `omega_hat` stays
-      within `band` of the stimulus frequency (inf if it is outside at `t1`); with n
-      frequencies, from which every estimate stays within `band` of its ideal-loop
-      frequency (the stimulus's components, sorted).
+    - `convergence_time`: what `Trajectory.convergence_time()` is, on the grid of the
+      solver's accepted step ends: the end of the first step from which `omega_hat`
+      stays within `metrics.band` of the stimulus frequency to `t1` (with n
+      frequencies, every estimate within `band` of its ideal-loop frequency, the
+      stimulus's components, sorted); inf if it is outside at `t1`; NaN where it has
+      been inside for less than one period of the slowest of those frequencies at `t1`
+      (not seen to stay: unknown, not a failure, so the status stays `OK`).
     - `ideal_abscissa`: the spectral abscissa of the ideal loop at the stimulus frequency
       (`jf.spectral_abscissa(model, w0)`); >= 0 means the model itself is unstable there.
     - `status`: a `jf.SweepStatus` code per trajectory (0 `OK`, 1 `NONFINITE`,
@@ -112,9 +134,11 @@ class SweepResult(eqx.Module):
         """`n`, `n_finite`, `counts` (trajectories per status name), `failures` (the
         counts of the statuses other than ok), `engine` and `mean_*` over the OK trajectories
         only (NaN if there is none). An OK trajectory's metrics are all finite, except
-        `convergence_time`, which is inf where `omega_hat` is outside its band at `t1`:
-        `mean_convergence_time` is over the converged ones, and `n_not_converged` counts
-        the others. Gain and phase are NaN for sum-of-sines stimuli (no mean then)."""
+        `convergence_time`, which is inf where `omega_hat` is outside its band at `t1` and
+        NaN where it entered it too late to be seen to stay: `mean_convergence_time` is
+        over the converged ones, `n_not_converged` counts the inf ones and
+        `n_convergence_unknown` the NaN ones. Gain and phase are NaN for sum-of-sines
+        stimuli (no mean then)."""
         status = np.asarray(self.status)
         ok = status == SweepStatus.OK
         counts = {s.name.lower(): int(np.sum(status == s)) for s in SweepStatus}
@@ -129,7 +153,9 @@ class SweepResult(eqx.Module):
             v = np.asarray(getattr(self, key))[ok].astype(np.float64)
             v = v[np.isfinite(v)]
             out[f"mean_{key}"] = float(v.mean()) if v.size else float("nan")
-        out["n_not_converged"] = int(np.sum(np.isinf(np.asarray(self.convergence_time)[ok])))
+        conv = np.asarray(self.convergence_time)[ok]
+        out["n_not_converged"] = int(np.sum(np.isinf(conv)))
+        out["n_convergence_unknown"] = int(np.sum(np.isnan(conv)))
         return out
 
     def to_dataframe(self):
@@ -358,7 +384,94 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
     return t1, tol["rtol"], tol["atol"], dt, int(max_steps), band, fraction, bound
 
 
-@overload
+# The keywords `jf.sweep` took before the option objects, by where they went.
+_OLD_SOLVE = ("method", "rtol", "atol", "dt")
+_OLD_METRICS = ("band", "window_fraction", "divergence_bound")
+_OLD_RUN = ("chunk_size", "devices", "dtype", "engine", "progress", "sort", "max_steps")
+_OLD_STORE = ("out", "collect")
+
+
+def _settings(where, solver, stepsize_controller, dt0, metrics, run, old: dict) -> dict:
+    """The keyword arguments of `_sweep` from the new spelling, with the deprecated
+    keywords `old` (each a `DeprecationWarning` naming its replacement) taking the place
+    of the object they belong to. The values are handed on as given, so that `_sweep`
+    checks both spellings with the same messages and computes the same numbers."""
+    refuse_unknown(where, old, _OLD_SOLVE + _OLD_METRICS + _OLD_RUN + _OLD_STORE)
+    kw: dict[str, Any] = {}
+    solve_old = [k for k in _OLD_SOLVE if k in old]
+    if solve_old:
+        if solver is not None or stepsize_controller is not None or dt0 is not None:
+            refuse_both(where, "/".join(solve_old), "solver=/stepsize_controller=/dt0=")
+        for k in solve_old:
+            deprecated(
+                where,
+                k,
+                {
+                    "method": "solver=diffrax.Tsit5() (Dopri5(), Dopri8(), jf.RK4())",
+                    "rtol": "stepsize_controller=diffrax.PIDController(rtol=, atol=)",
+                    "atol": "stepsize_controller=diffrax.PIDController(rtol=, atol=)",
+                    "dt": "solver=jf.RK4(), stepsize_controller=diffrax.ConstantStepSize(), dt0=",
+                }[k],
+                stacklevel=4,
+            )
+        kw.update(
+            method=old.get("method", _METHOD_OF_DEFAULT()),
+            rtol=old.get("rtol", SWEEP_RTOL),
+            atol=old.get("atol", SWEEP_ATOL),
+            dt=old.get("dt"),
+            safety=SAFETY,
+            factormin=FACTORMIN,
+            factormax=FACTORMAX,
+        )
+    else:
+        solver = SWEEP_SOLVER() if solver is None else solver
+        if stepsize_controller is None:
+            stepsize_controller = (
+                diffrax.ConstantStepSize()
+                if isinstance(solver, RK4)
+                else diffrax.PIDController(rtol=SWEEP_RTOL, atol=SWEEP_ATOL)
+            )
+        solve = lane_solve(solver, stepsize_controller, dt0, where=where)
+        require_default_controller(solve, where)
+        kw.update(
+            method=solve.method,
+            # A fixed step has no tolerances: the defaults keep the settings (and a
+            # store's fingerprint) those of the old `method="rk4"`.
+            rtol=SWEEP_RTOL if solve.rtol is None else solve.rtol,
+            atol=SWEEP_ATOL if solve.atol is None else solve.atol,
+            dt=solve.dt,
+            safety=solve.safety,
+            factormin=solve.factormin,
+            factormax=solve.factormax,
+        )
+    for group, name, cls in (
+        (_OLD_METRICS, "metrics", MetricSettings),
+        (_OLD_RUN, "run", RunSettings),
+    ):
+        given = [k for k in group if k in old]
+        chosen = metrics if name == "metrics" else run
+        if given and chosen is not None:
+            refuse_both(where, "/".join(given), f"{name}=jf.{cls.__name__}(...)")
+        for k in given:
+            deprecated(where, k, f"{name}=jf.{cls.__name__}({k}=...)", stacklevel=4)
+        if given:
+            # The old keywords' values as given (checked by `_sweep`, as before).
+            defaults = {f.name: getattr(cls(), f.name) for f in dataclasses.fields(cls)}
+            values = {k: old.get(k, defaults[k]) for k in group}
+        else:
+            module = check_module(name, chosen, cls)
+            values = {k: getattr(module, k) for k in group}
+        kw.update(values)
+    kw["max_steps"] = SWEEP_MAX_STEPS if kw["max_steps"] is None else kw["max_steps"]
+    return kw
+
+
+def _METHOD_OF_DEFAULT() -> str:
+    return lane_solve(
+        SWEEP_SOLVER(), diffrax.PIDController(rtol=SWEEP_RTOL, atol=SWEEP_ATOL), None, where=""
+    ).method
+
+
 def sweep(
     model,
     identifier,
@@ -367,78 +480,13 @@ def sweep(
     t1: ArrayInput,
     theta0=None,
     r_hat0=(0.0, 0.0),
-    out=None,
-    chunk_size: int | None = None,
-    progress: bool = True,
-    method: str = "tsit5",
-    rtol: ArrayInput = 1e-7,
-    atol: ArrayInput = 1e-7,
-    dt: ArrayInput | None = None,
-    max_steps: int = 200_000,
-    band: ArrayInput = 0.02,
-    window_fraction: ArrayInput = 0.5,
-    divergence_bound: ArrayInput = 1e6,
-    sort: bool = True,
-    devices=None,
-    dtype=jnp.float64,
-    collect: Literal[True] = True,
-    engine: str = "auto",
-) -> SweepResult: ...
-
-
-@overload
-def sweep(
-    model,
-    identifier,
-    stimulus,
-    *,
-    t1: ArrayInput,
-    theta0=None,
-    r_hat0=(0.0, 0.0),
-    out=None,
-    chunk_size: int | None = None,
-    progress: bool = True,
-    method: str = "tsit5",
-    rtol: ArrayInput = 1e-7,
-    atol: ArrayInput = 1e-7,
-    dt: ArrayInput | None = None,
-    max_steps: int = 200_000,
-    band: ArrayInput = 0.02,
-    window_fraction: ArrayInput = 0.5,
-    divergence_bound: ArrayInput = 1e6,
-    sort: bool = True,
-    devices=None,
-    dtype=jnp.float64,
-    collect: Literal[False],
-    engine: str = "auto",
-) -> pathlib.Path: ...
-
-
-def sweep(
-    model,
-    identifier,
-    stimulus,
-    *,
-    t1: ArrayInput,
-    theta0=None,
-    r_hat0=(0.0, 0.0),
-    out=None,
-    chunk_size: int | None = None,
-    progress: bool = True,
-    method: str = "tsit5",
-    rtol: ArrayInput = 1e-7,
-    atol: ArrayInput = 1e-7,
-    dt: ArrayInput | None = None,
-    max_steps: int = 200_000,
-    band: ArrayInput = 0.02,
-    window_fraction: ArrayInput = 0.5,
-    divergence_bound: ArrayInput = 1e6,
-    sort: bool = True,
-    devices=None,
-    dtype=jnp.float64,
-    collect: bool = True,
-    engine: str = "auto",
-) -> SweepResult | pathlib.Path:
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    dt0: ArrayInput | None = None,
+    metrics: MetricSettings | None = None,
+    run: RunSettings | None = None,
+    **deprecated_keywords,
+) -> SweepResult | pathlib.Path:  # a Path only for the deprecated collect=False
     """Run a batch of trajectories and reduce each to per-trajectory metrics.
 
     `sweep` is a host-side driver (inputs go through numpy, chunks to disk) around a
@@ -465,9 +513,9 @@ def sweep(
     gain and phase are differentiable in `freq_hz` too. `convergence_time`, a step-end
     time, has tangent 0 (the derivative of a fixed step grid's time, not of a band
     crossing of the exact solution); integer fields have none. A trajectory that is not
-    `OK` has NaN tangents in every floating field. Such a sweep takes no `out=` (a
-    `ValueError`), runs on the XLA engine over the devices of this process (with
-    `engine="native"`, a `RuntimeWarning` says so: the native kernel computes no
+    `OK` has NaN tangents in every floating field. Such a sweep cannot be stored
+    (`jf.sweep_to_parquet`: a `ValueError`), runs on the XLA engine over the devices of
+    this process (with `engine="native"`, a `RuntimeWarning` says so: the native kernel computes no
     tangents), is not sorted when the stimulus frequencies are traced, and checks the
     values of only its concrete inputs.
 
@@ -485,77 +533,76 @@ def sweep(
       `-(2 pi 0.1)^2`); for `jf.MultiSineIdentifier(n)` the initial frequency guesses in
       Hz, shape (n,) or (N, n). `r_hat0`: shape (2,) or (N, 2) (zeros for an identifier
       without a state estimate).
-    - `out`: a directory (str or path); each finished chunk is written there atomically
-      as a Parquet file, and a rerun with the same inputs and numerical settings resumes,
-      recomputing only the rows not on disk, whatever `chunk_size`, `devices` or `sort`
-      it uses. `pandas.read_parquet(out).sort_values("index", ignore_index=True)` equals
-      `result.to_dataframe()`: one row per trajectory with column `index` (its input
-      position), every field of `SweepResult` (same status codes, NaN for failed
-      trajectories; vectors as `x_final_0` ...) and every input field. Every chunk is
-      verified on resume (a foreign, edited, truncated or duplicated one is moved to
-      `out/_rejected/` with a warning and recomputed); the run holds a lock on `out`,
-      and a second sweep into the same directory is refused (`RuntimeError` while the
-      first runs, `ValueError` if its inputs differ from the finished one's).
-    - `collect`: gather the results in memory and return them (default). `False` (needs
-      `out`) keeps only the chunk in flight: each chunk goes to `out` and is dropped, no
-      per-trajectory result or input copy is held, so memory does not grow with N
-      beyond the inputs given and a few bytes of bookkeeping per trajectory (order,
-      done mask); the sweep then returns the path `out` (read it with pandas, as above).
-    - `chunk_size`: trajectories per compiled call (bounds memory); default 4096 with the
-      native engine, 256 per device with `"xla"`. A shorter chunk (the last, or a small
-      sweep) is padded to one of a few sizes (powers of two, then multiples of an
-      eighth of `chunk_size`), so sweeps of other sizes reuse the compiled programs.
-    - `progress`: a progress bar on stderr.
-    - `method`, `rtol`, `atol`, `dt`, `max_steps`: per-trajectory adaptive `"tsit5"`
-      (default), `"dopri5"` or `"dopri8"` (diffrax's eighth-order tableau: fewer,
-      dearer steps) with tolerances `rtol` (in (0, 1)) and `atol` (> 0, relative
-      to each state's own scale: the stimulus amplitude `A = max |A_k|` for the
-      stimulus, loop and ideal-loop states, the identifier's `tolerance_scales` for
-      its states, e.g. `w0^2` for `theta_hat`, `A^2` for the window's quadratures; see
-      `docs/conventions.md`), or fixed-step
-      `"rk4"` with step `dt` (required there, in (0, t1); an error with the adaptive
-      methods; a `dt` whose step-doubling error estimate on the hardest lanes exceeds
-      `RK4_WARN_ERROR` gives a `RuntimeWarning`: stable is not accurate); `max_steps`
-      bounds each trajectory's step attempts. With the default
-      tolerances the error of `x_final` is larger than with 1e-8 (see
-      `benchmarks/sweep_throughput.py` for measurements).
-    - `band`: relative band (in (0, 1)) of the `omega_hat` convergence time;
-      `window_fraction` (in (0, 1]): the steady-state window is the whole stimulus periods
-      within this last fraction of `[0, t1]`.
-    - `divergence_bound`: a trajectory whose state (any entry of the stimulus, identifier,
-      loop or ideal-loop state) exceeds `divergence_bound` times its scale after an
-      accepted step is stopped there with status `DIVERGED`. The scale is the largest of
-      1, `sum_k |A_k| (1 + w_k)` over the stimulus components (amplitude `A_k`,
-      frequency `w_k` in rad/s), `prod_i (1 + w_i^2)` over the frequencies the
+    - `solver`: the per-trajectory method, a diffrax solver object: `diffrax.Tsit5()`
+      (default, `SWEEP_SOLVER` in `jaxfish/_options.py`), `diffrax.Dopri5()`,
+      `diffrax.Dopri8()` (eighth order: fewer, dearer steps), read by the lane engines
+      from their tableaus; or `jf.RK4()`, the classical fixed-step method.
+    - `stepsize_controller`: for the adaptive solvers a `diffrax.PIDController(rtol=,
+      atol=)` (default `rtol = atol = 1e-7`), each trajectory with its own step size:
+      `rtol` in (0, 1), `atol` > 0 relative to each state's own scale (the stimulus
+      amplitude `A = max |A_k|` for the stimulus, loop and ideal-loop states, the
+      identifier's `tolerance_scales` for its states, e.g. `w0^2` for `theta_hat`, `A^2`
+      for the window's quadratures; see `docs/conventions.md`). Only its I-controller
+      part is implemented (`pcoeff = dcoeff = 0`, `icoeff = 1`, no `dtmin`/`dtmax`,
+      diffrax's RMS norm; anything else is a `ValueError`), and `safety`, `factormin`,
+      `factormax` must be diffrax's defaults for now. For `jf.RK4()`:
+      `diffrax.ConstantStepSize()` (its default) with `dt0`.
+    - `dt0`: the fixed step of `jf.RK4()` (s, in (0, t1); required there, an error with a
+      `PIDController`); a `dt0` whose step-doubling error estimate on the hardest lanes
+      exceeds `RK4_WARN_ERROR` gives a `RuntimeWarning` (stable is not accurate).
+    - `metrics`: a `jf.MetricSettings` (default `jf.MetricSettings()`): the band of
+      `convergence_time`, the steady-state window's `window_fraction` (the window is the
+      whole stimulus periods within this last fraction of `[0, t1]`) and the
+      `divergence_bound`: a trajectory whose state (any entry of the stimulus,
+      identifier, loop or ideal-loop state) exceeds `divergence_bound` times its scale
+      after an accepted step is stopped there with status `DIVERGED`. The scale is the
+      largest of 1, `sum_k |A_k| (1 + w_k)` over the stimulus components (amplitude
+      `A_k`, frequency `w_k` in rad/s), `prod_i (1 + w_i^2)` over the frequencies the
       identifier estimates (the size of its coefficient states; `1 + w0^2` for one) and
       the largest initial state entry.
-    - `sort`: group trajectories of similar step counts (by stimulus frequency) into the
-      same chunk, so no chunk waits for one hard trajectory; results keep input order.
-    - `devices`: a non-empty sequence of devices to run on (default `jax.devices()`: all
-      local CPU devices, or every process's under `jax.distributed`, where each process
-      runs the same call, all receive the full result and only process 0 writes to
-      `out`). Both engines shard each chunk over them (the native kernel is an XLA
-      FFI call that each device runs on its share at once, on an equal part of the
-      process's cores; `jf.configure()` exposes one device per core).
-    - `dtype`: float64 (default) or float32 (XLA engine only; about twice as fast as
-      XLA in float64 at equal tolerance, not faster than the native engine in float64,
-      with a rounding floor on the results).
-    - `engine`: `"auto"` (default): `"native"` for the adaptive methods in float64 when
-      its kernel builds here, else `"xla"`. `"xla"`: every step is JAX, compiled by
-      XLA. `"native"`: the same per-lane algorithm (steps, controller, window
-      quadratures, observer, divergence bound, statuses) in a C kernel that is
-      generated from the model's own vector field, compiled with the system's C
-      compiler (`$CC`, else `gcc` or `cc`, with OpenMP) on first use in a process, and
-      run with one trajectory per SIMD lane; only the state-independent parts of the
-      model (computed by JAX) and the metrics stay in JAX. Statuses are the same as with
-      `"xla"` and metrics agree to within the tolerance, not bitwise (the compilers
-      round differently; step counts may differ by a few per trajectory). Whether the
-      kernel builds is tried before any chunk runs: where it cannot (no C compiler, an
-      operation of the model the generator has no C for, `method="rk4"`, float32),
-      `"native"` and `"auto"` run `"xla"` over every device with a `RuntimeWarning`
-      naming the reason (`"auto"` says nothing for `"rk4"` and float32, which are
-      XLA's by design). `SweepResult.engine` is the engine that ran; a store written
-      by one engine is not resumed by the other.
+    - `run`: a `jf.RunSettings` (default `jf.RunSettings()`):
+        - `max_steps` bounds each trajectory's step attempts (default 200000).
+        - `chunk_size`: trajectories per compiled call (bounds memory); default 4096
+          with the native engine, 256 per device with `"xla"`. A shorter chunk (the
+          last, or a small sweep) is padded to one of a few sizes (powers of two, then
+          multiples of an eighth of `chunk_size`), so sweeps of other sizes reuse the
+          compiled programs.
+        - `progress`: a progress bar on stderr.
+        - `sort`: group trajectories of similar step counts (by stimulus frequency) into
+          the same chunk, so no chunk waits for one hard trajectory; results keep input
+          order.
+        - `devices`: a non-empty sequence of devices to run on (default `jax.devices()`:
+          all local CPU devices, or every process's under `jax.distributed`, where each
+          process runs the same call, all receive the full result and only process 0
+          writes to disk). Both engines shard each chunk over them (the native kernel is
+          an XLA FFI call that each device runs on its share at once, on an equal part
+          of the process's cores; `jf.configure()` exposes one device per core).
+        - `dtype`: float64 (default) or float32 (XLA engine only; about twice as fast as
+          XLA in float64 at equal tolerance, not faster than the native engine in
+          float64, with a rounding floor on the results).
+        - `engine`: `"auto"` (default): `"native"` for the adaptive solvers in float64
+          when its kernel builds here, else `"xla"`. `"xla"`: every step is JAX, compiled
+          by XLA. `"native"`: the same per-lane algorithm (steps, controller, window
+          quadratures, observer, divergence bound, statuses) in a C kernel that is
+          generated from the model's own vector field, compiled with the system's C
+          compiler (`$CC`, else `gcc` or `cc`, with OpenMP) on first use in a process,
+          and run with one trajectory per SIMD lane; only the state-independent parts of
+          the model (computed by JAX) and the metrics stay in JAX. Statuses are the same
+          as with `"xla"` and metrics agree to within the tolerance, not bitwise (the
+          compilers round differently; step counts may differ by a few per trajectory).
+          Whether the kernel builds is tried before any chunk runs: where it cannot (no
+          C compiler, an operation of the model the generator has no C for, `jf.RK4()`,
+          float32), `"native"` and `"auto"` run `"xla"` over every device with a
+          `RuntimeWarning` naming the reason (`"auto"` says nothing for `jf.RK4()` and
+          float32, which are XLA's by design). `SweepResult.engine` is the engine that
+          ran; a store written by one engine is not resumed by the other.
+
+    **Deprecated keywords** (one release, each a `DeprecationWarning`, the same
+    results): `method=` (`solver=`), `rtol=`, `atol=` (`stepsize_controller=`), `dt=`
+    (`dt0=`), `band=`, `window_fraction=`, `divergence_bound=` (`metrics=`),
+    `chunk_size=`, `devices=`, `dtype=`, `engine=`, `progress=`, `sort=`, `max_steps=`
+    (`run=`), `out=` (`jf.sweep_to_parquet`; with `out=` alone the results are written
+    and returned) and `collect=False` (`jf.sweep_to_parquet`, which returns the path).
 
     **Returns:**
 
@@ -563,9 +610,135 @@ def sweep(
     the native engine (on one machine: the kernel is compiled for its CPU); with
     `"xla"`, for any `chunk_size` or `sort` and any set of two or more `devices` (on
     one device: the same to within the solver's tolerance, see
-    `jaxfish/_sweep/devices.py`); with
-    `collect=False`, the `pathlib.Path` of `out`, whose rows are those same results.
+    `jaxfish/_sweep/devices.py`). To write the results to disk as they are computed
+    (resumable), use `jf.sweep_to_parquet`.
     """
+    where = "jf.sweep"
+    old = dict(deprecated_keywords)
+    out, collect = old.pop("out", None), old.pop("collect", True)
+    if out is not None:
+        deprecated(where, "out", "jf.sweep_to_parquet(out, ...)")
+    if "collect" in deprecated_keywords:
+        deprecated(where, "collect", "jf.sweep_to_parquet(out, ...), which returns the path")
+    kw = _settings(where, solver, stepsize_controller, dt0, metrics, run, old)
+    _bool_option("collect", collect)
+    return _sweep(
+        model, identifier, stimulus, t1=t1, theta0=theta0, r_hat0=r_hat0, out=out,
+        collect=collect, **kw,
+    )  # fmt: skip
+
+
+def sweep_to_parquet(
+    out: str | os.PathLike,
+    model,
+    identifier,
+    stimulus,
+    *,
+    t1: ArrayInput,
+    theta0=None,
+    r_hat0=(0.0, 0.0),
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    dt0: ArrayInput | None = None,
+    metrics: MetricSettings | None = None,
+    run: RunSettings | None = None,
+) -> pathlib.Path:
+    """`jf.sweep`, each finished chunk written to the directory `out` as a Parquet file
+    and dropped from memory: memory does not grow with N beyond the inputs given and a
+    few bytes of bookkeeping per trajectory (order, done mask).
+
+    **Arguments:**
+
+    - `out`: a directory (str or path). Each finished chunk is written there atomically,
+      and a rerun with the same inputs and numerical settings resumes, recomputing only
+      the rows not on disk, whatever `run.chunk_size`, `run.devices` or `run.sort` it
+      uses. `pandas.read_parquet(out).sort_values("index", ignore_index=True)` holds one
+      row per trajectory, the columns of `SweepResult.to_dataframe()`: `index` (its
+      input position), every field of `SweepResult` (same status codes, NaN for failed
+      trajectories; vectors as `x_final_0` ...) and every input field. Every chunk is
+      verified on resume (a foreign, edited, truncated or duplicated one is moved to
+      `out/_rejected/` with a warning and recomputed); the run holds a lock on `out`,
+      and a second sweep into the same directory is refused (`RuntimeError` while the
+      first runs, `ValueError` if its inputs differ from the finished one's). A sweep of
+      traced inputs (under `jax.jvp`, ...) cannot be stored (`ValueError`).
+    - The other arguments: as for `jf.sweep`.
+
+    **Returns:**
+
+    The `pathlib.Path` of `out`, whose rows are the results `jf.sweep` returns for the
+    same arguments.
+    """
+    where = "jf.sweep_to_parquet"
+    if out is None:
+        raise TypeError(f"{where}: out must be a directory path (str or os.PathLike), got None")
+    kw = _settings(where, solver, stepsize_controller, dt0, metrics, run, {})
+    path = _sweep(
+        model, identifier, stimulus, t1=t1, theta0=theta0, r_hat0=r_hat0, out=out,
+        collect=False, **kw,
+    )  # fmt: skip
+    assert isinstance(path, pathlib.Path)
+    return path
+
+
+def sweep_stored(
+    out,
+    model,
+    identifier,
+    stimulus,
+    *,
+    t1,
+    theta0=None,
+    r_hat0=(0.0, 0.0),
+    solver=None,
+    stepsize_controller=None,
+    dt0=None,
+    metrics=None,
+    run=None,
+) -> SweepResult:
+    """`jf.sweep` that also writes its chunks to `out` (and resumes from them) when `out`
+    is not None: the command line's `jaxfish sweep --out`, which reports the results."""
+    kw = _settings("jf.sweep", solver, stepsize_controller, dt0, metrics, run, {})
+    res = _sweep(
+        model, identifier, stimulus, t1=t1, theta0=theta0, r_hat0=r_hat0, out=out,
+        collect=True, **kw,
+    )  # fmt: skip
+    assert isinstance(res, SweepResult)
+    return res
+
+
+def _sweep(
+    model,
+    identifier,
+    stimulus,
+    *,
+    t1,
+    theta0,
+    r_hat0,
+    out,
+    collect: bool,
+    method,
+    rtol,
+    atol,
+    dt,
+    safety: float,
+    factormin: float,
+    factormax: float,
+    band,
+    window_fraction,
+    divergence_bound,
+    chunk_size,
+    progress,
+    sort,
+    devices,
+    dtype,
+    engine,
+    max_steps,
+) -> SweepResult | pathlib.Path:
+    """`jf.sweep` and `jf.sweep_to_parquet` with every setting read out of the option
+    objects (or taken from the deprecated keywords): one implementation of both."""
+    # The engines run the controller factors SAFETY, FACTORMIN, FACTORMAX (others are
+    # refused by `require_default_controller`) until `SweepSettings` holds them.
+    del safety, factormin, factormax
     _check_types(model, identifier, stimulus)
     t1, rtol, atol, dt, max_steps, band, window_fraction, divergence_bound = _check_options(
         t1, rtol, atol, dt, method, max_steps, chunk_size, band, window_fraction, divergence_bound
@@ -635,8 +808,9 @@ def sweep(
     runner = ShardedRunner(settings, devices)
     # The native kernel refills its SIMD lanes within a chunk: larger chunks, less JAX per lane.
     chunk = chunk_size or (4096 if settings.engine == "native" else 256 * runner.num_devices)
+    slowest = _slowest_period(stimulus, identifier.num_frequencies, traced)
     if traced:
-        return _sweep_traced(runner, lanes, inputs, order, chunk, progress)
+        return _sweep_traced(runner, lanes, inputs, order, chunk, progress, t1, slowest)
     store = None
     if out is not None:
         # Inputs and numerical settings only: chunking, devices and order change nothing.
@@ -653,6 +827,9 @@ def sweep(
         transient = []  # the ideal abscissas of the TRANSIENT lanes, for the warning
         for k, idx in enumerate(chunks):
             part = runner.run(_take(lanes, idx), size=_bucket(idx.size, chunk))
+            part["convergence_time"] = _known_convergence(
+                part["convergence_time"], t1, slowest[idx], np
+            )
             is_transient = part["status"] == int(SweepStatus.TRANSIENT)
             transient.append(part["ideal_abscissa"][is_transient])
             if store is not None:
@@ -726,12 +903,12 @@ def _warn_rk4_error(settings: SweepSettings, devices, lanes) -> None:
     err = rk4_error_estimate(settings, devices, lanes, idx)
     if err > RK4_WARN_ERROR:
         warnings.warn(
-            f"method='rk4' with dt={float(settings.dt):g}: step doubling on the hardest "
+            f"solver=jf.RK4() with dt0={float(settings.dt):g}: step doubling on the hardest "
             f"lanes estimates a relative error of {err:.2g} in the steady-state gains, "
             "frequency estimates or final states (stable but inaccurate): use a smaller "
-            "dt or an adaptive method",
+            "dt0 or an adaptive solver",
             RuntimeWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
 
 
@@ -748,19 +925,42 @@ def _traced_engine(engine: str, settings: SweepSettings) -> SweepSettings:
             "jf.sweep: engine='native' runs engine='xla' for traced inputs (under jax.jvp, "
             "jax.jacfwd, jax.jit, ...): the native kernel computes no tangents",
             RuntimeWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
     return dataclasses.replace(settings, engine="xla", threads=1)
 
 
-def _sweep_traced(runner: ShardedRunner, lanes, inputs, order, chunk: int, progress) -> SweepResult:
+def _slowest_period(stimulus, num_frequencies: int, traced: bool):
+    """Each lane's period of its slowest ideal-loop frequency (s), `(N,)`: the
+    convergence time's "seen to stay" span (`_simulate.convergence_unknown`)."""
+    # `ideal_omegas` is JAX (and typed so): the host-side stimulus goes in as JAX arrays.
+    on_device = jax.tree_util.tree_map(jnp.asarray, stimulus)
+    w = jnp.min(jnp.stack(ideal_omegas(on_device, num_frequencies)), axis=0)
+    return 2 * jnp.pi / w if traced else 2 * np.pi / np.asarray(w)
+
+
+def _known_convergence(t_conv, t1: float, slowest, xp):
+    """`convergence_time` with NaN where it is not a result: the estimate entered its band
+    less than one slowest period before `t1` (the rule of `Trajectory.convergence_time`)."""
+    unknown = convergence_unknown(t_conv, t1, slowest, xp)
+    return xp.where(unknown, xp.nan, t_conv).astype(t_conv.dtype)
+
+
+def _sweep_traced(
+    runner: ShardedRunner, lanes, inputs, order, chunk: int, progress, t1: float, slowest
+) -> SweepResult:
     """The chunks of a sweep of traced inputs (`sensitivity.run_traced`), in JAX: no
     store, the results as JAX values (tracers) in input order."""
     chunks = [order[i : i + chunk] for i in range(0, order.size, chunk)]
     bar = _progress(len(chunks), progress)
     parts = []
     for idx in chunks:
-        parts.append(run_traced(runner, _take(lanes, idx), size=_bucket(idx.size, chunk)))
+        part = run_traced(runner, _take(lanes, idx), size=_bucket(idx.size, chunk))
+        part = dict(part)
+        part["convergence_time"] = _known_convergence(
+            part["convergence_time"], t1, slowest[idx], jnp
+        )
+        parts.append(part)
         bar.update(1)
     bar.close()
     inverse = np.argsort(np.concatenate(chunks), kind="stable")
@@ -834,7 +1034,7 @@ def _resolve_engine(engine: str, settings: SweepSettings, lanes, devices, dtype)
     warnings.warn(
         f"jf.sweep: engine={engine!r} runs engine='xla' (several times slower): {reason}",
         RuntimeWarning,
-        stacklevel=3,
+        stacklevel=4,
     )
     return xla
 
@@ -942,7 +1142,7 @@ def _warn_transient(abscissa: np.ndarray, t1: float, fraction: float) -> None:
         f"{np.ceil(need * 10) / 10:g} s"
         " would hold a steady window for all of them",
         RuntimeWarning,
-        stacklevel=3,
+        stacklevel=4,
     )
 
 

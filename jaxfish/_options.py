@@ -1,0 +1,515 @@
+"""The solver vocabulary shared by `simulate`, `sweep`, the Monte Carlo and the worst-case
+search, and every default of it, defined once.
+
+A solve is named as diffrax names it: `solver=` a diffrax solver object
+(`diffrax.Tsit5()`, `diffrax.Dopri5()`, `diffrax.Dopri8()`, or `jf.RK4()`, the classical
+fixed-step method) and `stepsize_controller=` a `diffrax.PIDController(rtol=, atol=)`
+(adaptive) or `diffrax.ConstantStepSize()` with `dt0=` (fixed step). The lane engines
+(`jf.sweep`, the Monte Carlo, the search) read the solver's tableau and the controller's
+numbers (`LaneSolve`); `jf.simulate` hands both to `diffrax.diffeqsolve`. What a sweep
+measures is a `MetricSettings`, how it runs a `RunSettings`.
+
+The keywords these replace (`method=`, `rtol=`, `atol=`, `dt=`, `band=`, ...,
+`collect=False`) keep working for one release with a `DeprecationWarning` naming the new
+spelling (`deprecated`), and give bitwise the same results.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import diffrax
+import equinox as eqx
+import numpy as np
+
+# -- Defaults (the one place they are written) ----------------------------------------
+# The sweep's default solver and tolerances (`atol` relative to each state's scale, see
+# docs/conventions.md). The default method may change after measurement (issue 23):
+# change `SWEEP_SOLVER` alone.
+SWEEP_SOLVER: Callable[[], diffrax.AbstractSolver] = diffrax.Tsit5
+SWEEP_RTOL = 1e-7
+SWEEP_ATOL = 1e-7
+SWEEP_MAX_STEPS = 200_000
+# `jf.simulate`'s (diffrax's own solve, tighter: it is the reference of the lane engine).
+SIMULATE_SOLVER: Callable[[], diffrax.AbstractSolver] = diffrax.Tsit5
+SIMULATE_RTOL = 1e-8
+SIMULATE_ATOL = 1e-10
+SIMULATE_MAX_STEPS = 200_000
+# The Monte Carlo's and the worst-case search's lane solve (tight: decay rates are fitted
+# down to 1e-10).
+STABILITY_SOLVER: Callable[[], diffrax.AbstractSolver] = diffrax.Dopri8
+STABILITY_RTOL = 1e-10
+STABILITY_ATOL = 1e-12
+STABILITY_MAX_STEPS = 400_000
+# The worst-case search's budget per solve (each Adam step solves every start and its
+# neighbours: a smaller budget than the Monte Carlo's).
+SEARCH_MAX_STEPS = 100_000
+# The lane engines' I-controller: `h_next = h * clip(SAFETY * err^(-1/order),
+# FACTORMIN, FACTORMAX)`, diffrax's `PIDController` defaults.
+SAFETY = 0.9
+FACTORMIN = 0.2
+FACTORMAX = 10.0
+# What a sweep measures.
+BAND = 0.02
+WINDOW_FRACTION = 0.5
+DIVERGENCE_BOUND = 1e6
+ENGINES = ("auto", "xla", "native")
+# The gradient fits' optimiser (Adam, then Levenberg-Marquardt), per fitting function.
+OPEN_LOOP_OPTIMIZER = dict(steps=200, polish_steps=30, learning_rate=0.05, gtol=1e-6)
+IMP_OPTIMIZER = dict(steps=200, polish_steps=60, learning_rate=0.05, gtol=1e-6)
+TIME_DOMAIN_OPTIMIZER = dict(steps=40, polish_steps=20, learning_rate=0.05, gtol=1e-6)
+
+
+class RK4(diffrax.AbstractERK):
+    """The classical fourth-order Runge-Kutta method, fixed step: use it with
+    `stepsize_controller=diffrax.ConstantStepSize()` and `dt0=` (the step, in s), in
+    `jf.sweep` (the lane engine's `rk4`) and in `jf.simulate` (through diffrax).
+
+    It has no embedded error estimate (its `b_error` is zero), so an adaptive
+    controller cannot control it: `jf.sweep` and `jf.simulate` refuse one.
+
+    **Arguments:** None
+    """
+
+    tableau: ClassVar[diffrax.ButcherTableau] = diffrax.ButcherTableau(
+        c=np.array([0.5, 0.5, 1.0]),
+        b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+        b_error=np.zeros(4),
+        a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+    )
+    interpolation_cls: ClassVar[Callable[..., Any]] = (
+        diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+    )
+
+    def order(self, terms):
+        del terms
+        return 4
+
+
+# The lane engines' methods, by solver class (exact types: a subclass may change the
+# tableau the lanes would not read).
+_LANE_METHODS: dict[type, str] = {
+    diffrax.Tsit5: "tsit5",
+    diffrax.Dopri5: "dopri5",
+    diffrax.Dopri8: "dopri8",
+    RK4: "rk4",
+}
+
+
+def method_of(solver: diffrax.AbstractSolver) -> str:
+    """The lane method name of a lane-engine solver object (`diffrax.Tsit5()` -> `"tsit5"`)."""
+    return _LANE_METHODS[type(solver)]
+
+
+def solver_of(method: str) -> diffrax.AbstractSolver:
+    """The solver object of a lane method name (`"tsit5"` -> `diffrax.Tsit5()`, ...)."""
+    for cls, name in _LANE_METHODS.items():
+        if name == method:
+            return cls()
+    raise ValueError(f"method must be 'tsit5', 'dopri5', 'dopri8' or 'rk4', got {method!r}")
+
+
+def _number(name: str, value: Any) -> float:
+    """A real finite scalar as a float; `TypeError`/`ValueError` naming `name`."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    try:
+        v = np.asarray(value)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a real number, got {value!r}") from err
+    if v.ndim != 0:
+        raise ValueError(f"{name} must be a scalar, got shape {v.shape}")
+    if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    if not np.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {v.item()!r}")
+    return float(v)
+
+
+class LaneSolve(eqx.Module):
+    """What the lane engines read from `solver=` and `stepsize_controller=` (`lane_solve`):
+    the method's name, the tolerances (`None` for a fixed step), the fixed step `dt`
+    (`None` for an adaptive one) and the I-controller's numbers."""
+
+    method: str = eqx.field(static=True)
+    rtol: Any
+    atol: Any
+    dt: Any
+    safety: float = SAFETY
+    factormin: float = FACTORMIN
+    factormax: float = FACTORMAX
+
+
+def check_pid(controller: diffrax.PIDController, where: str) -> None:
+    """The part of a `diffrax.PIDController` the lane engines implement: an I-controller
+    (`pcoeff = dcoeff = 0`, `icoeff = 1`) with diffrax's default RMS norm, no `dtmin`/`dtmax`
+    and the method's own `error_order`; a `ValueError` naming the field otherwise."""
+    for name, want in (("pcoeff", 0.0), ("icoeff", 1.0), ("dcoeff", 0.0)):
+        value = _number(f"stepsize_controller.{name}", getattr(controller, name))
+        if value != want:
+            raise ValueError(
+                f"{where}: stepsize_controller.{name} = {value:g} is not supported: the lane "
+                f"engine's controller is diffrax's I-controller (pcoeff=0, icoeff=1, dcoeff=0)"
+            )
+    for name in ("dtmin", "dtmax", "error_order"):
+        if getattr(controller, name) is not None:
+            raise ValueError(
+                f"{where}: stepsize_controller.{name} is not supported by the lane engine "
+                "(leave it None)"
+            )
+    # diffrax's default norm (optimistix's `rms_norm`), read from a default controller.
+    default_norm = diffrax.PIDController(rtol=1.0, atol=1.0).norm
+    if controller.norm is not default_norm:
+        raise ValueError(
+            f"{where}: stepsize_controller.norm must be diffrax's default RMS norm (the "
+            f"lane engine's norm), got {controller.norm!r}"
+        )
+
+
+def lane_solve(solver, stepsize_controller, dt0, *, where: str) -> LaneSolve:
+    """`solver=`, `stepsize_controller=` and `dt0=` of a lane-engine function (`where`,
+    e.g. `"jf.sweep"`), read into a `LaneSolve`. The numbers are returned as given (the
+    caller checks their ranges with its own messages); the types and the combination are
+    checked here, with a `TypeError`/`ValueError` naming the argument."""
+    method = _LANE_METHODS.get(type(solver))
+    if method is None:
+        names = ", ".join(
+            f"{'jf' if c is RK4 else 'diffrax'}.{c.__name__}()" for c in _LANE_METHODS
+        )
+        raise TypeError(f"{where}: solver must be one of {names}, got {solver!r}")
+    if isinstance(stepsize_controller, diffrax.PIDController):
+        if method == "rk4":
+            raise ValueError(
+                f"{where}: jf.RK4() has no error estimate, so a PIDController cannot "
+                "control it: use stepsize_controller=diffrax.ConstantStepSize() and dt0="
+            )
+        if dt0 is not None:
+            raise ValueError(
+                f"{where}: dt0 is only used with stepsize_controller="
+                "diffrax.ConstantStepSize(); the adaptive controller chooses each lane's "
+                "first step itself (leave dt0=None)"
+            )
+        check_pid(stepsize_controller, where)
+        c = stepsize_controller
+        return LaneSolve(
+            method,
+            c.rtol,
+            c.atol,
+            None,
+            _number("stepsize_controller.safety", c.safety),
+            _number("stepsize_controller.factormin", c.factormin),
+            _number("stepsize_controller.factormax", c.factormax),
+        )
+    if isinstance(stepsize_controller, diffrax.ConstantStepSize):
+        if method != "rk4":
+            raise ValueError(
+                f"{where}: the lane engine's fixed-step method is jf.RK4(): "
+                f"{type(solver).__name__} runs with a diffrax.PIDController"
+            )
+        if dt0 is None:
+            raise ValueError(
+                f"{where}: dt0 (the fixed step, in s) is required with "
+                "stepsize_controller=diffrax.ConstantStepSize()"
+            )
+        return LaneSolve(method, None, None, dt0)
+    raise TypeError(
+        f"{where}: stepsize_controller must be a diffrax.PIDController or "
+        f"diffrax.ConstantStepSize, got {stepsize_controller!r}"
+    )
+
+
+def require_default_controller(solve: LaneSolve, where: str) -> None:
+    """Refuse controller factors other than `SAFETY`, `FACTORMIN`, `FACTORMAX` until the
+    lane engines take them as runtime values (a `ValueError` naming the field)."""
+    for name, default in (
+        ("safety", SAFETY),
+        ("factormin", FACTORMIN),
+        ("factormax", FACTORMAX),
+    ):
+        value = getattr(solve, name)
+        if value != default:
+            raise ValueError(
+                f"{where}: stepsize_controller.{name} = {value:g} is not supported yet: the "
+                f"lane engines use {name} = {default:g} (leave it at diffrax's default)"
+            )
+
+
+# -- Deprecation of the old keywords --------------------------------------------------
+
+_PACKAGE = os.path.dirname(os.path.abspath(__file__)) + os.sep
+# Packages whose frames wrap jaxfish's functions (type checking, equinox's jit).
+_WRAPPERS = ("jaxtyping", "beartype", "equinox", "typeguard")
+
+
+def deprecated(
+    where: str, old: str, new: str, *, stacklevel: int = 3, attribute: bool = False
+) -> None:
+    """The `DeprecationWarning` of an old keyword `old` of `where` (or, `attribute=True`,
+    of its attribute `old`), naming `new`."""
+    spelling = f"{where}.{old}" if attribute else f"{where}({old}=...)"
+    del stacklevel  # found below instead
+    # The warning points at the caller's line: the first frame outside the package and
+    # its type-checking wrappers (the jaxtyping hook of the tests adds frames, so a fixed
+    # `stacklevel` would point into jaxfish).
+    level, frame = 1, sys._getframe(0)
+    while frame is not None and (
+        frame.f_code.co_filename.startswith((_PACKAGE, "<"))
+        or frame.f_globals.get("__name__", "").partition(".")[0] in _WRAPPERS
+    ):
+        frame, level = frame.f_back, level + 1
+    warnings.warn(
+        f"{spelling} is deprecated and will be removed in the next release: use {new}",
+        DeprecationWarning,
+        stacklevel=level,
+    )
+
+
+def refuse_unknown(where: str, kwargs: dict, known: tuple[str, ...]) -> None:
+    """Python's own `TypeError` for a keyword that is neither new nor an old spelling."""
+    unknown = sorted(set(kwargs) - set(known))
+    if unknown:
+        raise TypeError(f"{where}() got an unexpected keyword argument {unknown[0]!r}")
+
+
+def refuse_both(where: str, old: str, new: str) -> None:
+    raise TypeError(f"{where}: pass {new} or the deprecated {old}, not both")
+
+
+# -- Option modules -------------------------------------------------------------------
+
+
+class MetricSettings(eqx.Module):
+    """What a sweep measures on each trajectory (`jf.sweep(..., metrics=...)`).
+
+    **Arguments:**
+
+    - `band`: relative half-width (in (0, 1)) of the band of `convergence_time`: the
+      estimate `omega_hat` is converged while `|omega_hat - w0| <= band * w0`.
+    - `window_fraction` (in (0, 1]): the steady-state window is the whole stimulus
+      periods within this last fraction of `[0, t1]`.
+    - `divergence_bound` (> 0): a trajectory whose state exceeds `divergence_bound` times
+      its scale after an accepted step is stopped there with status `DIVERGED` (the scale
+      is described in `jf.sweep`).
+    """
+
+    band: float = BAND
+    window_fraction: float = WINDOW_FRACTION
+    divergence_bound: float = DIVERGENCE_BOUND
+
+    def __check_init__(self):
+        band = _number("band", self.band)
+        if not 0 < band < 1:
+            raise ValueError(f"band must be in (0, 1) (relative to the frequency), got {band}")
+        fraction = _number("window_fraction", self.window_fraction)
+        if not 0 < fraction <= 1:
+            raise ValueError(f"window_fraction must be in (0, 1], got {fraction}")
+        bound = _number("divergence_bound", self.divergence_bound)
+        if bound <= 0:
+            raise ValueError(f"divergence_bound must be > 0, got {bound}")
+
+
+def _check_count(name: str, value: Any, least: int, most: int | None = None) -> None:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an int, got {value!r}")
+    if value < least or (most is not None and value > most):
+        bound = f">= {least}" if most is None else f"in [{least}, {most}]"
+        raise ValueError(f"{name} must be {bound}, got {value}")
+
+
+def _device_tuple(devices: Any) -> Any:
+    # A list of devices is kept as a tuple (hashable, as static configuration must be);
+    # anything else as it is, for `check_devices` to name.
+    return tuple(devices) if isinstance(devices, list) else devices
+
+
+class RunSettings(eqx.Module):
+    """How a batched computation runs (`jf.sweep`, `jf.monte_carlo_stability`,
+    `jf.worst_case_search`: `run=...`); none of it changes a result beyond rounding.
+
+    **Arguments:**
+
+    - `chunk_size`: trajectories per compiled call (bounds memory); `None`: the
+      function's default (`jf.sweep`: 4096 with the native engine, 256 per device with
+      `"xla"`).
+    - `devices`: a non-empty sequence of distinct JAX devices to shard the chunks over;
+      `None`: `jax.devices()`.
+    - `dtype`: `jnp.float64` (default) or `jnp.float32` (XLA engine only).
+    - `engine`: `"auto"` (default), `"xla"` or `"native"` (see `jf.sweep`).
+    - `progress`: a progress bar on stderr.
+    - `sort`: group trajectories of similar step counts into the same chunk.
+    - `max_steps`: each trajectory's step attempts (>= 1); `None`: the function's default
+      (`jf.sweep`: 200000).
+    """
+
+    chunk_size: int | None = eqx.field(static=True, default=None)
+    devices: tuple | None = eqx.field(static=True, default=None, converter=_device_tuple)
+    dtype: Any = eqx.field(static=True, default=np.float64)
+    engine: str = eqx.field(static=True, default="auto")
+    progress: bool = eqx.field(static=True, default=True)
+    sort: bool = eqx.field(static=True, default=True)
+    max_steps: int | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        from ._sweep.runge_kutta import MAX_STEPS_LIMIT
+        from ._validation import check_devices
+
+        if self.chunk_size is not None:
+            _check_count("chunk_size", self.chunk_size, 1)
+        if self.max_steps is not None:
+            _check_count("max_steps", self.max_steps, 1, MAX_STEPS_LIMIT)
+        check_devices(self.devices)
+        try:
+            dt = np.dtype(self.dtype)
+        except TypeError as err:
+            raise TypeError(f"dtype must be a floating dtype, got {self.dtype!r}") from err
+        if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
+            raise TypeError(f"dtype must be float32 or float64, got {dt}")
+        if not isinstance(self.engine, str):
+            raise TypeError(
+                f"engine must be a str ('auto', 'xla' or 'native'), got {self.engine!r}"
+            )
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be 'auto', 'xla' or 'native', got {self.engine!r}")
+        for name in ("progress", "sort"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+
+    def steps(self, default: int) -> int:
+        """`max_steps`, or the calling function's `default` where it is `None`."""
+        return default if self.max_steps is None else int(self.max_steps)
+
+
+def check_module(name: str, value: Any, cls: type) -> Any:
+    """`value` (`None` -> `cls()`) as a `cls`; `TypeError` naming `name` otherwise."""
+    if value is None:
+        return cls()
+    if not isinstance(value, cls):
+        raise TypeError(f"{name} must be a jf.{cls.__name__}, got {value!r}")
+    return value
+
+
+# The old keywords of the Monte Carlo and the search, by the object that replaces them.
+_OLD_TOLERANCES = ("rtol", "atol")
+_RUN_FIELDS = ("chunk_size", "devices", "dtype", "engine", "progress", "sort", "max_steps")
+
+
+def lane_settings(
+    where: str,
+    solver,
+    stepsize_controller,
+    run,
+    old: dict,
+    *,
+    defaults: dict[str, Any],
+) -> dict[str, Any]:
+    """The adaptive lane solve of the Monte Carlo or the search (`where`) and the
+    `RunSettings` fields it uses (the keys of `defaults`, with the function's defaults
+    for those `None` in `run`), from the new spelling or the deprecated keywords `old`
+    (`rtol=`, `atol=` and the old keywords among those fields; each a
+    `DeprecationWarning`). Returns `method`, `rtol`, `atol` and the fields, the values
+    as given (the caller checks them, with its own messages). A field of `run` the
+    function does not use, set to other than its default, is a `ValueError`."""
+    uses = tuple(defaults)
+    refuse_unknown(where, old, _OLD_TOLERANCES + uses)
+    out: dict[str, Any] = {}
+    tolerances = [k for k in _OLD_TOLERANCES if k in old]
+    if tolerances:
+        if stepsize_controller is not None:
+            refuse_both(where, "/".join(tolerances), "stepsize_controller=")
+        for k in tolerances:
+            deprecated(
+                where, k, "stepsize_controller=diffrax.PIDController(rtol=, atol=)", stacklevel=4
+            )
+    if stepsize_controller is None:
+        stepsize_controller = diffrax.PIDController(
+            rtol=old.get("rtol", STABILITY_RTOL), atol=old.get("atol", STABILITY_ATOL)
+        )
+    solver = STABILITY_SOLVER() if solver is None else solver
+    if isinstance(solver, RK4) or isinstance(stepsize_controller, diffrax.ConstantStepSize):
+        raise ValueError(
+            f"{where}: the lane solve is adaptive (its rates are fitted down to 1e-10): pass "
+            "an adaptive solver (diffrax.Dopri8(), Tsit5(), Dopri5()) and a "
+            "diffrax.PIDController"
+        )
+    solve = lane_solve(solver, stepsize_controller, None, where=where)
+    require_default_controller(solve, where)
+    out.update(method=solve.method, rtol=solve.rtol, atol=solve.atol)
+    fields = [k for k in uses if k in old]
+    if fields and run is not None:
+        refuse_both(where, "/".join(fields), "run=jf.RunSettings(...)")
+    for k in fields:
+        deprecated(where, k, f"run=jf.RunSettings({k}=...)", stacklevel=4)
+    if fields:
+        out.update({k: old.get(k, defaults[k]) for k in uses})
+        return out
+    run = check_module("run", run, RunSettings)
+    unset = RunSettings()
+    for k in _RUN_FIELDS:
+        if k not in uses and getattr(run, k) != getattr(unset, k):
+            raise ValueError(f"{where}: run.{k} is not used here (leave it at its default)")
+    for k in uses:
+        value = getattr(run, k)
+        out[k] = defaults[k] if value is None else value
+    return out
+
+
+class OptimizerSettings(eqx.Module):
+    """The optimiser of the gradient fits (`jf.fit_open_loop`, `jf.fit_imp`,
+    `jf.fit_time_domain`: `optimizer=...`): Adam, then Levenberg-Marquardt. A field left
+    `None` takes the fitting function's own default (its docstring says which).
+
+    **Arguments:**
+
+    - `steps`: Adam steps (an int >= 0).
+    - `polish_steps`: Levenberg-Marquardt steps after Adam (an int >= 0).
+    - `learning_rate`: Adam's step size (> 0).
+    - `gtol`: gradient tolerance of the convergence test (> 0).
+    """
+
+    steps: int | None = eqx.field(static=True, default=None)
+    polish_steps: int | None = eqx.field(static=True, default=None)
+    learning_rate: float | None = None
+    gtol: float | None = None
+
+    def __check_init__(self):
+        for name in ("steps", "polish_steps"):
+            if getattr(self, name) is not None:
+                _check_count(name, getattr(self, name), 0)
+        for name in ("learning_rate", "gtol"):
+            value = getattr(self, name)
+            if value is not None and _number(name, value) <= 0:
+                raise ValueError(f"{name} must be > 0, got {value}")
+
+
+def optimizer_settings(where: str, optimizer, old: dict, **defaults) -> tuple:
+    """`steps`, `polish_steps`, `learning_rate`, `gtol` of a fitting function `where`:
+    from `optimizer` (a `OptimizerSettings`, its `None` fields the function's `defaults`)
+    or from the deprecated keywords `old` (each a `DeprecationWarning`). The values are
+    returned as given: the function checks them with its own messages, as before."""
+    fields = tuple(defaults)
+    given = [k for k in fields if k in old]
+    if given and optimizer is not None:
+        refuse_both(where, "/".join(given), "optimizer=jf.OptimizerSettings(...)")
+    for k in given:
+        deprecated(where, k, f"optimizer=jf.OptimizerSettings({k}=...)", stacklevel=4)
+    if given:
+        return tuple(old.pop(k, defaults[k]) for k in fields)
+    optimizer = check_module("optimizer", optimizer, OptimizerSettings)
+    return tuple(
+        defaults[k] if getattr(optimizer, k) is None else getattr(optimizer, k) for k in fields
+    )
+
+
+def renamed(where: str, kwargs: dict, old: str, new: str, value: Any, default: Any) -> Any:
+    """The value of a renamed keyword: `kwargs[old]` (popped, with a `DeprecationWarning`
+    naming `new`) if given, else `value`; both given is a `TypeError`."""
+    if old not in kwargs:
+        return value
+    if value is not default and value != default:
+        refuse_both(where, old, f"{new}=")
+    deprecated(where, old, f"{new}=", stacklevel=4)
+    return kwargs.pop(old)
