@@ -26,6 +26,8 @@ import diffrax
 import equinox as eqx
 import numpy as np
 
+from ._sweep.runge_kutta import STEP
+
 # -- Defaults (the one place they are written) ----------------------------------------
 # The sweep's default solver and tolerances (`atol` relative to each state's scale, see
 # docs/conventions.md). The default method may change after measurement (issue 23):
@@ -49,10 +51,11 @@ STABILITY_MAX_STEPS = 400_000
 # neighbours: a smaller budget than the Monte Carlo's).
 SEARCH_MAX_STEPS = 100_000
 # The lane engines' I-controller: `h_next = h * clip(SAFETY * err^(-1/order),
-# FACTORMIN, FACTORMAX)`, diffrax's `PIDController` defaults.
-SAFETY = 0.9
-FACTORMIN = 0.2
-FACTORMAX = 10.0
+# FACTORMIN, FACTORMAX)`, diffrax's `PIDController` defaults; the step control's
+# constants live with it (`runge_kutta.STEP`, which the C kernel is generated from).
+SAFETY = STEP.safety
+FACTORMIN = STEP.factormin
+FACTORMAX = STEP.factormax
 # What a sweep measures.
 BAND = 0.02
 WINDOW_FRACTION = 0.5
@@ -223,8 +226,9 @@ def lane_solve(solver, stepsize_controller, dt0, *, where: str) -> LaneSolve:
 
 
 def require_default_controller(solve: LaneSolve, where: str) -> None:
-    """Refuse controller factors other than `SAFETY`, `FACTORMIN`, `FACTORMAX` until the
-    lane engines take them as runtime values (a `ValueError` naming the field)."""
+    """Refuse controller factors other than `SAFETY`, `FACTORMIN`, `FACTORMAX` where the
+    lane solve does not take them as run-time values (the Monte Carlo's and the search's
+    sampled solve; a `ValueError` naming the field)."""
     for name, default in (
         ("safety", SAFETY),
         ("factormin", FACTORMIN),

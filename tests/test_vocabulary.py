@@ -113,9 +113,9 @@ def test_unsupported_solver_is_named(solver):
             diffrax.PIDController(rtol=1e-7, atol=1e-7, norm=lambda x: jax.numpy.max(x)),
             "norm",
         ),
-        (diffrax.PIDController(rtol=1e-7, atol=1e-7, safety=0.8), "safety"),
-        (diffrax.PIDController(rtol=1e-7, atol=1e-7, factormin=0.1), "factormin"),
-        (diffrax.PIDController(rtol=1e-7, atol=1e-7, factormax=5.0), "factormax"),
+        (diffrax.PIDController(rtol=1e-7, atol=1e-7, safety=1.5), "safety"),
+        (diffrax.PIDController(rtol=1e-7, atol=1e-7, factormin=1.2), "factormin"),
+        (diffrax.PIDController(rtol=1e-7, atol=1e-7, factormax=0.5), "factormax"),
     ],
 )
 def test_pid_controller_fields_are_checked(controller, field):
@@ -124,6 +124,30 @@ def test_pid_controller_fields_are_checked(controller, field):
         kw = dict(t1=5.0) if f is jf.sweep else dict(key=jax.random.key(0))
         with pytest.raises(ValueError, match=f"stepsize_controller.{field}"):
             f(*args, stepsize_controller=controller, **kw)
+
+
+@pytest.mark.parametrize("field, value", [("safety", 0.7), ("factormin", 0.9), ("factormax", 1.2)])
+def test_pid_controller_factors_reach_both_engines(field, value):
+    """`safety`, `factormin`, `factormax` are the lane engines' run-time values: another
+    value changes the steps, alike on both engines (the same statuses, step counts
+    within a few, gains to the tolerance); the Monte Carlo's sampled solve refuses them."""
+    stim = jf.Sine(FREQS)
+    ctrl = diffrax.PIDController(rtol=1e-7, atol=1e-7, **{field: value})
+    runs = {
+        e: jf.sweep(MODEL, IDENT, stim, t1=10.0, stepsize_controller=ctrl,
+                    run=jf.RunSettings(progress=False, engine=e))
+        for e in ("native", "xla")
+    }  # fmt: skip
+    default = jf.sweep(MODEL, IDENT, stim, t1=10.0, run=QUIET)
+    assert runs["native"].engine == "native"
+    steps = {e: np.asarray(r.num_steps) + np.asarray(r.num_rejected) for e, r in runs.items()}
+    assert not np.array_equal(steps["xla"], np.asarray(default.num_steps) + default.num_rejected)
+    np.testing.assert_array_equal(runs["native"].status, runs["xla"].status)
+    assert np.all(np.abs(steps["native"] - steps["xla"]) <= 3)
+    np.testing.assert_allclose(runs["native"].gain, runs["xla"].gain, rtol=1e-5)
+    np.testing.assert_allclose(runs["xla"].gain, default.gain, rtol=1e-5)
+    with pytest.raises(ValueError, match=f"stepsize_controller.{field}"):
+        jf.monte_carlo_stability(4, key=jax.random.key(0), stepsize_controller=ctrl)
 
 
 def test_other_controllers_and_mixed_spellings_are_refused():

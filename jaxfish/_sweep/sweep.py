@@ -35,7 +35,6 @@ from .._options import (
     lane_solve,
     refuse_both,
     refuse_unknown,
-    require_default_controller,
 )
 from .._simulate import _check_types, check_r_hat0, convergence_unknown, resolve_theta0
 from .._system import check_composition, ideal_omegas
@@ -431,7 +430,7 @@ def _settings(where, solver, stepsize_controller, dt0, metrics, run, old: dict) 
                 else diffrax.PIDController(rtol=SWEEP_RTOL, atol=SWEEP_ATOL)
             )
         solve = lane_solve(solver, stepsize_controller, dt0, where=where)
-        require_default_controller(solve, where)
+        _check_controller(solve)
         kw.update(
             method=solve.method,
             # A fixed step has no tolerances: the defaults keep the settings (and a
@@ -463,6 +462,16 @@ def _settings(where, solver, stepsize_controller, dt0, metrics, run, old: dict) 
         kw.update(values)
     kw["max_steps"] = SWEEP_MAX_STEPS if kw["max_steps"] is None else kw["max_steps"]
     return kw
+
+
+def _check_controller(solve) -> None:
+    """The ranges of the I-controller's factors in which it controls anything."""
+    if not 0 < solve.safety <= 1:
+        raise ValueError(f"stepsize_controller.safety must be in (0, 1], got {solve.safety}")
+    if not 0 < solve.factormin < 1:
+        raise ValueError(f"stepsize_controller.factormin must be in (0, 1), got {solve.factormin}")
+    if not solve.factormax > 1:
+        raise ValueError(f"stepsize_controller.factormax must be > 1, got {solve.factormax}")
 
 
 def _METHOD_OF_DEFAULT() -> str:
@@ -543,8 +552,9 @@ def sweep(
       identifier's `tolerance_scales` for its states, e.g. `w0^2` for `theta_hat`, `A^2`
       for the window's quadratures; see `docs/conventions.md`). Only its I-controller
       part is implemented (`pcoeff = dcoeff = 0`, `icoeff = 1`, no `dtmin`/`dtmax`,
-      diffrax's RMS norm; anything else is a `ValueError`), and `safety`, `factormin`,
-      `factormax` must be diffrax's defaults for now. For `jf.RK4()`:
+      diffrax's RMS norm; anything else is a `ValueError`); its `safety` (in (0, 1]),
+      `factormin` (in (0, 1)) and `factormax` (> 1) are the controller's, run-time
+      values of both engines (changing them reuses the compiled sweep). For `jf.RK4()`:
       `diffrax.ConstantStepSize()` (its default) with `dt0`.
     - `dt0`: the fixed step of `jf.RK4()` (s, in (0, t1); required there, an error with a
       `PIDController`); a `dt0` whose step-doubling error estimate on the hardest lanes
@@ -735,9 +745,6 @@ def _sweep(
 ) -> SweepResult | pathlib.Path:
     """`jf.sweep` and `jf.sweep_to_parquet` with every setting read out of the option
     objects (or taken from the deprecated keywords): one implementation of both."""
-    # The engines run the controller factors SAFETY, FACTORMIN, FACTORMAX (others are
-    # refused by `require_default_controller`) until `SweepSettings` holds them.
-    del safety, factormin, factormax
     _check_types(model, identifier, stimulus)
     t1, rtol, atol, dt, max_steps, band, window_fraction, divergence_bound = _check_options(
         t1, rtol, atol, dt, method, max_steps, chunk_size, band, window_fraction, divergence_bound
@@ -794,6 +801,10 @@ def _sweep(
         divergence_bound=jnp.asarray(divergence_bound, dtype),
         method=method,
         max_steps=max_steps,
+        # The controller's factors are run-time values of both engines (one program).
+        safety=jnp.asarray(safety, dtype),
+        factormin=jnp.asarray(factormin, dtype),
+        factormax=jnp.asarray(factormax, dtype),
         engine="xla",
     )
     lanes = (model, identifier, stimulus, theta0, r_hat0)
