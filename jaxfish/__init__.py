@@ -91,6 +91,7 @@ if TYPE_CHECKING:
     from ._normalized import NormalizedIdentifier as NormalizedIdentifier
     from ._options import (
         RK4 as RK4,
+        DecaySettings as DecaySettings,
         MetricSettings as MetricSettings,
         OptimizerSettings as OptimizerSettings,
         RunSettings as RunSettings,

@@ -16,11 +16,12 @@ spelling (`deprecated`), and give bitwise the same results.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import warnings
 from collections.abc import Callable
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import diffrax
 import equinox as eqx
@@ -56,6 +57,10 @@ SEARCH_MAX_STEPS = 100_000
 SAFETY = STEP.safety
 FACTORMIN = STEP.factormin
 FACTORMAX = STEP.factormax
+# How the Monte Carlo and the search measure a sample's decay rates.
+DECAY = dict(
+    sample_hz=20.0, floor=1e-10, start_fraction=1e-2, threshold=0.9, extend=4.0, extensions=2
+)
 # What a sweep measures.
 BAND = 0.02
 WINDOW_FRACTION = 0.5
@@ -65,6 +70,8 @@ ENGINES = ("auto", "xla", "native")
 OPEN_LOOP_OPTIMIZER = dict(steps=200, polish_steps=30, learning_rate=0.05, gtol=1e-6)
 IMP_OPTIMIZER = dict(steps=200, polish_steps=60, learning_rate=0.05, gtol=1e-6)
 TIME_DOMAIN_OPTIMIZER = dict(steps=40, polish_steps=20, learning_rate=0.05, gtol=1e-6)
+# The worst-case search's Adam (no early stop by default).
+SEARCH_OPTIMIZER = dict(steps=30, learning_rate=0.2, patience=None, min_improvement=1e-3)
 
 
 class RK4(diffrax.AbstractERK):
@@ -78,7 +85,8 @@ class RK4(diffrax.AbstractERK):
     **Arguments:** None
     """
 
-    tableau: ClassVar[diffrax.ButcherTableau] = diffrax.ButcherTableau(
+    # As diffrax's own tableaus (e.g. `diffrax.Tsit5.tableau`) are declared.
+    tableau: ClassVar[diffrax.ButcherTableau] = diffrax.ButcherTableau(  # pyright: ignore[reportIncompatibleVariableOverride]
         c=np.array([0.5, 0.5, 1.0]),
         b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
         b_error=np.zeros(4),
@@ -244,6 +252,7 @@ def require_default_controller(solve: LaneSolve, where: str) -> None:
 
 # -- Deprecation of the old keywords --------------------------------------------------
 
+_M = TypeVar("_M")
 _PACKAGE = os.path.dirname(os.path.abspath(__file__)) + os.sep
 # Packages whose frames wrap jaxfish's functions (type checking, equinox's jit).
 _WRAPPERS = ("jaxtyping", "beartype", "equinox", "typeguard")
@@ -286,6 +295,27 @@ def refuse_both(where: str, old: str, new: str) -> None:
 # -- Option modules -------------------------------------------------------------------
 
 
+# A number of an option module: a float64 NumPy scalar array once checked (a pytree leaf
+# that keeps its value whatever JAX's precision mode when the module is made).
+Real = Any
+
+
+def _as_array(value: Any) -> Any:
+    # Real numbers become float64 arrays; anything else is kept for `__check_init__` to
+    # name (a TypeError, not numpy's own error from the conversion).
+    if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
+        return value
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return np.asarray(value, np.float64)
+    return value
+
+
+def plain(value: Any) -> Any:
+    """An option module's number as the Python float it was given as (other values as
+    they are)."""
+    return value.item() if isinstance(value, np.ndarray) and value.ndim == 0 else value
+
+
 class MetricSettings(eqx.Module):
     """What a sweep measures on each trajectory (`jf.sweep(..., metrics=...)`).
 
@@ -300,9 +330,9 @@ class MetricSettings(eqx.Module):
       is described in `jf.sweep`).
     """
 
-    band: float = BAND
-    window_fraction: float = WINDOW_FRACTION
-    divergence_bound: float = DIVERGENCE_BOUND
+    band: Real = eqx.field(default=BAND, converter=_as_array)
+    window_fraction: Real = eqx.field(default=WINDOW_FRACTION, converter=_as_array)
+    divergence_bound: Real = eqx.field(default=DIVERGENCE_BOUND, converter=_as_array)
 
     def __check_init__(self):
         band = _number("band", self.band)
@@ -387,7 +417,7 @@ class RunSettings(eqx.Module):
         return default if self.max_steps is None else int(self.max_steps)
 
 
-def check_module(name: str, value: Any, cls: type) -> Any:
+def check_module(name: str, value: Any, cls: type[_M]) -> _M:
     """`value` (`None` -> `cls()`) as a `cls`; `TypeError` naming `name` otherwise."""
     if value is None:
         return cls()
@@ -472,18 +502,27 @@ class OptimizerSettings(eqx.Module):
     - `polish_steps`: Levenberg-Marquardt steps after Adam (an int >= 0).
     - `learning_rate`: Adam's step size (> 0).
     - `gtol`: gradient tolerance of the convergence test (> 0).
+    - `patience`, `min_improvement` (`jf.worst_case_search`'s Adam only): stop early once
+      no start has lowered its best surrogate by more than the fraction
+      `min_improvement` (> 0) for `patience` (an int >= 1) steps in a row.
+
+    A field the function does not use must stay `None` (a `ValueError` otherwise).
     """
 
     steps: int | None = eqx.field(static=True, default=None)
     polish_steps: int | None = eqx.field(static=True, default=None)
-    learning_rate: float | None = None
-    gtol: float | None = None
+    learning_rate: Real | None = eqx.field(default=None, converter=_as_array)
+    gtol: Real | None = eqx.field(default=None, converter=_as_array)
+    patience: int | None = eqx.field(static=True, default=None)
+    min_improvement: Real | None = eqx.field(default=None, converter=_as_array)
 
     def __check_init__(self):
         for name in ("steps", "polish_steps"):
             if getattr(self, name) is not None:
                 _check_count(name, getattr(self, name), 0)
-        for name in ("learning_rate", "gtol"):
+        if self.patience is not None:
+            _check_count("patience", self.patience, 1)
+        for name in ("learning_rate", "gtol", "min_improvement"):
             value = getattr(self, name)
             if value is not None and _number(name, value) <= 0:
                 raise ValueError(f"{name} must be > 0, got {value}")
@@ -503,8 +542,12 @@ def optimizer_settings(where: str, optimizer, old: dict, **defaults) -> tuple:
     if given:
         return tuple(old.pop(k, defaults[k]) for k in fields)
     optimizer = check_module("optimizer", optimizer, OptimizerSettings)
+    for f in dataclasses.fields(OptimizerSettings):
+        if f.name not in fields and getattr(optimizer, f.name) is not None:
+            raise ValueError(f"{where}: optimizer.{f.name} is not used here (leave it None)")
     return tuple(
-        defaults[k] if getattr(optimizer, k) is None else getattr(optimizer, k) for k in fields
+        defaults[k] if getattr(optimizer, k) is None else plain(getattr(optimizer, k))
+        for k in fields
     )
 
 
@@ -517,3 +560,60 @@ def renamed(where: str, kwargs: dict, old: str, new: str, value: Any, default: A
         refuse_both(where, old, f"{new}=")
     deprecated(where, old, f"{new}=", stacklevel=4)
     return kwargs.pop(old)
+
+
+class DecaySettings(eqx.Module):
+    """How `jf.monte_carlo_stability` and `jf.worst_case_search` measure a sample's decay
+    rates (`decay=...`).
+
+    **Arguments:**
+
+    - `sample_hz` (> 0): the solve's samples per second, each landed on by a step.
+    - `floor`, `start_fraction` (in (0, 1)): the fit-window rule of `fit_decay_rate` (the
+      identifier error's floor is scaled by `1 + w0^2`).
+    - `threshold` (> 0): a sample meets Prop. 2 if its `|l|` rate >= `threshold min(lambda,
+      nu)`.
+    - `extend` (>= 1), `extensions` (an int >= 0): samples whose windows are cut short
+      at `t1` are simulated again over `extend * t1`, up to `extensions` times.
+
+    The search measures with `sample_hz` and `floor` (its check as the Monte Carlo
+    does); its other fields must stay at their defaults there.
+    """
+
+    sample_hz: Real = eqx.field(default=DECAY["sample_hz"], converter=_as_array)
+    floor: Real = eqx.field(default=DECAY["floor"], converter=_as_array)
+    start_fraction: Real = eqx.field(default=DECAY["start_fraction"], converter=_as_array)
+    threshold: Real = eqx.field(default=DECAY["threshold"], converter=_as_array)
+    extend: Real = eqx.field(default=DECAY["extend"], converter=_as_array)
+    extensions: int = eqx.field(static=True, default=DECAY["extensions"])
+
+    def __check_init__(self):
+        for name in ("sample_hz", "floor", "threshold"):
+            if _number(name, getattr(self, name)) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < _number("start_fraction", self.start_fraction) < 1:
+            raise ValueError(f"start_fraction must be in (0, 1), got {self.start_fraction}")
+        if _number("extend", self.extend) < 1:
+            raise ValueError(f"extend must be >= 1, got {self.extend}")
+        _check_count("extensions", self.extensions, 0)
+
+
+def decay_settings(where: str, decay, old: dict, uses: tuple[str, ...]) -> dict[str, Any]:
+    """The `DecaySettings` fields `uses` of `where` as Python numbers: from `decay` or
+    from the deprecated keywords in `old` (popped, each a `DeprecationWarning`). A field
+    the function does not use, set to other than its default, is a `ValueError`."""
+    given = [k for k in DECAY if k in old]
+    if given and decay is not None:
+        refuse_both(where, "/".join(given), "decay=jf.DecaySettings(...)")
+    for k in given:
+        deprecated(where, k, f"decay=jf.DecaySettings({k}=...)")
+    if given:
+        values = {k: old.pop(k, DECAY[k]) for k in DECAY}
+    else:
+        decay = check_module("decay", decay, DecaySettings)
+        values = {k: getattr(decay, k) for k in DECAY}
+        values = {k: plain(v) for k, v in values.items()}
+    for k in DECAY:
+        if k not in uses and values[k] != DECAY[k]:
+            raise ValueError(f"{where}: decay.{k} is not used here (leave it at its default)")
+    return {k: values[k] for k in uses}

@@ -4,6 +4,7 @@ meaning of `convergence_time`, and the deprecated keywords (each warns, naming i
 replacement, and gives bitwise the same results)."""
 
 import warnings
+from typing import Any
 
 import diffrax
 import jax
@@ -120,8 +121,8 @@ def test_unsupported_solver_is_named(solver):
 )
 def test_pid_controller_fields_are_checked(controller, field):
     for f in (jf.sweep, jf.monte_carlo_stability):
-        args = (MODEL, IDENT, jf.Sine(0.5)) if f is jf.sweep else (4,)
-        kw = dict(t1=5.0) if f is jf.sweep else dict(key=jax.random.key(0))
+        args: tuple[Any, ...] = (MODEL, IDENT, jf.Sine(0.5)) if f is jf.sweep else (4,)
+        kw: dict[str, Any] = dict(t1=5.0) if f is jf.sweep else dict(key=jax.random.key(0))
         with pytest.raises(ValueError, match=f"stepsize_controller.{field}"):
             f(*args, stepsize_controller=controller, **kw)
 
@@ -226,11 +227,11 @@ def test_metrics_and_run_settings_equal_the_old_keywords():
 
 def test_sweep_to_parquet_writes_what_sweep_returns(tmp_path):
     stim = jf.Sine(FREQS)
-    kw = dict(t1=8.0, run=jf.RunSettings(progress=False, chunk_size=2))
+    kw: dict[str, Any] = dict(t1=8.0, run=jf.RunSettings(progress=False, chunk_size=2))
     res = jf.sweep(MODEL, IDENT, stim, **kw)
     path = jf.sweep_to_parquet(tmp_path / "store", MODEL, IDENT, stim, **kw)
     assert path == tmp_path / "store"
-    disk = pd.read_parquet(path).sort_values("index", ignore_index=True)
+    disk: Any = pd.read_parquet(path).sort_values("index", ignore_index=True)
     mem = res.to_dataframe()
     pd.testing.assert_frame_equal(disk[mem.columns], mem, check_dtype=False, check_exact=True)
     # the deprecated collect=False: the same store, a DeprecationWarning
@@ -238,7 +239,7 @@ def test_sweep_to_parquet_writes_what_sweep_returns(tmp_path):
         "collect=", jf.sweep, MODEL, IDENT, stim, t1=8.0, out=tmp_path / "old", collect=False,
         progress=False, chunk_size=2,
     )  # fmt: skip
-    old = pd.read_parquet(again).sort_values("index", ignore_index=True)
+    old: Any = pd.read_parquet(again).sort_values("index", ignore_index=True)
     pd.testing.assert_frame_equal(old[mem.columns], mem, check_dtype=False, check_exact=True)
     with pytest.raises(TypeError, match="out"):
         jf.sweep_to_parquet(None, MODEL, IDENT, stim, **kw)  # type: ignore[arg-type]
@@ -298,7 +299,7 @@ def test_simulate_old_tolerances_warn_and_match():
 
 
 def test_monte_carlo_old_keywords_warn_and_match():
-    kw = dict(key=jax.random.key(5), t1=20.0)
+    kw: dict[str, Any] = dict(key=jax.random.key(5), t1=20.0)
     new = jf.monte_carlo_stability(
         4,
         **kw,
@@ -329,7 +330,8 @@ def test_renamed_names_warn_and_match():
     with pytest.raises(TypeError, match="not both"):
         jf.fit_open_loop(jf.LIMBS_FREQ_HZ, _open_loop_data(), steps=4,
                          optimizer=jf.OptimizerSettings())  # fmt: skip
-    rec = jf.LimbsRecord("f", 1.0, *(np.zeros(12),) * 4, np.zeros((1, 50)), np.zeros((1, 50)))
+    z, trials = np.zeros(12), np.zeros((1, 50))
+    rec = jf.LimbsRecord("f", 1.0, z, z + 0j, z, z, trials, trials)
     assert _deprecated("sample_hz", getattr, rec, "sample_rate_hz") == rec.sample_hz == 25.0
     with pytest.raises(DeprecationWarning, match="starts="):
         with warnings.catch_warnings():
@@ -366,6 +368,6 @@ def test_public_functions_take_at_most_ten_parameters():
         "sweep": 11,
         "sweep_to_parquet": 12,
         "simulate": 15,
-        "monte_carlo_stability": 16,
-        "worst_case_search": 20,
+        "monte_carlo_stability": 11,
+        "worst_case_search": 16,
     }

@@ -153,7 +153,7 @@ def _search_section(args, res, bar) -> dict:
     """Two searches: the slowest |l| decay in the box from random starts, and the thinnest
     Prop. 2 margin (ratio) refined from the Monte Carlo's lowest-ratio samples. Each search
     is its own sub-phase: a failure in one is reported and the other still runs."""
-    from .._options import RunSettings
+    from .._options import OptimizerSettings, RunSettings
     from .._stability.worst_case import worst_case_search
     from .stability_reports import search_report
 
@@ -183,8 +183,9 @@ def _search_section(args, res, bar) -> dict:
         def run(kwargs=kwargs):
             found = worst_case_search(
                 key=jax.random.key(args.seed + 1),
-                steps=args.search_steps,
-                patience=args.search_patience or None,
+                optimizer=OptimizerSettings(
+                    steps=args.search_steps, patience=args.search_patience or None
+                ),
                 t1=args.t1,
                 callback=progress,
                 run=RunSettings(chunk_size=args.chunk_size),  # the Monte Carlo's compiled solve
@@ -214,7 +215,12 @@ def _search_settings(search, **given) -> dict:
     # The solve's and the measurement's defaults live in the options module (the search
     # takes them as `stepsize_controller=`, `run=`, `metrics=`).
     option = dict(
-        rtol=o.STABILITY_RTOL, atol=o.STABILITY_ATOL, max_steps=o.SEARCH_MAX_STEPS, band=o.BAND
+        rtol=o.STABILITY_RTOL,
+        atol=o.STABILITY_ATOL,
+        max_steps=o.SEARCH_MAX_STEPS,
+        band=o.BAND,
+        sample_hz=o.DECAY["sample_hz"],
+        floor=o.DECAY["floor"],
     )
     return {k: given.get(k, params[k].default if k in params else option.get(k)) for k in names}
 

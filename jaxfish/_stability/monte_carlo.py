@@ -37,9 +37,12 @@ from .._interfaces import AbstractIdentifier
 from .._limits import check_points
 from .._model import TrackingModel
 from .._options import (
+    DECAY,
     STABILITY_MAX_STEPS,
     STABILITY_SOLVER,
+    DecaySettings,
     RunSettings,
+    decay_settings,
     lane_settings,
     method_of,
 )
@@ -486,15 +489,10 @@ def monte_carlo_stability(
     *,
     key,
     t1: float = 60.0,
-    extend: float = 4.0,
-    extensions: int = 2,
-    sample_hz: float = 20.0,
     solver: diffrax.AbstractSolver | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    decay: DecaySettings | None = None,
     run: RunSettings | None = None,
-    floor: float = 1e-10,
-    start_fraction: float = 1e-2,
-    threshold: float = 0.9,
     out=None,
     model: TrackingModel | None = None,
     identifier: AbstractIdentifier | None = None,
@@ -507,11 +505,7 @@ def monte_carlo_stability(
     - `n`: number of samples.
     - `ranges`: overrides of `DEFAULT_RANGES` (keys and meanings documented there).
     - `key`: a JAX PRNG key, keyword-only and required (results are reproducible from it).
-    - `t1`, `sample_hz`: duration (s) and sampling rate (Hz) of the saved signals.
-    - `extend`, `extensions`: samples without a clean fit window for `nu` or `|l|` within
-      `t1` (slow identifiers) are simulated again over `extend * t1` and measured there,
-      up to `extensions` times (`t1 extend^k`; `extend=1` turns this off). Every sample
-      gets the same rule, whether it passes or not.
+    - `t1`: duration (s) of the saved signals.
     - `solver`, `stepsize_controller`: the lane solve, an adaptive lane-engine solver
       (default `diffrax.Dopri8()`; `diffrax.Tsit5()`, `diffrax.Dopri5()`) and a
       `diffrax.PIDController` (default `rtol=1e-10, atol=1e-12`, tight: the rates are
@@ -523,9 +517,15 @@ def monte_carlo_stability(
       must stay at their defaults. The lane solve needs XLA's CPU multi-output fusion
       (`jf.configure()` turns it on): without it, it runs 100x slower or more, and a
       `RuntimeWarning` says so.
-    - `floor`, `start_fraction`: the fit-window rule of `fit_decay_rate` (the identifier
-      error's floor is scaled by `1 + w0^2`, since `theta ~ -w0^2` carries that error).
-    - `threshold`: a sample meets Prop. 2 if its `|l|` rate >= `threshold min(lambda, nu)`.
+    - `decay`: a `jf.DecaySettings`, the measurement: `sample_hz` (default 20 Hz) of the
+      saved signals; `floor`, `start_fraction`, the fit-window rule of `fit_decay_rate`
+      (the identifier error's floor is scaled by `1 + w0^2`, since `theta ~ -w0^2`
+      carries that error); `threshold`: a sample meets Prop. 2 if its `|l|` rate >=
+      `threshold min(lambda, nu)`; `extend`, `extensions`: samples without a clean fit
+      window for `nu` or `|l|` within `t1` (slow identifiers) are simulated again over
+      `extend * t1` and measured there, up to `extensions` times (`t1 extend^k`;
+      `extend=1` turns this off). Every sample gets the same rule, whether it passes or
+      not.
     - `out`: directory; each finished chunk is written there (Parquet) and a rerun with
       the same arguments resumes without recomputing it.
     - `model`, `identifier`: templates of the sampled systems (default `TrackingModel()`,
@@ -540,15 +540,21 @@ def monte_carlo_stability(
       Floquet rate does not apply (the normalised law, a projection floor).
 
     The keywords `rtol=`, `atol=` (`stepsize_controller=`), `max_steps=`, `chunk_size=`,
-    `progress=`, `devices=` (`run=`) are deprecated (one release, a `DeprecationWarning`,
-    the same results).
+    `progress=`, `devices=` (`run=`), `sample_hz=`, `floor=`, `start_fraction=`,
+    `threshold=`, `extend=`, `extensions=` (`decay=`) are deprecated (one release, a
+    `DeprecationWarning`, the same results).
 
     **Returns:**
 
     A `MonteCarloResult` (per-sample arrays, `.summary()`, `.counterexamples()`).
     """
+    where = "jf.monte_carlo_stability"
+    measure = decay_settings(where, decay, deprecated_keywords, uses=tuple(DECAY))
+    sample_hz, floor = measure["sample_hz"], measure["floor"]
+    start_fraction, threshold = measure["start_fraction"], measure["threshold"]
+    extend, extensions = measure["extend"], measure["extensions"]
     kw = lane_settings(
-        "jf.monte_carlo_stability",
+        where,
         solver,
         stepsize_controller,
         run,
@@ -608,7 +614,7 @@ def monte_carlo_stability(
         *(s[k] for k in sorted(s)),
     ]
 
-    def run(idx, duration, sub, desc):
+    def run_pass(idx, duration, sub, desc):
         sample = functools.partial(sample_modules, model=template[0], identifier=template[1])
         ts = np.linspace(0.0, duration, int(round(sample_hz * duration)) + 1)
         # Every horizon runs the same compiled programs (the same chunk size, `t1`'s
@@ -634,7 +640,7 @@ def monte_carlo_stability(
 
     # Chunks of similar cost: the step count grows about linearly with the frequency.
     order = np.argsort(s["freq_hz"], kind="stable")
-    m = run(order, t1, "rates", "jaxfish monte carlo")
+    m = run_pass(order, t1, "rates", "jaxfish monte carlo")
     m = {k: v[np.argsort(order)] for k, v in m.items()}
     m["t1_used"] = np.full(n, float(t1))
     for k in BASE_KEYS:  # the measurement within t1 itself, before any longer run
@@ -644,7 +650,7 @@ def monte_carlo_stability(
         if not slow.size:
             break
         duration = t1 * extend**p
-        longer = run(
+        longer = run_pass(
             slow, duration, f"rates-{duration:g}s", f"jaxfish monte carlo ({duration:g} s)"
         )
         for k, v in longer.items():

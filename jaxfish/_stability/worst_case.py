@@ -51,15 +51,22 @@ from .._limits import MAX_ITERATIONS, MAX_STARTS
 from .._model import TrackingModel
 from .._options import (
     SEARCH_MAX_STEPS,
+    SEARCH_OPTIMIZER,
     STABILITY_ATOL,
     STABILITY_MAX_STEPS,
     STABILITY_RTOL,
+    DecaySettings,
     MetricSettings,
+    OptimizerSettings,
     RunSettings,
     check_module,
+    decay_settings,
     deprecated,
     lane_settings,
+    optimizer_settings,
+    plain,
     refuse_both,
+    renamed,
 )
 from .._simulate import DEFAULT_THETA0
 from .._stimulus import TWO_PI, Sine
@@ -265,17 +272,13 @@ def worst_case_search(
     ranges: dict | None = None,
     n_starts: int = 4,
     init: list[dict] | None = None,
-    steps: int = 30,
-    learning_rate: float = 0.2,
+    optimizer: OptimizerSettings | None = None,
     t1: float = 60.0,
-    sample_hz: float = 20.0,
     solver: diffrax.AbstractSolver | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    decay: DecaySettings | None = None,
     metrics: MetricSettings | None = None,
     run: RunSettings | None = None,
-    floor: float = 1e-10,
-    patience: int | None = None,
-    min_improvement: float = 1e-3,
     callback=None,
     model: TrackingModel | None = None,
     identifier: AbstractIdentifier | None = None,
@@ -299,9 +302,14 @@ def worst_case_search(
     - `n_starts`: random starts, uniform in the inner 90% of the box; `init`: instead, a
       list of coordinate dicts (e.g. Monte Carlo samples' `row(i)`), whose unsearched
       coordinates are also kept.
-    - `steps`, `learning_rate`: Adam steps and step size (unconstrained coordinates).
-    - `t1`, `sample_hz`, `solver`, `stepsize_controller`, `floor`: the simulation and
-      measurement settings, as in `monte_carlo_stability`; `metrics`: a
+    - `optimizer`: a `jf.OptimizerSettings`: `steps` Adam steps (default 30) of step size
+      `learning_rate` (default 0.2, unconstrained coordinates); `patience`,
+      `min_improvement` (default `None`, 1e-3): stop early once no start has lowered its
+      best surrogate by more than the fraction `min_improvement` for `patience` steps in
+      a row (`None`: always run `steps` steps); `history` then holds the steps run.
+    - `t1`, `solver`, `stepsize_controller`, `decay` (its `sample_hz` and `floor`; the
+      others must stay at their defaults): the simulation and measurement settings, as
+      in `monte_carlo_stability`; `metrics`: a
       `jf.MetricSettings` whose `band` is the band of the `"convergence_time"`
       objective (its other fields are not used here and must stay at their defaults).
     - `run`: a `jf.RunSettings`; its `max_steps` (default 100000), `devices` (default:
@@ -310,9 +318,6 @@ def worst_case_search(
       compiled program), its other fields must stay at their defaults. Each Adam step
       solves every start and its `len(names)` finite-difference neighbours, in chunks of
       `chunk_size`.
-    - `patience`, `min_improvement`: stop early once no start has lowered its best
-      surrogate by more than the fraction `min_improvement` for `patience` steps in a
-      row (`None`: always run `steps` steps). `history` then holds the steps run.
     - `callback`: called as `callback(step, steps, best)` after every Adam step with the
       best surrogate value so far (e.g. to show progress); `None` for none.
     - `model`, `identifier`: templates of the searched systems, as in
@@ -324,14 +329,19 @@ def worst_case_search(
     history, the best point and its `check` (a `PointCheck`).
 
     The keywords `starts=` (`n_starts=`), `rtol=`, `atol=` (`stepsize_controller=`),
-    `band=` (`metrics=`), `max_steps=`, `chunk_size=`, `devices=` (`run=`) are deprecated
+    `band=` (`metrics=`), `max_steps=`, `chunk_size=`, `devices=` (`run=`), `steps=`,
+    `learning_rate=`, `patience=`, `min_improvement=` (`optimizer=`), `sample_hz=`,
+    `floor=` (`decay=`) are deprecated
     (one release, a `DeprecationWarning`, the same results).
     """
     where = "jf.worst_case_search"
     old = dict(deprecated_keywords)
-    if "starts" in old:
-        deprecated(where, "starts", "n_starts=")
-        n_starts = old.pop("starts")
+    n_starts = renamed(where, old, "starts", "n_starts", n_starts, 4)
+    steps, learning_rate, patience, min_improvement = optimizer_settings(
+        where, optimizer, old, **SEARCH_OPTIMIZER
+    )
+    measure = decay_settings(where, decay, old, uses=("sample_hz", "floor"))
+    sample_hz, floor = measure["sample_hz"], measure["floor"]
     if "band" in old:
         if metrics is not None:
             refuse_both(where, "band", "metrics=jf.MetricSettings(band=...)")
@@ -343,7 +353,7 @@ def worst_case_search(
         for k in ("window_fraction", "divergence_bound"):
             if getattr(metrics, k) != getattr(unset, k):
                 raise ValueError(f"{where}: metrics.{k} is not used here (leave it at its default)")
-        band = metrics.band
+        band = plain(metrics.band)
     kw = lane_settings(
         where,
         solver,

@@ -7,7 +7,7 @@ import os
 import pathlib
 import sys
 import warnings
-from typing import Any
+from typing import Any, cast
 
 import diffrax
 import equinox as eqx
@@ -33,6 +33,7 @@ from .._options import (
     check_module,
     deprecated,
     lane_solve,
+    plain,
     refuse_both,
     refuse_unknown,
 )
@@ -458,7 +459,9 @@ def _settings(where, solver, stepsize_controller, dt0, metrics, run, old: dict) 
             values = {k: old.get(k, defaults[k]) for k in group}
         else:
             module = check_module(name, chosen, cls)
-            values = {k: getattr(module, k) for k in group}
+            # The modules hold their numbers as float64 arrays: handed on as the Python
+            # numbers the old keywords were, so both spellings compute alike.
+            values = {k: plain(getattr(module, k)) for k in group}
         kw.update(values)
     kw["max_steps"] = SWEEP_MAX_STEPS if kw["max_steps"] is None else kw["max_steps"]
     return kw
@@ -494,7 +497,7 @@ def sweep(
     metrics: MetricSettings | None = None,
     run: RunSettings | None = None,
     **deprecated_keywords,
-) -> SweepResult | pathlib.Path:  # a Path only for the deprecated collect=False
+):
     """Run a batch of trajectories and reduce each to per-trajectory metrics.
 
     `sweep` is a host-side driver (inputs go through numpy, chunks to disk) around a
@@ -631,10 +634,14 @@ def sweep(
         deprecated(where, "collect", "jf.sweep_to_parquet(out, ...), which returns the path")
     kw = _settings(where, solver, stepsize_controller, dt0, metrics, run, old)
     _bool_option("collect", collect)
-    return _sweep(
+    res = _sweep(
         model, identifier, stimulus, t1=t1, theta0=theta0, r_hat0=r_hat0, out=out,
         collect=collect, **kw,
     )  # fmt: skip
+    # A `SweepResult`, except the `pathlib.Path` of the deprecated `collect=False` (one
+    # release): the signature carries no return annotation, so that the run-time type
+    # check lets that through, and the cast gives type checkers the one real type.
+    return cast(SweepResult, res)
 
 
 def sweep_to_parquet(
@@ -781,7 +788,8 @@ def _sweep(
     n = _batch_size(model, identifier, stimulus, theta0)
     # Refused before any input is copied or result allocated: collected results hold
     # every field (states, metrics, inputs) per trajectory, a stream only its bookkeeping.
-    states = model.loop(identifier.num_frequencies).num_states
+    num_frequencies = identifier.num_frequencies
+    states = model.loop(num_frequencies).num_states
     check_points("sweep", [("N", n)], 8 * (4 * states + 64) if collect else 64)
     resolve_theta0(identifier, theta0, (n,))
     if r_hat0.shape not in ((2,), (n, 2)):
@@ -818,7 +826,7 @@ def _sweep(
     runner = ShardedRunner(settings, devices)
     # The native kernel refills its SIMD lanes within a chunk: larger chunks, less JAX per lane.
     chunk = chunk_size or (4096 if settings.engine == "native" else 256 * runner.num_devices)
-    slowest = _slowest_period(stimulus, identifier.num_frequencies, traced)
+    slowest = _slowest_period(stimulus, num_frequencies, traced)
     if traced:
         return _sweep_traced(runner, lanes, inputs, order, chunk, progress, t1, slowest)
     store = None
