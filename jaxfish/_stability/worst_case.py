@@ -212,7 +212,10 @@ def _evaluator(names, lo, hi, bases, objective, templates, settings, devices, ch
     t1, sample_hz = settings["t1"], settings["sample_hz"]
     ts = np.linspace(0.0, t1, int(round(sample_hz * t1)) + 1)
     program = _chunk_program(
-        devices, float(settings["rtol"]), float(settings["atol"]), settings["method"]
+        devices,
+        float(settings["rtol"]),
+        float(settings["atol"]),
+        settings.get("method", LANE_METHOD),
     )
     sample = functools.partial(sample_modules, model=templates[0], identifier=templates[1])
     size = whole_shares(chunk_size, devices)
