@@ -265,9 +265,10 @@ def _rk4_sweep(dt):
         g.stimulus,
         theta0=g.theta0,
         t1=30.0,
-        method="rk4",
-        dt=dt,
-        progress=False,
+        solver=jf.RK4(),
+        stepsize_controller=diffrax.ConstantStepSize(),
+        dt0=dt,
+        run=jf.RunSettings(progress=False),
     )
 
 
