@@ -525,10 +525,20 @@ def sweep(
     time, has tangent 0 (the derivative of a fixed step grid's time, not of a band
     crossing of the exact solution); integer fields have none. A trajectory that is not
     `OK` has NaN tangents in every floating field. Such a sweep cannot be stored
-    (`jf.sweep_to_parquet`: a `ValueError`), runs on the XLA engine over the devices of
-    this process (with `engine="native"`, a `RuntimeWarning` says so: the native kernel computes no
-    tangents), is not sorted when the stimulus frequencies are traced, and checks the
-    values of only its concrete inputs.
+    (`jf.sweep_to_parquet`: a `ValueError`), runs over the devices of this process, is
+    not sorted when the stimulus frequencies are traced, and checks the values of only
+    its concrete inputs.
+
+    Both engines compute the tangents themselves. On `engine="native"` (and `"auto"`
+    where the kernel builds) the variational equations are C like the field: the
+    generator writes the linearisation of the model's vector field and of the window
+    quadratures' rates (`jax.linearize` of them) into a second kernel, which integrates
+    the tangent states as extra states by the same Runge-Kutta stages on the primal's
+    accepted steps, with the error norm, the step control and the divergence bound on
+    the primal states only (CVODES' `errconS = False`, as on XLA). The primal values
+    under differentiation are the primal kernel's, bitwise the plain native sweep; under
+    `jax.jacfwd` all directions (up to 8 per call) are tangent states of one kernel call
+    beside one primal solve. `SweepResult.engine` names the engine that ran.
 
     **Arguments:**
 
@@ -816,10 +826,7 @@ def _sweep(
         engine="xla",
     )
     lanes = (model, identifier, stimulus, theta0, r_hat0)
-    if traced:
-        settings = _traced_engine(engine, settings)
-    else:
-        settings = _resolve_engine(engine, settings, lanes, devices, np.dtype(dtype))
+    settings = _resolve_engine(engine, settings, lanes, devices, np.dtype(dtype))
     inputs = _input_columns((model, identifier, stimulus), theta0, r_hat0, n)
     key = _difficulty(stimulus) if sort else None
     order = np.arange(n) if key is None else np.argsort(key, kind="stable")
@@ -935,19 +942,6 @@ def _is_traced(tree) -> bool:
     return not all(is_concrete(x) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _traced_engine(engine: str, settings: SweepSettings) -> SweepSettings:
-    """The XLA engine, which the tangents of a sweep of traced inputs need; a
-    `RuntimeWarning` for `engine="native"`, whose kernel has no tangents yet."""
-    if engine == "native":
-        warnings.warn(
-            "jf.sweep: engine='native' runs engine='xla' for traced inputs (under jax.jvp, "
-            "jax.jacfwd, jax.jit, ...): the native kernel computes no tangents",
-            RuntimeWarning,
-            stacklevel=4,
-        )
-    return dataclasses.replace(settings, engine="xla", threads=1)
-
-
 def _slowest_period(stimulus, num_frequencies: int, traced: bool):
     """Each lane's period of its slowest ideal-loop frequency (s), `(N,)`: the
     convergence time's "seen to stay" span (`_simulate.convergence_unknown`)."""
@@ -983,7 +977,7 @@ def _sweep_traced(
     bar.close()
     inverse = np.argsort(np.concatenate(chunks), kind="stable")
     fields = {k: jnp.concatenate([p[k] for p in parts])[inverse] for k in result_fields()}
-    return SweepResult(**fields, inputs=inputs, engine="xla")
+    return SweepResult(**fields, inputs=inputs, engine=runner.settings.engine)
 
 
 # What the native kernel was built for in this process, so that a sweep of the same
@@ -995,7 +989,7 @@ _NATIVE_BUILT: set = set()
 def _native_key(settings: SweepSettings, one_lane, devices) -> tuple:
     leaves, treedef = jax.tree_util.tree_flatten(one_lane)
     shapes = tuple(
-        (np.shape(x), str(np.result_type(x))) if eqx.is_array(x) else repr(x) for x in leaves
+        (np.shape(x), str(jnp.result_type(x))) if eqx.is_array(x) else repr(x) for x in leaves
     )
     static = eqx.partition(settings, eqx.is_array)[1]
     return (tuple(devices), static, treedef, shapes, native_engine.CONTRACT)
