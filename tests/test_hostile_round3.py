@@ -265,15 +265,16 @@ def _rk4_sweep(dt):
         g.stimulus,
         theta0=g.theta0,
         t1=30.0,
-        method="rk4",
-        dt=dt,
-        progress=False,
+        solver=jf.RK4(),
+        stepsize_controller=diffrax.ConstantStepSize(),
+        dt0=dt,
+        run=jf.RunSettings(progress=False),
     )
 
 
 def test_rk4_inaccurate_step_warns():
     """dt = 0.06 is stable at 2.05 Hz but its gain is far off: step doubling says so."""
-    with pytest.warns(RuntimeWarning, match=r"method='rk4' with dt=0\.06") as rec:
+    with pytest.warns(RuntimeWarning, match=r"solver=jf.RK4\(\) with dt0=0\.06") as rec:
         res = _rk4_sweep(0.06)
     assert "smaller dt" in str(rec[0].message)
     assert np.all(np.asarray(res.status) == jf.SweepStatus.OK)  # stable: no status says it

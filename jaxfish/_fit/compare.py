@@ -210,7 +210,7 @@ def split_record(record: LimbsRecord, shuttle) -> dict:
             f"shuttle must have {trials.shape[1]} samples (one per trial sample), "
             f"got shape {shuttle.shape}"
         )
-    ts = np.arange(trials.shape[1]) / record.sample_rate_hz
+    ts = np.arange(trials.shape[1]) / record.sample_hz
     f = np.asarray(record.freq_hz)
     even, odd = trials[0::2], trials[1::2]
     train_a = _half_closed_loop(even[0::2], shuttle, f, ts)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -21,6 +22,7 @@ from jaxtyping import Array, Bool, Complex, Float, Int
 from .._identifier import AdaptiveIdentifier
 from .._interfaces import AbstractIdentifier
 from .._model import TrackingModel
+from .._options import MetricSettings, RunSettings
 from .._stimulus import SumOfSines
 from .._sweep.runge_kutta import SweepStatus
 from .._sweep.sweep import sweep
@@ -350,13 +352,9 @@ def _residuals(z: Float[Array, "N S P"], target, args: _Problem) -> Float[Array,
         args.stimulus,
         t1=args.t1,
         theta0=theta0,
-        window_fraction=20.0 / args.t1,
-        rtol=1e-7,
-        atol=1e-9,
-        max_steps=20_000,
-        engine=args.engine,
-        devices=args.devices,
-        progress=False,
+        stepsize_controller=diffrax.PIDController(rtol=1e-7, atol=1e-9),
+        metrics=MetricSettings(window_fraction=20.0 / args.t1),
+        run=RunSettings(max_steps=20_000, engine=args.engine, devices=args.devices, progress=False),
     )
     idx = jnp.asarray(args.index)
     log_gain = jnp.log(result.component_gain[:, idx])

@@ -15,6 +15,7 @@ by `fit_decay_rate`, the Monte Carlo's window rule.
 
 from __future__ import annotations
 
+import diffrax
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -22,6 +23,7 @@ from jaxtyping import Array, Float
 
 from .._identifier import AdaptiveIdentifier
 from .._model import TrackingModel
+from .._options import STABILITY_ATOL, STABILITY_RTOL
 from .._simulate import DEFAULT_THETA0, simulate
 from .._stimulus import Sine
 from .._validation import check_finite, check_positive, check_positive_scalar
@@ -63,8 +65,8 @@ def measure_loop(
     theta0: float = DEFAULT_THETA0,
     r_hat0=(0.5, -1.0),
     sample_hz: float = 20.0,
-    rtol: float = 1e-10,
-    atol: float = 1e-12,
+    rtol: float = STABILITY_RTOL,
+    atol: float = STABILITY_ATOL,
 ) -> RateMeasurement:
     """Simulate one loop over `[0, t1]` (saved at `sample_hz`) and measure its rates."""
     ts = np.linspace(0.0, t1, int(round(sample_hz * t1)) + 1)
@@ -76,8 +78,7 @@ def measure_loop(
         ts=ts,
         theta0=theta0,
         r_hat0=r_hat0,
-        rtol=rtol,
-        atol=atol,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
     )
     w0 = float(stimulus.ideal_omega)
     err = np.sqrt(

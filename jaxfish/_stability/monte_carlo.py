@@ -36,6 +36,16 @@ from .._identifier import AdaptiveIdentifier, safe_sqrt
 from .._interfaces import AbstractIdentifier
 from .._limits import check_points
 from .._model import TrackingModel
+from .._options import (
+    DECAY,
+    STABILITY_MAX_STEPS,
+    STABILITY_SOLVER,
+    DecaySettings,
+    RunSettings,
+    decay_settings,
+    lane_settings,
+    method_of,
+)
 from .._simulate import CONVERGENCE_BAND, convergence_time, simulate
 from .._stimulus import TWO_PI, Sine
 from .._sweep.runge_kutta import MAX_STEPS_LIMIT, SweepStatus, integrate_sampled, start_lanes
@@ -291,8 +301,7 @@ def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_ste
         ts=ts,
         theta0=theta0,
         r_hat0=r_hat0,
-        rtol=rtol,
-        atol=atol,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
         max_steps=max_steps,
         solver=make_solver(),
     )
@@ -304,7 +313,7 @@ def make_solver() -> diffrax.AbstractSolver:
     `LANE_METHOD`): 8th order, because at the tight tolerances the rate fits need it
     takes several times fewer steps than `simulate`'s Tsit5, which more than pays for
     its stages."""
-    return diffrax.Dopri8()
+    return STABILITY_SOLVER()
 
 
 def pointwise_signals(r, r_hat, theta_hat, x, x_ideal, w0) -> dict:
@@ -334,7 +343,7 @@ def series_of_trajectory(traj, stim) -> dict:
 
 # `make_solver()`'s tableau in the lane engine: the Monte Carlo, its checks and the
 # search's solves (one choice, so that they measure alike).
-LANE_METHOD = "dopri8"
+LANE_METHOD = method_of(STABILITY_SOLVER())
 
 
 def _lane_system(model, ident, stim):
@@ -358,7 +367,7 @@ def _state_atol(loop, ident, stim, atol):
 
 
 @functools.cache
-def _chunk_program(devices: tuple, rtol: float, atol: float):
+def _chunk_program(devices: tuple, rtol: float, atol: float, method: str = LANE_METHOD):
     """The compiled lane solve of a chunk of samples, in two programs: `start` (initial
     states, first step) and `advance` (through the next samples of `ts`, landing a step on
     each), so every horizon reuses the same two (`_simulate_chunk` calls `advance` once
@@ -373,7 +382,7 @@ def _chunk_program(devices: tuple, rtol: float, atol: float):
             args,
             jnp.zeros_like(span),
             span,
-            method=LANE_METHOD,
+            method=method,
             rtol=rtol,
             atol=_state_atol(loop, ident, stim, atol),
         )
@@ -386,7 +395,7 @@ def _chunk_program(devices: tuple, rtol: float, atol: float):
             begin,
             args,
             ts,
-            method=LANE_METHOD,
+            method=method,
             rtol=rtol,
             atol=_state_atol(loop, ident, stim, atol),
             max_steps=max_steps,
@@ -480,21 +489,14 @@ def monte_carlo_stability(
     *,
     key,
     t1: float = 60.0,
-    extend: float = 4.0,
-    extensions: int = 2,
-    sample_hz: float = 20.0,
-    rtol: float = 1e-10,
-    atol: float = 1e-12,
-    max_steps: int = 400_000,
-    chunk_size: int = 64,
-    floor: float = 1e-10,
-    start_fraction: float = 1e-2,
-    threshold: float = 0.9,
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    decay: DecaySettings | None = None,
+    run: RunSettings | None = None,
     out=None,
-    progress: bool = True,
-    devices=None,
     model: TrackingModel | None = None,
     identifier: AbstractIdentifier | None = None,
+    **deprecated_keywords,
 ) -> MonteCarloResult:
     """Sample `n` random systems, simulate each, and test Prop. 2's rate `min(lambda, nu)`.
 
@@ -503,23 +505,29 @@ def monte_carlo_stability(
     - `n`: number of samples.
     - `ranges`: overrides of `DEFAULT_RANGES` (keys and meanings documented there).
     - `key`: a JAX PRNG key, keyword-only and required (results are reproducible from it).
-    - `t1`, `sample_hz`: duration (s) and sampling rate (Hz) of the saved signals.
-    - `extend`, `extensions`: samples without a clean fit window for `nu` or `|l|` within
-      `t1` (slow identifiers) are simulated again over `extend * t1` and measured there,
-      up to `extensions` times (`t1 extend^k`; `extend=1` turns this off). Every sample
-      gets the same rule, whether it passes or not.
-    - `rtol`, `atol`, `max_steps`: solver settings (tight: the rates are fitted down to
-      `floor`, and the identifier error's own floor is about `1e-13 (1 + w0^2)`).
-    - `chunk_size`: samples per compiled call (sharded over `devices`). The lane solve
-      needs XLA's CPU multi-output fusion (`jf.configure()` turns it on): without it, it
-      runs 100x slower or more, and a `RuntimeWarning` says so.
-    - `floor`, `start_fraction`: the fit-window rule of `fit_decay_rate` (the identifier
-      error's floor is scaled by `1 + w0^2`, since `theta ~ -w0^2` carries that error).
-    - `threshold`: a sample meets Prop. 2 if its `|l|` rate >= `threshold min(lambda, nu)`.
+    - `t1`: duration (s) of the saved signals.
+    - `solver`, `stepsize_controller`: the lane solve, an adaptive lane-engine solver
+      (default `diffrax.Dopri8()`; `diffrax.Tsit5()`, `diffrax.Dopri5()`) and a
+      `diffrax.PIDController` (default `rtol=1e-10, atol=1e-12`, tight: the rates are
+      fitted down to `floor`, and the identifier error's own floor is about
+      `1e-13 (1 + w0^2)`; `atol` relative to each state's scale, as in `jf.sweep`).
+    - `run`: a `jf.RunSettings`; its `max_steps` (default 400000), `chunk_size` (samples
+      per compiled call, sharded over `devices`; default 64), `progress` (a progress bar
+      on stderr) and `devices` (default: all local devices) are used, its other fields
+      must stay at their defaults. The lane solve needs XLA's CPU multi-output fusion
+      (`jf.configure()` turns it on): without it, it runs 100x slower or more, and a
+      `RuntimeWarning` says so.
+    - `decay`: a `jf.DecaySettings`, the measurement: `sample_hz` (default 20 Hz) of the
+      saved signals; `floor`, `start_fraction`, the fit-window rule of `fit_decay_rate`
+      (the identifier error's floor is scaled by `1 + w0^2`, since `theta ~ -w0^2`
+      carries that error); `threshold`: a sample meets Prop. 2 if its `|l|` rate >=
+      `threshold min(lambda, nu)`; `extend`, `extensions`: samples without a clean fit
+      window for `nu` or `|l|` within `t1` (slow identifiers) are simulated again over
+      `extend * t1` and measured there, up to `extensions` times (`t1 extend^k`;
+      `extend=1` turns this off). Every sample gets the same rule, whether it passes or
+      not.
     - `out`: directory; each finished chunk is written there (Parquet) and a rerun with
       the same arguments resumes without recomputing it.
-    - `progress`: a progress bar on stderr.
-    - `devices`: devices to shard the chunks over (default: all local devices).
     - `model`, `identifier`: templates of the sampled systems (default `TrackingModel()`,
       `AdaptiveIdentifier()`). Each sample is its template with the fields the box
       samples (`k1`..`tau`, `gamma`, `Am`, `Q`) replaced, so the static configuration
@@ -531,10 +539,31 @@ def monte_carlo_stability(
       `nu` and Props. 1-2 are defined against it. `nu_floquet` is NaN where the exact
       Floquet rate does not apply (the normalised law, a projection floor).
 
+    The keywords `rtol=`, `atol=` (`stepsize_controller=`), `max_steps=`, `chunk_size=`,
+    `progress=`, `devices=` (`run=`), `sample_hz=`, `floor=`, `start_fraction=`,
+    `threshold=`, `extend=`, `extensions=` (`decay=`) are deprecated (one release, a
+    `DeprecationWarning`, the same results).
+
     **Returns:**
 
     A `MonteCarloResult` (per-sample arrays, `.summary()`, `.counterexamples()`).
     """
+    where = "jf.monte_carlo_stability"
+    measure = decay_settings(where, decay, deprecated_keywords, uses=tuple(DECAY))
+    sample_hz, floor = measure["sample_hz"], measure["floor"]
+    start_fraction, threshold = measure["start_fraction"], measure["threshold"]
+    extend, extensions = measure["extend"], measure["extensions"]
+    kw = lane_settings(
+        where,
+        solver,
+        stepsize_controller,
+        run,
+        deprecated_keywords,
+        defaults=dict(max_steps=STABILITY_MAX_STEPS, chunk_size=64, progress=True, devices=None),
+    )
+    method, rtol, atol = kw["method"], kw["rtol"], kw["atol"]
+    max_steps, chunk_size = kw["max_steps"], kw["chunk_size"]
+    progress, devices = kw["progress"], kw["devices"]
     _check_settings(
         n,
         chunk_size,
@@ -570,7 +599,7 @@ def monte_carlo_stability(
     size = whole_shares(chunk_size, devices)
     fingerprint = [
         "monte_carlo_stability (measured chunks)",
-        f"lane engine, {LANE_METHOD}, a step landing on every sample",
+        f"lane engine, {method}, a step landing on every sample",
         np.asarray(jax.random.key_data(_check_key(key))),
         n,
         repr(sorted(box.items())),
@@ -585,14 +614,14 @@ def monte_carlo_stability(
         *(s[k] for k in sorted(s)),
     ]
 
-    def run(idx, duration, sub, desc):
+    def run_pass(idx, duration, sub, desc):
         sample = functools.partial(sample_modules, model=template[0], identifier=template[1])
         ts = np.linspace(0.0, duration, int(round(sample_hz * duration)) + 1)
         # Every horizon runs the same compiled programs (the same chunk size, `t1`'s
         # samples per call): a longer pass costs no compilation.
         solve = functools.partial(
             _simulate_chunk,
-            program=_chunk_program(devices, float(rtol), float(atol)),
+            program=_chunk_program(devices, float(rtol), float(atol), method),
             ts=ts,
             segment=segment,
             max_steps=int(max_steps * duration / t1),  # the budget grows with the duration
@@ -611,7 +640,7 @@ def monte_carlo_stability(
 
     # Chunks of similar cost: the step count grows about linearly with the frequency.
     order = np.argsort(s["freq_hz"], kind="stable")
-    m = run(order, t1, "rates", "jaxfish monte carlo")
+    m = run_pass(order, t1, "rates", "jaxfish monte carlo")
     m = {k: v[np.argsort(order)] for k, v in m.items()}
     m["t1_used"] = np.full(n, float(t1))
     for k in BASE_KEYS:  # the measurement within t1 itself, before any longer run
@@ -621,7 +650,7 @@ def monte_carlo_stability(
         if not slow.size:
             break
         duration = t1 * extend**p
-        longer = run(
+        longer = run_pass(
             slow, duration, f"rates-{duration:g}s", f"jaxfish monte carlo ({duration:g} s)"
         )
         for k, v in longer.items():
