@@ -320,8 +320,9 @@ def _identifier(name: str):
 
 
 # The internal model of each start, beside the pathway fit: a negligible one (the pathway
-# itself where the model nests it) and a lightly damped one of unit gain.
-_STARTS_K4_ZETA = ((1e-3, 0.2), (1.0, 0.2))
+# itself where the model nests it), a lightly damped one of unit gain and a heavily damped
+# one (the overdamped optima an independent refit found on some datasets).
+_STARTS_K4_ZETA = ((1e-3, 0.2), (1.0, 0.2), (3.0, 1.5))
 _PLACEHOLDER_PATHWAY = (1.0, 1.0, 1.0, 0.1)
 
 
@@ -438,9 +439,10 @@ def compare_models(
     tracking `r1` (`"imp_r1"`: with `k4 = 0` it is the pathway, so it nests it), the
     normalised law (`"imp_normalized"`), `jf.MultiSineIdentifier(n=3)`
     (`"imp_multisine"`, loop on `r1`) or the enhanced PLL (`"pll"`,
-    `jf.PLLIdentifier(normalized=True)`, loop on `r1`), from two starts per dataset: the
-    pathway fit with a negligible internal model (`k4 = 1e-3`) and with `k4 = 1`, both
-    `zeta = 0.2`. A model nesting the pathway therefore never ends with a training cost
+    `jf.PLLIdentifier(normalized=True)`, loop on `r1`), from three starts per dataset: the
+    pathway fit with a negligible internal model (`k4 = 1e-3`, `zeta = 0.2`), a lightly
+    damped one (`k4 = 1`, `zeta = 0.2`) and a heavily damped one (`k4 = 3`,
+    `zeta = 1.5`). A model nesting the pathway therefore never ends with a training cost
     above the pathway's (up to the simulation's accuracy). Bounded: `zeta` in [0, 2],
     `tau` in [0, 0.5] s, gains >= 0; a parameter on a bound makes the fit `AT_BOUND`.
     `"loewner"` is [`jaxfish.loewner`][] (strictly proper) of the training closed loop
@@ -517,7 +519,7 @@ def compare_models(
             names.append(name)
     joint = (
         f"jf.fit_sum_of_sines_model: k1, k2, k3, tau, k4, zeta jointly by Levenberg-Marquardt "
-        f"on the sweep's forward sensitivities ({polish_steps} iterations, 2 starts from the "
+        f"on the sweep's forward sensitivities ({polish_steps} iterations, 3 starts from the "
         f"pathway fit), simulated for t1 = {t1:g} s under the recorded refuge x {scale:g}, "
         f"last 20 s analysed, bounded (zeta <= 2, tau <= 0.5 s)"
     )
