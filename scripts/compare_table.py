@@ -25,6 +25,47 @@ def _fmt(x, digits=3) -> str:
     return f"{x:.{digits}g}"
 
 
+def without(result: dict, names: list[str]) -> dict:
+    """`result` as if `names` had not been compared: every summary and paired comparison
+    over the datasets the remaining models finished, recomputed by the library."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxfish as jf
+    from jaxfish._cli.compare import comparison_json
+
+    entries = {**result["models"], **result.get("variants", {})}
+    keep = {m: e for m, e in entries.items() if m not in names and e["status"] == "ok"}
+    first = next(iter(keep.values()))["datasets"]
+    scores = {}
+    for m, e in keep.items():
+        ds = e["datasets"]
+
+        def col(key, ds=ds):
+            return jnp.asarray([np.nan if d[key] is None else d[key] for d in ds], float)
+
+        scores[m] = jf.ModelScores(
+            cost_train=col("cost_train"),
+            cost_test=col("cost_test"),
+            n_params=jnp.asarray([d["n_params"] for d in ds]),
+            params=jnp.asarray(
+                [[np.nan if v is None else v for v in d["params"]] for d in ds], float
+            ),
+            status=jnp.asarray([int(jf.FitStatus[d["status"]]) for d in ds], jnp.int32),
+            n_residuals=2 * len(jf.LIMBS_FREQ_HZ),
+        )
+    comparison = jf.ModelComparison(
+        fish=tuple(d["fish"] for d in first),
+        lux=jnp.asarray([d["lux"] for d in first], float),
+        scores=scores,
+        skipped=(),
+        scale=float(result.get("refuge_scale", 1.0)),
+        method=tuple((m, keep[m]["method"]) for m in keep),
+    )
+    del jax
+    return comparison_json(comparison)
+
+
 def rows(result: dict) -> list[str]:
     entries = {**result["models"], **result.get("variants", {})}
     out = [
@@ -61,9 +102,18 @@ def rows(result: dict) -> list[str]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("json", help="the output of `jaxfish compare --json`")
+    p.add_argument(
+        "--without",
+        default="",
+        help="models to leave out (comma-separated): the summaries are then over the "
+        "datasets the others finished",
+    )
     args = p.parse_args()
     with open(args.json) as f:
         result = json.load(f)
+    names = [m for m in args.without.split(",") if m]
+    if names:
+        result = without(result, names)
     print("\n".join(rows(result)))
     excluded = result.get("excluded", [])
     if excluded:

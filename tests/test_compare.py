@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import diffrax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -82,7 +83,7 @@ def _simulated_cost(params, identifier, data, t1):
     k1, k2, k3, tau, k4, zeta = params
     out = jf.sum_of_sines_response(
         jf.TrackingModel(k1, k2, k3, k4, zeta, tau), identifier, data.stimulus, t1=t1,
-        rtol=1e-9, atol=1e-11,
+        stepsize_controller=diffrax.PIDController(rtol=1e-9, atol=1e-11),
     )  # fmt: skip
     idx = [int(np.argmin(np.abs(jf.LIMBS_STIMULUS_HZ - f))) for f in np.asarray(data.freq_hz)]
     h = np.asarray(out["response"])[idx]

@@ -2,6 +2,7 @@
 from simulated responses (an independent simulation, `jf.sum_of_sines_response`), keeps
 its bounds and says when one is active, and refuses bad input naming it."""
 
+import diffrax
 import numpy as np
 import pytest
 from conftest import assert_allclose
@@ -19,8 +20,8 @@ def _data(params):
     for k1, k2, k3, tau, k4, zeta in params:
         model = jf.TrackingModel(k1, k2, k3, k4, zeta, tau)
         r = jf.sum_of_sines_response(
-            model, jf.AdaptiveIdentifier(), STIM, t1=40.0, sample_rate=200.0, rtol=1e-10,
-            atol=1e-12,
+            model, jf.AdaptiveIdentifier(), STIM, t1=40.0, sample_hz=200.0,
+            stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12),
         )  # fmt: skip
         out.append(np.asarray(r["response"]))
     return np.array(out)
@@ -84,7 +85,7 @@ def test_inputs_are_checked_naming_them():
     with pytest.raises(ValueError, match="starts must have shape"):
         fit(F, data, ident, STIM, starts=np.ones((2, 6)))
     with pytest.raises(ValueError, match="starts must lie"):
-        fit(F, data, ident, STIM, starts=[[3.0, 1.4, 2.3, 0.7, 2.0, 0.1]])  # tau > 0.5 s
+        fit(F, data, ident, STIM, starts=np.array([[3.0, 1.4, 2.3, 0.7, 2.0, 0.1]]))  # tau > 0.5
     with pytest.raises(ValueError, match="t1"):
         fit(F, data, ident, STIM, t1=20.0)
     with pytest.raises(TypeError, match="stimulus"):

@@ -66,3 +66,16 @@ def test_a_drifted_floor_is_caught():
         pyproject_floors('[project]\ndependencies = ["jax"]\n')
     with pytest.raises(AssertionError, match="pin with"):
         constraint_pins("jax>=0.6.1\n")
+
+
+def test_pre_commit_runs_the_ci_style_and_type_checks():
+    """`.pre-commit-config.yaml`'s hooks are the commands `.ci/run` checks with."""
+    import yaml
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    config = yaml.safe_load((root / ".pre-commit-config.yaml").read_text())
+    entries = [h["entry"] for repo in config["repos"] for h in repo["hooks"]]
+    ci = (root / ".ci" / "run").read_text().splitlines()
+    for command in ("ruff format --check", "ruff check", "pyright"):
+        assert command in entries, command
+        assert any(line.strip().startswith(command) for line in ci), command

@@ -3,6 +3,7 @@ the DFT of `jf.simulate` (`jf.sum_of_sines_response`), on both engines."""
 
 import warnings
 
+import diffrax
 import numpy as np
 import pytest
 from conftest import assert_allclose
@@ -13,6 +14,7 @@ import jaxfish as jf
 
 FREQS = np.array([0.15, 0.55, 1.25])  # multiples of 0.05 Hz: whole periods in 20 s
 T1, FRACTION = 80.0, 0.25  # the last 20 s, after the slowest transients
+XLA = jf.RunSettings(engine="xla", progress=False)
 
 
 def _stimulus(n):
@@ -32,8 +34,9 @@ def test_component_responses_match_closed_form_and_simulate(engine):
     model = jf.TrackingModel(k4=np.array([0.0, 1.0, 2.0]))
     ident = jf.AdaptiveIdentifier()
     res = jf.sweep(
-        model, ident, stim, t1=T1, window_fraction=FRACTION, rtol=1e-10, atol=1e-12,
-        engine=engine, progress=False,
+        model, ident, stim, t1=T1, metrics=jf.MetricSettings(window_fraction=FRACTION),
+        stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12),
+        run=jf.RunSettings(engine=engine, progress=False),
     )  # fmt: skip
     assert res.component_gain.shape == (n, 3)
     assert np.all(np.asarray(res.status) == int(jf.SweepStatus.OK))
@@ -50,7 +53,13 @@ def test_component_responses_match_closed_form_and_simulate(engine):
         one = jf.SumOfSines(FREQS, stim.amplitudes[i], stim.phases[i], ideal_freq_hz=0.55)
         m = jf.TrackingModel(k4=[0.0, 1.0, 2.0][i])
         ref = jf.sum_of_sines_response(
-            m, ident, one, t1=T1, window=20.0, sample_rate=200.0, rtol=1e-10, atol=1e-12
+            m,
+            ident,
+            one,
+            t1=T1,
+            window=20.0,
+            sample_hz=200.0,
+            stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12),
         )
         assert_allclose(res.component_gain[i], ref["gain"], rtol=2e-4, atol=0)
         assert_allclose(res.component_phase_deg[i], ref["phase_deg"], rtol=0, atol=2e-2)
@@ -59,7 +68,7 @@ def test_component_responses_match_closed_form_and_simulate(engine):
 def test_sine_components_are_its_gain_and_phase():
     res = jf.sweep(
         jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.array([0.3, 0.55, 1.1])),
-        t1=60.0, engine="xla", progress=False,
+        t1=60.0, run=XLA,
     )  # fmt: skip
     assert res.component_gain.shape == (3, 1)
     assert np.array_equal(np.asarray(res.component_gain[:, 0]), np.asarray(res.gain))
@@ -74,9 +83,8 @@ def test_zero_amplitude_component_is_nan_and_the_lane_ok():
         jf.AdaptiveIdentifier(),
         stim,
         t1=T1,
-        window_fraction=FRACTION,
-        engine="xla",
-        progress=False,
+        metrics=jf.MetricSettings(window_fraction=FRACTION),
+        run=XLA,
     )
     assert int(res.status[0]) == int(jf.SweepStatus.OK)
     g = np.asarray(res.component_gain[0])
@@ -86,9 +94,7 @@ def test_zero_amplitude_component_is_nan_and_the_lane_ok():
 def test_window_that_is_not_whole_periods_warns():
     stim = jf.SumOfSines(FREQS, np.full(3, 0.2), np.zeros(3), ideal_freq_hz=0.55)
     with pytest.warns(RuntimeWarning, match="whole number of periods"):
-        jf.sweep(
-            jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, t1=41.0, engine="xla", progress=False
-        )
+        jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), stim, t1=41.0, run=XLA)
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
         jf.sweep(
@@ -96,7 +102,6 @@ def test_window_that_is_not_whole_periods_warns():
             jf.AdaptiveIdentifier(),
             stim,
             t1=T1,
-            window_fraction=FRACTION,
-            engine="xla",
-            progress=False,
+            metrics=jf.MetricSettings(window_fraction=FRACTION),
+            run=XLA,
         )

@@ -268,8 +268,12 @@ def compare_command(args) -> dict:
 
 @styled
 def comparison_figure(result: ModelComparison, path: pathlib.Path) -> pathlib.Path:
-    """Held-out cost per model (marker) and dataset (x, grouped by fish, lux ascending)."""
+    """Held-out cost per model (marker) and dataset (x, grouped by fish, lux ascending);
+    the legend's medians are over the datasets every model finished, as in the JSON."""
+    from .._fit.statistics import common_datasets
+
     plt = pyplot()
+    common, _ = common_datasets(result)
     fish = list(result.fish)
     lux = np.asarray(result.lux)
     order = sorted(range(len(fish)), key=lambda i: (fish[i], lux[i]))
@@ -278,10 +282,10 @@ def comparison_figure(result: ModelComparison, path: pathlib.Path) -> pathlib.Pa
     markers: dict[str, str] = dict(zip(COMPARE_MODELS, "osD^v"))
     for name, s in result.scores.items():
         cost = np.asarray(s.cost_test)[order]
-        med = np.nanmedian(cost) if np.any(np.isfinite(cost)) else np.nan
-        ax.plot(
-            x, cost, markers.get(name, "x"), ms=5, alpha=0.8, label=f"{name} (median {med:.3g})"
-        )
+        both = np.asarray(s.cost_test)[common]
+        med = float(np.median(both)) if both.size else np.nan
+        label = f"{name} (median {med:.3g} over {int(common.sum())})"
+        ax.plot(x, cost, markers.get(name, "x"), ms=5, alpha=0.8, label=label)
     for name, _ in result.skipped:
         ax.plot([], [], " ", label=f"{name}: skipped")
     # Fish boundaries and names along the top.
