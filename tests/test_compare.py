@@ -247,6 +247,7 @@ def test_cli_json_schema_and_figure(tmp_path, data_dir):
     models = {**models, **result["variants"]}
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "compare:" in proc.stderr  # progress goes to stderr
+    assert not (tmp_path / "cache").exists()  # compare runs without the persistent cache
     for name, entry in models.items():
         if entry["status"] == "skipped":
             assert entry["datasets"] is None

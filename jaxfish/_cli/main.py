@@ -242,7 +242,10 @@ def main(argv: list[str] | None = None, *, configure_jax: bool = True) -> int:
             from .._config import configure
 
             configure()
-        if not args.no_cache:
+        # `compare` runs uncached: twice, on a cache other processes were writing at the
+        # same time, its joint fit stalled inside the first program it ran (not
+        # understood; the same run uncached finished), and its programs compile in seconds.
+        if not args.no_cache and args.command != "compare":
             from .compilation_cache import enable_compilation_cache
 
             try:
