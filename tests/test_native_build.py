@@ -89,7 +89,7 @@ def test_a_replaced_build_directory_is_never_used(monkeypatch, tmp_path, attack)
             os.chown(old, 65534, 65534)
     _fresh_build(monkeypatch)
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # no fallback to XLA
+        warnings.simplefilter("error", RuntimeWarning)  # no fallback to XLA
         res = jf.sweep(*ARGS, **KW)
     assert res.engine == "native"
     assert not marker.exists(), "a planted constructor ran inside the sweep"

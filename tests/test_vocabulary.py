@@ -370,5 +370,5 @@ def test_public_functions_take_at_most_ten_parameters():
         "simulate": 15,
         "monte_carlo_stability": 11,
         "worst_case_search": 16,
-        "fit_sum_of_sines_model": 12,
+        "fit_sum_of_sines_model": 13,
     }

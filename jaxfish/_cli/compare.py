@@ -31,7 +31,7 @@ def add_compare_arguments(p) -> None:
     p.add_argument(
         "--models",
         default=",".join(COMPARE_MODELS),
-        help="models to compare, comma-separated",
+        help="models to compare, comma-separated (default: all of them)",
     )
     p.add_argument(
         "--fish",
