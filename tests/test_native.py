@@ -396,7 +396,7 @@ def test_auto_engine_is_native_where_it_can_be(monkeypatch):
     # Not trivially so: the two engines round differently.
     assert not np.array_equal(np.asarray(auto.x_final), np.asarray(xla.x_final))
     with warnings.catch_warnings():
-        warnings.simplefilter("error", RuntimeWarning)  # no fallback warning: XLA is the engine asked for
+        warnings.simplefilter("error", RuntimeWarning)  # no fallback: XLA is asked for
         for extra in (dict(method="rk4", dt=0.01), dict(dtype=jnp.float32, rtol=1e-5, atol=1e-5)):
             a = jf.sweep(*args, **kw, **extra)
             b = jf.sweep(*args, engine="xla", **kw, **extra)
