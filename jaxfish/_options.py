@@ -28,6 +28,7 @@ import equinox as eqx
 import numpy as np
 
 from ._sweep.runge_kutta import STEP
+from ._validation import real_number
 
 # -- Defaults (the one place they are written) ----------------------------------------
 # The sweep's default solver and tolerances (`atol` relative to each state's scale, see
@@ -124,23 +125,6 @@ def solver_of(method: str) -> diffrax.AbstractSolver:
     raise ValueError(f"method must be 'tsit5', 'dopri5', 'dopri8' or 'rk4', got {method!r}")
 
 
-def _number(name: str, value: Any) -> float:
-    """A real finite scalar as a float; `TypeError`/`ValueError` naming `name`."""
-    if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
-        raise TypeError(f"{name} must be a real number, got {value!r}")
-    try:
-        v = np.asarray(value)
-    except (TypeError, ValueError) as err:
-        raise TypeError(f"{name} must be a real number, got {value!r}") from err
-    if v.ndim != 0:
-        raise ValueError(f"{name} must be a scalar, got shape {v.shape}")
-    if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
-        raise TypeError(f"{name} must be a real number, got {value!r}")
-    if not np.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {v.item()!r}")
-    return float(v)
-
-
 class LaneSolve(eqx.Module):
     """What the lane engines read from `solver=` and `stepsize_controller=` (`lane_solve`):
     the method's name, the tolerances (`None` for a fixed step), the fixed step `dt`
@@ -160,7 +144,7 @@ def check_pid(controller: diffrax.PIDController, where: str) -> None:
     (`pcoeff = dcoeff = 0`, `icoeff = 1`) with diffrax's default RMS norm, no `dtmin`/`dtmax`
     and the method's own `error_order`; a `ValueError` naming the field otherwise."""
     for name, want in (("pcoeff", 0.0), ("icoeff", 1.0), ("dcoeff", 0.0)):
-        value = _number(f"stepsize_controller.{name}", getattr(controller, name))
+        value = real_number(f"stepsize_controller.{name}", getattr(controller, name))
         if value != want:
             raise ValueError(
                 f"{where}: stepsize_controller.{name} = {value:g} is not supported: the lane "
@@ -211,9 +195,9 @@ def lane_solve(solver, stepsize_controller, dt0, *, where: str) -> LaneSolve:
             c.rtol,
             c.atol,
             None,
-            _number("stepsize_controller.safety", c.safety),
-            _number("stepsize_controller.factormin", c.factormin),
-            _number("stepsize_controller.factormax", c.factormax),
+            real_number("stepsize_controller.safety", c.safety),
+            real_number("stepsize_controller.factormin", c.factormin),
+            real_number("stepsize_controller.factormax", c.factormax),
         )
     if isinstance(stepsize_controller, diffrax.ConstantStepSize):
         if method != "rk4":
@@ -335,13 +319,13 @@ class MetricSettings(eqx.Module):
     divergence_bound: Real = eqx.field(default=DIVERGENCE_BOUND, converter=_as_array)
 
     def __check_init__(self):
-        band = _number("band", self.band)
+        band = real_number("band", self.band)
         if not 0 < band < 1:
             raise ValueError(f"band must be in (0, 1) (relative to the frequency), got {band}")
-        fraction = _number("window_fraction", self.window_fraction)
+        fraction = real_number("window_fraction", self.window_fraction)
         if not 0 < fraction <= 1:
             raise ValueError(f"window_fraction must be in (0, 1], got {fraction}")
-        bound = _number("divergence_bound", self.divergence_bound)
+        bound = real_number("divergence_bound", self.divergence_bound)
         if bound <= 0:
             raise ValueError(f"divergence_bound must be > 0, got {bound}")
 
@@ -524,7 +508,7 @@ class OptimizerSettings(eqx.Module):
             _check_count("patience", self.patience, 1)
         for name in ("learning_rate", "gtol", "min_improvement"):
             value = getattr(self, name)
-            if value is not None and _number(name, value) <= 0:
+            if value is not None and real_number(name, value) <= 0:
                 raise ValueError(f"{name} must be > 0, got {value}")
 
 
@@ -589,11 +573,11 @@ class DecaySettings(eqx.Module):
 
     def __check_init__(self):
         for name in ("sample_hz", "floor", "threshold"):
-            if _number(name, getattr(self, name)) <= 0:
+            if real_number(name, getattr(self, name)) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if not 0 < _number("start_fraction", self.start_fraction) < 1:
+        if not 0 < real_number("start_fraction", self.start_fraction) < 1:
             raise ValueError(f"start_fraction must be in (0, 1), got {self.start_fraction}")
-        if _number("extend", self.extend) < 1:
+        if real_number("extend", self.extend) < 1:
             raise ValueError(f"extend must be >= 1, got {self.extend}")
         _check_count("extensions", self.extensions, 0)
 

@@ -75,6 +75,24 @@ def check_finite(name: str, x: Any) -> None:
         raise ValueError(f"{name} must be finite, got {_show(v)}")
 
 
+def real_number(name: str, value: Any) -> float:
+    """A real, finite number (Python or numpy scalar, or a 0-d array; not a bool or a
+    string), as a float; `TypeError`/`ValueError` naming `name` otherwise."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    try:
+        v = np.asarray(value)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a real number, got {value!r}") from err
+    if v.ndim != 0:
+        raise ValueError(f"{name} must be a scalar, got shape {v.shape}")
+    if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    if not np.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {v.item()!r}")
+    return float(v)
+
+
 def check_real(name: str, x: Any) -> None:
     """Finite real numbers; `TypeError` for complex numbers, strings, `None`, booleans."""
     _values(x, name)

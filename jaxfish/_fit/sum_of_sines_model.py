@@ -21,14 +21,21 @@ from jaxtyping import Array, Bool, Complex, Float, Int
 
 from .._identifier import AdaptiveIdentifier
 from .._interfaces import AbstractIdentifier
+from .._limits import MAX_STARTS
 from .._model import TrackingModel
 from .._options import MetricSettings, RunSettings
 from .._stimulus import SumOfSines
 from .._sweep.runge_kutta import SweepStatus
 from .._sweep.sweep import sweep
 from .._types import ArrayInput
-from .._validation import as_float_array, check_devices, check_finite, check_positive
-from .diagnostics import FitStatus, derived_stderr
+from .._validation import (
+    as_float_array,
+    check_devices,
+    check_finite,
+    check_int,
+    check_positive,
+)
+from .diagnostics import derived_stderr
 from .engine import check_options, least_squares
 from .open_loop import _from_params, _to_params
 
@@ -236,9 +243,9 @@ def fit_sum_of_sines_model(
     data = jnp.asarray(response)
     if data.ndim == 1:
         data = data[None]
-    if data.ndim != 2 or data.shape[1] != freq.size:
+    if data.ndim != 2 or data.shape[0] == 0 or data.shape[1] != freq.size:
         raise ValueError(
-            f"response must have shape (datasets, {freq.size}) to match freq_hz, got "
+            f"response must have shape (datasets >= 1, {freq.size}) to match freq_hz, got "
             f"{tuple(jnp.asarray(response).shape)}"
         )
     check_finite("response", data)
@@ -252,6 +259,8 @@ def fit_sum_of_sines_model(
     idx = _component_index(freq, stimulus)
     n_data = data.shape[0]
     z_starts = _starts(starts, names, model, n_data)
+    # The starts are lanes too: bounded before the sweep allocates them.
+    check_int("starts' second axis (starts per dataset)", z_starts.shape[1], 1, MAX_STARTS)
     ranges = [SUM_OF_SINES_PARAMETERS[p][0 if bounded else 1] for p in names]
     lower = jnp.asarray([r[0] for r in ranges])
     upper = jnp.asarray([r[1] for r in ranges])
@@ -366,7 +375,3 @@ def _residuals(z: Float[Array, "N S P"], target, args: _Problem) -> Float[Array,
     r = jnp.concatenate([log_gain - tgt[:, :f], d_phase], axis=-1)
     ok = (result.status == int(SweepStatus.OK))[:, None]
     return jnp.where(ok, r, jnp.nan).reshape(n, s, 2 * f)
-
-
-# The fit's outcome codes are the fits' (one convention for every fit).
-_ = FitStatus

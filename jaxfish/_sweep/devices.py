@@ -30,6 +30,12 @@ from jax.experimental import multihost_utils
 from .._system import initial_state
 from .kernel import SweepSettings, finalize, run_chunk
 
+
+def _inexact(x) -> bool:
+    """A floating (or complex) leaf: the ones that carry tangents."""
+    return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+
+
 # Lanes per device are padded to a multiple of this: whole unrolled AVX-512 loop bodies,
 # so a lane's arithmetic does not depend on where in the array it sits.
 _LANE_BLOCK = 64

@@ -24,12 +24,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .devices import _LANES, _REPLICATED, ShardedRunner, _chunk_program, _run_sharded
+from .devices import (
+    _LANES,
+    _REPLICATED,
+    ShardedRunner,
+    _chunk_program,
+    _inexact,
+    _run_sharded,
+)
 from .kernel import finalize
-
-
-def _inexact(x) -> bool:
-    return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
 
 
 @functools.cache

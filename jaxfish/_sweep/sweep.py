@@ -40,7 +40,7 @@ from .._options import (
 from .._simulate import _check_types, check_r_hat0, convergence_unknown, resolve_theta0
 from .._system import check_composition, ideal_omegas
 from .._types import ArrayInput
-from .._validation import check_devices, check_int, is_concrete
+from .._validation import check_devices, check_int, is_concrete, real_number
 from .devices import ShardedRunner, default_devices
 from .kernel import STEADY_THRESHOLD, SweepSettings
 from .native import engine as native_engine
@@ -249,24 +249,6 @@ def _input_columns(modules, theta0, r_hat0, n) -> dict:
     return out
 
 
-def _real_number(name: str, value: Any) -> float:
-    """A real, finite number (Python or numpy scalar, or a 0-d array; not a bool or a
-    string), as a float; `TypeError`/`ValueError` naming `name` otherwise."""
-    if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
-        raise TypeError(f"{name} must be a real number, got {value!r}")
-    try:
-        v = np.asarray(value)
-    except (TypeError, ValueError) as err:
-        raise TypeError(f"{name} must be a real number, got {value!r}") from err
-    if v.ndim != 0:
-        raise ValueError(f"{name} must be a scalar, got shape {v.shape}")
-    if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
-        raise TypeError(f"{name} must be a real number, got {value!r}")
-    if not np.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {v.item()!r}")
-    return float(v)
-
-
 def _bool_option(name: str, value: Any) -> bool:
     """A Python or numpy bool; `TypeError` naming `name` otherwise."""
     if not isinstance(value, (bool, np.bool_)):
@@ -343,7 +325,7 @@ def _check_out(out):
 
 def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, fraction, bound):
     """The sweep's scalar options, checked and normalised (floats, ints)."""
-    t1 = _real_number("t1", t1)
+    t1 = real_number("t1", t1)
     if t1 <= 0:
         raise ValueError(f"t1 must be > 0, got {t1}")
     if not isinstance(method, str):
@@ -352,7 +334,7 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
         raise ValueError(f"{METHODS_MESSAGE}, got {method!r}")
     tol = {}
     for name, value in (("rtol", rtol), ("atol", atol)):
-        tol[name] = _real_number(name, value)
+        tol[name] = real_number(name, value)
         if tol[name] <= 0:
             raise ValueError(f"{name} must be > 0, got {tol[name]}")
     if tol["rtol"] >= 1:  # a relative error of 100% or more controls nothing
@@ -360,7 +342,7 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
     if method == "rk4":
         if dt is None:
             raise ValueError("dt is required with method='rk4' (the fixed step, in s)")
-        dt = _real_number("dt", dt)
+        dt = real_number("dt", dt)
         if not 0 < dt < t1:
             raise ValueError(f"dt must be in (0, t1) = (0, {t1}), got {dt}")
     elif dt is not None:
@@ -371,13 +353,13 @@ def _check_options(t1, rtol, atol, dt, method, max_steps, chunk_size, band, frac
     check_int("max_steps", max_steps, 1, most=MAX_STEPS_LIMIT)
     if chunk_size is not None:
         check_int("chunk_size", chunk_size, 1)
-    band = _real_number("band", band)
+    band = real_number("band", band)
     if not 0 < band < 1:
         raise ValueError(f"band must be in (0, 1) (relative to the frequency), got {band}")
-    fraction = _real_number("window_fraction", fraction)
+    fraction = real_number("window_fraction", fraction)
     if not 0 < fraction <= 1:
         raise ValueError(f"window_fraction must be in (0, 1], got {fraction}")
-    bound = _real_number("divergence_bound", bound)
+    bound = real_number("divergence_bound", bound)
     if bound <= 0:
         raise ValueError(f"divergence_bound must be > 0, got {bound}")
     return t1, tol["rtol"], tol["atol"], dt, int(max_steps), band, fraction, bound
