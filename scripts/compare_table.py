@@ -28,7 +28,6 @@ def _fmt(x, digits=3) -> str:
 def without(result: dict, names: list[str]) -> dict:
     """`result` as if `names` had not been compared: every summary and paired comparison
     over the datasets the remaining models finished, recomputed by the library."""
-    import jax
     import jax.numpy as jnp
 
     import jaxfish as jf
@@ -62,7 +61,6 @@ def without(result: dict, names: list[str]) -> dict:
         scale=float(result.get("refuge_scale", 1.0)),
         method=tuple((m, keep[m]["method"]) for m in keep),
     )
-    del jax
     return comparison_json(comparison)
 
 
