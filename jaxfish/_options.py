@@ -32,11 +32,12 @@ from ._validation import real_number
 
 # -- Defaults (the one place they are written) ----------------------------------------
 # The sweep's default solver and tolerances (`atol` relative to each state's scale, see
-# docs/conventions.md). The default method may change after measurement (issue 23):
-# change `SWEEP_SOLVER` alone.
-SWEEP_SOLVER: Callable[[], diffrax.AbstractSolver] = diffrax.Tsit5
-SWEEP_RTOL = 1e-7
-SWEEP_ATOL = 1e-7
+# docs/conventions.md): the fastest accurate choice measured by benchmarks/defaults.py
+# (the eighth-order method takes the fewest right-hand sides per trajectory at the 1e-6
+# accuracy of the sweep's gains and phases).
+SWEEP_SOLVER: Callable[[], diffrax.AbstractSolver] = diffrax.Dopri8
+SWEEP_RTOL = 1e-8
+SWEEP_ATOL = 1e-8
 SWEEP_MAX_STEPS = 200_000
 # `jf.simulate`'s (diffrax's own solve, tighter: it is the reference of the lane engine).
 SIMULATE_SOLVER: Callable[[], diffrax.AbstractSolver] = diffrax.Tsit5
@@ -71,6 +72,9 @@ ENGINES = ("auto", "xla", "native")
 OPEN_LOOP_OPTIMIZER = dict(steps=200, polish_steps=30, learning_rate=0.05, gtol=1e-6)
 IMP_OPTIMIZER = dict(steps=200, polish_steps=60, learning_rate=0.05, gtol=1e-6)
 TIME_DOMAIN_OPTIMIZER = dict(steps=40, polish_steps=20, learning_rate=0.05, gtol=1e-6)
+# `jf.fit_sum_of_sines_model`'s (Levenberg-Marquardt only: each iteration one
+# sensitivity sweep).
+SUM_OF_SINES_OPTIMIZER = dict(polish_steps=20, gtol=1e-6)
 # The worst-case search's Adam (no early stop by default).
 SEARCH_OPTIMIZER = dict(steps=30, learning_rate=0.2, patience=None, min_improvement=1e-3)
 
@@ -464,15 +468,20 @@ def lane_settings(
     if fields:
         out.update({k: old.get(k, defaults[k]) for k in uses})
         return out
+    out.update(run_fields(where, run, **defaults))
+    return out
+
+
+def run_fields(where: str, run: Any, **defaults: Any) -> dict[str, Any]:
+    """The `RunSettings` fields a function `where` uses (the keys of `defaults`), each
+    field left `None` in `run` (or `run=None`) the function's default; a field it does
+    not use, set to other than its default, is a `ValueError`."""
     run = check_module("run", run, RunSettings)
     unset = RunSettings()
     for k in _RUN_FIELDS:
-        if k not in uses and getattr(run, k) != getattr(unset, k):
+        if k not in defaults and getattr(run, k) != getattr(unset, k):
             raise ValueError(f"{where}: run.{k} is not used here (leave it at its default)")
-    for k in uses:
-        value = getattr(run, k)
-        out[k] = defaults[k] if value is None else value
-    return out
+    return {k: defaults[k] if getattr(run, k) is None else getattr(run, k) for k in defaults}
 
 
 class OptimizerSettings(eqx.Module):

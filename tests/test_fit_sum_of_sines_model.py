@@ -33,7 +33,7 @@ def fits():
     starts = np.stack([TRUE * 1.2, TRUE * 0.8], axis=1)
     starts[..., 3] = np.minimum(starts[..., 3], 0.45)
     starts[..., 5] = np.minimum(starts[..., 5], 1.9)
-    kw = dict(starts=starts, polish_steps=12)
+    kw = dict(starts=starts, optimizer=jf.OptimizerSettings(polish_steps=12))
     bounded = jf.fit_sum_of_sines_model(F, data, jf.AdaptiveIdentifier(), STIM, **kw)
     free = jf.fit_sum_of_sines_model(F, data, jf.AdaptiveIdentifier(), STIM, bounded=False, **kw)
     return data, bounded, free
@@ -93,4 +93,8 @@ def test_inputs_are_checked_naming_them():
     with pytest.raises(TypeError, match="bounded"):
         fit(F, data, ident, STIM, bounded=1)  # pyright: ignore[reportArgumentType]
     with pytest.raises(ValueError, match="polish_steps"):
-        fit(F, data, ident, STIM, polish_steps=-1)
+        fit(F, data, ident, STIM, optimizer=jf.OptimizerSettings(polish_steps=-1))
+    with pytest.raises(ValueError, match="optimizer.steps"):
+        fit(F, data, ident, STIM, optimizer=jf.OptimizerSettings(steps=10))
+    with pytest.raises(ValueError, match="run.chunk_size"):
+        fit(F, data, ident, STIM, run=jf.RunSettings(chunk_size=8))

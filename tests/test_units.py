@@ -94,12 +94,14 @@ def test_sweep_is_invariant_to_the_refuge_unit(name, engine):
     omega = np.asarray(res.omega_hat_final).reshape(3, -1) / (2 * np.pi)
     conv = np.asarray(res.convergence_time)
     gain = np.asarray(res.gain)
+    mean_step = T1 / np.asarray(res.num_steps)
     for i, (ref, _) in enumerate(_references(name)):
-        # The same law in another unit: the same steps, so the same numbers (to rounding,
-        # which a not yet converged estimate amplifies).
+        # The same law in another unit: the same numbers to the tolerance (rounding, which
+        # a not yet converged estimate amplifies, can move a step, and the convergence
+        # time, a step end, with it).
         assert _rel(omega[i], omega[1]) < 1e-6, (name, AMPLITUDES[i])
         if np.isfinite(conv[1]):
-            assert _rel(conv[i], conv[1]) < 1e-6, (name, AMPLITUDES[i])
+            assert abs(conv[i] - conv[1]) <= mean_step[i], (name, AMPLITUDES[i])
         else:
             assert np.isinf(conv[i])
         # Against the tight simulate at the same amplitude.

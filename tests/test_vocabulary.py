@@ -53,7 +53,16 @@ def test_solver_objects_run_their_own_tableau(solver, method):
     ctrl = diffrax.PIDController(rtol=1e-7, atol=1e-7)
     new = jf.sweep(MODEL, IDENT, stim, t1=8.0, solver=solver, stepsize_controller=ctrl, run=QUIET)
     old = _deprecated(
-        "method=", jf.sweep, MODEL, IDENT, stim, t1=8.0, method=method, progress=False
+        "method=",
+        jf.sweep,
+        MODEL,
+        IDENT,
+        stim,
+        t1=8.0,
+        method=method,
+        rtol=1e-7,
+        atol=1e-7,
+        progress=False,
     )
     _assert_bitwise(_fields(new), _fields(old))
     assert _options.lane_solve(solver, ctrl, None, where="t").method == method
@@ -350,8 +359,9 @@ def test_public_functions_take_at_most_ten_parameters():
     """Issue 23: no public function wider than about 10 parameters. The ones still wider
     are listed with their counts (so none grows unnoticed): `sweep` and
     `sweep_to_parquet` (the agreed shape, 11 and 12), `simulate` (diffrax's
-    `diffeqsolve` keywords), the search (its box, starts and templates) and
-    `fit_sum_of_sines_model` (new, not grouped yet)."""
+    `diffeqsolve` keywords) and the search (its box, starts and templates);
+    `fit_sum_of_sines_model` (its data, model and starts; 11 with `optimizer=` and
+    `run=`)."""
     import inspect
 
     wide = {}
@@ -370,5 +380,5 @@ def test_public_functions_take_at_most_ten_parameters():
         "simulate": 15,
         "monte_carlo_stability": 11,
         "worst_case_search": 16,
-        "fit_sum_of_sines_model": 13,
+        "fit_sum_of_sines_model": 11,
     }

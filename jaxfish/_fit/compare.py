@@ -46,6 +46,7 @@ from .._identifier import AdaptiveIdentifier
 from .._loewner import loewner
 from .._model import TrackingModel
 from .._multisine import MultiSineIdentifier
+from .._options import OptimizerSettings, RunSettings
 from .._pll import PLLIdentifier
 from .._stimulus import SumOfSines
 from .._sum_of_sines import (
@@ -366,8 +367,8 @@ def _adaptive(
             starts=starts,
             bounded=warm is None,
             t1=t1,
-            polish_steps=polish_steps,
-            engine=engine,
+            optimizer=OptimizerSettings(polish_steps=polish_steps),
+            run=RunSettings(engine=engine),
         )
     except (TypeError, ValueError) as err:
         return f"model {name} could not be simulated ({err})"

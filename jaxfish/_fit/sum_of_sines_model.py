@@ -23,7 +23,14 @@ from .._identifier import AdaptiveIdentifier
 from .._interfaces import AbstractIdentifier
 from .._limits import MAX_STARTS
 from .._model import TrackingModel
-from .._options import MetricSettings, RunSettings
+from .._options import (
+    SUM_OF_SINES_OPTIMIZER,
+    MetricSettings,
+    OptimizerSettings,
+    RunSettings,
+    optimizer_settings,
+    run_fields,
+)
 from .._stimulus import SumOfSines
 from .._sweep.runge_kutta import SweepStatus
 from .._sweep.sweep import sweep
@@ -171,10 +178,8 @@ def fit_sum_of_sines_model(
     starts: ArrayInput | None = None,
     bounded: bool = True,
     t1: float = 40.0,
-    polish_steps: int = 20,
-    gtol: float = 1e-6,
-    engine: str = "auto",
-    devices=None,
+    optimizer: OptimizerSettings | None = None,
+    run: RunSettings | None = None,
 ) -> SumOfSinesFit:
     """Fit every parameter of an adaptive tracking model jointly to sum-of-sines responses.
 
@@ -213,11 +218,14 @@ def fit_sum_of_sines_model(
     - `bounded`: impose the physical ranges above (default) or only the signs.
     - `t1`: simulated seconds (> 20; the last 20 s are analysed, which must be whole
         periods of every component: `jf.sweep` warns otherwise).
-    - `polish_steps`: Levenberg-Marquardt iterations (each one sensitivity sweep).
-    - `gtol`: the gradient test of `status`: `grad_norm <= gtol (1 + cost)`.
-    - `engine`: the sweep's engine (`"auto"`, `"xla"`, `"native"`).
-    - `devices`: the devices of the sweep (default: the first device, where the native
-        kernel uses every core of the process; a fit's lanes are few).
+    - `optimizer`: a [`jaxfish.OptimizerSettings`][] with `polish_steps`, the
+        Levenberg-Marquardt iterations (each one sensitivity sweep; default 20), and
+        `gtol`, the gradient test of `status`, `grad_norm <= gtol (1 + cost)` (default
+        1e-6); its other fields stay `None` (there is no Adam phase).
+    - `run`: a [`jaxfish.RunSettings`][] with the sweep's `engine` (`"auto"`, `"xla"`,
+        `"native"`) and `devices` (default: the first device, where the native kernel
+        uses every core of the process; a fit's lanes are few); its other fields stay
+        at their defaults.
 
     **Returns:**
 
@@ -254,7 +262,11 @@ def fit_sum_of_sines_model(
     check_positive("t1", t1)
     if not t1 > 20.0:
         raise ValueError(f"t1 must exceed the 20 s analysis window, got {t1}")
+    where = "jf.fit_sum_of_sines_model"
+    polish_steps, gtol = optimizer_settings(where, optimizer, {}, **SUM_OF_SINES_OPTIMIZER)
     check_options(steps=0, polish_steps=polish_steps, learning_rate=1.0, gtol=gtol)
+    settings = run_fields(where, run, engine="auto", devices=None)
+    engine, devices = settings["engine"], settings["devices"]
     names = _check_names(parameters, identifier)
     idx = _component_index(freq, stimulus)
     n_data = data.shape[0]
@@ -361,6 +373,11 @@ def _residuals(z: Float[Array, "N S P"], target, args: _Problem) -> Float[Array,
         args.stimulus,
         t1=args.t1,
         theta0=theta0,
+        # Tsit5, not the sweep's default Dopri8: the tangents are integrated at every
+        # stage, which makes the stage the unit of cost, and at these tolerances
+        # Tsit5's 7 stages per step took about half Dopri8's time per iteration on the
+        # 52 datasets (benchmarks/compare_timing.py times the fits).
+        solver=diffrax.Tsit5(),
         stepsize_controller=diffrax.PIDController(rtol=1e-7, atol=1e-9),
         metrics=MetricSettings(window_fraction=20.0 / args.t1),
         run=RunSettings(max_steps=20_000, engine=args.engine, devices=args.devices, progress=False),

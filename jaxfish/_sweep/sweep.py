@@ -537,12 +537,13 @@ def sweep(
       `-(2 pi 0.1)^2`); for `jf.MultiSineIdentifier(n)` the initial frequency guesses in
       Hz, shape (n,) or (N, n). `r_hat0`: shape (2,) or (N, 2) (zeros for an identifier
       without a state estimate).
-    - `solver`: the per-trajectory method, a diffrax solver object: `diffrax.Tsit5()`
-      (default, `SWEEP_SOLVER` in `jaxfish/_options.py`), `diffrax.Dopri5()`,
-      `diffrax.Dopri8()` (eighth order: fewer, dearer steps), read by the lane engines
-      from their tableaus; or `jf.RK4()`, the classical fixed-step method.
+    - `solver`: the per-trajectory method, a diffrax solver object: `diffrax.Dopri8()`
+      (default, `SWEEP_SOLVER` in `jaxfish/_options.py`: eighth order, fewer and dearer
+      steps, the least time at the sweep's accuracy), `diffrax.Tsit5()`,
+      `diffrax.Dopri5()`, read by the lane engines from their tableaus; or `jf.RK4()`,
+      the classical fixed-step method.
     - `stepsize_controller`: for the adaptive solvers a `diffrax.PIDController(rtol=,
-      atol=)` (default `rtol = atol = 1e-7`), each trajectory with its own step size:
+      atol=)` (default `rtol = atol = 1e-8`), each trajectory with its own step size:
       `rtol` in (0, 1), `atol` > 0 relative to each state's own scale (the stimulus
       amplitude `A = max |A_k|` for the stimulus, loop and ideal-loop states, the
       identifier's `tolerance_scales` for its states, e.g. `w0^2` for `theta_hat`, `A^2`
