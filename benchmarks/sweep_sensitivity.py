@@ -1,7 +1,8 @@
 """Cost of forward sensitivities through `jf.sweep`: the 6-parameter sensitivity sweep
 against the primal sweep.
 
-    python benchmarks/sweep_sensitivity.py [--n 4096] [--t1 30] [--repeats 3] [--json]
+    python benchmarks/sweep_sensitivity.py [--n 4096] [--t1 30] [--repeats 3]
+        [--engines xla,native] [--json]
 
 Problem (benchmarks/baselines.py): N trajectories of `t1` s, stimulus frequencies uniform
 in 0.1-2.05 Hz, random stable gains and adaptive gains, float64 (the throughput
@@ -42,8 +43,17 @@ def main(argv=None) -> dict:
     ap.add_argument("--t1", type=float, default=30.0)
     ap.add_argument("--rtol", type=float, default=1e-8)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument(
+        "--engines",
+        default="xla,native",
+        help="comma-separated engines to time (default xla,native; the native engine where "
+        "a C compiler is found)",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     args = ap.parse_args(argv)
+    wanted = [e.strip() for e in args.engines.split(",") if e.strip()]
+    if not wanted or not set(wanted) <= {"xla", "native"}:
+        ap.error("--engines must name xla and/or native")
     if not 1 <= args.n <= 10**6:
         ap.error("--n must be in [1, 10^6]")
     if not 1 <= args.repeats <= 100:
@@ -72,15 +82,18 @@ def main(argv=None) -> dict:
 
     ones = jnp.ones(6)
     rows = {}
-    engines = ["xla"]
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", RuntimeWarning)
-        probe = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(1.0), t1=5.0,
-                         engine="native", progress=False)  # fmt: skip
-    if probe.engine == "native":
-        engines.append("native")
-    else:
-        log(f"native engine not available here: {[str(w.message) for w in caught]}")
+    engines = ["xla"] if "xla" in wanted else []
+    if "native" in wanted:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            probe = jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(1.0), t1=5.0,
+                             engine="native", progress=False)  # fmt: skip
+        if probe.engine == "native":
+            engines.append("native")
+        else:
+            log(f"native engine not available here: {[str(w.message) for w in caught]}")
+    if not engines:
+        ap.error("none of --engines runs here")
     for engine in engines:
         log(f"primal sweep, {engine} ...")
         rows[f"primal sweep ({engine})"] = timed(
@@ -100,7 +113,7 @@ def main(argv=None) -> dict:
     for engine in engines:
         jac = rows[f"jacfwd, 6 parameters ({engine})"]["out"]
         finite[engine] = int(np.all(np.isfinite(np.asarray(jac[0])), axis=1).sum())
-    if "native" in engines:
+    if "native" in engines and "xla" in engines:
         # The two engines' tangents, lane by lane (to the solver's tolerance).
         a = np.asarray(rows["jacfwd, 6 parameters (native)"]["out"][0])
         b = np.asarray(rows["jacfwd, 6 parameters (xla)"]["out"][0])
@@ -109,10 +122,12 @@ def main(argv=None) -> dict:
         agreement = float(np.max(np.abs(a[both] - b[both]) / scale))
     else:
         agreement = None
-    primal = rows["primal sweep (xla)"]["warm_min_s"]
     for row in rows.values():
         row.pop("out")
-        row["ratio_to_primal_xla"] = row["warm_min_s"] / primal
+    if "primal sweep (xla)" in rows:
+        primal = rows["primal sweep (xla)"]["warm_min_s"]
+        for row in rows.values():
+            row["ratio_to_primal_xla"] = row["warm_min_s"] / primal
     if "primal sweep (native)" in rows:
         nat = rows["primal sweep (native)"]["warm_min_s"]
         for row in rows.values():
@@ -127,14 +142,14 @@ def main(argv=None) -> dict:
         f"N = {args.n}, t1 = {args.t1} s, rtol = atol = {args.rtol}, tsit5, "
         f"{len(jax.devices())} devices; lanes with finite tangents: "
         + ", ".join(f"{e} {finite[e]}/{args.n}" for e in engines),
-        f"{'run':34s} {'first call s':>12s} {'warm s':>9s} {'/ primal xla':>12s}"
+        f"{'run':34s} {'first call s':>12s} {'warm s':>9s}"
+        + (f" {'/ primal xla':>12s}" if "primal sweep (xla)" in rows else "")
         + (f" {'/ primal native':>15s}" if "primal sweep (native)" in rows else ""),
     ]
     for name, row in rows.items():
-        line = (
-            f"{name:34s} {row['first_call_s']:12.2f} {row['warm_min_s']:9.3f} "
-            f"{row['ratio_to_primal_xla']:12.2f}"
-        )
+        line = f"{name:34s} {row['first_call_s']:12.2f} {row['warm_min_s']:9.3f}"
+        if "ratio_to_primal_xla" in row:
+            line += f" {row['ratio_to_primal_xla']:12.2f}"
         if "ratio_to_primal_native" in row:
             line += f" {row['ratio_to_primal_native']:15.2f}"
         lines.append(line)

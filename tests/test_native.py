@@ -10,6 +10,7 @@ chunking and for its fallback to XLA.
 import os
 import shutil
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -148,8 +149,10 @@ def test_generated_tangents_are_jax_jvp_of_the_field():
     res = np.asarray(res).reshape(n_lanes, -1)
     y = _random_states(ns, n_lanes, 1)
     dys = [_random_states(ns, n_lanes, 5 + g) for g in range(p)]
-    field_tan = program.kernel.eval(3, np.column_stack([y, *dys]), res, ns * p)
-    rates_tan = program.kernel.eval(4, np.column_stack([y, *dys]), res, nq * p)
+    # Per direction the field's tangents, then the rates'.
+    tan = program.kernel.eval(3, np.column_stack([y, *dys]), res, (ns + nq) * p)
+    tan = tan.reshape(n_lanes, p, ns + nq)
+    field_tan, rates_tan = tan[:, :, :ns], tan[:, :, ns:]
 
     def of(fn):
         def call(lanes, known):
@@ -164,10 +167,10 @@ def test_generated_tangents_are_jax_jvp_of_the_field():
     for g in range(p):
         dlanes = tuple(jnp.asarray(dys[g][:, i]) for i in range(ns))
         primal_known = tuple(leaves[i] for i in floating)
-        for fn, got, m in ((vector_field, field_tan, ns), (K._quadrature_rates, rates_tan, nq)):
+        for fn, got in ((vector_field, field_tan), (K._quadrature_rates, rates_tan)):
             _, ref = jax.jvp(of(fn), (lanes, primal_known), (dlanes, tuple(dleaves[g])))
             ref = np.asarray(ref)
-            err = np.max(np.abs(got[:, g * m : (g + 1) * m] - ref)) / np.max(np.abs(ref))
+            err = np.max(np.abs(got[:, g] - ref)) / np.max(np.abs(ref))
             assert err < 1e-13, (fn.__name__, g, err)
 
 
@@ -441,3 +444,84 @@ def test_native_sweep_inside_jit_with_other_jax_code(monkeypatch):
     np.testing.assert_array_equal(np.asarray(steps), np.asarray(eager.num_steps))
     want = np.cumsum(np.asarray(eager.gain)) * np.sin(np.asarray(k4))
     np.testing.assert_allclose(np.asarray(total), want, rtol=1e-14)
+
+
+def _module_leaves(args, which: int, n_lanes: int) -> tuple[int, ...]:
+    """The positions, among the known leaves of `(args, None)`, of the floating leaves
+    of the module `args[which]`."""
+    _, _, avals, _ = engine._known_leaves((args, None), n_lanes)
+    counts = [len(jax.tree_util.tree_leaves(eqx.filter(a, eqx.is_array))) for a in args]
+    first = sum(counts[:which])
+    span = range(first, first + counts[which])
+    return tuple(i for i in span if jnp.issubdtype(avals[i].dtype, jnp.inexact))
+
+
+def test_sensitivity_kernel_carries_only_the_tangents_that_can_be_nonzero():
+    """For tangents in the loop's parameters only, the dependency analysis leaves out
+    the exosystem's and the identifier's states (they see the refuge, not the loop),
+    so the kernel carries the loop's and the ideal loop's; for tangents in the
+    identifier's leaves, the identifier's and the loop's (which tracks its estimate),
+    not the exosystem's. The pruned kernel's linearised field and rates equal `jax.jvp`
+    of the model's own functions with zero tangents elsewhere, whose tangents outside
+    the carried states are exactly zero (the analysis missed no dependency)."""
+    n_lanes, p = 37, 2
+    _, model, identifier, stimulus = next(_family(n_lanes))
+    args = _args(model, identifier, stimulus, n_lanes)
+    lay = layout_of(model.loop(1), identifier, stimulus)
+    ns, nq = lay.size, K.num_quadratures(stimulus)
+    i, j = 2 * lay.k, 2 * lay.k + lay.m  # the blocks: s (exosystem), w, x, x_ideal
+    w, x, x_ideal = tuple(range(i, j)), tuple(range(j, j + lay.n)), tuple(range(j + lay.n, ns))
+    y0 = tuple(jnp.zeros(n_lanes) for _ in range(ns))
+    quad = K.Quadratures(jnp.zeros(n_lanes), K._quadrature_rates, nq)
+    leaves, _, _, rebuild = engine._known_leaves((args, None), n_lanes)
+    loop_leaves, ident_leaves = _module_leaves(args, 0, n_lanes), _module_leaves(args, 1, n_lanes)
+    assert loop_leaves and ident_leaves
+    cases = ((loop_leaves, x + x_ideal), (ident_leaves, w + x))
+    for tangent_leaves, expected in cases:
+        program = engine.prepare(
+            vector_field, y0, args, n_lanes, method="tsit5", quadratures=quad, contract=False,
+            directions=p, tangent_leaves=tangent_leaves, tangent_states=(), moving=False,
+        )  # fmt: skip
+        assert program.states == tuple(sorted(expected))
+        assert program.kernel.carried == len(expected) < ns
+        nd = len(program.states)
+        rng = np.random.default_rng(4)
+        dleaves = [
+            [jnp.asarray(rng.normal(size=np.shape(leaves[i]))) for i in tangent_leaves]
+            for _ in range(p)
+        ]
+        inputs = list(leaves) + [d for g in range(p) for d in dleaves[g]]
+        res = jax.vmap(program.residuals, in_axes=program.axes)(*inputs)
+        res = np.asarray(res).reshape(n_lanes, -1)
+        y = _random_states(ns, n_lanes, 1)
+        dys = [_random_states(nd, n_lanes, 5 + g) for g in range(p)]
+        tan = program.kernel.eval(3, np.column_stack([y, *dys]), res, (nd + nq) * p)
+        tan = tan.reshape(n_lanes, p, nd + nq)
+        field_tan, rates_tan = tan[:, :, :nd], tan[:, :, nd:]
+
+        def of(fn, tangent_leaves=tangent_leaves):
+            def call(lanes, known):
+                full = list(leaves)
+                for j, i in enumerate(tangent_leaves):
+                    full[i] = known[j]
+                return jnp.stack(fn(lanes, rebuild(full)[0]), axis=1)
+
+            return call
+
+        lanes = tuple(jnp.asarray(y[:, i]) for i in range(ns))
+        primal_known = tuple(leaves[i] for i in tangent_leaves)
+        for g in range(p):
+            dfull = np.zeros((n_lanes, ns))
+            dfull[:, list(program.states)] = dys[g]
+            dlanes = tuple(jnp.asarray(dfull[:, i]) for i in range(ns))
+            for fn, got, rows in (
+                (vector_field, field_tan, list(program.states)),
+                (K._quadrature_rates, rates_tan, list(range(nq))),
+            ):
+                _, ref = jax.jvp(of(fn), (lanes, primal_known), (dlanes, tuple(dleaves[g])))
+                ref = np.asarray(ref)
+                outside = np.delete(ref, rows, axis=1)
+                assert np.all(outside == 0.0), (fn.__name__, g)
+                ref = ref[:, rows]
+                err = np.max(np.abs(got[:, g] - ref)) / np.max(np.abs(ref))
+                assert err < 1e-13, (fn.__name__, g, err)

@@ -455,3 +455,61 @@ def test_native_tangents_in_the_stimulus_and_theta0():
     for k in ("gain", "phase_deg", "x_final"):
         err = _close(dot[k][..., None], fd[k], 1e-6, f"native stimulus/theta0 {k}")
         print(f"native stimulus/theta0 {k}: max relative error {err:.2e}")
+
+
+@native
+def test_native_pruned_tangents_are_the_xla_engines(monkeypatch):
+    """The native kernel integrates only the tangents that can be nonzero: under a
+    derivative in the loop's parameters not the exosystem's or the identifier's, under
+    one in the identifier's gain `gamma` not the exosystem's (nor the ideal loop's).
+    Its tangents, either way, are the XLA engine's (which differentiates every state),
+    lane by lane to rounding: the C without fused multiply-adds rounds as XLA does."""
+    from jaxfish._sweep.native import build, engine
+
+    monkeypatch.setattr(engine, "CONTRACT", False)
+    outputs = ("gain", "phase_deg", "x_final", "rms_error", "theta_hat_final")
+
+    def of(p, gamma, engine_name):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)  # no fallback to XLA
+            r = jf.sweep(
+                _model(p),
+                jf.AdaptiveIdentifier(gamma=gamma),
+                jf.Sine(FREQ, AMPLITUDE, 0.3),
+                t1=T1,
+                engine=engine_name,
+                progress=False,
+                rtol=TOL["rtol"],
+                atol=TOL["atol"],
+            )
+        assert r.engine == engine_name
+        return {k: getattr(r, k) for k in outputs}
+
+    p, gamma = jnp.asarray(P0), jnp.full((N,), 1.0)
+    v_p, v_gamma = jnp.asarray([0.3, -0.2, 0.1, 0.05, 1.0, -0.4]), jnp.linspace(0.5, 1.5, N)
+    before = set(build._cache)
+    got = {
+        e: (
+            jax.jvp(lambda q, e=e: of(q, gamma, e), (p,), (v_p,))[1],
+            jax.jvp(lambda g, e=e: of(p, g, e), (gamma,), (v_gamma,))[1],
+        )
+        for e in ("native", "xla")
+    }
+    # The kernels built for the two derivatives carry fewer than the system's 17 states
+    # (the single sine's 2, the identifier's 3, the loop's and the ideal loop's 6 each):
+    # the loop's and the ideal loop's 12; the identifier's and the loop's 9.
+    built = [k for key, k in build._cache.items() if key not in before]
+    carried = {k.carried for k in built if isinstance(k, build.Kernel) and k.directions}
+    assert {12, 9} <= carried, carried
+    for which in (0, 1):
+        for k in outputs:
+            a, b = np.asarray(got["native"][which][k]), np.asarray(got["xla"][which][k])
+            if k == "theta_hat_final" and which == 0:
+                # The identifier does not see the loop: its tangent is exactly zero.
+                np.testing.assert_array_equal(a, 0.0)
+                np.testing.assert_array_equal(b, 0.0)
+                continue
+            # To rounding: XLA's jvp of the field and the C of its linearisation sum
+            # the same terms in different orders (about 1e-12 here).
+            err = _close(a[..., None], b[..., None], 1e-11, f"native {k} against xla ({which})")
+            print(f"native {k} against xla ({which}): {err:.3g}")

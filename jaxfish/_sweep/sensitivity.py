@@ -23,6 +23,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 from .devices import (
     _LANES,
@@ -36,10 +37,13 @@ from .kernel import finalize
 
 
 @functools.cache
-def _run_sharded_jvp(mesh, static, treedef):
+def _run_sharded_jvp(mesh, static, treedef, only_given: bool = False):
     """`(primal, tangent)` of the chunk program over `mesh` (as `devices._run_sharded`),
     for the lanes' flat leaves and the tangents of their floating ones (None elsewhere);
-    only the floating outputs' tangents are returned."""
+    only the floating outputs' tangents are returned. With `only_given`, the program is
+    differentiated in the leaves with a tangent only (the others are its constants), so
+    JAX knows the others' tangents to be zero all the way down (the native kernel's
+    rule then integrates only the tangents that can be nonzero)."""
 
     def program(leaves, tangents, dynamic):
         def chunk_of(flat):
@@ -48,11 +52,23 @@ def _run_sharded_jvp(mesh, static, treedef):
             )
             return _chunk_program(model, identifier, stimulus, theta0, r_hat0, dynamic, static)
 
-        dots = [
-            np.zeros(np.shape(x), jax.dtypes.float0) if t is None else t
-            for x, t in zip(leaves, tangents)
-        ]
-        out, dot = jax.jvp(chunk_of, (list(leaves),), (dots,))
+        if only_given:
+            given = [i for i, t in enumerate(tangents) if t is not None]
+
+            def of(xs):
+                flat = list(leaves)
+                for i, x in zip(given, xs):
+                    flat[i] = x
+                return chunk_of(flat)
+
+            primal, dots = [leaves[i] for i in given], [tangents[i] for i in given]
+            out, dot = jax.jvp(of, (primal,), (dots,))
+        else:
+            dots = [
+                np.zeros(np.shape(x), jax.dtypes.float0) if t is None else t
+                for x, t in zip(leaves, tangents)
+            ]
+            out, dot = jax.jvp(chunk_of, (list(leaves),), (dots,))
         return out, {k: v for k, v in dot.items() if _inexact(out[k])}
 
     specs = (_LANES, _LANES, _REPLICATED)
@@ -69,13 +85,35 @@ def chunk(mesh, static, treedef, leaves, dynamic):
     return _run_sharded(mesh, static)(*jax.tree_util.tree_unflatten(treedef, leaves), dynamic)
 
 
-@chunk.defjvp
 def _chunk_jvp(mesh, static, treedef, primals, tangents):
     leaves, dynamic = primals
-    dots = [t if _inexact(x) else None for x, t in zip(leaves, tangents[0])]
-    out, dot = _run_sharded_jvp(mesh, static, treedef)(list(leaves), dots, dynamic)
+    if static.engine == "native":
+        # The leaves JAX knows to have no tangent (e.g. the identifier's and the
+        # stimulus's under a derivative in the loop's parameters) are left out of the
+        # differentiation, so that the kernel does not integrate tangents that are zero.
+        dots = [
+            None if not _inexact(x) or isinstance(t, SymbolicZero) else t
+            for x, t in zip(leaves, tangents[0])
+        ]
+        program = _run_sharded_jvp(mesh, static, treedef, only_given=True)
+    else:
+        # The XLA engine's program differentiates every floating leaf, zero tangents as
+        # arrays (as without symbolic zeros): its arithmetic, and so its rounding, is that
+        # of the program it has always compiled.
+        dots = [
+            (jnp.zeros(jnp.shape(x), jnp.result_type(x)) if isinstance(t, SymbolicZero) else t)
+            if _inexact(x)
+            else None
+            for x, t in zip(leaves, tangents[0])
+        ]
+        program = _run_sharded_jvp(mesh, static, treedef)
+    out, dot = program(list(leaves), dots, dynamic)
     float0 = {k: np.zeros(np.shape(v), jax.dtypes.float0) for k, v in out.items() if k not in dot}
     return out, {k: dot[k] if k in dot else float0[k] for k in out}
+
+
+# Symbolic zeros: the rule learns which leaves have no tangent (see `_chunk_jvp`).
+chunk.defjvp(_chunk_jvp, symbolic_zeros=True)
 
 
 def run_traced(runner: ShardedRunner, lanes, size: int | None = None) -> dict:

@@ -54,13 +54,15 @@ def _hex(v: float) -> str:
     return float(v).hex()
 
 
-def _stage_calls(tab: Tableau) -> str:
+def _stage_calls(tab: Tableau, moving: bool = True) -> str:
     """Each stage's state in one pass over the states (the weighted sum of the earlier
     stages held in a register, summed in the tableau's order), then its field. The
     quadratures (states NS..NA) feed no stage's field, so only the last stage's state,
     the step's result, has them. In the sensitivity kernel (NP > 0) each stage's
-    tangents follow it: the derivative of the same sum, with the step's own tangent
-    `dhu` (nonzero only on a step that lands on a moving target), then their field."""
+    tangents follow it: the derivative of the same sum, for the carried tangents (slot
+    i: the state TS[i], the carried states, then the quadratures), with the step's own tangent `dhu`
+    (nonzero only on a step that lands on a moving target; not written where nothing
+    moves it), then their field."""
     lines = []
     for s, row in enumerate(tab.a, start=1):
         last = s == len(tab.a)
@@ -74,12 +76,14 @@ def _stage_calls(tab: Tableau) -> str:
         on = "on_last" if last else "on"
         lines.append(f"            field_full({out}, c, {on}, k[{s}]);")
         dtotal = " + ".join(f"{_hex(v)} * dk[{j}][g][i]" for j, v in terms)
+        # Slot i's stage values: those of the state TS[i].
+        ktotal = " + ".join(f"{_hex(v)} * k[{j}][TS[i]]" for j, v in terms)
+        step = f"(dhu[g] * ({ktotal}) + hu * ({dtotal}))" if moving else f"hu * ({dtotal})"
         lines += [
             "#if NP > 0",
             "            for (int g = 0; g < NP; g++)",
-            f"                for (int i = 0; i < {'NA' if last else 'NS'}; i++)",
-            f"                    d{out}[g][i] = dy[g][i]"
-            f" + (dhu[g] * ({total}) + hu * ({dtotal}));",
+            f"                for (int i = 0; i < {'NT' if last else 'ND'}; i++)",
+            f"                    d{out}[g][i] = dy[g][i] + {step};",
             f"            field_tan_full({out}, d{out}, c, {on}, dk[{s}]);",
             "#endif",
         ]
@@ -93,11 +97,21 @@ def _error_comb(tab: Tableau) -> str:
 
 
 def c_source(
-    gen: Generated, tab: Tableau, ns: int, nq: int, observe: bool, directions: int = 0
+    gen: Generated,
+    tab: Tableau,
+    ns: int,
+    nq: int,
+    observe: bool,
+    directions: int = 0,
+    *,
+    states: tuple[int, ...] | None = None,
+    moving: bool = True,
 ) -> str:
     """The kernel's C source for the generated lane functions and an FSAL tableau; with
-    `directions > 0` the sensitivity kernel (`gen` then has `field_tan`, and `rates_tan`
-    if `nq > 0`)."""
+    `directions > 0` the sensitivity kernel (`gen` then has `field_tan`), which carries
+    the tangents of the states `states` (default: all; the others' are zero) and of the
+    quadratures; `moving`: whether the quadratures' start may have a tangent (else the
+    steps have none, and their terms are not written)."""
     if not (tab.fsal and tab.b_error is not None):
         raise BuildError("the native kernel needs an adaptive FSAL tableau")
     generated = gen.source
@@ -110,13 +124,14 @@ def c_source(
         # Not inlined into the stages: the primal's arithmetic is then the primal
         # kernel's (the compiler cannot merge the tangents' copies of primal values into
         # it and contract it differently), so both take the same steps.
-        for name in ("field_tan", "rates_tan"):
-            generated = generated.replace(
-                f"static inline void gen_{name}(",
-                f"static __attribute__((noinline)) void gen_{name}(",
-            )
-        if "gen_rates_tan" not in generated:
-            generated += stub.format("rates_tan")
+        generated = generated.replace(
+            "static inline void gen_field_tan(",
+            "static __attribute__((noinline)) void gen_field_tan(",
+        )
+    states = tuple(range(ns)) if states is None else tuple(states)
+    if not all(0 <= i < ns for i in states) or len(set(states)) != len(states):
+        raise BuildError(f"carried tangent states {states} are not distinct states of {ns}")
+    slots = [*states, *range(ns, ns + nq)]
     src = TEMPLATE.read_text()
     for key, val in (
         ("@NS@", str(ns)),
@@ -124,11 +139,14 @@ def c_source(
         ("@NR@", str(gen.num_residuals)),
         ("@HAS_OBSERVE@", "1" if observe else "0"),
         ("@NP@", str(directions)),
+        ("@ND@", str(len(states))),
+        ("@TS@", ", ".join(map(str, slots)) or "0"),
+        ("@MOVING@", "1" if moving else "0"),
         ("@GENERATED@", generated),
         ("@STAGES@", str(len(tab.a) + 1)),
         ("@ORDER@", str(tab.error_order)),
         ("@ERROR_COMB@", _error_comb(tab)),
-        ("@STAGE_CALLS@", _stage_calls(tab)),
+        ("@STAGE_CALLS@", _stage_calls(tab, moving)),
         ("@CONSTANTS@", kernel_constants()),
     ):
         src = src.replace(key, val)
@@ -376,8 +394,9 @@ class Kernel:
         lib.jf_eval.argtypes = [ctypes.c_int, ctypes.c_int, dp, ctypes.c_int, dp, dp, ctypes.c_int]
         self.lib = lib
         self.lanes = int(lib.jf_lanes())
-        self.ns, self.nq, self.nr, observe, self.nlane, self.directions = (
-            int(lib.jf_sizes(i)) for i in range(6)
+        # `carried`: the states whose tangents a sensitivity kernel integrates.
+        self.ns, self.nq, self.nr, observe, self.nlane, self.directions, self.carried = (
+            int(lib.jf_sizes(i)) for i in range(7)
         )
         self.observe = bool(observe)
         # The XLA FFI target, named by the kernel's source and flags: a compiled program

@@ -104,7 +104,8 @@ _COMPARE = {"eq": "==", "ne": "!=", "lt": "<", "le": "<=", "gt": ">", "ge": ">="
 _LOGIC = {"and": "&", "or": "|", "xor": "^"}
 _CALLS = ("pjit", "jit", "closed_call", "core_call", "remat", "checkpoint")
 _CUSTOM = ("custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr")
-_IDENTITY = ("copy", "copy_p", "optimization_barrier", "reduce_precision")
+# `reshard`: a sharding annotation (a zero tangent made under a mesh), the same value.
+_IDENTITY = ("copy", "copy_p", "optimization_barrier", "reduce_precision", "reshard")
 _FLOPS = {"+", "-", "*", "/", "vsqrt"}
 
 
@@ -467,6 +468,54 @@ def _interpret(em: _Emitter, jaxpr: Jaxpr, consts: Sequence, inputs: Sequence) -
         for var, o in zip(eqn.outvars, outs):
             env[var] = o
     return [read(v) for v in jaxpr.outvars]
+
+
+def _inner_jaxpr(eqn) -> ClosedJaxpr | None:
+    """The jaxpr a call-like equation runs on exactly its inputs and outputs (so its
+    dependencies can be followed inside it), or `None`."""
+    if eqn.primitive.name not in _CALLS + ("custom_jvp_call",):
+        return None
+    for key in ("jaxpr", "call_jaxpr"):
+        j = eqn.params.get(key)
+        j = ClosedJaxpr(j, ()) if isinstance(j, Jaxpr) else j
+        if (
+            isinstance(j, ClosedJaxpr)
+            and len(j.jaxpr.invars) == len(eqn.invars)
+            and len(j.jaxpr.outvars) == len(eqn.outvars)
+        ):
+            return j
+    return None
+
+
+def _dependencies(jaxpr: Jaxpr, inputs: Sequence[frozenset]) -> list[frozenset]:
+    env: dict = dict(zip(jaxpr.invars, inputs))
+
+    def read(v) -> frozenset:
+        # Literals and the jaxpr's constants depend on no input.
+        return frozenset() if isinstance(v, Literal) else env.get(v, frozenset())
+
+    for eqn in jaxpr.eqns:
+        ins = [read(v) for v in eqn.invars]
+        inner = _inner_jaxpr(eqn)
+        if inner is not None:
+            outs = _dependencies(inner.jaxpr, ins)
+        else:
+            # Any other equation (loops, conditionals, custom_vjp, ...): each output may
+            # depend on each input (conservative, so never a missed dependency).
+            union = frozenset().union(*ins)
+            outs = [union] * len(eqn.outvars)
+        env.update(zip(eqn.outvars, outs))
+    return [read(v) for v in jaxpr.outvars]
+
+
+def dependencies(closed: ClosedJaxpr) -> list[frozenset[int]]:
+    """Per output of `closed`, the positions of the inputs it depends on structurally
+    (connected through its equations; calls followed inside, any other equation with
+    sub-jaxprs taken as connecting all its inputs to all its outputs). An output that
+    does not depend on an input has a zero derivative in it, whatever the values; the
+    converse need not hold (array inputs count as a whole)."""
+    inputs = [frozenset({i}) for i in range(len(closed.jaxpr.invars))]
+    return _dependencies(closed.jaxpr, inputs)
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,11 @@ which integrates the tangents as extra states on the primal's accepted steps, wi
 error norm and the divergence bound on the primal states only (as the XLA engine under
 differentiation: CVODES' `errconS = False`). Under `jax.jacfwd` (a `vmap` over tangent
 directions) the directions are folded into that one kernel call (`custom_vmap`), up to
-`MAX_DIRECTIONS` per call, so one primal solve carries all of them.
+`MAX_DIRECTIONS` per call, so one primal solve carries all of them. The kernel carries
+only the tangents that can be nonzero: the rule sees which inputs JAX knows to have
+zero tangents (`symbolic_zeros`), and a dependency pass over the field's jaxpr
+(`codegen.dependencies`) finds the states those inputs cannot reach (under a
+derivative in the loop's parameters, the exosystem's and the identifier's).
 """
 
 from __future__ import annotations
@@ -74,10 +78,12 @@ class Program(eqx.Module):
     axes: tuple = eqx.field(static=True)
     ns: int = eqx.field(static=True)
     nq: int = eqx.field(static=True)
-    # A sensitivity kernel's tangent directions (0: the primal kernel), and which known
-    # leaves are floating (the others have no tangents).
+    # A sensitivity kernel's tangent directions (0: the primal kernel), which known
+    # leaves carry tangents (the primal kernel: all floating ones), and the states whose
+    # tangents it integrates (the others' are structurally zero, `tangent_states`).
     directions: int = eqx.field(static=True, default=0)
     floating: tuple = eqx.field(static=True, default=())
+    states: tuple = eqx.field(static=True, default=())
     # `sensitivity(p)`: the sensitivity program of the same functions for p directions.
     sensitivity: Callable | None = eqx.field(static=True, default=None)
 
@@ -94,15 +100,23 @@ def prepare(
     quadratures: Quadratures | None = None,
     contract: bool | None = None,
     directions: int = 0,
+    tangent_leaves: tuple[int, ...] | None = None,
+    tangent_states: tuple[int, ...] | None = None,
+    moving: bool = True,
 ) -> Program:
     """Generate and build the kernel for these lane functions; `Fallback` with the
     reason if that is not possible (unsupported primitive, no compiler, fixed-step
     method, a dtype other than float64).
 
     With `directions = p > 0`, the sensitivity kernel: its known inputs are the lane
-    functions' followed by `p` tangents of their floating leaves, and it integrates `p`
-    tangents of the state beside it (`gen_field_tan`, `gen_rates_tan`: the
-    linearisations of the field and of the rates, `jax.linearize`)."""
+    functions' followed by `p` tangents of the known leaves `tangent_leaves` (default:
+    every floating one), and it integrates `p` tangents of the states that can have
+    nonzero ones and of every quadrature beside it (`gen_field_tan`: the linearisation
+    of the field and of the rates, `jax.linearize`). Those states (`Program.states`)
+    are `tangent_states` (those with nonzero initial tangents; default: all) closed
+    under the field's structural dependencies (`_tangent_states`); `moving`: whether
+    the quadratures' start has a tangent (then every state's tangent moves with the
+    step that lands on it)."""
     tab = tableau_of(method)
     if tab.b_error is None or not tab.fsal:
         raise Fallback(f"method {method!r} (the native kernel runs the adaptive FSAL methods)")
@@ -112,8 +126,12 @@ def prepare(
     leaves, axes, avals, rebuild = _known_leaves((args, observe_args), n_lanes)
     nk = len(leaves)
     floating = tuple(i for i, a in enumerate(avals) if jnp.issubdtype(a.dtype, jnp.inexact))
+    if tangent_leaves is not None:
+        if not set(tangent_leaves) <= set(floating):
+            raise ValueError(f"tangent_leaves {tangent_leaves} must be floating leaves {floating}")
+        floating = tuple(sorted(tangent_leaves))
     # The sensitivity kernel's known inputs: the functions', then each direction's
-    # tangents of the floating ones (the primal functions ignore these).
+    # tangents of the leaves that have them (the primal functions ignore these).
     avals = avals + [avals[i] for i in floating] * directions
     axes = axes + [axes[i] for i in floating] * directions
 
@@ -122,20 +140,18 @@ def prepare(
         return tuple(f(tuple(y), rebuild(known)[0]))
 
     functions = [codegen.LaneFunction("field", field, ns)]
-    # The functions whose tangents the sensitivity kernel integrates: the field's and
-    # the quadrature rates' (the observer's value has none).
-    differentiated = [("field_tan", field)]
     nq = 0
+    rates: Callable | None = None
     if quadratures is not None:
         nq = quadratures.size
         rates_fn = quadratures.rates
 
-        def rates(*xs):
+        def quadrature_rates(*xs):
             y, known = xs[:ns], xs[ns : ns + nk]
             return tuple(rates_fn(tuple(y), rebuild(known)[0]))
 
+        rates = quadrature_rates
         functions.append(codegen.LaneFunction("rates", rates, ns))
-        differentiated.append(("rates_tan", rates))
     if observe is not None:
 
         def observer(*xs):
@@ -143,12 +159,25 @@ def prepare(
             return (observe(t, tuple(y), obs, rebuild(known)[1]),)
 
         functions.append(codegen.LaneFunction("observe", observer, ns + 2))
+    states: tuple[int, ...] = ()
     if directions:
-        n_in = ns * (1 + directions)
-        tangent = functools.partial(
-            _tangents, ns=ns, nk=nk, floating=floating, directions=directions
-        )
-        functions += [codegen.LaneFunction(name, tangent(fn), n_in) for name, fn in differentiated]
+        start = tuple(range(ns)) if tangent_states is None or moving else tangent_states
+        states = _tangent_states(field, ns, avals[:nk], floating, start)
+        n_in = ns + len(states) * directions
+
+        # The functions whose tangents the kernel integrates, the field's (of the
+        # carried states) and the quadrature rates' (the observer's value has none), as
+        # one: what their linearisations share (the loop's output's tangent, ...) is
+        # then computed once.
+        def lanes(*xs):
+            return (*field(*xs), *(() if rates is None else rates(*xs)))
+
+        outputs = (*states, *range(ns, ns + nq))
+        tangent = _tangents(
+            lanes, ns=ns, nk=nk, floating=floating, states=states, directions=directions,
+            outputs=outputs,
+        )  # fmt: skip
+        functions.append(codegen.LaneFunction("field_tan", tangent, n_in))
     assert len(avals) == nk + len(floating) * directions
     try:
         gen, residuals = codegen.generate(functions, avals)
@@ -158,12 +187,11 @@ def prepare(
         raise Fallback("the lane functions' outputs do not match the state")
     if observe is not None and gen.num_outputs["observe"] != 1:
         raise Fallback("the observer must return one float per lane")
-    if directions and (
-        gen.num_outputs["field_tan"] != ns * directions
-        or gen.num_outputs.get("rates_tan", 0) != nq * directions
-    ):
+    if directions and gen.num_outputs["field_tan"] != (len(states) + nq) * directions:
         raise Fallback("the lane functions' tangents do not match the state")
-    source = build.c_source(gen, tab, ns, nq, observe is not None, directions)
+    source = build.c_source(
+        gen, tab, ns, nq, observe is not None, directions, states=states, moving=moving
+    )
     try:
         kern = build.kernel(source, contract=CONTRACT if contract is None else contract)
     except build.BuildError as err:
@@ -174,32 +202,74 @@ def prepare(
             prepare, f, y0, args, n_lanes, method=method, observe=observe,
             observe_args=observe_args, quadratures=quadratures, contract=contract,
         )  # fmt: skip
-    return Program(kern, gen, residuals, tuple(axes), ns, nq, directions, floating, sensitivity)
+    return Program(
+        kern, gen, residuals, tuple(axes), ns, nq, directions, floating, states, sensitivity
+    )
 
 
-def _tangents(fn: Callable, *, ns: int, nk: int, floating: tuple, directions: int) -> Callable:
+def _tangent_states(
+    field: Callable, ns: int, known_avals: list, leaves: tuple, start: tuple
+) -> tuple[int, ...]:
+    """The states whose tangents can be nonzero: those of `start` (nonzero initial
+    tangents), closed under "the field's component i depends (structurally, through its
+    jaxpr's equations) on such a state or on a known leaf of `leaves` (with tangents)".
+    The others' tangents stay exactly zero (their rates' tangents are), so the kernel
+    need not integrate them: for tangents in the loop's parameters only, the exosystem's
+    and the identifier's states (which see the refuge, not the loop)."""
+    scalar = jax.ShapeDtypeStruct((), jnp.float64)
+    closed = jax.make_jaxpr(field)(*([scalar] * ns), *known_avals)
+    deps = codegen.dependencies(closed)
+    if len(deps) != ns:  # not one scalar per state: no pruning
+        return tuple(range(ns))
+    sources = {ns + i for i in leaves}
+    live = set(start)
+    while True:
+        more = {i for i in range(ns) if deps[i] & (sources | live)} - live
+        if not more:
+            return tuple(sorted(live))
+        live |= more
+
+
+def _tangents(
+    fn: Callable,
+    *,
+    ns: int,
+    nk: int,
+    floating: tuple,
+    states: tuple,
+    directions: int,
+    outputs: tuple | None = None,
+) -> Callable:
     """The lane function `fn(*y, *known, ...)` -> its tangents in `directions`
     directions: `(*y, *dy_1, ..., *dy_p, *known, *dknown_1, ..., *dknown_p)` -> the
-    tangents of its outputs, direction after direction (`dknown_j` the tangents of the
-    floating known leaves). One `jax.linearize`: the primal values the tangents need are
-    computed once, the linear map applied per direction."""
-    nf = len(floating)
+    tangents of its outputs `outputs` (default: all), direction after direction, where
+    `dy_j` are the tangents of the states `states` (the others' are zero) and `dknown_j`
+    those of the known leaves `floating` (the others' are zero). One `jax.linearize`:
+    the primal values the tangents need are computed once, the linear map applied per
+    direction; only the nonzero tangents enter it, so the terms of the zero ones are
+    not written at all."""
+    nf, nd = len(floating), len(states)
 
     def tangents(*xs):
-        y, dys = xs[:ns], xs[ns : ns * (1 + directions)]
-        rest = xs[ns * (1 + directions) :]
+        y, dys = xs[:ns], xs[ns : ns + nd * directions]
+        rest = xs[ns + nd * directions :]
         known, dknowns = list(rest[:nk]), rest[nk:]
 
-        def of(y, kf):
+        def of(yd, kf):
+            full_y = list(y)
+            for j, i in enumerate(states):
+                full_y[i] = yd[j]
             full = list(known)
             for j, i in enumerate(floating):
                 full[i] = kf[j]
-            return tuple(fn(*y, *full))
+            out = tuple(fn(*full_y, *full))
+            return out if outputs is None else tuple(out[i] for i in outputs)
 
-        _, lin = jax.linearize(of, tuple(y), tuple(known[i] for i in floating))
+        primal = (tuple(y[i] for i in states), tuple(known[i] for i in floating))
+        _, lin = jax.linearize(of, *primal)
         out = []
         for g in range(directions):
-            dy = tuple(dys[g * ns : (g + 1) * ns])
+            dy = tuple(dys[g * nd : (g + 1) * nd])
             out += list(lin(dy, tuple(dknowns[g * nf : (g + 1) * nf])))
         return tuple(out)
 
@@ -259,7 +329,9 @@ def integrate(
     n_lanes = t1.shape[0]
     dtype = jnp.float64
     leaves, _, _, _ = _known_leaves((args, observe_args), n_lanes)
-    y = jnp.stack([jnp.broadcast_to(v, (n_lanes,)) for v in y0], axis=1).astype(dtype)
+    # One operand per state (stacked inside the differentiable call): so its rule sees
+    # which states' initial tangents are (symbolically) zero.
+    ys = tuple(jnp.broadcast_to(v, (n_lanes,)).astype(dtype) for v in y0)
 
     def lane_vector(v, default):
         v = default if v is None else v
@@ -283,7 +355,7 @@ def integrate(
     values = dict(rtol=rtol, safety=safety, factormin=factormin, factormax=factormax)
     ctrl = jnp.stack([jnp.asarray(values[k], dtype) for k in codegen.CONTROL_OPERAND])
     run = _differentiable(program, int(max_steps), int(threads))
-    y_out, obs_t, ints = run(y, list(leaves), lane, ctrl)
+    y_out, obs_t, ints = run(ys, list(leaves), lane, ctrl)
     obs, t = obs_t[:, 0], obs_t[:, 1]
     status, nsteps, nrej = ints[:, 0], ints[:, 1], ints[:, 2]
     return LaneResult(
@@ -302,10 +374,11 @@ _L_TSWITCH = 1
 
 def _call(program: Program, y, known, lane, ctrl, max_steps: int, threads: int, tangents=()):
     """The kernel of `program` on the lanes: `(y, obs_t, ints)`, and with `tangents =
-    (dy0 (n, p, NS), dknown (the floating leaves' tangents, each (p, ...)), dtsw (n, p))`
-    for a sensitivity program also `dy (n, p, NA)`."""
+    (dy0 (n, p, NS), dknown (the tangents of the leaves `program.floating`, each (p,
+    ...)), dtsw (n, p))` for a sensitivity program also `dy (n, p, NA)` (exact zeros for
+    the states outside `program.states`, whose tangents the kernel does not carry)."""
     n_lanes, dtype = y.shape[0], y.dtype
-    na = program.ns + program.nq
+    ns, na = program.ns, program.ns + program.nq
     inputs = list(known)
     if program.directions:
         _, dknown, _ = tangents
@@ -313,6 +386,8 @@ def _call(program: Program, y, known, lane, ctrl, max_steps: int, threads: int, 
             inputs += [d[g] for d in dknown]
     res = jax.vmap(program.residuals, in_axes=program.axes)(*inputs)
     res = res.reshape(n_lanes, -1).astype(dtype)
+    nt = len(program.states) + program.nq  # tangents per direction: states, quadratures
+    carried = np.asarray(program.states, np.int64)
     shapes = [
         jax.ShapeDtypeStruct((n_lanes, na), dtype),
         jax.ShapeDtypeStruct((n_lanes, 2), dtype),
@@ -321,44 +396,75 @@ def _call(program: Program, y, known, lane, ctrl, max_steps: int, threads: int, 
     operands = [y, res, lane, ctrl]
     if program.directions:
         dy0, _, dtsw = tangents
-        shapes.append(jax.ShapeDtypeStruct((n_lanes, program.directions, na), dtype))
-        operands += [dy0.astype(dtype), dtsw.astype(dtype)]
+        shapes.append(jax.ShapeDtypeStruct((n_lanes, program.directions, nt), dtype))
+        operands += [dy0[:, :, carried].astype(dtype), dtsw.astype(dtype)]
     # A typed XLA custom call: it runs inside the compiled program on whichever device
     # owns the lanes (several at once under shard_map), with no Python in between.
     call = jax.ffi.ffi_call(program.kernel.target, tuple(shapes), vmap_method="sequential")
-    return call(*operands, max_steps=np.int64(max_steps), threads=np.int64(threads))
+    out = call(*operands, max_steps=np.int64(max_steps), threads=np.int64(threads))
+    if not program.directions:
+        return out
+    *primal, dy_c = out
+    # Back to every state's slot: the carried states' tangents and the quadratures',
+    # exact zeros elsewhere.
+    slots = np.concatenate([carried, np.arange(ns, na)])
+    if len(slots) == na and np.array_equal(slots, np.arange(na)):
+        return (*primal, dy_c)
+    dy = jnp.zeros((n_lanes, program.directions, na), dtype).at[:, :, slots].set(dy_c)
+    return (*primal, dy)
+
+
+def _is_zero(tangent) -> bool:
+    """A tangent JAX knows to be zero (`custom_jvp`'s `symbolic_zeros`)."""
+    return isinstance(tangent, jax.custom_derivatives.SymbolicZero)
 
 
 def _differentiable(program: Program, max_steps: int, threads: int) -> Callable:
-    """`_call` of the primal kernel as a `jax.custom_jvp` of `(y0, known leaves, lane
-    row, ctrl)`: its rule runs the primal kernel (so the primal is the primal sweep's,
-    bitwise, and stays known under `jax.linearize`) and the sensitivity kernel for the
-    tangents."""
+    """`_call` of the primal kernel as a `jax.custom_jvp` of `(y0 (one (n,) array per
+    state), known leaves, lane row, ctrl)`: its rule runs the primal kernel (so the
+    primal is the primal sweep's, bitwise, and stays known under `jax.linearize`) and
+    the sensitivity kernel for the tangents. The rule sees JAX's symbolic zeros: which
+    initial states, which known leaves and whether the quadratures' start carry
+    tangents is static (part of the sensitivity kernel), so the kernel integrates only
+    the tangents that can be nonzero."""
 
     @jax.custom_jvp
-    def run(y, known, lane, ctrl):
-        return tuple(_call(program, y, known, lane, ctrl, max_steps, threads))
+    def run(ys, known, lane, ctrl):
+        return tuple(_call(program, jnp.stack(ys, axis=1), known, lane, ctrl, max_steps, threads))
 
-    @run.defjvp
     def run_jvp(primals, tangents) -> Any:
-        y, known, lane, ctrl = primals
-        dy, dknown, dlane, _ = tangents
-        out = run(y, known, lane, ctrl)
-        dfloat = [jnp.asarray(dknown[i])[None] for i in program.floating]
-        _, dy_out = _sensitivities(program, max_steps, threads)(
-            y, known, lane, ctrl, dy[:, None], dfloat, dlane[:, None, _L_TSWITCH]
-        )
+        ys, known, lane, ctrl = primals
+        dys, dknown, dlane, _ = tangents
+        out = run(ys, known, lane, ctrl)
+        leaves = tuple(i for i in program.floating if not _is_zero(dknown[i]))
+        states = tuple(i for i, d in enumerate(dys) if not _is_zero(d))
+        moving = not _is_zero(dlane)
         zero = jnp.zeros_like(out[1])
-        return out, (dy_out[:, 0], zero, np.zeros(out[2].shape, jax.dtypes.float0))
+        ints = np.zeros(out[2].shape, jax.dtypes.float0)
+        if not (leaves or states or moving):  # nothing reaches the kernel's outputs
+            return out, (jnp.zeros_like(out[0]), zero, ints)
+        y = jnp.stack(ys, axis=1)
+        dy = jnp.stack([jnp.zeros_like(v) if _is_zero(d) else d for v, d in zip(ys, dys)], axis=1)
+        dtsw = jnp.zeros_like(ys[0]) if not moving else dlane[:, _L_TSWITCH]
+        dfloat = [jnp.asarray(dknown[i])[None] for i in leaves]
+        sens = _sensitivities(program, max_steps, threads, leaves, states, moving)
+        _, dy_out = sens(y, known, lane, ctrl, dy[:, None], dfloat, dtsw[:, None])
+        return out, (dy_out[:, 0], zero, ints)
 
+    run.defjvp(run_jvp, symbolic_zeros=True)
     return run
 
 
-def _sensitivities(program: Program, max_steps: int, threads: int) -> Callable:
-    """`(y0, known, lane, ctrl, dy0 (n, p, NS), dknown (each (p, ...)), dtsw (n, p))` ->
-    `(y, dy (n, p, NA))` on sensitivity kernels of at most `MAX_DIRECTIONS` directions.
-    Batched over tangents only (`jax.jacfwd`'s `vmap`), the batch becomes more
-    directions of the same call; batched primal inputs are mapped one by one."""
+def _sensitivities(
+    program: Program, max_steps: int, threads: int, leaves: tuple, states: tuple, moving: bool
+) -> Callable:
+    """`(y0, known, lane, ctrl, dy0 (n, p, NS), dknown (the tangents of the leaves
+    `leaves`, each (p, ...)), dtsw (n, p))` -> `(y, dy (n, p, NA))` on sensitivity
+    kernels of at most `MAX_DIRECTIONS` directions, for tangents in the known leaves
+    `leaves`, the initial states `states` and, if `moving`, the quadratures' start (the
+    others are zero). Batched over tangents only (`jax.jacfwd`'s `vmap`), the batch
+    becomes more directions of the same call; batched primal inputs are mapped one by
+    one."""
 
     @custom_vmap
     def sens(y, known, lane, ctrl, dy0, dknown, dtsw):
@@ -368,7 +474,10 @@ def _sensitivities(program: Program, max_steps: int, threads: int) -> Callable:
         for g0 in range(0, p, MAX_DIRECTIONS):
             g1 = min(p, g0 + MAX_DIRECTIONS)
             try:
-                tangent = program.sensitivity(directions=g1 - g0)
+                tangent = program.sensitivity(
+                    directions=g1 - g0, tangent_leaves=leaves, tangent_states=states,
+                    moving=moving,
+                )  # fmt: skip
             except Fallback as err:  # the primal kernel built: this should too
                 if _strict.get():  # a probe (`unavailable`): the sweep then runs XLA
                     raise
