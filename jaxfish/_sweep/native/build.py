@@ -82,8 +82,19 @@ def _stage_calls(tab: Tableau, moving: bool = True) -> str:
         lines += [
             "#if NP > 0",
             "            for (int g = 0; g < NP; g++)",
-            f"                for (int i = 0; i < {'NT' if last else 'ND'}; i++)",
+            "                for (int i = 0; i < ND; i++)",
             f"                    d{out}[g][i] = dy[g][i] + {step};",
+        ]
+        if last:
+            # The quadratures' tangents (slots ND..NT) only where a lane of the vector
+            # integrates them: elsewhere they stay exactly 0 (their rates are).
+            lines += [
+                "            if (quads_on)",
+                "                for (int g = 0; g < NP; g++)",
+                "                    for (int i = ND; i < NT; i++)",
+                f"                        d{out}[g][i] = dy[g][i] + {step};",
+            ]
+        lines += [
             f"            field_tan_full({out}, d{out}, c, {on}, dk[{s}]);",
             "#endif",
         ]

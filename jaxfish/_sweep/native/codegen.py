@@ -526,6 +526,11 @@ class LaneFunction:
     name: str
     fn: Callable
     num_sym: int
+    # The C names of the symbolic inputs (default `in[i]`), and the extra parameters
+    # of the C function that they name (before `c`), e.g. a second input array read
+    # in place instead of copied into `in`.
+    sym_names: tuple[str, ...] | None = None
+    extra_params: str = ""
 
 
 def _scalar_outputs(em: _Emitter, outs: list, avals) -> list[str]:
@@ -574,16 +579,17 @@ def generate(functions: Sequence[LaneFunction], known_avals: Sequence):
             n_known = len(closed.jaxpr.invars) - lf.num_sym
             if n_known != len(flat_known):
                 raise AssertionError("known inputs do not match the traced function")
-            sym_in = [
-                _Sym(np.array(f"in[{i}]", object).reshape(()), "f") for i in range(lf.num_sym)
-            ]
+            names = lf.sym_names or tuple(f"in[{i}]" for i in range(lf.num_sym))
+            if len(names) != lf.num_sym:
+                raise AssertionError("one C name per symbolic input")
+            sym_in = [_Sym(np.array(n, object).reshape(()), "f") for n in names]
             known_in = [_Known(v, False) for v in flat_known]
             outs = _interpret(em, closed.jaxpr, closed.consts, sym_in + known_in)
             names = _scalar_outputs(em, outs, [v.aval for v in closed.jaxpr.outvars])
             body = list(em.lines) + [f"    out[{i}] = {n};" for i, n in enumerate(names)]
             bodies.append(
-                f"static inline void gen_{lf.name}(const vd *restrict in, const vd *restrict c, "
-                "vd *restrict out) {\n" + "\n".join(body) + "\n}\n"
+                f"static inline void gen_{lf.name}(const vd *restrict in, {lf.extra_params}"
+                "const vd *restrict c, vd *restrict out) {\n" + "\n".join(body) + "\n}\n"
             )
             counts[lf.name] = len(names)
             flops[lf.name] = em.flops

@@ -177,7 +177,16 @@ def prepare(
             lanes, ns=ns, nk=nk, floating=floating, states=states, directions=directions,
             outputs=outputs,
         )  # fmt: skip
-        functions.append(codegen.LaneFunction("field_tan", tangent, n_in))
+        # The tangents are read where the kernel keeps them (`din`: direction g's slot j
+        # at g NT + j, NT = ND + NQ) and written where it keeps the stages' (`out`, the
+        # same layout): no copies in and out per stage.
+        nt = len(states) + nq
+        names = tuple(f"in[{i}]" for i in range(ns)) + tuple(
+            f"din[{g * nt + j}]" for g in range(directions) for j in range(len(states))
+        )
+        functions.append(
+            codegen.LaneFunction("field_tan", tangent, n_in, names, "const vd *restrict din, ")
+        )
     assert len(avals) == nk + len(floating) * directions
     try:
         gen, residuals = codegen.generate(functions, avals)
