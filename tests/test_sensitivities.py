@@ -464,9 +464,21 @@ def test_native_pruned_tangents_are_the_xla_engines(monkeypatch):
     one in the identifier's gain `gamma` not the exosystem's (nor the ideal loop's).
     Its tangents, either way, are the XLA engine's (which differentiates every state),
     lane by lane to rounding: the C without fused multiply-adds rounds as XLA does."""
-    from jaxfish._sweep.native import build, engine
+    from jaxfish._sweep.native import engine
 
     monkeypatch.setattr(engine, "CONTRACT", False)
+    # The states each sensitivity kernel of this test carries (kernels are cached, the
+    # programs are prepared anew for every trace).
+    carried = set()
+    prepare = engine.prepare
+
+    def recording(*args, **kwargs):
+        program = prepare(*args, **kwargs)
+        if program.directions:
+            carried.add(program.kernel.carried)
+        return program
+
+    monkeypatch.setattr(engine, "prepare", recording)
     outputs = ("gain", "phase_deg", "x_final", "rms_error", "theta_hat_final")
 
     def of(p, gamma, engine_name):
@@ -487,7 +499,6 @@ def test_native_pruned_tangents_are_the_xla_engines(monkeypatch):
 
     p, gamma = jnp.asarray(P0), jnp.full((N,), 1.0)
     v_p, v_gamma = jnp.asarray([0.3, -0.2, 0.1, 0.05, 1.0, -0.4]), jnp.linspace(0.5, 1.5, N)
-    before = set(build._cache)
     got = {
         e: (
             jax.jvp(lambda q, e=e: of(q, gamma, e), (p,), (v_p,))[1],
@@ -498,8 +509,6 @@ def test_native_pruned_tangents_are_the_xla_engines(monkeypatch):
     # The kernels built for the two derivatives carry fewer than the system's 17 states
     # (the single sine's 2, the identifier's 3, the loop's and the ideal loop's 6 each):
     # the loop's and the ideal loop's 12; the identifier's and the loop's 9.
-    built = [k for key, k in build._cache.items() if key not in before]
-    carried = {k.carried for k in built if isinstance(k, build.Kernel) and k.directions}
     assert {12, 9} <= carried, carried
     for which in (0, 1):
         for k in outputs:
