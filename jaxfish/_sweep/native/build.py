@@ -60,9 +60,9 @@ def _stage_calls(tab: Tableau, moving: bool = True) -> str:
     quadratures (states NS..NA) feed no stage's field, so only the last stage's state,
     the step's result, has them. In the sensitivity kernel (NP > 0) each stage's
     tangents follow it: the derivative of the same sum, for the carried tangents (slot
-    i: the state TS[i], the carried states, then the quadratures), with the step's own tangent `dhu`
-    (nonzero only on a step that lands on a moving target; not written where nothing
-    moves it), then their field."""
+    i holds the state TS[i]: the carried states, then the quadratures), with the step's
+    own tangent `dhu` (nonzero only on a step that lands on a moving target; not written
+    where nothing moves it), then their field."""
     lines = []
     for s, row in enumerate(tab.a, start=1):
         last = s == len(tab.a)
