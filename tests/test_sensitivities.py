@@ -491,6 +491,9 @@ def test_native_pruned_tangents_are_the_xla_engines(monkeypatch):
                 t1=T1,
                 engine=engine_name,
                 progress=False,
+                # A method no other test differentiates here: this test's programs are
+                # traced (and its kernels prepared) anew, not found in JAX's caches.
+                method="dopri5",
                 rtol=TOL["rtol"],
                 atol=TOL["atol"],
             )
