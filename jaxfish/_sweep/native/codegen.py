@@ -104,7 +104,8 @@ _COMPARE = {"eq": "==", "ne": "!=", "lt": "<", "le": "<=", "gt": ">", "ge": ">="
 _LOGIC = {"and": "&", "or": "|", "xor": "^"}
 _CALLS = ("pjit", "jit", "closed_call", "core_call", "remat", "checkpoint")
 _CUSTOM = ("custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr")
-_IDENTITY = ("copy", "copy_p", "optimization_barrier", "reduce_precision")
+# `reshard`: a sharding annotation (a zero tangent made under a mesh), the same value.
+_IDENTITY = ("copy", "copy_p", "optimization_barrier", "reduce_precision", "reshard")
 _FLOPS = {"+", "-", "*", "/", "vsqrt"}
 
 
@@ -469,6 +470,54 @@ def _interpret(em: _Emitter, jaxpr: Jaxpr, consts: Sequence, inputs: Sequence) -
     return [read(v) for v in jaxpr.outvars]
 
 
+def _inner_jaxpr(eqn) -> ClosedJaxpr | None:
+    """The jaxpr a call-like equation runs on exactly its inputs and outputs (so its
+    dependencies can be followed inside it), or `None`."""
+    if eqn.primitive.name not in _CALLS + ("custom_jvp_call",):
+        return None
+    for key in ("jaxpr", "call_jaxpr"):
+        j = eqn.params.get(key)
+        j = ClosedJaxpr(j, ()) if isinstance(j, Jaxpr) else j
+        if (
+            isinstance(j, ClosedJaxpr)
+            and len(j.jaxpr.invars) == len(eqn.invars)
+            and len(j.jaxpr.outvars) == len(eqn.outvars)
+        ):
+            return j
+    return None
+
+
+def _dependencies(jaxpr: Jaxpr, inputs: Sequence[frozenset]) -> list[frozenset]:
+    env: dict = dict(zip(jaxpr.invars, inputs))
+
+    def read(v) -> frozenset:
+        # Literals and the jaxpr's constants depend on no input.
+        return frozenset() if isinstance(v, Literal) else env.get(v, frozenset())
+
+    for eqn in jaxpr.eqns:
+        ins = [read(v) for v in eqn.invars]
+        inner = _inner_jaxpr(eqn)
+        if inner is not None:
+            outs = _dependencies(inner.jaxpr, ins)
+        else:
+            # Any other equation (loops, conditionals, custom_vjp, ...): each output may
+            # depend on each input (conservative, so never a missed dependency).
+            union = frozenset().union(*ins)
+            outs = [union] * len(eqn.outvars)
+        env.update(zip(eqn.outvars, outs))
+    return [read(v) for v in jaxpr.outvars]
+
+
+def dependencies(closed: ClosedJaxpr) -> list[frozenset[int]]:
+    """Per output of `closed`, the positions of the inputs it depends on structurally
+    (connected through its equations; calls followed inside, any other equation with
+    sub-jaxprs taken as connecting all its inputs to all its outputs). An output that
+    does not depend on an input has a zero derivative in it, whatever the values; the
+    converse need not hold (array inputs count as a whole)."""
+    inputs = [frozenset({i}) for i in range(len(closed.jaxpr.invars))]
+    return _dependencies(closed.jaxpr, inputs)
+
+
 @dataclass(frozen=True)
 class LaneFunction:
     """A lane function to generate: `fn(*sym_inputs, *known_inputs)` with the symbolic
@@ -477,6 +526,11 @@ class LaneFunction:
     name: str
     fn: Callable
     num_sym: int
+    # The C names of the symbolic inputs (default `in[i]`), and the extra parameters
+    # of the C function that they name (before `c`), e.g. a second input array read
+    # in place instead of copied into `in`.
+    sym_names: tuple[str, ...] | None = None
+    extra_params: str = ""
 
 
 def _scalar_outputs(em: _Emitter, outs: list, avals) -> list[str]:
@@ -525,16 +579,17 @@ def generate(functions: Sequence[LaneFunction], known_avals: Sequence):
             n_known = len(closed.jaxpr.invars) - lf.num_sym
             if n_known != len(flat_known):
                 raise AssertionError("known inputs do not match the traced function")
-            sym_in = [
-                _Sym(np.array(f"in[{i}]", object).reshape(()), "f") for i in range(lf.num_sym)
-            ]
+            names = lf.sym_names or tuple(f"in[{i}]" for i in range(lf.num_sym))
+            if len(names) != lf.num_sym:
+                raise AssertionError("one C name per symbolic input")
+            sym_in = [_Sym(np.array(n, object).reshape(()), "f") for n in names]
             known_in = [_Known(v, False) for v in flat_known]
             outs = _interpret(em, closed.jaxpr, closed.consts, sym_in + known_in)
             names = _scalar_outputs(em, outs, [v.aval for v in closed.jaxpr.outvars])
             body = list(em.lines) + [f"    out[{i}] = {n};" for i, n in enumerate(names)]
             bodies.append(
-                f"static inline void gen_{lf.name}(const vd *restrict in, const vd *restrict c, "
-                "vd *restrict out) {\n" + "\n".join(body) + "\n}\n"
+                f"static inline void gen_{lf.name}(const vd *restrict in, {lf.extra_params}"
+                "const vd *restrict c, vd *restrict out) {\n" + "\n".join(body) + "\n}\n"
             )
             counts[lf.name] = len(names)
             flops[lf.name] = em.flops
