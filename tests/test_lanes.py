@@ -703,10 +703,12 @@ def test_reverse_mode_is_unsupported():
         jax.grad(lambda y: final(y).sum())(y0)
 
 
-def test_sweep_is_forward_differentiable_only():
+@pytest.mark.parametrize("engine", ["xla", "native"])
+def test_sweep_is_forward_differentiable_only(engine):
     """`jf.sweep` of traced inputs is forward-differentiable (its tangents are checked in
-    tests/test_sensitivities.py); reverse mode, which would transpose the while loop,
-    raises instead of returning a number."""
+    tests/test_sensitivities.py); reverse mode, which would transpose the while loop (or
+    the native kernel), raises the same ValueError on both engines instead of returning
+    a number."""
     import jaxfish as jf
 
     ident = jf.AdaptiveIdentifier(np.array([[-4.0, 1.0], [-4.0, -4.0]]), np.eye(2), 200.0)
@@ -714,7 +716,8 @@ def test_sweep_is_forward_differentiable_only():
 
     def loss(k4):
         model = jf.TrackingModel(k1=3.0, k2=1.0, k3=2.0, k4=k4, zeta=0.2, tau=0.1)
-        return jf.sweep(model, ident, stim, t1=30.0, engine="xla", progress=False).l_final.sum()
+        run = jf.RunSettings(engine=engine, progress=False)
+        return jf.sweep(model, ident, stim, t1=30.0, run=run).l_final.sum()
 
     with pytest.raises(ValueError, match="(?i)reverse-mode"):
         jax.grad(loss)(1.0)

@@ -24,7 +24,9 @@ AMPLITUDE = np.linspace(0.5, 2.0, N)
 # k1, k2, k3, tau, k4, zeta: the loop's six parameters.
 NAMES = ("k1", "k2", "k3", "tau", "k4", "zeta")
 P0 = np.array([3.037, 1.395, 2.297, 0.0918, 2.0, 0.1])
-TOL = dict(rtol=1e-10, atol=1e-10)
+# Tsit5 (not the sweep's default Dopri8): the comparisons' tolerances below are set by
+# its steps' rounding.
+TOL = dict(method="tsit5", rtol=1e-10, atol=1e-10)
 # The central differences' sweeps: accurate enough that their error (the solve's error
 # over the step, about 1e-13 / 1e-4) is below the tolerance of the comparison; at
 # rtol = 1e-10 the step control's own variation with the parameters shows, near 1e-5.

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.custom_batching import custom_vmap
+from jaxtyping import Array
 
 from ..._config import affinity_cores
 from ..runge_kutta import Controller, LaneResult, Lanes, Quadratures, per_state, tableau_of
@@ -457,11 +458,22 @@ def _differentiable(program: Program, max_steps: int, threads: int) -> Callable:
         dtsw = jnp.zeros_like(ys[0]) if not moving else dlane[:, _L_TSWITCH]
         dfloat = [jnp.asarray(dknown[i])[None] for i in leaves]
         sens = _sensitivities(program, max_steps, threads, leaves, states, moving)
+        dy, dfloat, dtsw = _forward_only((dy, dfloat, dtsw))
         _, dy_out = sens(y, known, lane, ctrl, dy[:, None], dfloat, dtsw[:, None])
-        return out, (dy_out[:, 0], zero, ints)
+        return out, (_forward_only(dy_out[:, 0]), zero, ints)
 
     run.defjvp(run_jvp, symbolic_zeros=True)
     return run
+
+
+def _forward_only(x: Any) -> Any:
+    """`x`, through a while loop that never iterates. Reverse mode (`jax.grad`,
+    `jax.vjp`) transposes the tangents from the last operation back, so it meets this
+    loop before the kernel and stops with JAX's own `ValueError` on reverse-mode
+    differentiation of a while loop, the XLA engine's error, instead of a
+    `NotImplementedError` about the kernel's call."""
+    # The body must not be the identity, or JAX forwards the carry past the loop.
+    return jax.lax.while_loop(lambda _: False, lambda v: jax.tree.map(lambda a: a + a, v), x)
 
 
 def _sensitivities(
