@@ -34,7 +34,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.custom_batching import custom_vmap
-from jaxtyping import Array
 
 from ..._config import affinity_cores
 from ..runge_kutta import Controller, LaneResult, Lanes, Quadratures, per_state, tableau_of
