@@ -717,7 +717,7 @@ def test_sweep_is_forward_differentiable_only(engine):
     def loss(k4):
         model = jf.TrackingModel(k1=3.0, k2=1.0, k3=2.0, k4=k4, zeta=0.2, tau=0.1)
         run = jf.RunSettings(engine=engine, progress=False)
-        return jf.sweep(model, ident, stim, t1=30.0, run=run).l_final.sum()
+        return jf.sweep(model, ident, stim, t1=30.0, solver=diffrax.Tsit5(), run=run).l_final.sum()
 
     with pytest.raises(ValueError, match="(?i)reverse-mode"):
         jax.grad(loss)(1.0)

@@ -411,7 +411,12 @@ def test_native_without_a_sensitivity_kernel_warns_and_runs_xla():
     def gain(k4, engine):
         model = jf.TrackingModel(k4=k4)
         out = jf.sweep(
-            model, jf.MultiSineIdentifier(n=3), stim, t1=40.0, engine=engine, progress=False
+            model,
+            jf.MultiSineIdentifier(n=3),
+            stim,
+            t1=40.0,
+            solver=diffrax.Tsit5(),  # quicker to compile than the default Dopri8 on XLA
+            run=jf.RunSettings(engine=engine, progress=False),
         )
         return out.component_gain
 

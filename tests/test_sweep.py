@@ -260,7 +260,8 @@ _DEVICE_COUNTS = textwrap.dedent("""
     jax.config.update("jax_enable_x64", True)
     import jaxfish as jf
     args = (jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.linspace(0.1, 2.05, 96)))
-    runs = [jf.sweep(*args, t1=20.0, progress=False, rtol=1e-10, atol=1e-10,
+    # Tsit5: the property is the SPMD program's, and Tsit5's is the quickest to compile.
+    runs = [jf.sweep(*args, t1=20.0, progress=False, method="tsit5", rtol=1e-10, atol=1e-10,
                      devices=jax.devices()[:d], engine="xla") for d in (2, 3, 4)]
     for r in runs[1:]:
         for name in ("x_final", "gain", "convergence_time", "num_steps", "status"):
