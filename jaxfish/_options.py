@@ -280,6 +280,18 @@ def refuse_both(where: str, old: str, new: str) -> None:
     raise TypeError(f"{where}: pass {new} or the deprecated {old}, not both")
 
 
+def old_fields(where: str, old: dict, fields, name: str, cls: type, module: Any) -> list[str]:
+    """The deprecated keywords among `fields` that `old` holds, which an options module
+    `name=jf.cls(...)` replaces: each warned about, naming its new spelling; a
+    `TypeError` if `module` (the new spelling) is given too."""
+    given = [k for k in fields if k in old]
+    if given and module is not None:
+        refuse_both(where, "/".join(given), f"{name}=jf.{cls.__name__}(...)")
+    for k in given:
+        deprecated(where, k, f"{name}=jf.{cls.__name__}({k}=...)")
+    return given
+
+
 # -- Option modules -------------------------------------------------------------------
 
 
@@ -460,11 +472,7 @@ def lane_settings(
     solve = lane_solve(solver, stepsize_controller, None, where=where)
     require_default_controller(solve, where)
     out.update(method=solve.method, rtol=solve.rtol, atol=solve.atol)
-    fields = [k for k in uses if k in old]
-    if fields and run is not None:
-        refuse_both(where, "/".join(fields), "run=jf.RunSettings(...)")
-    for k in fields:
-        deprecated(where, k, f"run=jf.RunSettings({k}=...)", stacklevel=4)
+    fields = old_fields(where, old, uses, "run", RunSettings, run)
     if fields:
         out.update({k: old.get(k, defaults[k]) for k in uses})
         return out
@@ -527,11 +535,7 @@ def optimizer_settings(where: str, optimizer, old: dict, **defaults) -> tuple:
     or from the deprecated keywords `old` (each a `DeprecationWarning`). The values are
     returned as given: the function checks them with its own messages, as before."""
     fields = tuple(defaults)
-    given = [k for k in fields if k in old]
-    if given and optimizer is not None:
-        refuse_both(where, "/".join(given), "optimizer=jf.OptimizerSettings(...)")
-    for k in given:
-        deprecated(where, k, f"optimizer=jf.OptimizerSettings({k}=...)", stacklevel=4)
+    given = old_fields(where, old, fields, "optimizer", OptimizerSettings, optimizer)
     if given:
         return tuple(old.pop(k, defaults[k]) for k in fields)
     optimizer = check_module("optimizer", optimizer, OptimizerSettings)
@@ -595,11 +599,7 @@ def decay_settings(where: str, decay, old: dict, uses: tuple[str, ...]) -> dict[
     """The `DecaySettings` fields `uses` of `where` as Python numbers: from `decay` or
     from the deprecated keywords in `old` (popped, each a `DeprecationWarning`). A field
     the function does not use, set to other than its default, is a `ValueError`."""
-    given = [k for k in DECAY if k in old]
-    if given and decay is not None:
-        refuse_both(where, "/".join(given), "decay=jf.DecaySettings(...)")
-    for k in given:
-        deprecated(where, k, f"decay=jf.DecaySettings({k}=...)")
+    given = old_fields(where, old, DECAY, "decay", DecaySettings, decay)
     if given:
         values = {k: old.pop(k, DECAY[k]) for k in DECAY}
     else:

@@ -33,6 +33,7 @@ from .._options import (
     check_module,
     deprecated,
     lane_solve,
+    old_fields,
     plain,
     refuse_both,
     refuse_unknown,
@@ -429,12 +430,8 @@ def _settings(where, solver, stepsize_controller, dt0, metrics, run, old: dict) 
         (_OLD_METRICS, "metrics", MetricSettings),
         (_OLD_RUN, "run", RunSettings),
     ):
-        given = [k for k in group if k in old]
         chosen = metrics if name == "metrics" else run
-        if given and chosen is not None:
-            refuse_both(where, "/".join(given), f"{name}=jf.{cls.__name__}(...)")
-        for k in given:
-            deprecated(where, k, f"{name}=jf.{cls.__name__}({k}=...)", stacklevel=4)
+        given = old_fields(where, old, group, name, cls, chosen)
         if given:
             # The old keywords' values as given (checked by `_sweep`, as before).
             defaults = {f.name: getattr(cls(), f.name) for f in dataclasses.fields(cls)}
