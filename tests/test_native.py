@@ -125,6 +125,20 @@ def test_generated_functions_are_the_models_own(member):
     np.testing.assert_array_equal(got, ref)
 
 
+def _of_known(fn, leaves, positions, rebuild):
+    """A lane function `fn(lanes, args)` as a function of the lanes and of the known leaves
+    at `positions` (the others fixed at `leaves`), its outputs stacked per lane: what
+    `jax.jvp` differentiates for the reference tangents."""
+
+    def call(lanes, known):
+        full = list(leaves)
+        for j, i in enumerate(positions):
+            full[i] = known[j]
+        return jnp.stack(fn(lanes, rebuild(full)[0]), axis=1)
+
+    return call
+
+
 def test_generated_tangents_are_jax_jvp_of_the_field():
     """The sensitivity kernel's linearised field and rates in C (two directions at once,
     tangents in the states and in every floating input) equal `jax.jvp` of the model's
@@ -155,13 +169,7 @@ def test_generated_tangents_are_jax_jvp_of_the_field():
     field_tan, rates_tan = tan[:, :, :ns], tan[:, :, ns:]
 
     def of(fn):
-        def call(lanes, known):
-            full = list(leaves)
-            for j, i in enumerate(floating):
-                full[i] = known[j]
-            return jnp.stack(fn(lanes, rebuild(full)[0]), axis=1)
-
-        return call
+        return _of_known(fn, leaves, floating, rebuild)
 
     lanes = tuple(jnp.asarray(y[:, i]) for i in range(ns))
     for g in range(p):
@@ -500,13 +508,7 @@ def test_sensitivity_kernel_carries_only_the_tangents_that_can_be_nonzero():
         field_tan, rates_tan = tan[:, :, :nd], tan[:, :, nd:]
 
         def of(fn, tangent_leaves=tangent_leaves):
-            def call(lanes, known):
-                full = list(leaves)
-                for j, i in enumerate(tangent_leaves):
-                    full[i] = known[j]
-                return jnp.stack(fn(lanes, rebuild(full)[0]), axis=1)
-
-            return call
+            return _of_known(fn, leaves, tangent_leaves, rebuild)
 
         lanes = tuple(jnp.asarray(y[:, i]) for i in range(ns))
         primal_known = tuple(leaves[i] for i in tangent_leaves)
