@@ -457,7 +457,6 @@ def _differentiable(program: Program, max_steps: int, threads: int) -> Callable:
         dtsw = jnp.zeros_like(ys[0]) if not moving else dlane[:, _L_TSWITCH]
         dfloat = [jnp.asarray(dknown[i])[None] for i in leaves]
         sens = _sensitivities(program, max_steps, threads, leaves, states, moving)
-        dy, dfloat, dtsw = _forward_only((dy, dfloat, dtsw))
         _, dy_out = sens(y, known, lane, ctrl, dy[:, None], dfloat, dtsw[:, None])
         return out, (_forward_only(dy_out[:, 0]), zero, ints)
 
