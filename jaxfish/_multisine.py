@@ -25,6 +25,22 @@ from ._validation import (
 )
 
 
+def _ascending(x: Array) -> Array:
+    """`jnp.sort(x, axis=-1)` for the few frequencies of an identifier, as a network of
+    elementwise compare-and-swaps (odd-even transposition, strict `<`, NaN last: the
+    values of XLA's sort). Its derivative is a select, where `jnp.sort`'s is a gather by
+    the permutation: the native engine generates the select into its sensitivity kernel
+    (it has no gather), and XLA compiles it much faster."""
+    v = [x[..., i] for i in range(x.shape[-1])]
+    n = len(v)
+    for rnd in range(n):
+        for i in range(rnd % 2, n - 1, 2):
+            a, b = v[i], v[i + 1]
+            swap = (b < a) | (jnp.isnan(a) & ~jnp.isnan(b))
+            v[i], v[i + 1] = jnp.where(swap, b, a), jnp.where(swap, a, b)
+    return jnp.stack(v, -1)
+
+
 def _safe_sqrt(x: ArrayLike) -> Array:
     """`sqrt(x)` for `x >= 0` with a finite (zero) gradient at `x = 0`."""
     x = jnp.asarray(x)
@@ -180,7 +196,7 @@ class MultiSineIdentifier(AbstractIdentifier):
         a = jnp.stack(a_hat, -1) if isinstance(a_hat, (tuple, list)) else jnp.asarray(a_hat)
         check_core_shape("a_hat", a, (self.n,))
         re = cubic_root_real_parts(a) if self.n == 3 else polynomial_roots(a).real
-        return jnp.sort(_safe_sqrt(jnp.maximum(-re, 0.0)), axis=-1)
+        return _ascending(_safe_sqrt(jnp.maximum(-re, 0.0)))
 
     def derivative(self, xi, a_hat, cov, r):
         """`(dxi/dt, da_hat/dt, dcov/dt)`, elementwise on the tuples `xi` (2n), `a_hat`

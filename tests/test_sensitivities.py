@@ -402,29 +402,72 @@ def test_native_jvp_linearize_and_devices(native_jacobian):
         np.testing.assert_array_equal(np.asarray(one[k]), np.asarray(native_jacobian[k]), k)
 
 
-def test_native_without_a_sensitivity_kernel_warns_and_runs_xla():
-    """The n-frequency identifier's field has integer (sorting) parts in its tangents that
-    the C generator refuses: the differentiated sweep says so and runs XLA, with XLA's
+def test_native_without_a_sensitivity_kernel_warns_and_runs_xla(monkeypatch):
+    """Where the C generator refuses the tangents of a field (here made to, for the
+    tangent functions only), the differentiated sweep says so and runs XLA, with XLA's
     derivatives, instead of failing mid-solve."""
+    from jaxfish._sweep import sweep as sweep_module
+    from jaxfish._sweep.native import codegen
+
+    generate = codegen.generate
+
+    def refuse_tangents(functions, avals):
+        if any(f.name == "field_tan" for f in functions):
+            raise codegen.Unsupported("tangents refused by the test")
+        return generate(functions, avals)
+
+    monkeypatch.setattr(codegen, "generate", refuse_tangents)
+    # Nothing built before this test may answer for the probe.
+    monkeypatch.setattr(sweep_module, "_NATIVE_BUILT", set())
     stim = jf.SumOfSines(np.array([0.15, 0.55, 1.25]), np.array([0.3, 0.2, 0.1]), np.zeros(3))
 
     def gain(k4, engine):
-        model = jf.TrackingModel(k4=k4)
         out = jf.sweep(
-            model,
-            jf.MultiSineIdentifier(n=3),
+            jf.TrackingModel(k4=k4, pade_order=3),
+            jf.AdaptiveIdentifier(),
             stim,
-            t1=40.0,
-            solver=diffrax.Tsit5(),  # quicker to compile than the default Dopri8 on XLA
+            t1=30.0,
+            solver=diffrax.Tsit5(),
             run=jf.RunSettings(engine=engine, progress=False),
         )
         return out.component_gain
 
     k4 = jnp.array([1.0, 2.0])
-    with pytest.warns(RuntimeWarning, match="sensitivity kernel cannot be generated"):
+    with pytest.warns(RuntimeWarning, match="sensitivity kernel cannot be generated: .*refused"):
         native = jax.jacfwd(lambda k: gain(k, "native"))(k4)
     xla = jax.jacfwd(lambda k: gain(k, "xla"))(k4)
     np.testing.assert_array_equal(np.asarray(native), np.asarray(xla))
+
+
+@native
+def test_native_tangents_of_the_n_frequency_identifier():
+    """`jf.MultiSineIdentifier` sorts its frequency estimates; its sorting network has
+    select tangents, which the native sensitivity kernel generates (no fallback warning),
+    equal to central differences of the sweep at tight tolerances."""
+    stim = jf.SumOfSines(np.array([0.15, 0.55, 1.25]), np.array([0.3, 0.2, 0.1]), np.zeros(3))
+
+    def gain(k4):
+        out = jf.sweep(
+            jf.TrackingModel(k4=k4),
+            jf.MultiSineIdentifier(n=3),
+            stim,
+            t1=40.0,
+            solver=diffrax.Tsit5(),
+            stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-14),
+            run=jf.RunSettings(engine="native", progress=False, max_steps=10**6),
+        )
+        return out.component_gain
+
+    k4 = jnp.array([1.0, 2.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        tangent = jax.jvp(gain, (k4,), (jnp.ones(2),))[1]
+    # The identifier makes the gains sensitive to the solver's error: at these tolerances
+    # a step of 1e-4 is where central differences meet the tangent to 1e-6 (1e-5 and
+    # 1e-6 are dominated by that error).
+    h = 1e-4
+    central = (gain(k4 + h) - gain(k4 - h)) / (2 * h)
+    _close(tangent, central, 2e-6, "d component_gain / d k4")
 
 
 @native
