@@ -263,11 +263,21 @@ def least_squares(
 
 
 def _forward_jacobian(residuals, vectorised):
+    # The residuals come out of the Jacobian's own evaluation (`has_aux`), not from a
+    # second call: where they are a sweep, that is one solve per iteration, not two.
+    def with_value(res):
+        def both(z):
+            r = res(z)
+            return r, r
+
+        return both
+
     if not vectorised:
 
         def one(z, data, args):
             res = functools.partial(residuals, data=data, args=args)
-            return res(z), jax.jacfwd(res)(z)
+            jac, r = jax.jacfwd(with_value(res), has_aux=True)(z)
+            return r, jac
 
         return one
 
@@ -276,7 +286,8 @@ def _forward_jacobian(residuals, vectorised):
             return residuals(z + dz, data, args)
 
         zero = jnp.zeros(z.shape[-1], z.dtype)
-        return shifted(zero), jax.jacfwd(shifted)(zero)
+        jac, r = jax.jacfwd(with_value(shifted), has_aux=True)(zero)
+        return r, jac
 
     return batch
 
