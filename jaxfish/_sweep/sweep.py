@@ -948,7 +948,10 @@ def _sweep_traced(
     bar = _progress(len(chunks), progress)
     parts = []
     for idx in chunks:
-        part = run_traced(runner, _take(lanes, idx), size=_bucket(idx.size, chunk))
+        # Padded to whole lane blocks only, not to `_bucket`'s shared shapes: a traced
+        # sweep is compiled into its caller's program (a fit's, say) whatever its size,
+        # and every padding lane is integrated with all its tangents.
+        part = run_traced(runner, _take(lanes, idx))
         part = dict(part)
         part["convergence_time"] = _known_convergence(
             part["convergence_time"], t1, slowest[idx], jnp
