@@ -201,10 +201,17 @@ def prepare(
     source = build.c_source(
         gen, tab, ns, nq, observe is not None, directions, states=states, moving=moving
     )
-    try:
-        kern = build.kernel(source, contract=CONTRACT if contract is None else contract)
-    except build.BuildError as err:
-        raise Fallback(str(err)) from err
+    if directions and _strict.get():
+        # A probe (`unavailable`) only traces. Its sensitivity kernel (tangents in every
+        # floating leaf) is not one the sweep then runs, so compiling it would cost a
+        # compiler run for nothing: its code generation is the test. (The primal kernel
+        # is built, so that a failing compiler is found before the sweep chooses.)
+        kern: Any = _UNBUILT
+    else:
+        try:
+            kern = build.kernel(source, contract=CONTRACT if contract is None else contract)
+        except build.BuildError as err:
+            raise Fallback(str(err)) from err
     sensitivity = None
     if not directions:
         sensitivity = functools.partial(
@@ -295,10 +302,20 @@ def cores() -> int:
 _strict: contextvars.ContextVar[bool] = contextvars.ContextVar("jaxfish_native", default=False)
 
 
+class _Unbuilt:
+    """A probe's sensitivity kernel: traced, never compiled, lowered or run."""
+
+    target = "jf_unbuilt_probe"
+
+
+_UNBUILT = _Unbuilt()
+
+
 def unavailable(trace: Callable[[], Any]) -> str | None:
-    """Call `trace` (which traces a program that integrates on the native kernel) and
-    return why the kernel cannot run it, or `None` if it can (the kernel is then built
-    and cached for the program's real trace)."""
+    """Call `trace` (which traces, under `jax.eval_shape`, a program that integrates on
+    the native kernel) and return why the kernel cannot run it, or `None` if it can (the
+    primal kernel is then built and cached for the program's real trace; a sensitivity
+    kernel is only generated, the real trace builds the ones it runs)."""
     token = _strict.set(True)
     try:
         trace()
