@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import pathlib
+import resource
 import sys
 import time
 
@@ -24,6 +25,12 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(1, str(HERE.parent))  # a checkout's jaxfish, without installing
 from sweep_throughput import machine_info  # noqa: E402
+
+
+def _cpu_seconds() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def main(argv=None) -> int:
@@ -54,6 +61,7 @@ def main(argv=None) -> int:
 
     result = jf.compare_models(data, models, polish_steps=args.polish_steps, progress=progress)
     total = time.perf_counter() - t0
+    cpu = _cpu_seconds()
     steps = [
         {"step": m, "seconds": t - (stamps[i - 1][1] if i else 0.0)}
         for i, (m, t) in enumerate(stamps)
@@ -64,6 +72,9 @@ def main(argv=None) -> int:
         "polish_steps": args.polish_steps,
         "steps": steps,
         "total_s": total,
+        # The process's and its compilers' CPU seconds: less sensitive than the wall
+        # time to other work on the cores (but not immune to it).
+        "cpu_s": cpu,
         "skipped": [list(s) for s in result.skipped],
         "load_before": load0,
         "load_after": os.getloadavg(),
@@ -72,8 +83,8 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(f"{total:8.1f} s  total ({len(data.fish)} datasets; load {load0[0]:.1f} -> "
-              f"{out['load_after'][0]:.1f})")  # fmt: skip
+        print(f"{total:8.1f} s  total, {cpu:.1f} s CPU ({len(data.fish)} datasets; load "
+              f"{load0[0]:.1f} -> {out['load_after'][0]:.1f})")  # fmt: skip
     return 0
 
 
