@@ -538,7 +538,8 @@ def compare_models(
         f"jf.fit_sum_of_sines_model: k1, k2, k3, tau, k4, zeta jointly by Levenberg-Marquardt "
         f"on the sweep's forward sensitivities ({SCREEN_STEPS} iterations from each of 3 starts "
         f"from the pathway fit, then {polish_steps} from the best), simulated for t1 = {t1:g} s "
-        f"under the recorded refuge x {scale:g}, last 20 s analysed, bounded (zeta <= 2, tau <= 0.5 s)"
+        f"under the recorded refuge x {scale:g}, last 20 s analysed, bounded (zeta <= 2, "
+        f"tau <= 0.5 s)"
     )
     free_text = "the same fit without bounds, from the bounded optimum"
     loop = {
