@@ -325,10 +325,6 @@ def _identifier(name: str):
 # one (the overdamped optima an independent refit found on some datasets).
 _STARTS_K4_ZETA = ((1e-3, 0.2), (1.0, 0.2), (3.0, 1.5))
 _PLACEHOLDER_PATHWAY = (1.0, 1.0, 1.0, 0.1)
-# Levenberg-Marquardt iterations from every start before the best start per dataset goes
-# on alone: the starts' order is settled by then, and the polish then costs one lane per
-# dataset instead of three (and runs the same program as the unbounded fit).
-SCREEN_STEPS = 5
 
 
 def _adaptive(
@@ -349,40 +345,31 @@ def _adaptive(
     amps = jnp.asarray(scale, data.stimulus.amplitudes.dtype) * data.stimulus.amplitudes
     stimulus = SumOfSines(data.stimulus.freqs_hz, amps, data.stimulus.phases)
     n = len(data.fish)
-
-    def run(starts, steps, bounded):
-        return fit_sum_of_sines_model(
+    if warm is None:
+        p = np.array(pathway, dtype=float)
+        p[~np.all(np.isfinite(p), axis=1)] = _PLACEHOLDER_PATHWAY
+        # Inside the bounded ranges (tau in (0, 0.5) s): a pathway fit at tau = 0 starts
+        # just off it.
+        p[:, 3] = np.clip(p[:, 3], 1e-3, 0.45)
+        starts = np.stack(
+            [np.column_stack([p, np.full(n, k4), np.full(n, z)]) for k4, z in _STARTS_K4_ZETA],
+            axis=1,
+        )
+    else:
+        starts = np.array(warm.params, dtype=float)
+        starts[~np.all(np.isfinite(starts), axis=1)] = _PLACEHOLDER_PATHWAY + (1e-3, 0.2)
+    try:
+        fit = fit_sum_of_sines_model(
             data.freq_hz,
             data.train,
             identifier,
             stimulus,
             starts=starts,
-            bounded=bounded,
+            bounded=warm is None,
             t1=t1,
-            optimizer=OptimizerSettings(polish_steps=steps),
+            optimizer=OptimizerSettings(polish_steps=polish_steps),
             run=RunSettings(engine=engine),
         )
-
-    def best_of(params):
-        starts = np.array(params, dtype=float)
-        starts[~np.all(np.isfinite(starts), axis=1)] = _PLACEHOLDER_PATHWAY + (1e-3, 0.2)
-        return starts
-
-    try:
-        if warm is None:
-            p = np.array(pathway, dtype=float)
-            p[~np.all(np.isfinite(p), axis=1)] = _PLACEHOLDER_PATHWAY
-            # Inside the bounded ranges (tau in (0, 0.5) s): a pathway fit at tau = 0
-            # starts just off it.
-            p[:, 3] = np.clip(p[:, 3], 1e-3, 0.45)
-            starts = np.stack(
-                [np.column_stack([p, np.full(n, k4), np.full(n, z)]) for k4, z in _STARTS_K4_ZETA],
-                axis=1,
-            )
-            screened = run(starts, SCREEN_STEPS, True)
-            fit = run(best_of(screened.params), polish_steps, True)
-        else:
-            fit = run(best_of(warm.params), polish_steps, False)
     except (TypeError, ValueError) as err:
         return f"model {name} could not be simulated ({err})"
     h = fit.response
@@ -435,8 +422,7 @@ def compare_models(
         keeps metres, 100 gives centimetres). Linear models do not depend on it; the
         paper's identifier does, through `gamma * amplitude^2`.
     - `t1`: simulated seconds per adaptive simulation; the last 20 s are analysed (> 20).
-    - `polish_steps`: Levenberg-Marquardt iterations of each adaptive fit from its best
-        start (after `SCREEN_STEPS` from every start), and of the unbounded fit.
+    - `polish_steps`: Levenberg-Marquardt iterations of each adaptive fit.
     - `unbounded`: also fit every adaptive model without its physical bounds, from its
         bounded optimum (reported as `NAME_unbounded`).
     - `engine`: the sweep engine of the adaptive fits (`"auto"`: native where a compiler
@@ -457,10 +443,8 @@ def compare_models(
     `jf.PLLIdentifier(normalized=True)`, loop on `r1`), from three starts per dataset: the
     pathway fit with a negligible internal model (`k4 = 1e-3`, `zeta = 0.2`), a lightly
     damped one (`k4 = 1`, `zeta = 0.2`) and a heavily damped one (`k4 = 3`,
-    `zeta = 1.5`), each iterated `SCREEN_STEPS` times, then the best of them per dataset
-    `polish_steps` times more. Only steps that lower the cost are taken, so a model
-    nesting the pathway never ends with a training cost above the pathway's (up to the
-    simulation's accuracy). Bounded: `zeta` in [0, 2],
+    `zeta = 1.5`). A model nesting the pathway therefore never ends with a training cost
+    above the pathway's (up to the simulation's accuracy). Bounded: `zeta` in [0, 2],
     `tau` in [0, 0.5] s, gains >= 0; a parameter on a bound makes the fit `AT_BOUND`.
     `"loewner"` is [`jaxfish.loewner`][] (strictly proper) of the training closed loop
     with the order from the singular values at `data.noise`, `2 * order` parameters. A
@@ -536,10 +520,9 @@ def compare_models(
             names.append(name)
     joint = (
         f"jf.fit_sum_of_sines_model: k1, k2, k3, tau, k4, zeta jointly by Levenberg-Marquardt "
-        f"on the sweep's forward sensitivities ({SCREEN_STEPS} iterations from each of 3 starts "
-        f"from the pathway fit, then {polish_steps} from the best), simulated for t1 = {t1:g} s "
-        f"under the recorded refuge x {scale:g}, last 20 s analysed, bounded (zeta <= 2, "
-        f"tau <= 0.5 s)"
+        f"on the sweep's forward sensitivities ({polish_steps} iterations, 3 starts from the "
+        f"pathway fit), simulated for t1 = {t1:g} s under the recorded refuge x {scale:g}, "
+        f"last 20 s analysed, bounded (zeta <= 2, tau <= 0.5 s)"
     )
     free_text = "the same fit without bounds, from the bounded optimum"
     loop = {
