@@ -8,10 +8,13 @@ command line calls it for its own process); the same settings can be made by han
 
 from __future__ import annotations
 
+import functools
 import os
+import re
 import warnings
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._validation import check_int
@@ -92,22 +95,39 @@ def _in_effect(n: int, x64: bool, xla_cpu_tuning: bool) -> bool:
     )
 
 
-# The flags when jaxfish was imported (the backend usually starts later, with them).
-_FLAGS_AT_IMPORT = os.environ.get("XLA_FLAGS", "")
-
-
 def warn_untuned(what: str) -> None:
-    """A `RuntimeWarning` if XLA's CPU multi-output fusion is off in this process: `what`
-    (a lane solve that lands on many sample times) runs one to two orders of magnitude
-    slower without it."""
-    if _FUSION not in os.environ.get("XLA_FLAGS", "") + _FLAGS_AT_IMPORT:
+    """A `RuntimeWarning` if XLA's multi-output fusion is off in this process
+    (`multi_output_fusion`): `what` (a lane solve that lands on many sample times) then
+    runs about 3x slower (the Monte Carlo's lane solve of 64 samples on one CPU device,
+    measured; it was 100x or more before the lane engine stored its stages there)."""
+    if not multi_output_fusion():
         warnings.warn(
-            f"{what} runs 100x slower or more without XLA's CPU multi-output fusion: call "
+            f"{what} runs about 3x slower without XLA's CPU multi-output fusion: call "
             "jaxfish.configure() (its default xla_cpu_tuning=True) before any JAX "
             "computation, or add --xla_backend_extra_options=" + _FUSION + " to XLA_FLAGS",
             RuntimeWarning,
             stacklevel=3,
         )
+
+
+@functools.cache
+def multi_output_fusion() -> bool:
+    """Whether XLA fuses a producer with several consumers into one multi-output fusion
+    on the default backend (on the CPU only with `--xla_backend_extra_options=
+    xla_cpu_use_multi_output_fusion`, which `configure()` adds to `XLA_FLAGS`).
+
+    Measured, not read from `XLA_FLAGS`: XLA reads its flags once, when the backend
+    starts, so the environment may say otherwise. A two-output program is compiled
+    (about 0.1 s, once per process) and its optimized HLO looked at; the backend's
+    flags are fixed from then on, hence the cache."""
+
+    def program(x):
+        e = jnp.exp(x)  # expensive: without multi-output fusion, a fusion of its own
+        return e * 2.0, e + 3.0
+
+    shape = jax.ShapeDtypeStruct((16,), np.float32)
+    text = jax.jit(program).lower(shape).compile().as_text()
+    return bool(re.search(r"= \([^)]*\) fusion\(", text or ""))
 
 
 def tuned_xla_flags(flags: str) -> str:

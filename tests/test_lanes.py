@@ -4,13 +4,19 @@ References are independent of the module: exact solutions (`cos`, `scipy.linalg.
 a NumPy Runge-Kutta loop, and `diffrax.diffeqsolve` for the step counts.
 """
 
+import json
+import os
+import re
+import subprocess
+import sys
+
 import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-from conftest import assert_allclose
+from conftest import BACKEND_XLA_FLAGS, assert_allclose
 from scipy.integrate import solve_ivp
 
 from jaxfish._sweep.runge_kutta import (
@@ -863,3 +869,74 @@ def test_sampled_failed_lane_stops_and_says_why():
     assert last.size and np.all(x[last[0] :, 1] == x[-1, 1])
     alone, _ = _sampled(oscillator, (jnp.ones(1), jnp.zeros(1)), w[:1], ts, max_steps=60)
     assert np.array_equal(np.asarray(alone[0])[:, 0], x[:, 0])
+
+
+# The default loop's lane solve, compiled: the arithmetic of the optimized program
+# (`multiply` and `add`, fused ones included) against the traced program's.
+_LOOP_SOLVE = """
+import json, re, sys
+import jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+import jaxfish as jf
+from jaxfish._config import multi_output_fusion
+from jaxfish._sweep.runge_kutta import integrate
+from jaxfish._system import initial_state, vector_field
+
+loop, ident, stim = jf.TrackingModel().loop(1), jf.AdaptiveIdentifier(), jf.Sine(0.5)
+args = (loop, ident, stim, ident.precompute())
+y0 = tuple(jnp.atleast_1d(v) for v in initial_state(loop, ident, stim, -1.0, (0.1, 0.2)))
+
+def solve(y0, t1):
+    res = integrate(
+        vector_field, y0, args, jnp.zeros_like(t1), t1, method=sys.argv[1], rtol=1e-8, atol=1e-10
+    )
+    return res.y, res.num_steps
+
+lowered = jax.jit(solve).lower(y0, jnp.ones(1))
+compiled = lowered.compile()
+y, steps = compiled(y0, jnp.ones(1))
+print(json.dumps(dict(
+    fusion=multi_output_fusion(),
+    traced=len(re.findall(r"stablehlo[.](multiply|add)\\b", lowered.as_text())),
+    compiled=len(re.findall(r" (multiply|add)[(]", compiled.as_text())),
+    y=[float(v[0]) for v in y],
+    steps=int(steps[0]),
+)))
+"""
+
+
+def _loop_solve(method: str, env=None) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-c", _LOOP_SOLVE, method],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+@pytest.mark.parametrize("method", ["tsit5", pytest.param("dopri8", marks=pytest.mark.slow)])
+def test_lane_step_is_not_duplicated_without_multi_output_fusion(method):
+    """Without XLA's multi-output fusion (a process that did not call `jf.configure()`),
+    XLA fused each stage of a step into every later stage that reads it: the compiled
+    Dopri8 step of the default loop held 4.9x the traced arithmetic (Tsit5 2.9x) and the
+    Monte Carlo ran about 100x slower than with the fusion. The lane engine then stores
+    its stages (about 1.3x, 1.1x; 0.75x and 0.7x with the fusion). The solution is the
+    fused program's to the solve's error level, in the same number of steps."""
+    env = dict(os.environ)
+    flags = re.sub(r"\S*xla_backend_extra_options\S*", "", env.get("XLA_FLAGS", ""))
+    env["XLA_FLAGS"] = flags.strip()
+    plain = _loop_solve(method, env)
+    assert plain["fusion"] is False
+    assert plain["compiled"] <= 1.5 * plain["traced"], plain
+    # The same program in a process with conftest's flags (the fusion).
+    tuned = _loop_solve(method, {**env, "XLA_FLAGS": BACKEND_XLA_FLAGS})
+    assert tuned["fusion"] is True
+    assert tuned["steps"] == plain["steps"]
+    # The fusion changes the rounding (other products contracted into FMAs), and the step
+    # control amplifies it to the solve's own error level: the two differ by 1e-11
+    # (Tsit5) and 2e-8 (Dopri8) in the same steps (before the stages were stored: 1e-10,
+    # and 3e-7 in 63 steps against 76). A wrong stage would be off by the state's size.
+    assert_allclose(plain["y"], tuned["y"], rtol=1e-6, atol=1e-7)

@@ -514,9 +514,9 @@ def monte_carlo_stability(
     - `run`: a `jf.RunSettings`; its `max_steps` (default 400000), `chunk_size` (samples
       per compiled call, sharded over `devices`; default 64), `progress` (a progress bar
       on stderr) and `devices` (default: all local devices) are used, its other fields
-      must stay at their defaults. The lane solve needs XLA's CPU multi-output fusion
-      (`jf.configure()` turns it on): without it, it runs 100x slower or more, and a
-      `RuntimeWarning` says so.
+      must stay at their defaults. The lane solve is about 3x faster with XLA's CPU
+      multi-output fusion (`jf.configure()` turns it on); without it a `RuntimeWarning`
+      says so.
     - `decay`: a `jf.DecaySettings`, the measurement: `sample_hz` (default 20 Hz) of the
       saved signals; `floor`, `start_fraction`, the fit-window rule of `fit_decay_rate`
       (the identifier error's floor is scaled by `1 + w0^2`, since `theta ~ -w0^2`

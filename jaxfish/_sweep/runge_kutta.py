@@ -32,6 +32,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._config import multi_output_fusion
+
 Lanes = tuple[Array, ...]  # one (N,) array per state component
 
 
@@ -185,13 +187,28 @@ def _as_field(f, args, n_extra: int = 0, extra=None):
     return field
 
 
-def _rk_step(field, tab: Tableau, y: Lanes, k1: Lanes, h: Array, on=None, on_last=None):
+def _stage(live: Array, k: Lanes) -> Lanes:
+    """`k`, computed once and stored: a conditional on `live` (true in every step that
+    runs) that XLA cannot fuse through.
+
+    Without multi-output fusion (XLA's CPU default) XLA fuses each stage's cheap
+    elementwise arithmetic into every later stage that reads it, recursively: a Dopri8
+    step becomes about 3x the arithmetic, in fusions of thousands of operations, and ran
+    about 70x slower (the Monte Carlo, measured). The false branch is never taken: a
+    step in which no lane is running keeps no result."""
+    return jax.lax.cond(live, lambda v: v, lambda v: tuple(jnp.zeros_like(a) for a in v), k)
+
+
+def _rk_step(field, tab: Tableau, y: Lanes, k1: Lanes, h: Array, on=None, on_last=None, live=None):
     """One step: `(y1, k_last or None, error or None)`. The stages see `on`; the FSAL
-    stage at `y1`, which is the next step's first, sees `on_last`."""
+    stage at `y1`, which is the next step's first, sees `on_last`. With `live` (a scalar
+    bool, true where the step's result is used), each stage is stored before the later
+    stages read it (`_stage`)."""
     ks = [k1]
     for s, row in enumerate(tab.a):
         fsal_stage = tab.fsal and s == len(tab.a) - 1
-        ks.append(field(_axpy(y, h, ks, row), on_last if fsal_stage else on))
+        k = field(_axpy(y, h, ks, row), on_last if fsal_stage else on)
+        ks.append(k if live is None else _stage(live, k))
     if tab.fsal:
         # The last stage of an FSAL tableau is evaluated at y1 itself.
         y1 = _axpy(y, h, ks, tab.a[-1])
@@ -387,6 +404,10 @@ def integrate(
     zero = jnp.zeros(span.shape, jnp.int32)
     start = jnp.where(span > 0, _RUNNING, int(SweepStatus.OK)).astype(jnp.int32)
     n_bound = n if bound_states is None else bound_states
+    # Where XLA would fuse the stages into each other, they are stored instead (`_stage`);
+    # with multi-output fusion (`jf.configure()`) XLA's own fusion is faster, and the
+    # program is as it always was.
+    store_stages = not multi_output_fusion()
 
     def cond(c):
         return jnp.any(c[4] == _RUNNING)
@@ -408,7 +429,8 @@ def integrate(
         # The FSAL stage at y1 is the next step's first: it sees the quadratures when
         # this step ends on their start.
         on_last = None if on is None else on | last
-        y1, k_last, err = _rk_step(field, tab, y, k, h_use, on, on_last)
+        live = jnp.any(active) if store_stages else None
+        y1, k_last, err = _rk_step(field, tab, y, k, h_use, on, on_last, live)
         if err is not None:  # adaptive: the tableau has an embedded error estimate
             total = _sum_squares(err[:n], y[:n], y1[:n], rtol, atol[:n])
             if on is None:
