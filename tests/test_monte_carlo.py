@@ -350,3 +350,62 @@ def test_search_gradient_is_reverse_mode_through_diffrax():
     value, ref = jax.jit(jax.value_and_grad(reference))(jnp.asarray(u0[0]))
     assert_allclose(loss[0], value, rtol=1e-6, atol=0)
     assert_allclose(grad[0], ref, rtol=1e-2, atol=1e-3 * float(jnp.max(jnp.abs(ref))))
+
+
+def test_failed_samples_have_a_status_nan_measurements_and_the_same_table_on_disk(
+    mc, tmp_path, monkeypatch
+):
+    """A step budget that the slower half of `mc`'s samples exceed: those are `MAX_STEPS`
+    (`jf.SweepStatus`), `finite = False`, NaN in every measurement of their solve, and
+    in no statistic; the others are `mc`'s own, bitwise (a budget they stay within
+    changes nothing). The chunks on disk (`out=`) hold the same status and metrics, and
+    a resume from them gives the same result."""
+    m = {k: np.asarray(v) for k, v in mc.metrics.items()}
+    assert (m["status"] == jf.SweepStatus.OK).all() and m["status"].dtype == np.int32
+    base = m["t1_used"] == RUN["t1"]  # not extended: one solve of t1, its steps known
+    budget = int(np.median(m["num_steps"][base]))
+    run = dict(RUN, max_steps=budget)
+    res = monte_carlo_stability(key=jax.random.key(7), out=str(tmp_path), **run)
+    r = {k: np.asarray(v) for k, v in res.metrics.items()}
+    failed = r["status"] != jf.SweepStatus.OK
+    assert failed.any() and not failed.all()
+    assert (r["status"][failed] == jf.SweepStatus.MAX_STEPS).all()
+    assert np.array_equal(r["finite"], ~failed)
+    # Only samples that took more steps than the budget in `mc` can have run out.
+    assert (m["num_steps"][failed] > budget).all()
+    solve_measured = (
+        "nu", "rate_l", "nu_t0", "nu_t1", "l_t0", "l_t1", "ratio", "predicted",
+        "convergence_time", "theta_hat_max", "x_growth", "theta_error_in_window",
+    )  # fmt: skip
+    for k in solve_measured:
+        assert np.isnan(r[k][failed]).all(), k
+    assert not (r["meets"] | r["counterexample"] | r["nu_clean"] | r["l_clean"])[failed].any()
+    summary = res.summary()
+    assert summary["failed"] == np.flatnonzero(failed).tolist()
+    assert summary["n_finite"] == int((~failed).sum())
+    same = ~failed & base & (r["t1_used"] == RUN["t1"])
+    assert same.any()
+    for k in ("rate_l", "nu", "num_steps", "convergence_time", "lam"):
+        assert np.array_equal(r[k][same], m[k][same]), k
+    # On disk: the chunks' status and metrics are the result's, row for row.
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(tmp_path / "rates").to_pandas().sort_values("index")
+    assert table["status"].dtype == np.int32
+    assert np.array_equal(table["index"].to_numpy(), np.arange(RUN["n"]))
+    extended = r["t1_used"] > RUN["t1"]
+    on_disk = table["status"].to_numpy()
+    assert np.array_equal(on_disk[~extended], r["status"][~extended])
+    assert list(table["status_name"][failed & ~extended]) == ["MAX_STEPS"] * int(
+        (failed & ~extended).sum()
+    )
+    row = res.row(int(np.flatnonzero(failed)[0]))
+    assert row["status"] == int(jf.SweepStatus.MAX_STEPS) and isinstance(row["status"], int)
+
+    def boom(*args, **kwargs):
+        raise AssertionError("a finished chunk was recomputed")
+
+    monkeypatch.setattr(_monte_carlo, "_simulate_chunk", boom)
+    again = monte_carlo_stability(key=jax.random.key(7), out=str(tmp_path), **run)
+    for k, v in again.metrics.items():
+        assert np.array_equal(np.asarray(v), r[k], equal_nan=r[k].dtype.kind == "f"), k

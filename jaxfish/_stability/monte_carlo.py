@@ -457,7 +457,11 @@ def _simulate_chunk(s, idx, *, program, size, sample, ts, segment, max_steps):
         jnp.asarray(ts), series["omega_hat"], series.pop("theta_hat"), stim.ideal_omega, success
     )
     series.update(
-        convergence_time=tc, theta_hat_max=theta_max, success=success, num_steps=state.num_steps
+        convergence_time=tc,
+        theta_hat_max=theta_max,
+        success=success,
+        num_steps=state.num_steps,
+        status=state.status,
     )
     return {k: np.asarray(v)[: idx.size] for k, v in series.items()}
 
@@ -598,7 +602,8 @@ def monte_carlo_stability(
     lam = -np.asarray(spectral_abscissa_batched(model_b, TWO_PI * s["freq_hz"]))
     size = whole_shares(chunk_size, devices)
     fingerprint = [
-        "monte_carlo_stability (measured chunks)",
+        # "status": chunks stored before the status column are not resumed from.
+        "monte_carlo_stability (measured chunks, status)",
         f"lane engine, {method}, a step landing on every sample",
         np.asarray(jax.random.key_data(_check_key(key))),
         n,

@@ -10,6 +10,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._stimulus import TWO_PI
+from .._sweep.runge_kutta import SweepStatus
 
 # Measurements also kept as `<key>_base`: as fitted within the base t1, before longer runs.
 BASE_KEYS = (
@@ -103,7 +104,11 @@ def measure_rates(s, lam, series, *, ts, floor, start_fraction) -> dict[str, np.
     finite = series["success"].astype(bool) & np.all(
         np.isfinite(series["id_err"]) & np.isfinite(series["l_norm"]), axis=1
     )
-    m = {"lam": lam, "finite": finite, "hurwitz": lam > 0}
+    # The solve's `SweepStatus`; a series that is not finite though the solve reached its
+    # end (an overflow in a signal) is NONFINITE too, so `finite == (status == OK)`.
+    status = np.asarray(series["status"]).astype(np.int32)
+    status = np.where(finite | (status != int(SweepStatus.OK)), status, int(SweepStatus.NONFINITE))
+    m = {"lam": lam, "finite": finite, "hurwitz": lam > 0, "status": status.astype(np.int32)}
     m["nu"], m["nu_t0"], m["nu_t1"], m["nu_clean"] = _fits(
         ts, series["id_err"], floor * (1.0 + w0**2), start_fraction
     )
@@ -154,10 +159,16 @@ class MonteCarloResult(eqx.Module):
     their windows `nu_t0, nu_t1, l_t0, l_t1` and `*_clean` flags, `predicted =
     min(lam, nu)`, `ratio = rate_l / predicted`, `hurwitz`, `finite`, `meets`,
     `counterexample`, `x_growth` (slope of log|x| over the second half), and
-    `convergence_time`, `theta_hat_max`, `num_steps`. (The simulated series are
-    measured chunk by chunk and not kept: `jf.simulate` one sample to see them.) Failed
-    samples have `finite = False` and are excluded
-    from every fraction and statistic (listed in `summary()["failed"]`).
+    `convergence_time`, `theta_hat_max`, `num_steps`, and `status`, the sample's
+    `jf.SweepStatus` code (int32; the codes of `jf.sweep`'s `status`): `OK`, or why its
+    solve failed, `NONFINITE` (also a series that overflowed though the solve reached its
+    end) or `MAX_STEPS` (an extended sample's is that of its longer run). (The simulated
+    series are measured chunk by chunk and not kept: `jf.simulate` one sample to see
+    them.) A failed sample has `finite = False` (`finite == (status == OK)`), NaN in every
+    measurement of its solve (the rates, their windows, `ratio`, `convergence_time`,
+    `theta_hat_max`, `x_growth`; `lam`, `hurwitz` and `nu_floquet` come from its
+    parameters alone), and is excluded from every fraction and statistic (listed in
+    `summary()["failed"]`).
     """
 
     params: dict[str, Array]
@@ -252,7 +263,7 @@ class MonteCarloResult(eqx.Module):
             out[k] = v.tolist() if v.ndim else float(v)
         for k, v in self.metrics.items():
             v = np.asarray(v[i])
-            out[k] = bool(v) if v.dtype == bool else float(v)
+            out[k] = bool(v) if v.dtype == bool else int(v) if v.dtype.kind in "iu" else float(v)
         return out
 
     def columns(self) -> dict[str, np.ndarray]:
