@@ -3,12 +3,13 @@
 For the default model (tuned to 0.1, 0.55, 1.05 and 2.05 Hz) and `--n` random stable models
 (fields drawn uniformly in the box below, redrawn until the ideal loop's spectral abscissa
 at the tuned frequency is below -0.05/s), the largest relative difference per margin
-between jaxfish (one batched call) and `control.stability_margins` of
-`jf.to_control(model, tuned_hz=f, part="open")` (one call per model; the delay margin from
-its list of every gain crossover), and how many entries are infinite or NaN on both sides
-(no crossover: they must agree exactly). Then the poles of `jf.to_control(model,
-tuned_hz=f)` against the eigenvalues of `jf.closed_loop_matrix(model, 2 pi f)`. Run from
-the repository root (needs python-control: `pip install '.[control]'`):
+between jaxfish (one batched call) and the tests' python-control reference
+(`tests/control_reference.py`: `control.stability_margins` of `jf.to_control(model,
+tuned_hz=f, part="open")`, one call per model, the delay margin from its list of every gain
+crossover), and how many entries are infinite or NaN on both sides (no crossover: they
+must agree exactly). Then the poles of `jf.to_control(model, tuned_hz=f)` against the
+eigenvalues of `jf.closed_loop_matrix(model, 2 pi f)`. Run from the repository root
+(needs python-control: `pip install '.[control]'`):
 
     python benchmarks/margins_check.py [--n 100] [--seed 22] [--json]
 """
@@ -17,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import pathlib
+import sys
 import time
 
 import jax
@@ -24,15 +27,6 @@ import numpy as np
 
 import jaxfish as jf
 
-FIELDS = (
-    "gain_margin",
-    "phase_crossover_hz",
-    "phase_margin_deg",
-    "gain_crossover_hz",
-    "delay_margin_s",
-    "delay_crossover_hz",
-)
-DEFAULT_TUNED_HZ = (0.1, 0.55, 1.05, 2.05)
 # The box of the random models (the tests' box: the range of the fits to the fish data).
 BOX = {
     "k1": (2.5, 3.8),
@@ -42,28 +36,6 @@ BOX = {
     "zeta": (0.05, 1.0),
     "tau": (0.078, 0.149),
 }
-
-
-def control_margins(control, model, tuned_hz) -> dict:
-    """python-control's margins of the open loop, in jaxfish's units (Hz, s, degrees)."""
-    sys_open = jf.to_control(model, tuned_hz=tuned_hz, part="open")
-    gm, pm, _, wpc, wgc, _ = control.stability_margins(sys_open)
-    _, pm_all, _, _, wc_all, _ = control.stability_margins(sys_open, returnall=True)
-    if len(wc_all):
-        delays = np.deg2rad(np.remainder(pm_all, 360.0)) / wc_all
-        i = int(np.argmin(delays))
-        dm, wdm = delays[i], wc_all[i]
-    else:
-        dm, wdm = np.inf, np.nan
-    two_pi = 2 * np.pi
-    return dict(
-        gain_margin=gm,
-        phase_crossover_hz=wpc / two_pi,
-        phase_margin_deg=pm,
-        gain_crossover_hz=wgc / two_pi,
-        delay_margin_s=dm,
-        delay_crossover_hz=wdm / two_pi,
-    )
 
 
 def random_stable(n: int, seed: int) -> tuple[list, np.ndarray]:
@@ -79,7 +51,16 @@ def random_stable(n: int, seed: int) -> tuple[list, np.ndarray]:
     return models, np.array(tuned)
 
 
-def compare(control, models, tuned) -> dict:
+def _reference():
+    """The tests' python-control reference (`tests/control_reference.py`), imported from
+    the checkout's tests (it imports python-control)."""
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+    import control_reference
+
+    return control_reference
+
+
+def compare(ref, models, tuned) -> dict:
     """Per field: max relative difference over the finite entries, and how many entries
     are non-finite on both sides (a disagreement in finiteness is counted apart)."""
     batch = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *models)
@@ -88,10 +69,10 @@ def compare(control, models, tuned) -> dict:
     jax.block_until_ready(ours)
     t_ours = time.perf_counter() - t
     t = time.perf_counter()
-    refs = [control_margins(control, m, f) for m, f in zip(models, tuned)]
+    refs = [ref.control_margins(m, f) for m, f in zip(models, tuned)]
     t_ref = time.perf_counter() - t
     out = {}
-    for name in FIELDS:
+    for name in ref.FIELDS:
         a = np.asarray(getattr(ours, name), dtype=float).reshape(-1)
         b = np.array([r[name] for r in refs], dtype=float)
         both = np.isfinite(a) & np.isfinite(b)
@@ -129,16 +110,18 @@ def main() -> None:
     except ImportError:
         parser.error("needs python-control: pip install '.[control]'")
     jf.configure()
+    ref = _reference()
+    fields, tuned_hz = ref.FIELDS, ref.DEFAULT_TUNED_HZ
     default = jf.TrackingModel()
     models, tuned = random_stable(args.n, args.seed)
-    at = jf.stability_margins(default, tuned_hz=np.array(DEFAULT_TUNED_HZ))
-    values = {k: np.asarray(getattr(at, k)).tolist() for k in FIELDS}
+    at = jf.stability_margins(default, tuned_hz=np.array(tuned_hz))
+    values = {k: np.asarray(getattr(at, k)).tolist() for k in fields}
     result = {
-        "default_margins": dict(tuned_hz=list(DEFAULT_TUNED_HZ), **values),
+        "default_margins": dict(tuned_hz=list(tuned_hz), **values),
         "control_version": control.__version__,
         "jaxfish_version": jf.__version__,
-        "default": compare(control, [default] * len(DEFAULT_TUNED_HZ), np.array(DEFAULT_TUNED_HZ)),
-        "random": compare(control, models, tuned),
+        "default": compare(ref, [default] * len(tuned_hz), np.array(tuned_hz)),
+        "random": compare(ref, models, tuned),
         "poles_vs_closed_loop_matrix": poles_check([default, *models], np.array([0.55, *tuned])),
     }
     if args.json:
@@ -150,7 +133,7 @@ def main() -> None:
     random_label = f"{r['n']} random stable"
     head = f"{'field':<20} {'default model (4 freqs)':>24} {random_label:>20}"
     print(head + f" {'non-finite, agreeing':>21} {'disagreeing':>12}")
-    for name in FIELDS:
+    for name in fields:
         a, b = d["fields"][name], r["fields"][name]
         print(
             f"{name:<20} {a['max_rel_diff']:24.2e} {b['max_rel_diff']:20.2e}"
@@ -159,7 +142,7 @@ def main() -> None:
         )
     print(
         "the default model's margins (jaxfish), tuned to",
-        ", ".join(map(str, DEFAULT_TUNED_HZ)),
+        ", ".join(map(str, tuned_hz)),
         "Hz:",
     )
     for name in ("gain_margin", "phase_margin_deg", "delay_margin_s"):
