@@ -871,6 +871,35 @@ def test_sampled_failed_lane_stops_and_says_why():
     assert np.array_equal(np.asarray(alone[0])[:, 0], x[:, 0])
 
 
+def test_sampled_budget_holds_when_every_step_lands_on_a_sample():
+    """Samples closer than the step the solve would take: each interval is one step that
+    lands on its sample. A budget of fewer steps than samples must stop the lane with
+    `MAX_STEPS` after exactly `max_steps` attempts (the budget left for an interval was 0,
+    yet one landing step was taken and counted `OK`, so a lane could run past its budget
+    by any number of steps unflagged); the steps the solve takes are enough, one fewer
+    is not."""
+    w = jnp.asarray([0.5, 0.5])
+    y0 = (jnp.ones(2), jnp.zeros(2))
+    ts = np.linspace(0.0, 10.0, 101)  # 0.1 s apart; the free solve's steps are longer
+    free = integrate(
+        oscillator, y0, w, _full(2, 0.0), _full(2, 10.0), method="dopri8", rtol=1e-10, atol=1e-12
+    )
+    assert int(free.num_steps[0]) < 50
+    _, short = _sampled(oscillator, y0, w, ts, max_steps=50)
+    assert list(np.asarray(short.status)) == [MAX_STEPS, MAX_STEPS]
+    assert list(np.asarray(short.num_steps)) == [50, 50]
+    assert np.all(np.asarray(short.t) < 10.0)
+    _, free_sampled = _sampled(oscillator, y0, w, ts)
+    need = int(free_sampled.num_steps[0])
+    assert need >= 100  # at least one step per interval
+    _, enough = _sampled(oscillator, y0, w, ts, max_steps=need)
+    assert list(np.asarray(enough.status)) == [DONE, DONE]
+    assert list(np.asarray(enough.num_steps)) == [need, need]
+    _, one_short = _sampled(oscillator, y0, w, ts, max_steps=need - 1)
+    assert list(np.asarray(one_short.status)) == [MAX_STEPS, MAX_STEPS]
+    assert list(np.asarray(one_short.num_steps)) == [need - 1, need - 1]
+
+
 # The default loop's lane solve, compiled: the arithmetic of the optimized program
 # (`multiply` and `add`, fused ones included) against the traced program's.
 _LOOP_SOLVE = """

@@ -371,8 +371,9 @@ def test_failed_samples_have_a_status_nan_measurements_and_the_same_table_on_dis
     assert failed.any() and not failed.all()
     assert (r["status"][failed] == jf.SweepStatus.MAX_STEPS).all()
     assert np.array_equal(r["finite"], ~failed)
-    # Only samples that took more steps than the budget in `mc` can have run out.
-    assert (m["num_steps"][failed] > budget).all()
+    # Failed where `mc`'s solve took more steps than the budget, and only there.
+    assert np.array_equal(failed[base], m["num_steps"][base] > budget)
+    assert (r["num_steps"][failed] == budget).all()
     solve_measured = (
         "nu", "rate_l", "nu_t0", "nu_t1", "l_t0", "l_t1", "ratio", "predicted",
         "convergence_time", "theta_hat_max", "x_growth", "theta_error_in_window",

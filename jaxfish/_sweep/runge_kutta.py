@@ -403,6 +403,9 @@ def integrate(
     h0 = jax.lax.stop_gradient(h0)
     zero = jnp.zeros(span.shape, jnp.int32)
     start = jnp.where(span > 0, _RUNNING, int(SweepStatus.OK)).astype(jnp.int32)
+    # No attempt left (a continued solve's budget, `integrate_sampled`): out of steps
+    # before the first, which would otherwise be taken, and if it landed, counted OK.
+    start = jnp.where((start == _RUNNING) & (max_steps <= 0), int(SweepStatus.MAX_STEPS), start)
     n_bound = n if bound_states is None else bound_states
     # Where XLA would fuse the stages into each other, they are stored instead (`_stage`);
     # with multi-output fusion (`jf.configure()`) XLA's own fusion is faster, and the
