@@ -457,7 +457,11 @@ def _simulate_chunk(s, idx, *, program, size, sample, ts, segment, max_steps):
         jnp.asarray(ts), series["omega_hat"], series.pop("theta_hat"), stim.ideal_omega, success
     )
     series.update(
-        convergence_time=tc, theta_hat_max=theta_max, success=success, num_steps=state.num_steps
+        convergence_time=tc,
+        theta_hat_max=theta_max,
+        success=success,
+        num_steps=state.num_steps,
+        status=state.status,
     )
     return {k: np.asarray(v)[: idx.size] for k, v in series.items()}
 
@@ -514,9 +518,9 @@ def monte_carlo_stability(
     - `run`: a `jf.RunSettings`; its `max_steps` (default 400000), `chunk_size` (samples
       per compiled call, sharded over `devices`; default 64), `progress` (a progress bar
       on stderr) and `devices` (default: all local devices) are used, its other fields
-      must stay at their defaults. The lane solve needs XLA's CPU multi-output fusion
-      (`jf.configure()` turns it on): without it, it runs 100x slower or more, and a
-      `RuntimeWarning` says so.
+      must stay at their defaults. The lane solve is about 3x faster with XLA's CPU
+      multi-output fusion (`jf.configure()` turns it on); without it a `RuntimeWarning`
+      says so.
     - `decay`: a `jf.DecaySettings`, the measurement: `sample_hz` (default 20 Hz) of the
       saved signals; `floor`, `start_fraction`, the fit-window rule of `fit_decay_rate`
       (the identifier error's floor is scaled by `1 + w0^2`, since `theta ~ -w0^2`
@@ -598,7 +602,8 @@ def monte_carlo_stability(
     lam = -np.asarray(spectral_abscissa_batched(model_b, TWO_PI * s["freq_hz"]))
     size = whole_shares(chunk_size, devices)
     fingerprint = [
-        "monte_carlo_stability (measured chunks)",
+        # "status": chunks stored before the status column are not resumed from.
+        "monte_carlo_stability (measured chunks, status)",
         f"lane engine, {method}, a step landing on every sample",
         np.asarray(jax.random.key_data(_check_key(key))),
         n,
