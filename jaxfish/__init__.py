@@ -98,9 +98,12 @@ if TYPE_CHECKING:
     from ._options import (
         RK4 as RK4,
         DecaySettings as DecaySettings,
+        InitialState as InitialState,
         MetricSettings as MetricSettings,
         OptimizerSettings as OptimizerSettings,
+        ParameterBox as ParameterBox,
         RunSettings as RunSettings,
+        SearchSettings as SearchSettings,
     )
     from ._pade import PadeDelay as PadeDelay
     from ._pll import PLLIdentifier as PLLIdentifier

@@ -25,6 +25,7 @@ from typing import Any, ClassVar, TypeVar
 
 import diffrax
 import equinox as eqx
+import jax
 import numpy as np
 
 from ._sweep.runge_kutta import STEP
@@ -377,6 +378,12 @@ class RunSettings(eqx.Module):
     - `sort`: group trajectories of similar step counts into the same chunk.
     - `max_steps`: each trajectory's step attempts (>= 1); `None`: the function's default
       (`jf.sweep`: 200000).
+    - `adjoint`: how `jf.simulate` is differentiated, a `diffrax.AbstractAdjoint`;
+      `None`: `diffrax.RecursiveCheckpointAdjoint()` (reverse mode, for `jax.grad`);
+      `diffrax.ForwardMode()` for `jax.jvp`, `jax.jacfwd` (`jf.simulate` only).
+
+    A field the function does not use must stay at its default (a `ValueError`
+    otherwise); `jf.simulate` uses `dtype`, `max_steps` and `adjoint`.
     """
 
     chunk_size: int | None = eqx.field(static=True, default=None)
@@ -386,6 +393,7 @@ class RunSettings(eqx.Module):
     progress: bool = eqx.field(static=True, default=True)
     sort: bool = eqx.field(static=True, default=True)
     max_steps: int | None = eqx.field(static=True, default=None)
+    adjoint: Any = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         from ._sweep.runge_kutta import MAX_STEPS_LIMIT
@@ -411,6 +419,10 @@ class RunSettings(eqx.Module):
         for name in ("progress", "sort"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        if self.adjoint is not None and not isinstance(self.adjoint, diffrax.AbstractAdjoint):
+            raise TypeError(
+                f"adjoint must be a diffrax.AbstractAdjoint or None, got {self.adjoint!r}"
+            )
 
     def steps(self, default: int) -> int:
         """`max_steps`, or the calling function's `default` where it is `None`."""
@@ -428,7 +440,9 @@ def check_module(name: str, value: Any, cls: type[_M]) -> _M:
 
 # The old keywords of the Monte Carlo and the search, by the object that replaces them.
 _OLD_TOLERANCES = ("rtol", "atol")
-_RUN_FIELDS = ("chunk_size", "devices", "dtype", "engine", "progress", "sort", "max_steps")
+_RUN_FIELDS = (
+    "chunk_size", "devices", "dtype", "engine", "progress", "sort", "max_steps", "adjoint",
+)  # fmt: skip
 
 
 def lane_settings(
@@ -610,3 +624,180 @@ def decay_settings(where: str, decay, old: dict, uses: tuple[str, ...]) -> dict[
         if k not in uses and values[k] != DECAY[k]:
             raise ValueError(f"{where}: decay.{k} is not used here (leave it at its default)")
     return {k: values[k] for k in uses}
+
+
+def _as_real(value: Any) -> Any:
+    # Real numbers and sequences of them become float64 NumPy arrays; JAX arrays (and
+    # tracers, under `jax.vmap`/`jax.jvp`) and anything else are kept as they are, for
+    # `__check_init__` to name (a TypeError, not numpy's own error from the conversion).
+    if value is None or isinstance(value, (str, bytes, bool, np.bool_, jax.Array)):
+        return value
+    try:
+        v = np.asarray(value)
+    except (TypeError, ValueError):
+        return value
+    return v.astype(np.float64) if v.dtype.kind in "iuf" else value
+
+
+class InitialState(eqx.Module):
+    """The initial state of a simulation (`jf.simulate`, `jf.sweep`,
+    `jf.sweep_to_parquet`: `initial=...`).
+
+    **Arguments:**
+
+    - `theta0`: the identifier's initial parameter, read by its `initial_state`; `None`
+      (default): the identifier's own default (`jf.AdaptiveIdentifier`: `theta_hat(0) =
+      -(2 pi 0.1)^2`, i.e. 0.1 Hz; `jf.MultiSineIdentifier(n)`: the initial frequency
+      guesses in Hz, `(n,)`). Shape: the identifier's `theta0_shape`; in a sweep also
+      with a leading batch axis N.
+    - `r_hat0`: the initial state estimate, `(2,)` (default zeros; in a sweep also
+      `(N, 2)`); it must be zeros for an identifier without one.
+    - `x0`, `x_ideal0`: the initial loop and ideal-loop states, `loop.num_states` entries
+      each; `None` (default): zeros. `jf.simulate` only (a sweep starts its loops at
+      rest: a `ValueError` otherwise).
+
+    Each is a real array (a `TypeError` naming it otherwise); the shapes are checked by
+    the function against its identifier and loop.
+    """
+
+    theta0: Any = eqx.field(default=None, converter=_as_real)
+    r_hat0: Any = eqx.field(default=(0.0, 0.0), converter=_as_real)
+    x0: Any = eqx.field(default=None, converter=_as_real)
+    x_ideal0: Any = eqx.field(default=None, converter=_as_real)
+
+    def __check_init__(self):
+        from ._validation import check_real
+
+        for name in INITIAL_FIELDS:
+            value = getattr(self, name)
+            if name == "theta0" and isinstance(value, (bool, np.bool_, str, bytes)):
+                raise TypeError(f"theta0 must be a real number or array, got {value!r}")
+            if value is not None or name == "r_hat0":
+                check_real(name, value)
+
+
+INITIAL_FIELDS = ("theta0", "r_hat0", "x0", "x_ideal0")
+
+
+def initial_fields(where: str, initial, old: dict, uses: tuple[str, ...]) -> dict[str, Any]:
+    """The `InitialState` fields `uses` of `where`: from `initial` (a `jf.InitialState`,
+    `None` for the defaults) or from the deprecated keywords in `old` (popped, each a
+    `DeprecationWarning` naming `initial=jf.InitialState(...)`), the old values as given
+    (the function checks both spellings with the same messages). A field the function
+    does not use, set, is a `ValueError`."""
+    given = old_fields(where, old, uses, "initial", InitialState, initial)
+    if given:
+        unset = {f.name: f.default for f in dataclasses.fields(InitialState)}
+        return {k: old.pop(k) if k in old else unset[k] for k in uses}
+    initial = check_module("initial", initial, InitialState)
+    for k in INITIAL_FIELDS:
+        if k not in uses and getattr(initial, k) is not None:
+            raise ValueError(
+                f"{where}: initial.{k} is not used here (the loops start at rest: leave it None)"
+            )
+    return {k: getattr(initial, k) for k in uses}
+
+
+class ParameterBox(eqx.Module):
+    """The systems `jf.monte_carlo_stability` samples and `jf.worst_case_search` searches
+    (`box=...`): the box of coordinates and the templates they are filled into.
+
+    **Arguments:**
+
+    - `ranges`: overrides of `DEFAULT_RANGES` (`jaxfish._stability.monte_carlo`; keys
+      and meanings documented there), a dict of `(lo, hi)` pairs; `None` for a template
+      coordinate drops it from the box (the template's own field is used).
+    - `model`, `identifier`: the templates (default `jf.TrackingModel()`,
+      `jf.AdaptiveIdentifier()`). Each sample is its template with the fields the box
+      sets (`k1`..`tau`, `gamma`, `Am`, `Q`) replaced, so the static configuration and
+      the other fields are kept. A coordinate the template has no field for is a
+      `ValueError` (drop it with a `None` range); the identifier must estimate one sine.
+    """
+
+    ranges: Any = None
+    model: Any = None
+    identifier: Any = None
+
+    def __check_init__(self):
+        from ._stability.monte_carlo import check_ranges, check_templates
+
+        check_templates(self.model, self.identifier, check_ranges(self.ranges))
+
+
+BOX_FIELDS = ("ranges", "model", "identifier")
+
+
+def box_fields(where: str, box, old: dict) -> tuple[Any, Any, Any]:
+    """`ranges`, `model`, `identifier` of `where`: from `box` (a `jf.ParameterBox`,
+    `None` for the defaults) or from the deprecated keywords in `old` (popped, each a
+    `DeprecationWarning` naming `box=jf.ParameterBox(...)`), the old values as given."""
+    given = old_fields(where, old, BOX_FIELDS, "box", ParameterBox, box)
+    if given:
+        return tuple(old.pop(k, None) for k in BOX_FIELDS)  # type: ignore[return-value]
+    box = check_module("box", box, ParameterBox)
+    return box.ranges, box.model, box.identifier
+
+
+def _name_tuple(value: Any) -> Any:
+    # A list of names is kept as a tuple (hashable, as static configuration must be).
+    return tuple(value) if isinstance(value, list) else value
+
+
+class SearchSettings(eqx.Module):
+    """What `jf.worst_case_search` minimises, over which coordinates, from where
+    (`search=...`).
+
+    **Arguments:**
+
+    - `objective`: `"rate"` (default: minimise the `|l|` decay rate), `"ratio"`
+      (minimise it over `min(lambda, nu)`) or `"convergence_time"` (maximise the smoothed
+      time outside the band). All keep `lambda >= 0.02` by a penalty.
+    - `band` (in (0, 1)): the relative half-width of the `"convergence_time"`
+      objective's band (the band of `convergence_time`, as `jf.MetricSettings.band`;
+      default 0.02).
+    - `names`: the box coordinates searched (keys of `DEFAULT_RANGES`; `None`, default:
+      `SEARCH_NAMES` less any the box drops); the others keep the templates' values.
+    - `n_starts`: random starts (an int >= 1, default 4), uniform in the inner 90% of
+      the box; `init`: instead, a non-empty list of coordinate dicts (e.g. Monte Carlo
+      samples' `row(i)`), whose unsearched coordinates are also kept.
+    - `callback`: called as `callback(step, steps, best)` after every Adam step with the
+      best surrogate so far (e.g. to show progress); `None` (default) for none.
+    """
+
+    objective: str = eqx.field(static=True, default="rate")
+    band: Real = eqx.field(default=BAND, converter=_as_array)
+    # `Any`: the checks below name a wrong type (the run-time type hook would not).
+    names: Any = eqx.field(static=True, default=None, converter=_name_tuple)
+    n_starts: Any = eqx.field(static=True, default=4)
+    init: Any = None
+    callback: Any = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        from ._limits import MAX_STARTS
+
+        if not isinstance(self.objective, str):
+            raise TypeError(f"objective must be a str, got {self.objective!r}")
+        if self.objective not in SEARCH_OBJECTIVES:
+            raise ValueError(
+                f"objective must be 'rate', 'ratio' or 'convergence_time', got {self.objective!r}"
+            )
+        band = real_number("band", self.band)
+        if not 0 < band < 1:
+            raise ValueError(f"band must be in (0, 1) (relative to the frequency), got {band}")
+        if self.names is not None and (
+            not isinstance(self.names, tuple) or not all(isinstance(k, str) for k in self.names)
+        ):
+            raise TypeError(f"names must be a tuple of str or None, got {self.names!r}")
+        _check_count("n_starts", self.n_starts, 1, MAX_STARTS)
+        if self.init is not None and (
+            not isinstance(self.init, (list, tuple))
+            or len(self.init) == 0
+            or not all(isinstance(p, dict) for p in self.init)
+        ):
+            raise ValueError("init must be a non-empty list of coordinate dicts (or None)")
+        if self.callback is not None and not callable(self.callback):
+            raise TypeError(f"callback must be callable or None, got {self.callback!r}")
+
+
+SEARCH_OBJECTIVES = ("rate", "ratio", "convergence_time")
+SEARCH_FIELDS = ("objective", "band", "names", "n_starts", "init", "callback")

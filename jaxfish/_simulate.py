@@ -23,9 +23,14 @@ from ._options import (
     SIMULATE_MAX_STEPS,
     SIMULATE_RTOL,
     SIMULATE_SOLVER,
+    InitialState,
+    RunSettings,
     deprecated,
+    initial_fields,
+    old_fields,
     refuse_both,
     refuse_unknown,
+    run_fields,
 )
 from ._steady_state import phasor, steady_window
 from ._stimulus import AbstractStimulus
@@ -365,23 +370,39 @@ def _solve(loop, identifier, stimulus, y0, t1, ts, solver, controller, dt0, max_
     return sig, sol.stats["num_steps"], ok
 
 
-def _old_tolerances(old: dict, stepsize_controller):
-    """`stepsize_controller` from the deprecated `rtol=`, `atol=` of `jf.simulate` (each a
-    `DeprecationWarning`): the `PIDController` they stood for."""
-    refuse_unknown("jf.simulate", old, ("rtol", "atol"))
+# The run fields `jf.simulate` uses (the others must stay at their defaults).
+_SIMULATE_RUN = ("max_steps", "dtype", "adjoint")
+
+
+def _old_keywords(old: dict, stepsize_controller, initial, run) -> tuple:
+    """`stepsize_controller`, the initial state and the run fields of `jf.simulate` from
+    the new spelling or its deprecated keywords `old` (`rtol=`, `atol=`: the
+    `PIDController` they stood for; `theta0=`, `r_hat0=`, `x0=`, `x_ideal0=`:
+    `initial=`; `max_steps=`, `dtype=`, `adjoint=`: `run=`; each a
+    `DeprecationWarning`), the old values as given."""
+    where = "jf.simulate"
+    refuse_unknown(where, old, ("rtol", "atol") + INITIAL + _SIMULATE_RUN)
+    state = initial_fields(where, initial, old, INITIAL)
+    if old_fields(where, old, _SIMULATE_RUN, "run", RunSettings, run):
+        settings = {k: old.pop(k, v) for k, v in _RUN_DEFAULTS.items()}
+    else:
+        settings = run_fields(where, run, **_RUN_DEFAULTS)
     if not old:
-        return stepsize_controller
+        return stepsize_controller, state, settings
     if stepsize_controller is not None:
-        refuse_both("jf.simulate", "rtol=/atol=", "stepsize_controller=")
+        refuse_both(where, "rtol=/atol=", "stepsize_controller=")
     for k in old:
         deprecated(
-            "jf.simulate", k, "stepsize_controller=diffrax.PIDController(rtol=, atol=)",
-            stacklevel=4,
-        )  # fmt: skip
+            where, k, "stepsize_controller=diffrax.PIDController(rtol=, atol=)", stacklevel=4
+        )
     rtol, atol = old.get("rtol", SIMULATE_RTOL), old.get("atol", SIMULATE_ATOL)
     check_positive_scalar("rtol", rtol)
     check_positive_scalar("atol", atol)
-    return diffrax.PIDController(rtol=rtol, atol=atol)
+    return diffrax.PIDController(rtol=rtol, atol=atol), state, settings
+
+
+INITIAL = ("theta0", "r_hat0", "x0", "x_ideal0")
+_RUN_DEFAULTS = dict(max_steps=SIMULATE_MAX_STEPS, dtype=jnp.float64, adjoint=None)
 
 
 def simulate(
@@ -391,16 +412,11 @@ def simulate(
     *,
     t1,
     ts=None,
-    theta0=None,
-    r_hat0=(0.0, 0.0),
-    x0=None,
-    x_ideal0=None,
+    initial: InitialState | None = None,
     solver: diffrax.AbstractSolver | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     dt0=None,
-    max_steps: int = SIMULATE_MAX_STEPS,
-    adjoint: diffrax.AbstractAdjoint | None = None,
-    dtype=jnp.float64,
+    run: RunSettings | None = None,
     **deprecated_keywords,
 ) -> Trajectory:
     """Simulate the adaptive-IMP model (identifier + closed loop + ideal loop) on `[0, t1]`.
@@ -415,11 +431,12 @@ def simulate(
     - `t1`: end time in seconds.
     - `ts`: sample times in `[0, t1]`, at most `MAX_SAMPLES`; default 100 per second,
       both ends included, at most `DEFAULT_MAX_SAMPLES` (evenly spread beyond).
-    - `theta0`: the identifier's initial parameter, read by its `initial_state`; `None`
-      is its default (`jf.AdaptiveIdentifier`: `theta_hat(0) = -(2 pi 0.1)^2`, i.e.
-      0.1 Hz; `jf.MultiSineIdentifier`: the initial frequency guesses in Hz, `(n,)`).
-    - `r_hat0`: initial state estimate (must be zeros for an identifier without one);
-      `x0`, `x_ideal0`: initial loop states (zeros), `loop.num_states` entries.
+    - `initial`: a `jf.InitialState` (default `jf.InitialState()`): the identifier's
+      initial parameter `theta0` (`None`: its default, `jf.AdaptiveIdentifier`:
+      `theta_hat(0) = -(2 pi 0.1)^2`, i.e. 0.1 Hz; `jf.MultiSineIdentifier`: the initial
+      frequency guesses in Hz, `(n,)`), the state estimate `r_hat0` (zeros; must be zeros
+      for an identifier without one) and the loop states `x0`, `x_ideal0` (zeros),
+      `loop.num_states` entries each.
     - `solver`: a diffrax solver, default `diffrax.Tsit5()`; fixed-step solvers
       (`jf.RK4()`, or any solver with `diffrax.ConstantStepSize()`) need `dt0`.
     - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-8, atol=1e-10)` for
@@ -428,15 +445,20 @@ def simulate(
       (the refuge amplitude `max |A_k|` for the stimulus, loop and ideal-loop states and
       `r_hat`, `w0^2` for `theta_hat`, see `docs/conventions.md`): a refuge measured in
       mm or in km is solved alike; `rtol`, `atol` finite and > 0.
-    - `dt0`, `max_steps`, `adjoint`: passed to `diffrax.diffeqsolve` (default adjoint:
-      `RecursiveCheckpointAdjoint`, i.e. reverse-mode through the solver, for `jax.grad`
-      and `jax.jacrev`; `adjoint=diffrax.ForwardMode()` for `jax.jvp` and `jax.jacfwd`,
-      which with a reverse-mode adjoint are a `TypeError` saying so);
-      `dt0` in `(0, t1]`, `max_steps` an int >= 1.
-    - `dtype`: floating dtype of the computation (float64 by default; float32 for speed).
+    - `dt0`: passed to `diffrax.diffeqsolve` (the first step; the step of a fixed-step
+      solver), in `(0, t1]`.
+    - `run`: a `jf.RunSettings` (default `jf.RunSettings()`); its `max_steps` (default
+      200000, an int >= 1) and `adjoint` are passed to `diffrax.diffeqsolve` (default
+      adjoint: `RecursiveCheckpointAdjoint`, i.e. reverse-mode through the solver, for
+      `jax.grad` and `jax.jacrev`; `adjoint=diffrax.ForwardMode()` for `jax.jvp` and
+      `jax.jacfwd`, which with a reverse-mode adjoint are a `TypeError` saying so); its
+      `dtype` is the floating dtype of the computation (float64 by default; float32 for
+      speed). Its other fields must stay at their defaults.
 
-    The keywords `rtol=`, `atol=` are deprecated (one release, a `DeprecationWarning`, the
-    same results): pass `stepsize_controller=diffrax.PIDController(rtol=, atol=)`.
+    The keywords `rtol=`, `atol=` (`stepsize_controller=diffrax.PIDController(rtol=,
+    atol=)`), `theta0=`, `r_hat0=`, `x0=`, `x_ideal0=` (`initial=`), `max_steps=`,
+    `adjoint=`, `dtype=` (`run=`) are deprecated (one release, a `DeprecationWarning`,
+    the same results).
 
     **Returns:**
 
@@ -444,7 +466,11 @@ def simulate(
     `Trajectory.success` (and NaNs); called directly, it raises `SolverError` (a
     `RuntimeError`). Bad arguments raise `ValueError`/`TypeError` naming them.
     """
-    stepsize_controller = _old_tolerances(deprecated_keywords, stepsize_controller)
+    stepsize_controller, state, settings = _old_keywords(
+        dict(deprecated_keywords), stepsize_controller, initial, run
+    )
+    theta0, r_hat0, x0, x_ideal0 = (state[k] for k in INITIAL)
+    max_steps, dtype, adjoint = (settings[k] for k in _SIMULATE_RUN)
     dtype = require_dtype("dtype", dtype)
     _check_types(model, identifier, stimulus)
     for name, module in (("model", model), ("identifier", identifier), ("stimulus", stimulus)):

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Complex, Float
 
-from ._options import deprecated
+from ._options import INITIAL_FIELDS as INITIAL, InitialState, deprecated
 from ._scaling import power_of_two
 from ._simulate import Trajectory, simulate
 from ._stimulus import SumOfSines
@@ -119,6 +119,22 @@ def spectral_response(ts, y, r, freqs_hz) -> Complex[Array, "... K"]:
     return (ycast @ phase) / (rcast @ phase)
 
 
+def _with_theta0(theta0, simulate_kw: dict) -> dict:
+    """`simulate_kw` with `theta0` in its initial state (`initial=`; beside the
+    deprecated initial-state keywords, if those are given, as one of them)."""
+    if any(k in simulate_kw for k in INITIAL):
+        return {**simulate_kw, "theta0": theta0}
+    initial = simulate_kw.get("initial")
+    if initial is None:
+        return {**simulate_kw, "initial": InitialState(theta0=theta0)}
+    if not isinstance(initial, InitialState):
+        raise TypeError(f"initial must be a jf.InitialState, got {initial!r}")
+    if initial.theta0 is not None:
+        raise TypeError("jf.sum_of_sines_response: pass theta0= or initial.theta0, not both")
+    fields = {k: getattr(initial, k) for k in INITIAL}
+    return {**simulate_kw, "initial": InitialState(**{**fields, "theta0": theta0})}
+
+
 def sum_of_sines_response(
     model,
     identifier,
@@ -147,7 +163,9 @@ def sum_of_sines_response(
         raise ValueError(f"window ({window} s) must not exceed t1 ({t1} s)")
     n = int(round(window * sample_hz))
     ts = t1 - window + jnp.arange(n, dtype=float) / sample_hz
-    traj = simulate(model, identifier, stimulus, t1=t1, ts=ts, theta0=theta0, **simulate_kw)
+    if theta0 is not None:
+        simulate_kw = _with_theta0(theta0, simulate_kw)
+    traj = simulate(model, identifier, stimulus, t1=t1, ts=ts, **simulate_kw)
     freqs = stimulus.freqs_hz
     h = spectral_response(traj.ts, traj.y, traj.r[:, 0], freqs)
     h_ideal = spectral_response(traj.ts, traj.y_ideal, traj.r[:, 0], freqs)

@@ -9,7 +9,14 @@ import numpy as np
 from .._frequency import frequency_response, spectral_abscissa
 from .._identifier import AdaptiveIdentifier
 from .._model import TrackingModel
-from .._options import SIMULATE_ATOL, SIMULATE_RTOL, SWEEP_ATOL, SWEEP_RTOL, RunSettings
+from .._options import (
+    SIMULATE_ATOL,
+    SIMULATE_RTOL,
+    SWEEP_ATOL,
+    SWEEP_RTOL,
+    InitialState,
+    RunSettings,
+)
 from .._simulate import DEFAULT_THETA0, simulate
 from .._stimulus import Sine
 from .._validation import check_int, check_real
@@ -56,9 +63,9 @@ def simulate_command(args) -> dict:
             ident,
             Sine(args.freq_hz, args.amplitude, args.phase),
             t1=args.t1,
-            theta0=theta0,
+            initial=InitialState(theta0=theta0),
             stepsize_controller=controller(args, SIMULATE_RTOL, SIMULATE_ATOL),
-            max_steps=args.max_steps,
+            run=RunSettings(max_steps=args.max_steps),
         )
         bar.stage("steady state and analytic response")
         out = {"freq_hz": args.freq_hz, "t1": args.t1, "theta0": theta0}
@@ -125,9 +132,7 @@ def sweep_command(args) -> dict:
         g.identifier,
         g.stimulus,
         t1=args.t1,
-        # sweep's theta0 is unannotated, so pyright takes its float default as its type;
-        # arrays are part of its contract.
-        theta0=g.theta0,  # pyright: ignore[reportArgumentType]
+        initial=InitialState(theta0=g.theta0),
         stepsize_controller=controller(args, SWEEP_RTOL, SWEEP_ATOL),
         run=RunSettings(chunk_size=args.chunk_size, progress=not args.quiet, engine=args.engine),
     )

@@ -129,7 +129,7 @@ def _search_section(args, res, bar) -> dict:
     """Two searches: the slowest |l| decay in the box from random starts, and the thinnest
     Prop. 2 margin (ratio) refined from the Monte Carlo's lowest-ratio samples. Each search
     is its own sub-phase: a failure in one is reported and the other still runs."""
-    from .._options import OptimizerSettings, RunSettings
+    from .._options import OptimizerSettings, RunSettings, SearchSettings
     from .._stability.worst_case import worst_case_search
     from .stability_reports import search_report
 
@@ -163,9 +163,8 @@ def _search_section(args, res, bar) -> dict:
                     steps=args.search_steps, patience=args.search_patience or None
                 ),
                 t1=args.t1,
-                callback=progress,
+                search=SearchSettings(callback=progress, **kwargs),
                 run=RunSettings(chunk_size=args.chunk_size),  # the Monte Carlo's compiled solve
-                **kwargs,
             )
             rep = search_report(found, _search_settings(worst_case_search, t1=args.t1))
             check = rep["check"]
@@ -189,7 +188,7 @@ def _search_settings(search, **given) -> dict:
     names = ("t1", "sample_hz", "rtol", "atol", "max_steps", "floor", "band")
     params = inspect.signature(search).parameters
     # The solve's and the measurement's defaults live in the options module (the search
-    # takes them as `stepsize_controller=`, `run=`, `metrics=`).
+    # takes them as `stepsize_controller=`, `run=`, `search=`).
     option = dict(
         rtol=o.STABILITY_RTOL,
         atol=o.STABILITY_ATOL,

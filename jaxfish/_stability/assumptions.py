@@ -23,7 +23,7 @@ from jaxtyping import Array, Float
 
 from .._identifier import AdaptiveIdentifier
 from .._model import TrackingModel
-from .._options import STABILITY_ATOL, STABILITY_RTOL
+from .._options import STABILITY_ATOL, STABILITY_RTOL, InitialState
 from .._simulate import DEFAULT_THETA0, simulate
 from .._stimulus import Sine
 from .._validation import check_finite, check_positive, check_positive_scalar
@@ -76,8 +76,7 @@ def measure_loop(
         stimulus,
         t1=t1,
         ts=ts,
-        theta0=theta0,
-        r_hat0=r_hat0,
+        initial=InitialState(theta0=theta0, r_hat0=r_hat0),
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
     )
     w0 = float(stimulus.ideal_omega)

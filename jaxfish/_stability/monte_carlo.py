@@ -41,7 +41,10 @@ from .._options import (
     STABILITY_MAX_STEPS,
     STABILITY_SOLVER,
     DecaySettings,
+    InitialState,
+    ParameterBox,
     RunSettings,
+    box_fields,
     decay_settings,
     lane_settings,
     method_of,
@@ -299,10 +302,9 @@ def series_of(model, ident, stim, theta0, r_hat0, *, ts, t1, rtol, atol, max_ste
         stim,
         t1=t1,
         ts=ts,
-        theta0=theta0,
-        r_hat0=r_hat0,
+        initial=InitialState(theta0=theta0, r_hat0=r_hat0),
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
-        max_steps=max_steps,
+        run=RunSettings(max_steps=max_steps),
         solver=make_solver(),
     )
     return series_of_trajectory(traj, stim)
@@ -485,7 +487,7 @@ def _run(s, lam, idx_all, solve, size, store, progress, desc, measure, sample):
 
 def monte_carlo_stability(
     n: int,
-    ranges: dict | None = None,
+    box: ParameterBox | None = None,
     *,
     key,
     t1: float = 60.0,
@@ -494,8 +496,6 @@ def monte_carlo_stability(
     decay: DecaySettings | None = None,
     run: RunSettings | None = None,
     out=None,
-    model: TrackingModel | None = None,
-    identifier: AbstractIdentifier | None = None,
     **deprecated_keywords,
 ) -> MonteCarloResult:
     """Sample `n` random systems, simulate each, and test Prop. 2's rate `min(lambda, nu)`.
@@ -503,7 +503,9 @@ def monte_carlo_stability(
     **Arguments:**
 
     - `n`: number of samples.
-    - `ranges`: overrides of `DEFAULT_RANGES` (keys and meanings documented there).
+    - `box`: a `jf.ParameterBox` (default `jf.ParameterBox()`): its `ranges`, overrides
+      of `DEFAULT_RANGES` (keys and meanings documented there), and its templates
+      `model`, `identifier` (see below).
     - `key`: a JAX PRNG key, keyword-only and required (results are reproducible from it).
     - `t1`: duration (s) of the saved signals.
     - `solver`, `stepsize_controller`: the lane solve, an adaptive lane-engine solver
@@ -528,7 +530,7 @@ def monte_carlo_stability(
       not.
     - `out`: directory; each finished chunk is written there (Parquet) and a rerun with
       the same arguments resumes without recomputing it.
-    - `model`, `identifier`: templates of the sampled systems (default `TrackingModel()`,
+    - `box.model`, `box.identifier`: templates of the sampled systems (default `TrackingModel()`,
       `AdaptiveIdentifier()`). Each sample is its template with the fields the box
       samples (`k1`..`tau`, `gamma`, `Am`, `Q`) replaced, so the static configuration
       (`pade_order`, `normalized=True`, ...) and the other fields (`lambda_m`, an explicit
@@ -539,16 +541,22 @@ def monte_carlo_stability(
       `nu` and Props. 1-2 are defined against it. `nu_floquet` is NaN where the exact
       Floquet rate does not apply (the normalised law, a projection floor).
 
-    The keywords `rtol=`, `atol=` (`stepsize_controller=`), `max_steps=`, `chunk_size=`,
-    `progress=`, `devices=` (`run=`), `sample_hz=`, `floor=`, `start_fraction=`,
-    `threshold=`, `extend=`, `extensions=` (`decay=`) are deprecated (one release, a
-    `DeprecationWarning`, the same results).
+    The keywords `ranges=` (also a dict passed second, positionally), `model=`,
+    `identifier=` (`box=`), `rtol=`, `atol=` (`stepsize_controller=`), `max_steps=`,
+    `chunk_size=`, `progress=`, `devices=` (`run=`), `sample_hz=`, `floor=`,
+    `start_fraction=`, `threshold=`, `extend=`, `extensions=` (`decay=`) are deprecated
+    (one release, a `DeprecationWarning`, the same results).
 
     **Returns:**
 
     A `MonteCarloResult` (per-sample arrays, `.summary()`, `.counterexamples()`).
     """
     where = "jf.monte_carlo_stability"
+    if isinstance(box, dict):  # the deprecated positional `ranges` (one release)
+        if "ranges" in deprecated_keywords:
+            raise TypeError(f"{where}() got multiple values for argument 'ranges'")
+        deprecated_keywords["ranges"], box = box, None
+    ranges, model, identifier = box_fields(where, box, deprecated_keywords)
     measure = decay_settings(where, decay, deprecated_keywords, uses=tuple(DECAY))
     sample_hz, floor = measure["sample_hz"], measure["floor"]
     start_fraction, threshold = measure["start_fraction"], measure["threshold"]
@@ -591,8 +599,8 @@ def monte_carlo_stability(
         extensions,
     )
     warn_untuned("monte_carlo_stability")
-    box = check_ranges(ranges)
-    template = check_templates(model, identifier, box)
+    coords = check_ranges(ranges)
+    template = check_templates(model, identifier, coords)
     s = sample_parameters(n, ranges, key=_check_key(key))
     model_b, ident, stim = sample_modules(s, model=template[0], identifier=template[1])
     lam = -np.asarray(spectral_abscissa_batched(model_b, TWO_PI * s["freq_hz"]))
@@ -602,7 +610,7 @@ def monte_carlo_stability(
         f"lane engine, {method}, a step landing on every sample",
         np.asarray(jax.random.key_data(_check_key(key))),
         n,
-        repr(sorted(box.items())),
+        repr(sorted(coords.items())),
         *template_fingerprint(*template),
         sample_hz,
         rtol,

@@ -50,7 +50,9 @@ from .._interfaces import AbstractIdentifier
 from .._limits import MAX_ITERATIONS, MAX_STARTS
 from .._model import TrackingModel
 from .._options import (
+    SEARCH_FIELDS,
     SEARCH_MAX_STEPS,
+    SEARCH_OBJECTIVES,
     SEARCH_OPTIMIZER,
     STABILITY_ATOL,
     STABILITY_MAX_STEPS,
@@ -58,15 +60,18 @@ from .._options import (
     DecaySettings,
     MetricSettings,
     OptimizerSettings,
+    ParameterBox,
     RunSettings,
+    SearchSettings,
+    box_fields,
     check_module,
     decay_settings,
     deprecated,
     lane_settings,
+    old_fields,
     optimizer_settings,
     plain,
     refuse_both,
-    renamed,
 )
 from .._simulate import DEFAULT_THETA0
 from .._stimulus import TWO_PI, Sine
@@ -175,7 +180,7 @@ def window_rate(t, v, floor, **window):
     return window_slope(t, v, decay_window(t, v, floor, **window))
 
 
-OBJECTIVES = ("rate", "ratio", "convergence_time")
+OBJECTIVES = SEARCH_OBJECTIVES
 # Finite-difference step of the search's gradient, in the unconstrained coordinates
 # (the box coordinate moves by at most a quarter of this times its range).
 FD_STEP = 1e-4
@@ -270,21 +275,14 @@ def _evaluator(names, lo, hi, bases, objective, templates, settings, devices, ch
 def worst_case_search(
     *,
     key,
-    objective: str = "rate",
-    names: tuple[str, ...] | None = None,
-    ranges: dict | None = None,
-    n_starts: int = 4,
-    init: list[dict] | None = None,
+    box: ParameterBox | None = None,
+    search: SearchSettings | None = None,
     optimizer: OptimizerSettings | None = None,
     t1: float = 60.0,
     solver: diffrax.AbstractSolver | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     decay: DecaySettings | None = None,
-    metrics: MetricSettings | None = None,
     run: RunSettings | None = None,
-    callback=None,
-    model: TrackingModel | None = None,
-    identifier: AbstractIdentifier | None = None,
     **deprecated_keywords,
 ) -> WorstCaseResult:
     """Adam on the Monte Carlo's measurement from seeded points of the box (gradients by
@@ -294,17 +292,19 @@ def worst_case_search(
     **Arguments:**
 
     - `key`: JAX PRNG key for the random starting points (keyword-only, required).
-    - `objective`: `"rate"` (minimise the `|l|` decay rate), `"ratio"` (minimise it over
-      `min(lambda, nu)`) or `"convergence_time"` (maximise the smoothed time outside the
-      2% band). All keep `lambda >= 0.02` by a penalty.
-    - `names`: box coordinates searched (keys of `DEFAULT_RANGES`; default
-      `SEARCH_NAMES` less any the box drops); the others keep
-      `default_point(model, identifier, ranges)` (the templates' values). `ranges`:
-      overrides of the box (a `None` range drops a template coordinate, as in
-      `monte_carlo_stability`).
-    - `n_starts`: random starts, uniform in the inner 90% of the box; `init`: instead, a
-      list of coordinate dicts (e.g. Monte Carlo samples' `row(i)`), whose unsearched
-      coordinates are also kept.
+    - `box`: a `jf.ParameterBox` (default `jf.ParameterBox()`), the box of coordinates
+      and the templates `model`, `identifier` of the searched systems, as in
+      `monte_carlo_stability` (same rules, same errors); the check uses them too.
+    - `search`: a `jf.SearchSettings` (default `jf.SearchSettings()`): the `objective`
+      (`"rate"`: minimise the `|l|` decay rate; `"ratio"`: minimise it over
+      `min(lambda, nu)`; `"convergence_time"`: maximise the smoothed time outside the
+      `band`; all keep `lambda >= 0.02` by a penalty), the coordinates searched `names`
+      (keys of `DEFAULT_RANGES`; default `SEARCH_NAMES` less any the box drops; the
+      others keep `default_point(model, identifier, ranges)`, the templates' values), the
+      starts (`n_starts` random ones, uniform in the inner 90% of the box, or `init`, a
+      list of coordinate dicts, e.g. Monte Carlo samples' `row(i)`, whose unsearched
+      coordinates are also kept) and a `callback(step, steps, best)` called after every
+      Adam step with the best surrogate value so far.
     - `optimizer`: a `jf.OptimizerSettings`: `steps` Adam steps (default 30) of step size
       `learning_rate` (default 0.2, unconstrained coordinates); `patience`,
       `min_improvement` (default `None`, 1e-3): stop early once no start has lowered its
@@ -312,51 +312,35 @@ def worst_case_search(
       a row (`None`: always run `steps` steps); `history` then holds the steps run.
     - `t1`, `solver`, `stepsize_controller`, `decay` (its `sample_hz` and `floor`; the
       others must stay at their defaults): the simulation and measurement settings, as
-      in `monte_carlo_stability`; `metrics`: a
-      `jf.MetricSettings` whose `band` is the band of the `"convergence_time"`
-      objective (its other fields are not used here and must stay at their defaults).
+      in `monte_carlo_stability`.
     - `run`: a `jf.RunSettings`; its `max_steps` (default 100000), `devices` (default:
       all local devices) and `chunk_size` (samples per compiled call, default 64) are
       used as in `monte_carlo_stability` (with the same values the search reuses its
       compiled program), its other fields must stay at their defaults. Each Adam step
       solves every start and its `len(names)` finite-difference neighbours, in chunks of
       `chunk_size`.
-    - `callback`: called as `callback(step, steps, best)` after every Adam step with the
-      best surrogate value so far (e.g. to show progress); `None` for none.
-    - `model`, `identifier`: templates of the searched systems, as in
-      `monte_carlo_stability` (same rules, same errors); the check uses them too.
 
     **Returns:**
 
     A `WorstCaseResult`: every start's initial and best point and surrogate, the loss
     history, the best point and its `check` (a `PointCheck`).
 
-    The keywords `starts=` (`n_starts=`), `rtol=`, `atol=` (`stepsize_controller=`),
-    `band=` (`metrics=`), `max_steps=`, `chunk_size=`, `devices=` (`run=`), `steps=`,
-    `learning_rate=`, `patience=`, `min_improvement=` (`optimizer=`), `sample_hz=`,
-    `floor=` (`decay=`) are deprecated
+    The keywords `objective=`, `names=`, `n_starts=` (and its older `starts=`), `init=`,
+    `callback=`, `band=`, `metrics=` (its `band`) (`search=`), `ranges=`, `model=`,
+    `identifier=` (`box=`), `rtol=`, `atol=` (`stepsize_controller=`), `max_steps=`,
+    `chunk_size=`, `devices=` (`run=`), `steps=`, `learning_rate=`, `patience=`,
+    `min_improvement=` (`optimizer=`), `sample_hz=`, `floor=` (`decay=`) are deprecated
     (one release, a `DeprecationWarning`, the same results).
     """
     where = "jf.worst_case_search"
     old = dict(deprecated_keywords)
-    n_starts = renamed(where, old, "starts", "n_starts", n_starts, 4)
+    ranges, model, identifier = box_fields(where, box, old)
+    objective, band, names, starts, init, callback = _search_fields(where, search, old)
     steps, learning_rate, patience, min_improvement = optimizer_settings(
         where, optimizer, old, **SEARCH_OPTIMIZER
     )
     measure = decay_settings(where, decay, old, uses=("sample_hz", "floor"))
     sample_hz, floor = measure["sample_hz"], measure["floor"]
-    if "band" in old:
-        if metrics is not None:
-            refuse_both(where, "band", "metrics=jf.MetricSettings(band=...)")
-        deprecated(where, "band", "metrics=jf.MetricSettings(band=...)")
-        band = old.pop("band")
-    else:
-        metrics = check_module("metrics", metrics, MetricSettings)
-        unset = MetricSettings()
-        for k in ("window_fraction", "divergence_bound"):
-            if getattr(metrics, k) != getattr(unset, k):
-                raise ValueError(f"{where}: metrics.{k} is not used here (leave it at its default)")
-        band = plain(metrics.band)
     kw = lane_settings(
         where,
         solver,
@@ -367,21 +351,20 @@ def worst_case_search(
     )
     method, rtol, atol = kw["method"], kw["rtol"], kw["atol"]
     max_steps, chunk_size, devices = kw["max_steps"], kw["chunk_size"], kw["devices"]
-    starts = n_starts
     if objective not in OBJECTIVES:
         raise ValueError(
             f"objective must be 'rate', 'ratio' or 'convergence_time', got {objective!r}"
         )
-    box = check_ranges(ranges)
-    templates = check_templates(model, identifier, box)
-    names = tuple(k for k in SEARCH_NAMES if k in box) if names is None else tuple(names)
+    coords = check_ranges(ranges)
+    templates = check_templates(model, identifier, coords)
+    names = tuple(k for k in SEARCH_NAMES if k in coords) if names is None else tuple(names)
     for k in names:
-        if k not in box or k == "r_hat0_offset":
+        if k not in coords or k == "r_hat0_offset":
             raise ValueError(
                 f"cannot search {k!r}: use keys of DEFAULT_RANGES the box keeps (not "
                 "r_hat0_offset, whose u1, u2 stay fixed, nor a dropped coordinate)"
             )
-    for name, v, most in (("starts", starts, MAX_STARTS), ("steps", steps, MAX_ITERATIONS)):
+    for name, v, most in (("n_starts", starts, MAX_STARTS), ("steps", steps, MAX_ITERATIONS)):
         if not (isinstance(v, int) and 1 <= v <= most):
             raise ValueError(f"{name} must be an integer in [1, {most}], got {v!r}")
     for name, v in (
@@ -406,10 +389,10 @@ def worst_case_search(
     check_positive("min_improvement", min_improvement)
     if callback is not None and not callable(callback):
         raise TypeError(f"callback must be callable or None, got {type(callback).__name__}")
-    lo = jnp.array([box[k][0] for k in names])
-    hi = jnp.array([box[k][1] for k in names])
+    lo = jnp.array([coords[k][0] for k in names])
+    hi = jnp.array([coords[k][1] for k in names])
     base = default_point(*templates, ranges)
-    points = _starting_points(names, box, starts, init, base, key=key)
+    points = _starting_points(names, coords, starts, init, base, key=key)
     devices = check_devices(devices)
     # Each Adam step solves every start and its neighbours, a chunk at a time.
     check_sizes(
@@ -420,7 +403,7 @@ def worst_case_search(
         sample_hz,
     )
     frac = np.array(
-        [[(p[k] - box[k][0]) / (box[k][1] - box[k][0]) for k in names] for p in points]
+        [[(p[k] - coords[k][0]) / (coords[k][1] - coords[k][0]) for k in names] for p in points]
     ).clip(0.02, 0.98)
     u = jnp.asarray(np.log(frac) - np.log1p(-frac))
     settings = dict(
@@ -444,6 +427,36 @@ def worst_case_search(
     }
     check.update(model=templates[0], identifier=templates[1], chunk_size=chunk_size)
     return _result(names, lo, hi, points, *best, objective, check, devices)
+
+
+def _search_fields(where: str, search, old: dict) -> tuple:
+    """`objective`, `band`, `names`, `n_starts`, `init`, `callback` of the search: from
+    `search` (a `jf.SearchSettings`) or from the deprecated keywords in `old` (popped,
+    each a `DeprecationWarning`; `starts=` for `n_starts=`, `metrics=` for its `band`),
+    the old values as given (checked below with the same messages as before)."""
+    aliases = {}
+    for alias, field in (("starts", "n_starts"), ("metrics", "band")):
+        if alias not in old:
+            continue
+        if field in old:
+            refuse_both(where, alias, f"{field}=")
+        if search is not None:
+            refuse_both(where, alias, f"search=jf.SearchSettings({field}=...)")
+        deprecated(where, alias, f"search=jf.SearchSettings({field}=...)")
+        aliases[field] = old.pop(alias)
+    if "band" in aliases:
+        metrics = check_module("metrics", aliases["band"], MetricSettings)
+        for k in ("window_fraction", "divergence_bound"):
+            if getattr(metrics, k) != getattr(MetricSettings(), k):
+                raise ValueError(f"{where}: metrics.{k} is not used here (leave it at its default)")
+        aliases["band"] = plain(metrics.band)
+    given = old_fields(where, old, SEARCH_FIELDS, "search", SearchSettings, search)
+    if given or aliases:
+        unset = SearchSettings()
+        values = {k: old.pop(k) if k in old else plain(getattr(unset, k)) for k in SEARCH_FIELDS}
+        return tuple({**values, **aliases}[k] for k in SEARCH_FIELDS)
+    search = check_module("search", search, SearchSettings)
+    return tuple(plain(getattr(search, k)) for k in SEARCH_FIELDS)
 
 
 def _starting_points(names, box, starts, init, base, *, key) -> list[dict]:

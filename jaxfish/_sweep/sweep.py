@@ -28,10 +28,12 @@ from .._options import (
     SWEEP_MAX_STEPS,
     SWEEP_RTOL,
     SWEEP_SOLVER,
+    InitialState,
     MetricSettings,
     RunSettings,
     check_module,
     deprecated,
+    initial_fields,
     lane_solve,
     old_fields,
     plain,
@@ -371,15 +373,16 @@ _OLD_SOLVE = ("method", "rtol", "atol", "dt")
 _OLD_METRICS = ("band", "window_fraction", "divergence_bound")
 _OLD_RUN = ("chunk_size", "devices", "dtype", "engine", "progress", "sort", "max_steps")
 _OLD_STORE = ("out", "collect")
+_INITIAL = ("theta0", "r_hat0")
 
 
-def _settings(where, solver, stepsize_controller, dt0, metrics, run, old: dict) -> dict:
+def _settings(where, initial, solver, stepsize_controller, dt0, metrics, run, old: dict) -> dict:
     """The keyword arguments of `_sweep` from the new spelling, with the deprecated
     keywords `old` (each a `DeprecationWarning` naming its replacement) taking the place
     of the object they belong to. The values are handed on as given, so that `_sweep`
     checks both spellings with the same messages and computes the same numbers."""
-    refuse_unknown(where, old, _OLD_SOLVE + _OLD_METRICS + _OLD_RUN + _OLD_STORE)
-    kw: dict[str, Any] = {}
+    refuse_unknown(where, old, _OLD_SOLVE + _OLD_METRICS + _OLD_RUN + _OLD_STORE + _INITIAL)
+    kw: dict[str, Any] = initial_fields(where, initial, old, _INITIAL)
     solve_old = [k for k in _OLD_SOLVE if k in old]
     if solve_old:
         if solver is not None or stepsize_controller is not None or dt0 is not None:
@@ -438,6 +441,11 @@ def _settings(where, solver, stepsize_controller, dt0, metrics, run, old: dict) 
             values = {k: old.get(k, defaults[k]) for k in group}
         else:
             module = check_module(name, chosen, cls)
+            if isinstance(module, RunSettings) and module.adjoint is not None:
+                raise ValueError(
+                    f"{where}: run.adjoint is not used here (a sweep is differentiated in "
+                    "forward mode by its own tangents: leave it None)"
+                )
             # The modules hold their numbers as float64 arrays: handed on as the Python
             # numbers the old keywords were, so both spellings compute alike.
             values = {k: plain(getattr(module, k)) for k in group}
@@ -468,8 +476,7 @@ def sweep(
     stimulus,
     *,
     t1: ArrayInput,
-    theta0=None,
-    r_hat0=(0.0, 0.0),
+    initial: InitialState | None = None,
     solver: diffrax.AbstractSolver | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     dt0: ArrayInput | None = None,
@@ -529,11 +536,12 @@ def sweep(
       have n components (a `jf.SumOfSines` with `freqs_hz` of shape (N, n) batches them).
     - `t1`: duration (s) of every trajectory; `window_fraction * t1` must hold at least
       one period of every stimulus.
-    - `theta0`: the identifier's initial parameter (`None`: its default): for
-      `jf.AdaptiveIdentifier` the initial `theta_hat`, shape () or (N,) (default
-      `-(2 pi 0.1)^2`); for `jf.MultiSineIdentifier(n)` the initial frequency guesses in
-      Hz, shape (n,) or (N, n). `r_hat0`: shape (2,) or (N, 2) (zeros for an identifier
-      without a state estimate).
+    - `initial`: a `jf.InitialState` (default `jf.InitialState()`): `theta0`, the
+      identifier's initial parameter (`None`: its default): for `jf.AdaptiveIdentifier`
+      the initial `theta_hat`, shape () or (N,) (default `-(2 pi 0.1)^2`); for
+      `jf.MultiSineIdentifier(n)` the initial frequency guesses in Hz, shape (n,) or
+      (N, n). `r_hat0`: shape (2,) or (N, 2) (zeros for an identifier without a state
+      estimate). The loops start at rest (`x0`, `x_ideal0` must stay `None`).
     - `solver`: the per-trajectory method, a diffrax solver object: `diffrax.Dopri8()`
       (default, `SWEEP_SOLVER` in `jaxfish/_options.py`: eighth order, fewer and dearer
       steps, the least time at the sweep's accuracy), `diffrax.Tsit5()`,
@@ -601,11 +609,12 @@ def sweep(
           ran; a store written by one engine is not resumed by the other.
 
     **Deprecated keywords** (one release, each a `DeprecationWarning`, the same
-    results): `method=` (`solver=`), `rtol=`, `atol=` (`stepsize_controller=`), `dt=`
-    (`dt0=`), `band=`, `window_fraction=`, `divergence_bound=` (`metrics=`),
-    `chunk_size=`, `devices=`, `dtype=`, `engine=`, `progress=`, `sort=`, `max_steps=`
-    (`run=`), `out=` (`jf.sweep_to_parquet`; with `out=` alone the results are written
-    and returned) and `collect=False` (`jf.sweep_to_parquet`, which returns the path).
+    results): `theta0=`, `r_hat0=` (`initial=`), `method=` (`solver=`), `rtol=`,
+    `atol=` (`stepsize_controller=`), `dt=` (`dt0=`), `band=`, `window_fraction=`,
+    `divergence_bound=` (`metrics=`), `chunk_size=`, `devices=`, `dtype=`, `engine=`,
+    `progress=`, `sort=`, `max_steps=` (`run=`), `out=` (`jf.sweep_to_parquet`; with
+    `out=` alone the results are written and returned) and `collect=False`
+    (`jf.sweep_to_parquet`, which returns the path).
 
     **Returns:**
 
@@ -623,10 +632,10 @@ def sweep(
         deprecated(where, "out", "jf.sweep_to_parquet(out, ...)")
     if "collect" in deprecated_keywords:
         deprecated(where, "collect", "jf.sweep_to_parquet(out, ...), which returns the path")
-    kw = _settings(where, solver, stepsize_controller, dt0, metrics, run, old)
+    kw = _settings(where, initial, solver, stepsize_controller, dt0, metrics, run, old)
     _bool_option("collect", collect)
     res = _sweep(
-        model, identifier, stimulus, t1=t1, theta0=theta0, r_hat0=r_hat0, out=out,
+        model, identifier, stimulus, t1=t1, out=out,
         collect=collect, **kw,
     )  # fmt: skip
     # A `SweepResult`, except the `pathlib.Path` of the deprecated `collect=False` (one
@@ -642,8 +651,7 @@ def sweep_to_parquet(
     stimulus,
     *,
     t1: ArrayInput,
-    theta0=None,
-    r_hat0=(0.0, 0.0),
+    initial: InitialState | None = None,
     solver: diffrax.AbstractSolver | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     dt0: ArrayInput | None = None,
@@ -678,9 +686,9 @@ def sweep_to_parquet(
     where = "jf.sweep_to_parquet"
     if out is None:
         raise TypeError(f"{where}: out must be a directory path (str or os.PathLike), got None")
-    kw = _settings(where, solver, stepsize_controller, dt0, metrics, run, {})
+    kw = _settings(where, initial, solver, stepsize_controller, dt0, metrics, run, {})
     path = _sweep(
-        model, identifier, stimulus, t1=t1, theta0=theta0, r_hat0=r_hat0, out=out,
+        model, identifier, stimulus, t1=t1, out=out,
         collect=False, **kw,
     )  # fmt: skip
     assert isinstance(path, pathlib.Path)
@@ -694,8 +702,7 @@ def sweep_stored(
     stimulus,
     *,
     t1,
-    theta0=None,
-    r_hat0=(0.0, 0.0),
+    initial=None,
     solver=None,
     stepsize_controller=None,
     dt0=None,
@@ -704,9 +711,9 @@ def sweep_stored(
 ) -> SweepResult:
     """`jf.sweep` that also writes its chunks to `out` (and resumes from them) when `out`
     is not None: the command line's `jaxfish sweep --out`, which reports the results."""
-    kw = _settings("jf.sweep", solver, stepsize_controller, dt0, metrics, run, {})
+    kw = _settings("jf.sweep", initial, solver, stepsize_controller, dt0, metrics, run, {})
     res = _sweep(
-        model, identifier, stimulus, t1=t1, theta0=theta0, r_hat0=r_hat0, out=out,
+        model, identifier, stimulus, t1=t1, out=out,
         collect=True, **kw,
     )  # fmt: skip
     assert isinstance(res, SweepResult)
