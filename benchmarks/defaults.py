@@ -57,7 +57,9 @@ def default_final(p: dict, setting=None) -> np.ndarray:
     import jaxfish as jf
 
     model, ident, stim, theta0 = st.jaxfish_modules(p)
-    res = jf.sweep(model, ident, stim, t1=bl.T_FINAL, theta0=theta0, progress=False)
+    res = jf.sweep(
+        model, ident, stim, t1=bl.T_FINAL, initial=jf.InitialState(theta0=theta0), progress=False
+    )
     default_final.engine = res.engine
     return np.asarray(jax.block_until_ready(res.x_final), np.float64)
 

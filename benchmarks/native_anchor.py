@@ -423,8 +423,8 @@ def _sweep(p: dict, setting, engine: str):
     method, tol = setting
     model, ident, stim, theta0 = st.jaxfish_modules(p)
     res = jf.sweep(
-        model, ident, stim, t1=bl.T_FINAL, theta0=theta0, progress=False, method=method,
-        rtol=tol, atol=tol, engine=engine,
+        model, ident, stim, t1=bl.T_FINAL, initial=jf.InitialState(theta0=theta0),
+        progress=False, method=method, rtol=tol, atol=tol, engine=engine,
     )  # fmt: skip
     if res.engine != engine:  # a fallback would time the other engine under this name
         raise RuntimeError(f"jf.sweep ran engine={res.engine!r}, not {engine!r}")

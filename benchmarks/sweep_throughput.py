@@ -96,7 +96,7 @@ def jaxfish_final(p: dict, setting, dtype: str = "float64", engine: str = "auto"
         ident,
         stim,
         t1=bl.T_FINAL,
-        theta0=theta0,
+        initial=jf.InitialState(theta0=theta0),
         progress=False,
         dtype=dtype,
         engine=engine,
@@ -141,7 +141,14 @@ def vmap_diffrax_final(p: dict, tol: float) -> np.ndarray:
     def run(model, ident, stim, theta0):
         def one(m, i, s, th):
             return jf.simulate(
-                m, i, s, t1=bl.T_FINAL, ts=jnp.array([bl.T_FINAL]), theta0=th, rtol=tol, atol=tol
+                m,
+                i,
+                s,
+                t1=bl.T_FINAL,
+                ts=jnp.array([bl.T_FINAL]),
+                initial=jf.InitialState(theta0=th),
+                rtol=tol,
+                atol=tol,
             ).x[-1]
 
         return jax.vmap(one)(model, ident, stim, theta0)

@@ -51,7 +51,15 @@ def smoke_simulate(model, ident, h, dtype) -> None:
     # A closed-form reference: once omega_hat has locked on, the adaptive loop's steady state
     # is the ideal loop's, |y / r1| = |H(j w0)|. float32 (diffrax < 0.7 cannot) to rounding.
     tol, bound = (1e-10, 1e-4) if dtype == jnp.float64 else (1e-5, 2e-3)
-    traj = jf.simulate(model, ident, jf.Sine(0.55), t1=40.0, rtol=tol, atol=tol * 1e-2, dtype=dtype)
+    traj = jf.simulate(
+        model,
+        ident,
+        jf.Sine(0.55),
+        t1=40.0,
+        rtol=tol,
+        atol=tol * 1e-2,
+        run=jf.RunSettings(dtype=dtype),
+    )
     ss = traj.steady_state()
     got = np.array([float(ss["gain"]), float(ss["gain_ideal"])])
     err = relative_error(got, np.abs(h[1]))

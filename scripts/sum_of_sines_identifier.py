@@ -29,7 +29,9 @@ T1, T_START = 60.0, 20.0
 def run(gamma, scale, stim):
     ident = jf.AdaptiveIdentifier(scale * jnp.array([[-4.0, 1.0], [-4.0, -4.0]]), jnp.eye(2), gamma)
     ts = jnp.linspace(T_START, T1, 2001)
-    traj = jf.simulate(jf.TrackingModel(), ident, stim, t1=T1, ts=ts, max_steps=400_000)
+    traj = jf.simulate(
+        jf.TrackingModel(), ident, stim, t1=T1, ts=ts, run=jf.RunSettings(max_steps=400_000)
+    )
     return traj.omega_hat / (2 * jnp.pi), traj.theta_hat
 
 

@@ -102,10 +102,20 @@ def test_compositions_are_validated_naming_both_sides():
     with pytest.raises(ValueError, match="identifier.*stimulus"):
         jf.simulate(jf.TrackingModel(), jf.MultiSineIdentifier(n=3), stim2, t1=1.0)
     with pytest.raises(ValueError, match="theta0"):
-        jf.simulate(jf.TrackingModel(), jf.MultiSineIdentifier(n=2), stim2, t1=1.0, theta0=0.1)
+        jf.simulate(
+            jf.TrackingModel(),
+            jf.MultiSineIdentifier(n=2),
+            stim2,
+            t1=1.0,
+            initial=jf.InitialState(theta0=0.1),
+        )
     with pytest.raises(ValueError, match="r_hat0"):
         jf.simulate(
-            jf.TrackingModel(), jf.MultiSineIdentifier(n=2), stim2, t1=1.0, r_hat0=(1.0, 0.0)
+            jf.TrackingModel(),
+            jf.MultiSineIdentifier(n=2),
+            stim2,
+            t1=1.0,
+            initial=jf.InitialState(r_hat0=(1.0, 0.0)),
         )
     with pytest.raises(TypeError, match="internal_model"):
         jf.TrackingModel(internal_model="oscillator")
@@ -207,7 +217,14 @@ def test_sweep_runs_the_n_frequency_member_like_simulate():
     assert_allclose(frame["freqs_hz_1"], freqs[:, 1], rtol=0, atol=0)
     assert {"theta0_0", "theta0_1", "omega_hat_final_1"} <= set(frame.columns)
     with pytest.raises(ValueError, match="theta0"):
-        jf.sweep(jf.TrackingModel(), ident, stim, t1=60.0, progress=False, theta0=0.1)
+        jf.sweep(
+            jf.TrackingModel(),
+            ident,
+            stim,
+            t1=60.0,
+            progress=False,
+            initial=jf.InitialState(theta0=0.1),
+        )
 
 
 def test_ideal_loop_of_n_estimates_takes_the_n_largest_components():

@@ -36,7 +36,10 @@ def normalized_pade4(tmp_path_factory):
     model = jf.TrackingModel(pade_order=4)
     ident = jf.AdaptiveIdentifier(**NORMALIZED)
     res = monte_carlo_stability(
-        key=jax.random.key(3), out=str(out), model=model, identifier=ident, **SMALL
+        key=jax.random.key(3),
+        out=str(out),
+        box=jf.ParameterBox(model=model, identifier=ident),
+        **SMALL,
     )
     return res, model, ident, out
 
@@ -77,11 +80,10 @@ def test_template_sample_matches_a_direct_simulation(normalized_pade4):
         stim,
         t1=t1,
         ts=ts,
-        theta0=float(s["theta0"]),
-        r_hat0=s["r_hat0"],
+        initial=jf.InitialState(theta0=float(s["theta0"]), r_hat0=s["r_hat0"]),
+        run=jf.RunSettings(max_steps=400_000),
         rtol=1e-10,
         atol=1e-12,
-        max_steps=400_000,
     )
     assert traj.x.shape[-1] == 8 and traj.identifier_state.shape[-1] == 4  # m state
     l_norm = np.linalg.norm(np.asarray(traj.l), axis=1)
@@ -112,13 +114,17 @@ def test_resume_fingerprint_differs_per_template(normalized_pade4):
         monte_carlo_stability(
             key=jax.random.key(3),
             out=str(out),
-            model=model,
-            identifier=jf.AdaptiveIdentifier(normalized=True, lambda_m=0.01),
+            box=jf.ParameterBox(
+                model=model, identifier=jf.AdaptiveIdentifier(normalized=True, lambda_m=0.01)
+            ),
             **SMALL,
         )
     # ...and the same template resumes (no chunk recomputed: same numbers).
     again = monte_carlo_stability(
-        key=jax.random.key(3), out=str(out), model=model, identifier=ident, **SMALL
+        key=jax.random.key(3),
+        out=str(out),
+        box=jf.ParameterBox(model=model, identifier=ident),
+        **SMALL,
     )
     assert_allclose(again.metrics["rate_l"], res.metrics["rate_l"], rtol=0, atol=0)
 
@@ -152,7 +158,9 @@ def test_internal_model_template_runs_with_k4_zeta_dropped():
             raise
         pytest.skip("spectral_abscissa_batched does not take explicit internal models yet")
     ranges = {"k4": None, "zeta": None}
-    res = monte_carlo_stability(key=jax.random.key(1), model=model, ranges=ranges, **SMALL)
+    res = monte_carlo_stability(
+        key=jax.random.key(1), box=jf.ParameterBox(ranges=ranges, model=model), **SMALL
+    )
     for i in range(SMALL["n"]):
         s = _one(res, i)
         one = jf.TrackingModel(
@@ -168,12 +176,10 @@ def test_worst_case_search_and_check_on_a_template():
     ident = jf.AdaptiveIdentifier(**NORMALIZED)
     found = worst_case_search(
         key=jax.random.key(0),
-        starts=1,
-        steps=1,
+        box=jf.ParameterBox(model=model, identifier=ident),
+        search=jf.SearchSettings(names=("k1", "gamma"), n_starts=1),
+        optimizer=jf.OptimizerSettings(steps=1),
         t1=8.0,
-        names=("k1", "gamma"),
-        model=model,
-        identifier=ident,
     )
     point = {k: float(v) for k, v in found.point.items()}
     direct = jf.TrackingModel(
@@ -195,39 +201,71 @@ def test_template_errors():
     key = jax.random.key(0)
     multi = jf.MultiSineIdentifier(2)
     with pytest.raises(ValueError, match="identifier must estimate one sine"):
-        monte_carlo_stability(2, key=key, identifier=multi, progress=False)
+        monte_carlo_stability(
+            2, key=key, box=jf.ParameterBox(identifier=multi), run=jf.RunSettings(progress=False)
+        )
     with pytest.raises(ValueError, match="identifier must estimate one sine"):
-        worst_case_search(key=key, identifier=multi)
+        worst_case_search(key=key, box=jf.ParameterBox(identifier=multi))
     internal = jf.TrackingModel(internal_model=jf.DampedOscillator(k4=2.0, zeta=0.2))
     for call in (
-        lambda: monte_carlo_stability(2, key=key, model=internal, progress=False),
-        lambda: worst_case_search(key=key, model=internal),
+        lambda: monte_carlo_stability(
+            2, key=key, box=jf.ParameterBox(model=internal), run=jf.RunSettings(progress=False)
+        ),
+        lambda: worst_case_search(key=key, box=jf.ParameterBox(model=internal)),
         lambda: check_point(default_point(), model=internal),
     ):
         with pytest.raises(ValueError, match=r"no k4 or zeta.*'k4': None, 'zeta': None"):
             call()
     with pytest.raises(ValueError, match="no zeta"):
-        monte_carlo_stability(2, {"k4": None}, key=key, model=internal, progress=False)
+        monte_carlo_stability(
+            2,
+            box=jf.ParameterBox(ranges={"k4": None}, model=internal),
+            run=jf.RunSettings(progress=False),
+            key=key,
+        )
     with pytest.raises(ValueError, match="cannot search 'k4'"):
-        worst_case_search(key=key, model=internal, ranges={"k4": None, "zeta": None}, names=("k4",))
+        worst_case_search(
+            key=key,
+            box=jf.ParameterBox(ranges={"k4": None, "zeta": None}, model=internal),
+            search=jf.SearchSettings(names=("k4",)),
+        )
     with pytest.raises(ValueError, match="only the template coordinates"):
-        monte_carlo_stability(2, {"freq_hz": None}, key=key, progress=False)
+        monte_carlo_stability(
+            2,
+            box=jf.ParameterBox(ranges={"freq_hz": None}),
+            run=jf.RunSettings(progress=False),
+            key=key,
+        )
     with pytest.raises(ValueError, match="drop all three or none"):
-        monte_carlo_stability(2, {"am_a": None}, key=key, progress=False)
+        monte_carlo_stability(
+            2,
+            box=jf.ParameterBox(ranges={"am_a": None}),
+            run=jf.RunSettings(progress=False),
+            key=key,
+        )
     with pytest.raises(ValueError, match="batch shape"):
-        monte_carlo_stability(2, key=key, model=jf.TrackingModel(k1=[3.0, 3.1]), progress=False)
+        monte_carlo_stability(
+            2,
+            key=key,
+            box=jf.ParameterBox(model=jf.TrackingModel(k1=[3.0, 3.1])),
+            run=jf.RunSettings(progress=False),
+        )
     # (the annotation checker raises its TypeError first at test time; both name it)
     with pytest.raises(TypeError, match="model"):
-        monte_carlo_stability(2, key=key, model="paper", progress=False)
+        monte_carlo_stability(
+            2, key=key, box=jf.ParameterBox(model="paper"), run=jf.RunSettings(progress=False)
+        )
     with pytest.raises(TypeError, match="identifier"):
-        worst_case_search(key=key, identifier=object())
+        worst_case_search(key=key, box=jf.ParameterBox(identifier=object()))
     # A normalised law whose lambda_m is too fast for a sampled Am, Q: the template's own
     # check, run on the samples.
     big = jf.AdaptiveIdentifier(normalized=True, lambda_m=1.0)
     with pytest.raises(ValueError, match="lambda_m must be <="):
-        monte_carlo_stability(64, key=key, identifier=big, progress=False)
+        monte_carlo_stability(
+            64, key=key, box=jf.ParameterBox(identifier=big), run=jf.RunSettings(progress=False)
+        )
     with pytest.raises(ValueError, match="init: every point needs"):
-        worst_case_search(key=key, init=[{"k1": 3.0}])
+        worst_case_search(key=key, search=jf.SearchSettings(init=[{"k1": 3.0}]))
     with pytest.raises(ValueError, match="normalized=False"):
         from jaxfish._stability.floquet import identifier_floquet_rate
 

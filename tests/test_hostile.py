@@ -186,7 +186,7 @@ def test_default_saving_is_bounded():
 
 def test_solver_failure_is_an_error_naming_max_steps():
     with pytest.raises(SolverError, match="max_steps=3"):
-        jf.simulate(*_three(), t1=5.0, max_steps=3)
+        jf.simulate(*_three(), t1=5.0, run=jf.RunSettings(max_steps=3))
     assert issubclass(SolverError, RuntimeError)
 
 

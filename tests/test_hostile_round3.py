@@ -96,21 +96,33 @@ SIZE_CASES = {
     ),
     "mc-n": (lambda: jf.monte_carlo_stability(10**12, key=KEY), ["n (1,000,000,000,000)"]),
     "mc-horizon": (
-        lambda: jf.monte_carlo_stability(4, key=KEY, t1=1e15, progress=False),
+        lambda: jf.monte_carlo_stability(4, key=KEY, t1=1e15, run=jf.RunSettings(progress=False)),
         ["sample_hz * t1"],
     ),
     "mc-extensions": (
-        lambda: jf.monte_carlo_stability(4, key=KEY, extensions=10**6, progress=False),
+        lambda: jf.monte_carlo_stability(
+            4, key=KEY, extensions=10**6, run=jf.RunSettings(progress=False)
+        ),
         ["extensions"],
     ),
     "mc-extend-overflow": (
-        lambda: jf.monte_carlo_stability(4, key=KEY, extend=1e300, extensions=16, progress=False),
+        lambda: jf.monte_carlo_stability(
+            4, key=KEY, extend=1e300, extensions=16, run=jf.RunSettings(progress=False)
+        ),
         ["extend**extensions"],
     ),
-    "wc-starts": (lambda: jf.worst_case_search(key=KEY, starts=10**9), ["starts"]),
-    "wc-steps": (lambda: jf.worst_case_search(key=KEY, steps=10**12), ["steps"]),
+    "wc-starts": (
+        lambda: jf.worst_case_search(key=KEY, search=jf.SearchSettings(n_starts=10**9)),
+        ["starts"],
+    ),
+    "wc-steps": (
+        lambda: jf.worst_case_search(key=KEY, optimizer=jf.OptimizerSettings(steps=10**12)),
+        ["steps"],
+    ),
     "wc-init": (
-        lambda: jf.worst_case_search(key=KEY, init=[{}] * (limits.MAX_STARTS + 1)),
+        lambda: jf.worst_case_search(
+            key=KEY, search=jf.SearchSettings(init=[{}] * (limits.MAX_STARTS + 1))
+        ),
         ["init", str(limits.MAX_STARTS)],
     ),
     "wc-horizon": (lambda: jf.worst_case_search(key=KEY, t1=1e15), ["sample_hz * t1"]),
@@ -140,7 +152,11 @@ SIZE_CASES = {
     ),
     "simulate-max-steps": (
         lambda: jf.simulate(
-            jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(0.55), t1=1.0, max_steps=2**40
+            jf.TrackingModel(),
+            jf.AdaptiveIdentifier(),
+            jf.Sine(0.55),
+            t1=1.0,
+            run=jf.RunSettings(max_steps=2**40),
         ),
         ["max_steps", str(MAX_STEPS_LIMIT)],
     ),
@@ -263,7 +279,7 @@ def _rk4_sweep(dt):
         g.model,
         g.identifier,
         g.stimulus,
-        theta0=g.theta0,
+        initial=jf.InitialState(theta0=g.theta0),
         t1=30.0,
         solver=jf.RK4(),
         stepsize_controller=diffrax.ConstantStepSize(),
@@ -289,7 +305,7 @@ def test_rk4_accurate_step_is_silent_and_right():
         g.model,
         g.identifier,
         g.stimulus,
-        theta0=g.theta0,
+        initial=jf.InitialState(theta0=g.theta0),
         t1=30.0,
         rtol=1e-10,
         atol=1e-10,
@@ -436,7 +452,7 @@ def _final_x(k1, adjoint=None):
         solver=diffrax.Tsit5(),
         stepsize_controller=diffrax.ConstantStepSize(),
         dt0=0.005,
-        adjoint=adjoint,
+        run=jf.RunSettings(adjoint=adjoint),
     )
     return traj.x[-1, 0]
 

@@ -146,13 +146,15 @@ def test_monte_carlo_rejects_bad_input(kwargs, err, match):
 def test_keys_are_keyword_only_and_required():
     # A positional key would silently become `n` or a range: refused by the signature.
     with pytest.raises(TypeError):
-        monte_carlo_stability(jax.random.key(0), 4, progress=False)  # type: ignore[misc]
+        monte_carlo_stability(  # type: ignore[misc]
+            jax.random.key(0), 4, run=jf.RunSettings(progress=False)
+        )
     with pytest.raises(TypeError, match="key"):
-        monte_carlo_stability(4, progress=False)  # type: ignore[call-arg]
+        monte_carlo_stability(4, run=jf.RunSettings(progress=False))  # type: ignore[call-arg]
     with pytest.raises(TypeError):
-        worst_case_search(jax.random.key(0), steps=1)  # type: ignore[misc]
+        worst_case_search(jax.random.key(0), optimizer=jf.OptimizerSettings(steps=1))  # type: ignore[misc]  # noqa: E501
     with pytest.raises(TypeError, match="key"):
-        worst_case_search(steps=1)  # type: ignore[call-arg]
+        worst_case_search(optimizer=jf.OptimizerSettings(steps=1))  # type: ignore[call-arg]
 
 
 def test_floquet_rate_matches_scipy_monodromy():
@@ -205,8 +207,7 @@ def test_monte_carlo_matches_direct_simulation_and_floquet(mc):
         *one,
         t1=duration,
         ts=ts,
-        theta0=float(s["theta0"]),
-        r_hat0=s["r_hat0"],
+        initial=jf.InitialState(theta0=float(s["theta0"]), r_hat0=s["r_hat0"]),
         rtol=1e-11,
         atol=1e-13,
     )
@@ -253,11 +254,11 @@ def test_monte_carlo_figures_and_csv(mc, tmp_path):
 def test_worst_case_search_improves_and_is_checked():
     found = worst_case_search(
         key=jax.random.key(2),
-        objective="rate",
-        starts=2,
-        steps=4,
+        search=jf.SearchSettings(
+            objective="rate", names=("k4", "zeta", "gamma", "amplitude"), n_starts=2
+        ),
+        optimizer=jf.OptimizerSettings(steps=4),
         t1=30.0,
-        names=("k4", "zeta", "gamma", "amplitude"),
     )
     i = int(found.best_start)
     assert float(found.best_loss[i]) <= float(np.min(found.initial_loss))
@@ -339,9 +340,16 @@ def test_search_gradient_is_reverse_mode_through_diffrax():
         s = complete_sample(c)
         model, ident, stim = sample_modules(s)
         traj = jf.simulate(
-            model, ident, stim, t1=30.0, ts=ts, theta0=s["theta0"], r_hat0=s["r_hat0"],
-            rtol=1e-10, atol=1e-12, max_steps=100_000, solver=diffrax.Dopri8(),
-        )  # fmt: skip
+            model,
+            ident,
+            stim,
+            t1=30.0,
+            ts=ts,
+            initial=jf.InitialState(theta0=s["theta0"], r_hat0=s["r_hat0"]),
+            solver=diffrax.Dopri8(),
+            stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12),
+            run=jf.RunSettings(max_steps=100_000),
+        )
         w0 = 2 * jnp.pi * s["freq_hz"]
         lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(model, w0)).real)
         l_norm = series_of_trajectory(traj, stim)["l_norm"]

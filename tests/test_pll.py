@@ -161,18 +161,26 @@ def test_inputs_are_checked_naming_them():
         jf.PLLIdentifier(mu1=np.ones(2), mu2=np.ones(3))
     model, stim = jf.TrackingModel(), jf.Sine(F_LOCK)
     with pytest.raises(ValueError, match="theta0"):
-        jf.simulate(model, jf.PLLIdentifier(), stim, t1=1.0, theta0=-0.1)
+        jf.simulate(model, jf.PLLIdentifier(), stim, t1=1.0, initial=jf.InitialState(theta0=-0.1))
     with pytest.raises(ValueError, match="theta0"):
-        jf.simulate(model, jf.PLLIdentifier(), stim, t1=1.0, theta0=(0.1, 0.2))
+        jf.simulate(
+            model, jf.PLLIdentifier(), stim, t1=1.0, initial=jf.InitialState(theta0=(0.1, 0.2))
+        )
     with pytest.raises(ValueError, match="r_hat0"):
-        jf.simulate(model, jf.PLLIdentifier(), stim, t1=1.0, r_hat0=(1.0, 0.0))
+        jf.simulate(
+            model, jf.PLLIdentifier(), stim, t1=1.0, initial=jf.InitialState(r_hat0=(1.0, 0.0))
+        )
     # The Monte Carlo tools measure the paper's identifier error (r_hat, theta_hat):
     # refused, naming the identifier, not run with a meaningless error.
     import jax
 
     with pytest.raises(ValueError, match="PLLIdentifier"):
-        jf.monte_carlo_stability(2, key=jax.random.key(0), identifier=jf.PLLIdentifier(),
-                                 progress=False)  # fmt: skip
+        jf.monte_carlo_stability(
+            2,
+            key=jax.random.key(0),
+            box=jf.ParameterBox(identifier=jf.PLLIdentifier()),
+            run=jf.RunSettings(progress=False),
+        )
     assert jf.PLLIdentifier(normalized=True).floor is not None
     assert jf.PLLIdentifier() == jf.PLLIdentifier(1.5, 12.5, 1.0)
 

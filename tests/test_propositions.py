@@ -21,8 +21,7 @@ def _run(freq_hz, theta0):
         ident,
         jf.Sine(freq_hz, 1.0, 0.3),
         t1=T1,
-        theta0=theta0,
-        r_hat0=(0.5, -1.0),
+        initial=jf.InitialState(theta0=theta0, r_hat0=(0.5, -1.0)),
         rtol=1e-11,
         atol=1e-13,
     )

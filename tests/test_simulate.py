@@ -23,7 +23,9 @@ def random_sets():
 
 
 def _simulate(p, ts, **kw):
-    return jf.simulate(*modules(p), t1=ts[-1], ts=ts, theta0=p["theta0"], **kw)
+    return jf.simulate(
+        *modules(p), t1=ts[-1], ts=ts, initial=jf.InitialState(theta0=p["theta0"]), **kw
+    )
 
 
 def test_matches_reference_on_random_sets(random_sets):
@@ -118,7 +120,7 @@ def test_jit_and_trajectory_fields():
 def test_failure_is_reported():
     model, ident, stim = modules(default_params())
     with pytest.raises(RuntimeError, match="max_steps"):
-        jf.simulate(model, ident, stim, t1=30.0, max_steps=10)
+        jf.simulate(model, ident, stim, t1=30.0, run=jf.RunSettings(max_steps=10))
 
 
 def test_steady_state_window_from_first_sample_and_nan_on_failure():
@@ -130,7 +132,9 @@ def test_steady_state_window_from_first_sample_and_nan_on_failure():
     ss = traj.steady_state()
     assert float(ss["gain_ideal"]) == pytest.approx(abs(h), rel=1e-4)
     assert float(ss["phase_deg_ideal"]) == pytest.approx(np.degrees(np.angle(h)), abs=0.02)
-    failed = jax.jit(lambda m: jf.simulate(m, ident, stim, t1=30.0, max_steps=10))(model)
+    failed = jax.jit(
+        lambda m: jf.simulate(m, ident, stim, t1=30.0, run=jf.RunSettings(max_steps=10))
+    )(model)
     assert not bool(failed.success)
     with pytest.warns(RuntimeWarning, match="solve failed"):
         assert np.isnan(float(failed.steady_state()["gain"]))

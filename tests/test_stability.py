@@ -224,8 +224,7 @@ def test_identifier_rate_is_floquet_and_independent_of_theta0_sign():
             ident,
             stim,
             t1=30.0,
-            theta0=theta0,
-            r_hat0=(2.0, -3.0),
+            initial=jf.InitialState(theta0=theta0, r_hat0=(2.0, -3.0)),
             rtol=1e-11,
             atol=1e-13,
         )

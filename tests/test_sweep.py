@@ -58,7 +58,14 @@ def native_result(batch):
     """The default engine's sweep (`"auto"`: the native kernel where a compiler is found)."""
     model, ident, stim, theta0 = batch
     return jf.sweep(
-        model, ident, stim, t1=T1, theta0=theta0, rtol=1e-10, atol=1e-10, progress=False
+        model,
+        ident,
+        stim,
+        t1=T1,
+        initial=jf.InitialState(theta0=theta0),
+        rtol=1e-10,
+        atol=1e-10,
+        progress=False,
     )
 
 
@@ -72,7 +79,7 @@ def test_matches_loop_of_simulate(batch, engine, request):
             _one(ident, i),
             _one(stim, i),
             t1=T1,
-            theta0=theta0[i],
+            initial=jf.InitialState(theta0=theta0[i]),
             rtol=1e-11,
             atol=1e-13,
         )
@@ -143,7 +150,14 @@ def test_chunks_devices_and_order_do_not_change_results(batch, result):
 def test_grid_and_broadcasting():
     g = jf.grid(freq_hz=[0.25, 1.0], k4=[1.0, 2.0, 3.0])
     assert g.shape == (2, 3) and g.size == 6
-    res = jf.sweep(g.model, g.identifier, g.stimulus, t1=20.0, theta0=g.theta0, progress=False)
+    res = jf.sweep(
+        g.model,
+        g.identifier,
+        g.stimulus,
+        t1=20.0,
+        initial=jf.InitialState(theta0=g.theta0),
+        progress=False,
+    )
     gain = g.reshape(res.gain)
     assert gain.shape == (2, 3)
     single = jf.sweep(
@@ -174,14 +188,23 @@ def test_nonfinite_trajectories_are_flagged_not_averaged():
 
 def test_fixed_step_rk4_and_float32(batch, result):
     model, ident, stim, theta0 = batch
-    rk4 = jf.sweep(model, ident, stim, t1=T1, theta0=theta0, method="rk4", dt=0.002, progress=False)
+    rk4 = jf.sweep(
+        model,
+        ident,
+        stim,
+        t1=T1,
+        initial=jf.InitialState(theta0=theta0),
+        method="rk4",
+        dt=0.002,
+        progress=False,
+    )
     assert_allclose(rk4.x_final, result.x_final, rtol=0, atol=1e-5)
     f32 = jf.sweep(
         model,
         ident,
         stim,
         t1=T1,
-        theta0=theta0,
+        initial=jf.InitialState(theta0=theta0),
         rtol=1e-5,
         atol=1e-5,
         dtype=jnp.float32,

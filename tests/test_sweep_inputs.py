@@ -138,7 +138,11 @@ def test_empty_batch_is_an_error():
         jf.sweep(jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(np.zeros(0) + 1.0), t1=10)
     with pytest.raises(ValueError, match="empty.*theta0"):
         jf.sweep(
-            jf.TrackingModel(), jf.AdaptiveIdentifier(), jf.Sine(1.0), theta0=np.zeros(0), t1=10.0
+            jf.TrackingModel(),
+            jf.AdaptiveIdentifier(),
+            jf.Sine(1.0),
+            initial=jf.InitialState(theta0=np.zeros(0)),
+            t1=10.0,
         )
 
 

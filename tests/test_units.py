@@ -56,7 +56,7 @@ def _reference(identifier, stimulus):
     """omega_hat at t1 (Hz), convergence time and gain of one system by `jf.simulate`."""
     traj = jf.simulate(
         jf.TrackingModel(), identifier, stimulus, t1=T1, rtol=1e-11, atol=1e-12,
-        solver=diffrax.Dopri8(), max_steps=2_000_000,
+        solver=diffrax.Dopri8(), run=jf.RunSettings(max_steps=2_000_000)
     )  # fmt: skip
     single = stimulus.num_components == 1
     numbers = dict(

@@ -348,6 +348,199 @@ def test_renamed_names_warn_and_match():
             jf.worst_case_search(key=jax.random.key(0), starts=2, steps=0)
 
 
+# -- initial=, run= in simulate, box=, search= ---------------------------------------------
+
+
+def _tree_bitwise(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_simulate_initial_state_and_run_equal_the_old_keywords():
+    stim = jf.Sine(0.7)
+    x0 = np.linspace(-0.1, 0.1, 6)
+    new = jf.simulate(
+        MODEL,
+        IDENT,
+        stim,
+        t1=4.0,
+        initial=jf.InitialState(theta0=-5.0, r_hat0=(0.2, -0.1), x0=x0, x_ideal0=-x0),
+        run=jf.RunSettings(max_steps=50_000, dtype=np.float32),
+    )
+    old = _deprecated(
+        "initial=jf.InitialState", jf.simulate, MODEL, IDENT, stim, t1=4.0, theta0=-5.0,
+        r_hat0=(0.2, -0.1), x0=x0, x_ideal0=-x0, max_steps=50_000, dtype=np.float32,
+    )  # fmt: skip
+    assert new.x.dtype == np.float32
+    _tree_bitwise(new, old)
+    # the initial state is used: another theta0 moves the trajectory
+    other = jf.simulate(MODEL, IDENT, stim, t1=4.0, initial=jf.InitialState(theta0=-2.0))
+    assert float(other.theta_hat[0]) == -2.0 and float(new.theta_hat[0]) == -5.0
+    np.testing.assert_array_equal(np.asarray(new.x[0]), x0.astype(np.float32))
+    with pytest.warns(DeprecationWarning, match=r"run=jf.RunSettings\(adjoint=\.\.\.\)"):
+        jf.simulate(MODEL, IDENT, stim, t1=1.0, adjoint=diffrax.RecursiveCheckpointAdjoint())
+    with pytest.raises(TypeError, match="not both"):
+        jf.simulate(MODEL, IDENT, stim, t1=1.0, theta0=-1.0, initial=jf.InitialState())
+    with pytest.raises(TypeError, match="not both"):
+        jf.simulate(MODEL, IDENT, stim, t1=1.0, max_steps=10, run=jf.RunSettings())
+    with pytest.raises(ValueError, match="run.chunk_size is not used"):
+        jf.simulate(MODEL, IDENT, stim, t1=1.0, run=jf.RunSettings(chunk_size=4))
+    with pytest.raises(TypeError, match="initial"):
+        jf.simulate(MODEL, IDENT, stim, t1=1.0, initial=dict(theta0=-1.0))  # type: ignore[arg-type]
+
+
+def test_simulate_forward_mode_through_run_adjoint():
+    """`run=jf.RunSettings(adjoint=diffrax.ForwardMode())` reaches diffrax: `jax.jvp` in
+    `theta0` (through `initial=`) runs and matches a central difference (fixed steps: the
+    discretisation does not move with `theta0`)."""
+    stim = jf.Sine(0.7)
+    run = jf.RunSettings(adjoint=diffrax.ForwardMode())
+
+    def x_end(theta0):
+        traj = jf.simulate(
+            MODEL, IDENT, stim, t1=2.0, ts=np.array([2.0]),
+            initial=jf.InitialState(theta0=theta0), run=run, solver=diffrax.Tsit5(),
+            stepsize_controller=diffrax.ConstantStepSize(), dt0=0.01,
+        )  # fmt: skip
+        return traj.x[-1, 0]
+
+    _, tangent = jax.jvp(x_end, (-3.0,), (1.0,))
+    h = 1e-4
+    fd = (x_end(-3.0 + h) - x_end(-3.0 - h)) / (2 * h)
+    np.testing.assert_allclose(float(tangent), float(fd), rtol=1e-4)
+
+
+def test_sweep_initial_state_equals_the_old_keywords(tmp_path):
+    stim = jf.Sine(FREQS)
+    theta0 = -((2 * np.pi * np.array([0.2, 0.4, 0.6, 0.8])) ** 2)
+    initial = jf.InitialState(theta0=theta0, r_hat0=(0.3, 0.0))
+    new = jf.sweep(MODEL, IDENT, stim, t1=8.0, initial=initial, run=QUIET)
+    old = _deprecated(
+        "initial=", jf.sweep, MODEL, IDENT, stim, t1=8.0, theta0=theta0, r_hat0=(0.3, 0.0),
+        run=QUIET,
+    )  # fmt: skip
+    _assert_bitwise(_fields(new), _fields(old))
+    np.testing.assert_array_equal(np.asarray(new.inputs["theta0"]), theta0)
+    path = jf.sweep_to_parquet(
+        tmp_path / "s", MODEL, IDENT, stim, t1=8.0, initial=initial, run=QUIET
+    )
+    disk: Any = pd.read_parquet(path).sort_values("index", ignore_index=True)
+    np.testing.assert_array_equal(disk["gain"].to_numpy(), np.asarray(new.gain))
+    with pytest.raises(ValueError, match="initial.x0 is not used"):
+        jf.sweep(MODEL, IDENT, stim, t1=8.0, initial=jf.InitialState(x0=np.zeros(6)), run=QUIET)
+    with pytest.raises(ValueError, match="initial.x_ideal0 is not used"):
+        jf.sweep_to_parquet(
+            tmp_path / "t", MODEL, IDENT, stim, t1=8.0,
+            initial=jf.InitialState(x_ideal0=np.zeros(6)), run=QUIET,
+        )  # fmt: skip
+    with pytest.raises(ValueError, match="run.adjoint is not used"):
+        jf.sweep(
+            MODEL, IDENT, stim, t1=8.0,
+            run=jf.RunSettings(progress=False, adjoint=diffrax.ForwardMode()),
+        )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "cls, kwargs, err, match",
+    [
+        (jf.InitialState, dict(theta0="a"), TypeError, "theta0"),
+        (jf.InitialState, dict(theta0=True), TypeError, "theta0"),
+        (jf.InitialState, dict(r_hat0=(np.nan, 0.0)), ValueError, "r_hat0"),
+        (jf.InitialState, dict(r_hat0=None), TypeError, "r_hat0"),
+        (jf.InitialState, dict(x0=[1j, 0.0]), TypeError, "x0"),
+        (jf.InitialState, dict(x_ideal0="zeros"), TypeError, "x_ideal0"),
+        (jf.RunSettings, dict(adjoint="forward"), TypeError, "adjoint"),
+        (jf.ParameterBox, dict(ranges=[(0, 1)]), TypeError, "ranges"),
+        (jf.ParameterBox, dict(ranges={"k9": (0, 1)}), ValueError, "k9"),
+        (jf.ParameterBox, dict(ranges={"k1": (2.0, 1.0)}), ValueError, "k1"),
+        (jf.ParameterBox, dict(model="paper"), TypeError, "model"),
+        (jf.ParameterBox, dict(identifier=jf.MultiSineIdentifier(2)), ValueError, "identifier"),
+        (jf.SearchSettings, dict(objective="fast"), ValueError, "objective"),
+        (jf.SearchSettings, dict(objective=1), TypeError, "objective"),
+        (jf.SearchSettings, dict(band=1.0), ValueError, "band"),
+        (jf.SearchSettings, dict(names="k1"), TypeError, "names"),
+        (jf.SearchSettings, dict(n_starts=0), ValueError, "n_starts"),
+        (jf.SearchSettings, dict(n_starts=2.0), TypeError, "n_starts"),
+        (jf.SearchSettings, dict(init=[]), ValueError, "init"),
+        (jf.SearchSettings, dict(init={"k1": 3.0}), ValueError, "init"),
+        (jf.SearchSettings, dict(callback=3), TypeError, "callback"),
+    ],
+)
+def test_new_option_modules_validate(cls, kwargs, err, match):
+    with pytest.raises(err, match=match):
+        cls(**kwargs)
+
+
+def test_new_option_modules_are_equinox_modules_with_array_numbers():
+    initial = jf.InitialState(theta0=-3, r_hat0=[1, 0])
+    assert initial.theta0.dtype == np.float64 and initial.r_hat0.dtype == np.float64
+    leaves = jax.tree_util.tree_leaves(initial)  # the numbers are leaves, None is no leaf
+    assert [np.asarray(x).tolist() for x in leaves] == [-3.0, [1.0, 0.0]]
+    search = jf.SearchSettings(names=["k1", "k2"], band=0.05)
+    assert search.names == ("k1", "k2")  # static configuration, hashable
+    assert [float(x) for x in jax.tree_util.tree_leaves(search)] == [0.05]
+    hash(jf.RunSettings(adjoint=diffrax.ForwardMode()))
+
+
+def test_monte_carlo_box_equals_the_old_keywords():
+    kw: dict[str, Any] = dict(key=jax.random.key(5), t1=10.0, run=jf.RunSettings(progress=False))
+    ranges = {"k1": (2.0, 3.0), "k4": None, "zeta": None}
+    model = jf.TrackingModel(internal_model=jf.DampedOscillator(k4=2.0, zeta=0.2))
+    ident = jf.AdaptiveIdentifier(gamma=300.0)
+    box = jf.ParameterBox(ranges=ranges, model=model, identifier=ident)
+    new = jf.monte_carlo_stability(4, box, **kw)
+    old = _deprecated(
+        "box=jf.ParameterBox", jf.monte_carlo_stability, 4, ranges=ranges, model=model,
+        identifier=ident, **kw,
+    )  # fmt: skip
+    positional = _deprecated(
+        r"box=jf.ParameterBox\(ranges=", jf.monte_carlo_stability, 4, ranges, model=model,
+        identifier=ident, **kw,
+    )  # fmt: skip
+    _tree_bitwise(new, old)
+    _tree_bitwise(new, positional)
+    k1 = np.asarray(new.params["k1"])  # the box is used: k1 drawn from its range
+    assert np.all((k1 >= 2.0) & (k1 <= 3.0)) and "k4" not in new.params
+    with pytest.raises(TypeError, match="not both"):
+        jf.monte_carlo_stability(4, box, model=model, **kw)
+    with pytest.raises(TypeError, match="box"):
+        jf.monte_carlo_stability(4, "paper", **kw)  # type: ignore[arg-type]
+
+
+def test_search_modules_equal_the_old_keywords():
+    kw: dict[str, Any] = dict(key=jax.random.key(0), t1=8.0)
+    model = jf.TrackingModel(pade_order=4)
+    seen = []
+    new = jf.worst_case_search(
+        **kw,
+        box=jf.ParameterBox(model=model),
+        search=jf.SearchSettings(
+            objective="convergence_time",
+            band=0.03,
+            names=("k1", "gamma"),
+            n_starts=1,
+            callback=lambda *a: seen.append(a),
+        ),
+        optimizer=jf.OptimizerSettings(steps=1),
+    )
+    assert [a[:2] for a in seen] == [(0, 1), (1, 1)]
+    old = _deprecated(
+        "search=jf.SearchSettings", jf.worst_case_search, **kw, model=model,
+        objective="convergence_time", metrics=jf.MetricSettings(band=0.03),
+        names=("k1", "gamma"), starts=1, steps=1,
+    )  # fmt: skip
+    _tree_bitwise(new, old)
+    assert new.names == ("k1", "gamma") and new.objective == "convergence_time"
+    with pytest.raises(TypeError, match="not both"):
+        jf.worst_case_search(**kw, objective="rate", search=jf.SearchSettings())
+    with pytest.raises(TypeError, match="not both"):
+        jf.worst_case_search(**kw, band=0.1, metrics=jf.MetricSettings(band=0.1))
+    with pytest.raises(TypeError, match="search"):
+        jf.worst_case_search(**kw, search=dict(objective="rate"))  # type: ignore[arg-type]
+
+
 def _open_loop_data():
     s = 2j * np.pi * jf.LIMBS_FREQ_HZ
     cp = (2.0 * s + 4.0) / (s * (s + 1.5)) * np.exp(-0.12 * s)
@@ -356,29 +549,24 @@ def _open_loop_data():
 
 
 def test_public_functions_take_at_most_ten_parameters():
-    """Issue 23: no public function wider than about 10 parameters. The ones still wider
-    are listed with their counts (so none grows unnoticed): `sweep` and
-    `sweep_to_parquet` (the agreed shape, 11 and 12), `simulate` (diffrax's
-    `diffeqsolve` keywords) and the search (its box, starts and templates);
-    `fit_sum_of_sines_model` (its data, model and starts; 11 with `optimizer=` and
-    `run=`)."""
+    """Issue 23: no public function wider than about 10 parameters (counting
+    `**deprecated_keywords`). The ones still wider are listed with their counts (so none
+    grows unnoticed): `simulate`, `sweep` and `sweep_to_parquet` (11: the system, `t1`,
+    diffrax's `solver=`, `stepsize_controller=`, `dt0=`, and `ts`/`metrics=`, `initial=`,
+    `run=`; `out` for the store); `fit_sum_of_sines_model` (its data, model and starts;
+    11 with `optimizer=` and `run=`)."""
     import inspect
 
     wide = {}
     for name in jf.__all__:
         obj = getattr(jf, name)
         if inspect.isfunction(obj):
-            n = sum(
-                p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)
-                for p in inspect.signature(obj).parameters.values()
-            )
+            n = len(inspect.signature(obj).parameters)
             if n > 10:
                 wide[name] = n
     assert wide == {
         "sweep": 11,
-        "sweep_to_parquet": 12,
-        "simulate": 15,
-        "monte_carlo_stability": 11,
-        "worst_case_search": 16,
+        "sweep_to_parquet": 11,
+        "simulate": 11,
         "fit_sum_of_sines_model": 11,
     }

@@ -25,6 +25,7 @@ from .._limits import MAX_STARTS
 from .._model import TrackingModel
 from .._options import (
     SUM_OF_SINES_OPTIMIZER,
+    InitialState,
     MetricSettings,
     OptimizerSettings,
     RunSettings,
@@ -372,7 +373,7 @@ def _residuals(z: Float[Array, "N S P"], target, args: _Problem) -> Float[Array,
         identifier,
         args.stimulus,
         t1=args.t1,
-        theta0=theta0,
+        initial=InitialState(theta0=theta0),
         # Tsit5, not the sweep's default Dopri8: the tangents are integrated at every
         # stage, which makes the stage the unit of cost, and at these tolerances
         # Tsit5's 7 stages per step took about half Dopri8's time per iteration on the

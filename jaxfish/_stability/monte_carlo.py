@@ -487,7 +487,8 @@ def _run(s, lam, idx_all, solve, size, store, progress, desc, measure, sample):
 
 def monte_carlo_stability(
     n: int,
-    box: ParameterBox | None = None,
+    # A dict: the deprecated positional `ranges` (one release).
+    box: ParameterBox | dict | None = None,
     *,
     key,
     t1: float = 60.0,
