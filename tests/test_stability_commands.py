@@ -70,8 +70,8 @@ def _fake_phases(monkeypatch, calls):
         return _FakeResult(), {"seed": args.seed, "summary": {"n": args.n}, "figures": []}
 
     def fake_search(**kwargs):
-        calls.append(kwargs["objective"])
-        kwargs["callback"](0, 1, 0.5)
+        calls.append(kwargs["search"].objective)
+        kwargs["search"].callback(0, 1, 0.5)
         return {"check": {"ratio": 1.0, "rate_l": 0.35, "success": True}, "history": [[0.5]]}
 
     monkeypatch.setattr(
