@@ -146,13 +146,15 @@ def test_monte_carlo_rejects_bad_input(kwargs, err, match):
 def test_keys_are_keyword_only_and_required():
     # A positional key would silently become `n` or a range: refused by the signature.
     with pytest.raises(TypeError):
-        monte_carlo_stability(jax.random.key(0), 4, progress=False)  # type: ignore[misc]
+        monte_carlo_stability(  # type: ignore[misc]
+            jax.random.key(0), 4, run=jf.RunSettings(progress=False)
+        )
     with pytest.raises(TypeError, match="key"):
-        monte_carlo_stability(4, progress=False)  # type: ignore[call-arg]
+        monte_carlo_stability(4, run=jf.RunSettings(progress=False))  # type: ignore[call-arg]
     with pytest.raises(TypeError):
-        worst_case_search(jax.random.key(0), steps=1)  # type: ignore[misc]
+        worst_case_search(jax.random.key(0), optimizer=jf.OptimizerSettings(steps=1))  # type: ignore[misc]  # noqa: E501
     with pytest.raises(TypeError, match="key"):
-        worst_case_search(steps=1)  # type: ignore[call-arg]
+        worst_case_search(optimizer=jf.OptimizerSettings(steps=1))  # type: ignore[call-arg]
 
 
 def test_floquet_rate_matches_scipy_monodromy():
@@ -205,8 +207,7 @@ def test_monte_carlo_matches_direct_simulation_and_floquet(mc):
         *one,
         t1=duration,
         ts=ts,
-        theta0=float(s["theta0"]),
-        r_hat0=s["r_hat0"],
+        initial=jf.InitialState(theta0=float(s["theta0"]), r_hat0=s["r_hat0"]),
         rtol=1e-11,
         atol=1e-13,
     )
@@ -253,11 +254,11 @@ def test_monte_carlo_figures_and_csv(mc, tmp_path):
 def test_worst_case_search_improves_and_is_checked():
     found = worst_case_search(
         key=jax.random.key(2),
-        objective="rate",
-        starts=2,
-        steps=4,
+        search=jf.SearchSettings(
+            objective="rate", names=("k4", "zeta", "gamma", "amplitude"), n_starts=2
+        ),
+        optimizer=jf.OptimizerSettings(steps=4),
         t1=30.0,
-        names=("k4", "zeta", "gamma", "amplitude"),
     )
     i = int(found.best_start)
     assert float(found.best_loss[i]) <= float(np.min(found.initial_loss))
@@ -339,9 +340,16 @@ def test_search_gradient_is_reverse_mode_through_diffrax():
         s = complete_sample(c)
         model, ident, stim = sample_modules(s)
         traj = jf.simulate(
-            model, ident, stim, t1=30.0, ts=ts, theta0=s["theta0"], r_hat0=s["r_hat0"],
-            rtol=1e-10, atol=1e-12, max_steps=100_000, solver=diffrax.Dopri8(),
-        )  # fmt: skip
+            model,
+            ident,
+            stim,
+            t1=30.0,
+            ts=ts,
+            initial=jf.InitialState(theta0=s["theta0"], r_hat0=s["r_hat0"]),
+            solver=diffrax.Dopri8(),
+            stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12),
+            run=jf.RunSettings(max_steps=100_000),
+        )
         w0 = 2 * jnp.pi * s["freq_hz"]
         lam = -jnp.max(jnp.linalg.eigvals(closed_loop_matrix(model, w0)).real)
         l_norm = series_of_trajectory(traj, stim)["l_norm"]
@@ -350,3 +358,63 @@ def test_search_gradient_is_reverse_mode_through_diffrax():
     value, ref = jax.jit(jax.value_and_grad(reference))(jnp.asarray(u0[0]))
     assert_allclose(loss[0], value, rtol=1e-6, atol=0)
     assert_allclose(grad[0], ref, rtol=1e-2, atol=1e-3 * float(jnp.max(jnp.abs(ref))))
+
+
+def test_failed_samples_have_a_status_nan_measurements_and_the_same_table_on_disk(
+    mc, tmp_path, monkeypatch
+):
+    """A step budget that the slower half of `mc`'s samples exceed: those are `MAX_STEPS`
+    (`jf.SweepStatus`), `finite = False`, NaN in every measurement of their solve, and
+    in no statistic; the others are `mc`'s own, bitwise (a budget they stay within
+    changes nothing). The chunks on disk (`out=`) hold the same status and metrics, and
+    a resume from them gives the same result."""
+    m = {k: np.asarray(v) for k, v in mc.metrics.items()}
+    assert (m["status"] == jf.SweepStatus.OK).all() and m["status"].dtype == np.int32
+    base = m["t1_used"] == RUN["t1"]  # not extended: one solve of t1, its steps known
+    budget = int(np.median(m["num_steps"][base]))
+    run = dict(RUN, max_steps=budget)
+    res = monte_carlo_stability(key=jax.random.key(7), out=str(tmp_path), **run)
+    r = {k: np.asarray(v) for k, v in res.metrics.items()}
+    failed = r["status"] != jf.SweepStatus.OK
+    assert failed.any() and not failed.all()
+    assert (r["status"][failed] == jf.SweepStatus.MAX_STEPS).all()
+    assert np.array_equal(r["finite"], ~failed)
+    # Failed where `mc`'s solve took more steps than the budget, and only there.
+    assert np.array_equal(failed[base], m["num_steps"][base] > budget)
+    assert (r["num_steps"][failed] == budget).all()
+    solve_measured = (
+        "nu", "rate_l", "nu_t0", "nu_t1", "l_t0", "l_t1", "ratio", "predicted",
+        "convergence_time", "theta_hat_max", "x_growth", "theta_error_in_window",
+    )  # fmt: skip
+    for k in solve_measured:
+        assert np.isnan(r[k][failed]).all(), k
+    assert not (r["meets"] | r["counterexample"] | r["nu_clean"] | r["l_clean"])[failed].any()
+    summary = res.summary()
+    assert summary["failed"] == np.flatnonzero(failed).tolist()
+    assert summary["n_finite"] == int((~failed).sum())
+    same = ~failed & base & (r["t1_used"] == RUN["t1"])
+    assert same.any()
+    for k in ("rate_l", "nu", "num_steps", "convergence_time", "lam"):
+        assert np.array_equal(r[k][same], m[k][same]), k
+    # On disk: the chunks' status and metrics are the result's, row for row.
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(tmp_path / "rates").to_pandas().sort_values("index")
+    assert table["status"].dtype == np.int32
+    assert np.array_equal(table["index"].to_numpy(), np.arange(RUN["n"]))
+    extended = r["t1_used"] > RUN["t1"]
+    on_disk = table["status"].to_numpy()
+    assert np.array_equal(on_disk[~extended], r["status"][~extended])
+    assert list(table["status_name"][failed & ~extended]) == ["MAX_STEPS"] * int(
+        (failed & ~extended).sum()
+    )
+    row = res.row(int(np.flatnonzero(failed)[0]))
+    assert row["status"] == int(jf.SweepStatus.MAX_STEPS) and isinstance(row["status"], int)
+
+    def boom(*args, **kwargs):
+        raise AssertionError("a finished chunk was recomputed")
+
+    monkeypatch.setattr(_monte_carlo, "_simulate_chunk", boom)
+    again = monte_carlo_stability(key=jax.random.key(7), out=str(tmp_path), **run)
+    for k, v in again.metrics.items():
+        assert np.array_equal(np.asarray(v), r[k], equal_nan=r[k].dtype.kind == "f"), k
