@@ -40,14 +40,13 @@ def _model(p):
 
 def _sweep(model, stimulus=None, theta0=None, **kw):
     stimulus = jf.Sine(FREQ, AMPLITUDE, 0.3) if stimulus is None else stimulus
-    kw = {**TOL, **kw}
+    kw = {**TOL, "engine": "xla", **kw}
     return jf.sweep(
         model,
         jf.AdaptiveIdentifier(),
         stimulus,
         t1=T1,
         initial=jf.InitialState(theta0=theta0),
-        engine="xla",
         progress=False,
         **kw,
     )
@@ -402,10 +401,10 @@ def test_native_jvp_linearize_and_devices(native_jacobian):
         np.testing.assert_array_equal(np.asarray(one[k]), np.asarray(native_jacobian[k]), k)
 
 
-def test_native_without_a_sensitivity_kernel_warns_and_runs_xla(monkeypatch):
+def test_native_without_a_sensitivity_kernel_warns_and_runs_xla(monkeypatch, jacobian):
     """Where the C generator refuses the tangents of a field (here made to, for the
     tangent functions only), the differentiated sweep says so and runs XLA, with XLA's
-    derivatives, instead of failing mid-solve."""
+    derivatives (the module's XLA Jacobian, bitwise), instead of failing mid-solve."""
     from jaxfish._sweep import sweep as sweep_module
     from jaxfish._sweep.native import codegen
 
@@ -419,24 +418,10 @@ def test_native_without_a_sensitivity_kernel_warns_and_runs_xla(monkeypatch):
     monkeypatch.setattr(codegen, "generate", refuse_tangents)
     # Nothing built before this test may answer for the probe.
     monkeypatch.setattr(sweep_module, "_NATIVE_BUILT", set())
-    stim = jf.SumOfSines(np.array([0.15, 0.55, 1.25]), np.array([0.3, 0.2, 0.1]), np.zeros(3))
-
-    def gain(k4, engine):
-        out = jf.sweep(
-            jf.TrackingModel(k4=k4, pade_order=3),
-            jf.AdaptiveIdentifier(),
-            stim,
-            t1=30.0,
-            solver=diffrax.Tsit5(),
-            run=jf.RunSettings(engine=engine, progress=False),
-        )
-        return out.component_gain
-
-    k4 = jnp.array([1.0, 2.0])
     with pytest.warns(RuntimeWarning, match="sensitivity kernel cannot be generated: .*refused"):
-        native = jax.jacfwd(lambda k: gain(k, "native"))(k4)
-    xla = jax.jacfwd(lambda k: gain(k, "xla"))(k4)
-    np.testing.assert_array_equal(np.asarray(native), np.asarray(xla))
+        native = jax.jacfwd(lambda q: _outputs(q, engine="native"))(jnp.asarray(P0))
+    for k in OUTPUTS:
+        np.testing.assert_array_equal(np.asarray(native[k]), np.asarray(jacobian[k]), k)
 
 
 @native
@@ -524,7 +509,8 @@ def test_native_pruned_tangents_are_the_xla_engines(monkeypatch):
 
     def recording(*args, **kwargs):
         program = prepare(*args, **kwargs)
-        if program.directions:
+        # (The engine's probe only generates its kernel: it is not built, nor run.)
+        if program.directions and program.kernel is not engine._UNBUILT:
             carried.add(program.kernel.carried)
         return program
 
