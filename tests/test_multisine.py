@@ -245,3 +245,18 @@ def test_divergence_bound_covers_the_converged_coefficients(n):
     assert np.all(bound >= coefficients)
     if n == 3:
         assert np.any(coefficients > 1e6 * (2 * np.pi * f.max(axis=-1)) ** 2)
+
+
+def test_estimates_are_sorted_as_jnp_sort_sorts():
+    """The identifier's compare-and-swap network (whose tangents the native kernel
+    generates) gives exactly `jnp.sort`'s values: ties, NaN last, any few frequencies."""
+    from jaxfish._multisine import _ascending
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 5):
+        x = rng.standard_normal((500, n))
+        x[rng.random((500, n)) < 0.1] = np.nan
+        x[::7, 0] = x[::7, -1]
+        np.testing.assert_array_equal(
+            np.asarray(_ascending(jnp.asarray(x))), np.asarray(jnp.sort(jnp.asarray(x), axis=-1))
+        )
